@@ -86,6 +86,7 @@ class PosedSequence:
             T_cam_obj=self.T_cam_obj[indices],
             frame_ids=[self.frame_ids[i] for i in indices],
             boxes2d=None if self.boxes2d is None else self.boxes2d[indices],
+            extra={k: v[indices] if isinstance(v, np.ndarray) and len(v) == len(self) else v for k, v in self.extra.items()},
         )
 
 
@@ -119,7 +120,12 @@ def check_intrinsics(K: np.ndarray, where: str) -> np.ndarray:
     return K
 
 
-def check_pose(T: np.ndarray, where: str, tol: float = 1e-4) -> np.ndarray:
+def check_pose(T: np.ndarray, where: str, tol: float = 0.02) -> np.ndarray:
+    """Validated 4x4 pose with its rotation re-orthonormalised.
+
+    The tolerance admits rotations stored with few digits (BOP's have errors up to 0.01) and rejects
+    scaled, sheared or reflected transforms.
+    """
     T = np.asarray(T, dtype=np.float64)
     if T.shape == (3, 4):
         T = np.vstack([T, [0, 0, 0, 1]])
@@ -132,6 +138,9 @@ def check_pose(T: np.ndarray, where: str, tol: float = 1e-4) -> np.ndarray:
         raise DataError(f"{where}: pose rotation is not a proper rotation (non-rigid transform)")
     if not np.allclose(T[3], [0, 0, 0, 1]):
         raise DataError(f"{where}: pose last row must be [0, 0, 0, 1]")
+    U, _, Vt = np.linalg.svd(R)
+    T = T.copy()
+    T[:3, :3] = U @ Vt
     return T
 
 

@@ -1,0 +1,92 @@
+"""2D-3D matchers: query keypoints -> bundle points. New matchers (e.g. GATs) plug in with `register_matcher`."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from .bundle import Bundle
+from .features import Features
+from .pair_matching import PairMatcher, default_pair_matcher, mutual_nn
+from .retrieval import retrieve, vlad
+
+
+@dataclass
+class Correspondences:
+    keypoint_ids: np.ndarray  # (M,) index into the query keypoints
+    point_ids: np.ndarray  # (M,) index into bundle.points3d
+    scores: np.ndarray  # (M,)
+
+    def __len__(self) -> int:
+        return len(self.keypoint_ids)
+
+
+class Matcher2D3D(Protocol):
+    def __call__(self, query: Features, bundle: Bundle) -> Correspondences: ...
+
+
+@dataclass(frozen=True)
+class AvgNNMatcher:
+    """Mutual nearest neighbours between query descriptors and the points' mean track descriptors."""
+
+    min_similarity: float | None = None
+
+    def __call__(self, query: Features, bundle: Bundle) -> Correspondences:
+        matches, scores = mutual_nn(query.descriptors, bundle.point_descriptors, self.min_similarity)
+        return Correspondences(matches[:, 0], matches[:, 1], scores)
+
+
+class TwoDTwoDMatcher:
+    """hloc-style baseline: 2D-2D matching against a few mapping images, lifted to their 3D points.
+
+    references="interval" takes images at equal intervals of the mapping sequence (the paper's baseline);
+    references="retrieval" takes the most similar images by VLAD of the local features (a fairer one).
+    """
+
+    def __init__(self, feature_name: str, references: str = "interval", num_references: int = 5):
+        if references not in ("interval", "retrieval"):
+            raise ValueError(f"unknown reference selection {references!r}")
+        self.pair_matcher = PairMatcher(default_pair_matcher(feature_name), feature_name)
+        self.references = references
+        self.num_references = num_references
+
+    def select_references(self, query: Features, bundle: Bundle) -> np.ndarray:
+        n = bundle.num_images
+        if self.references == "interval":
+            return np.unique(np.linspace(0, n - 1, min(self.num_references, n)).round().astype(int))
+        return retrieve(vlad(query.descriptors, bundle.vlad_codebook), bundle.image_global, self.num_references)
+
+    def __call__(self, query: Features, bundle: Bundle) -> Correspondences:
+        crop = bundle.meta["crop_size"]
+        best: dict[int, tuple[int, float]] = {}  # query keypoint -> (point, score)
+        for ref in self.select_references(query, bundle):
+            s = bundle.image_slice(int(ref))
+            ref_features = Features(bundle.keypoints[s], bundle.descriptors[s].astype(np.float32), np.ones(s.stop - s.start, np.float32), (crop, crop))
+            matches, scores = self.pair_matcher(query, ref_features)
+            points = bundle.keypoint_point3d[s][matches[:, 1]] if len(matches) else np.zeros(0, np.int32)
+            for (q, _), p, sc in zip(matches, points, scores):
+                if p >= 0 and (q not in best or sc > best[q][1]):
+                    best[int(q)] = (int(p), float(sc))
+        q_ids = np.array(sorted(best), np.int64)
+        return Correspondences(q_ids, np.array([best[q][0] for q in q_ids], np.int64), np.array([best[q][1] for q in q_ids], np.float32))
+
+
+MatcherFactory = Callable[[str], Matcher2D3D]  # feature name -> matcher
+MATCHERS: dict[str, MatcherFactory] = {
+    "avg-nn": lambda feature: AvgNNMatcher(),
+    "2d2d-interval": lambda feature: TwoDTwoDMatcher(feature, "interval"),
+    "2d2d-retrieval": lambda feature: TwoDTwoDMatcher(feature, "retrieval"),
+}
+
+
+def register_matcher(name: str, factory: MatcherFactory) -> None:
+    MATCHERS[name] = factory
+
+
+def load_matcher(name: str, feature_name: str) -> Matcher2D3D:
+    if name not in MATCHERS:
+        raise ValueError(f"unknown matcher {name!r}; available: {sorted(MATCHERS)}")
+    return MATCHERS[name](feature_name)
