@@ -535,7 +535,7 @@ def orbit_poses(
 
 @dataclass(frozen=True)
 class BackgroundConfig:
-    """kind "room": textured floor (the object rests on it) and walls, consistent in 3D across frames.
+    """kind "room": textured floor (the object rests on it, with its shadows) and walls, consistent in 3D.
     kind "image": a fresh photo or procedural image composited behind the object in every frame."""
 
     kind: str = "room"
@@ -546,62 +546,68 @@ class BackgroundConfig:
 
 @dataclass(frozen=True)
 class LightingConfig:
-    """Random lights fixed in the object frame for a whole sequence (intensities: pyrender units)."""
+    """Random lights fixed in the object frame for a whole sequence."""
 
-    ambient: tuple[float, float] = (0.15, 0.4)
+    ambient: tuple[float, float] = (0.15, 0.4)  # share of the floor irradiance that is ambient
     directional: tuple[int, int] = (1, 2)  # inclusive range of counts
-    directional_intensity: tuple[float, float] = (1.5, 4.0)
     directional_elevation_deg: tuple[float, float] = (30.0, 80.0)
     point: tuple[int, int] = (0, 2)
-    point_intensity: tuple[float, float] = (1.0, 4.0)  # candela at 1 m
-    shadows: bool = True
+    exposure: tuple[float, float] = (0.8, 1.3)  # irradiance of the floor under the object; 1 shows textures as they are
+    shadows: bool = True  # object shadows and contact occlusion on the floor
 
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """Per-frame image degradations (0 disables)."""
+    """Per-frame image degradations (0 disables) and the object's material."""
 
     blur_sigma: tuple[float, float] = (0.0, 0.7)  # Gaussian blur sigma range, pixels
     noise_std: float = 2.0  # Gaussian pixel noise, 0-255 units
     roughness: tuple[float, float] = (0.35, 0.85)  # object material roughness range
 
 
-def _pyrender_mesh(
-    vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray, uv: np.ndarray, image: np.ndarray, roughness: float, wrap: int = pyrender.GLTF.REPEAT
-) -> pyrender.Mesh:
-    texture = pyrender.Texture(source=image, source_channels="RGB", sampler=pyrender.Sampler(wrapS=wrap, wrapT=wrap))
-    material = pyrender.MetallicRoughnessMaterial(baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=roughness, alphaMode="OPAQUE")
-    primitive = pyrender.Primitive(positions=vertices, normals=normals, texcoord_0=uv, indices=faces, material=material)
-    mesh = pyrender.Mesh([primitive])
-    mesh._bounds = primitive.bounds  # pyrender 0.1.45 computes Mesh.bounds with np.infty, gone in NumPy 2
-    return mesh
+@dataclass(frozen=True)
+class _Light:
+    """Directional (direction: unit vector towards the light) or point (position) light; radiance in pyrender units."""
+
+    radiance: np.ndarray  # (3,) linear RGB
+    direction: np.ndarray | None = None
+    position: np.ndarray | None = None
 
 
-def _object_mesh(obj: SyntheticObject, roughness: float) -> pyrender.Mesh:
-    mesh = obj.mesh
-    image = np.asarray(mesh.visual.material.image.convert("RGB"))
-    return _pyrender_mesh(mesh.vertices, mesh.vertex_normals, mesh.faces, mesh.visual.uv, image, roughness)
-
-
-def _add_room(scene: pyrender.Scene, rng: np.random.Generator, floor_z: float, config: BackgroundConfig) -> None:
-    """Floor at floor_z and four walls facing the object, each with its own mirrored-repeat texture."""
-    half = rng.uniform(*config.room_half_size)
-    height = rng.uniform(2.0, 3.0)
-    side = 1024
-    quads = [(_quad(np.array([-half, -half, floor_z]), np.array([2 * half, 0, 0]), np.array([0, 2 * half, 0])), True)]
-    for k in range(4):  # the wall at x = +half rotated by k quarter turns, facing inwards
-        c, s = np.cos(k * np.pi / 2), np.sin(k * np.pi / 2)
-        Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-        quads.append((_quad(Rz @ [half, half, floor_z], Rz @ [0, -2 * half, 0], np.array([0, 0, height])), False))
-    for part, floor in quads:
-        density = config.floor_texels_per_metre * (1 if floor else 0.5)
-        if rng.random() < config.photo_prob:
-            image = _photo_texture(rng, side, side, surfaces_only=floor).astype(np.uint8)
+def _irradiance(lights: list[_Light], points: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """(..., 3) diffuse irradiance (pyrender's Lambert term, no shadows) at points (..., 3) sharing a normal."""
+    out = np.zeros(points.shape, np.float32)
+    for light in lights:
+        if light.direction is not None:
+            out += np.float32(max(0.0, float(normal @ light.direction)) / np.pi) * light.radiance.astype(np.float32)
         else:
-            image = _procedural_texture(rng, side, side).astype(np.uint8)
-        uv = part.uv * np.array(part.extent) * density / side
-        mesh = _pyrender_mesh(part.vertices, part.normals, part.faces, uv, image, rng.uniform(0.6, 1.0), pyrender.GLTF.MIRRORED_REPEAT)
-        scene.add(mesh)
+            d = light.position.astype(np.float32) - points
+            dist = np.sqrt(np.einsum("...i,...i->...", d, d))
+            cos_over_d2 = np.clip(d @ normal.astype(np.float32), 0, None) / dist**3
+            out += cos_over_d2[..., None] * (light.radiance / np.pi).astype(np.float32)
+    return out
+
+
+def _random_lights(rng: np.random.Generator, config: LightingConfig, floor: np.ndarray) -> tuple[np.ndarray, list[_Light]]:
+    """Ambient colour and lights scaled so that the floor point `floor` receives the drawn exposure."""
+
+    def tint() -> np.ndarray:  # warm to cool white of random relative strength
+        t = rng.uniform(-1, 1)
+        return np.array([1 + 0.12 * t, 1.0, 1 - 0.12 * t]) * rng.uniform(0.95, 1.05, 3) * rng.uniform(0.3, 1.0)
+
+    lights = []
+    for _ in range(rng.integers(config.directional[0], config.directional[1] + 1)):
+        az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(*config.directional_elevation_deg))
+        lights.append(_Light(tint(), direction=np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])))
+    for _ in range(rng.integers(config.point[0], config.point[1] + 1)):
+        az, el, dist = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(20, 70)), rng.uniform(0.6, 1.5)
+        position = dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        lights.append(_Light(tint() * dist**2 * 0.5, position=position))
+    exposure, ambient_share = rng.uniform(*config.exposure), rng.uniform(*config.ambient)
+    direct = float(_irradiance(lights, floor[None], np.array([0.0, 0.0, 1.0])).mean())
+    scale = (1 - ambient_share) * exposure / max(direct, 1e-6)
+    lights = [_Light(light.radiance * scale, light.direction, light.position) for light in lights]
+    return np.full(3, ambient_share * exposure), lights
 
 
 def _light_pose(source: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -616,26 +622,140 @@ def _light_pose(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     return pose
 
 
-def _add_lights(scene: pyrender.Scene, rng: np.random.Generator, config: LightingConfig) -> None:
-    def color() -> np.ndarray:  # warm to cool white
-        t = rng.uniform(-1, 1)
-        return np.clip(np.array([1 + 0.12 * t, 1.0, 1 - 0.12 * t]) * rng.uniform(0.95, 1.05, 3), 0, 1)
-
-    for _ in range(rng.integers(config.directional[0], config.directional[1] + 1)):
-        az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(*config.directional_elevation_deg))
-        source = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        light = pyrender.DirectionalLight(color=color(), intensity=rng.uniform(*config.directional_intensity))
-        scene.add(light, pose=_light_pose(source, np.zeros(3)))
-    for _ in range(rng.integers(config.point[0], config.point[1] + 1)):
-        az, el, dist = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(10, 70)), rng.uniform(0.5, 1.5)
-        source = dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        light = pyrender.PointLight(color=color(), intensity=rng.uniform(*config.point_intensity) * dist**2)
-        scene.add(light, pose=_light_pose(source, np.zeros(3)))
+def _pyrender_mesh(
+    vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray, uv: np.ndarray, image: np.ndarray, roughness: float, wrap: int = pyrender.GLTF.REPEAT
+) -> pyrender.Mesh:
+    texture = pyrender.Texture(source=image, source_channels="RGB", sampler=pyrender.Sampler(wrapS=wrap, wrapT=wrap))
+    material = pyrender.MetallicRoughnessMaterial(baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=roughness, alphaMode="OPAQUE")
+    primitive = pyrender.Primitive(positions=vertices, normals=normals, texcoord_0=uv, indices=faces, material=material)
+    mesh = pyrender.Mesh([primitive])
+    mesh._bounds = primitive.bounds  # pyrender 0.1.45 computes Mesh.bounds with np.infty, gone in NumPy 2
+    return mesh
 
 
 def _pyrender_camera(K: np.ndarray) -> pyrender.IntrinsicsCamera:
     # pyrender puts pixel centres at half-integers, OpenCV at integers
     return pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, znear=0.01, zfar=50.0)
+
+
+def _object_scene(obj: SyntheticObject, ambient: np.ndarray, lights: list[_Light], roughness: float) -> tuple[pyrender.Scene, pyrender.Node]:
+    """The object alone (PBR-shaded, transparent background) with its lights, and the camera node."""
+    scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=ambient)
+    mesh = obj.mesh
+    image = np.asarray(mesh.visual.material.image.convert("RGB"))
+    scene.add(_pyrender_mesh(mesh.vertices, mesh.vertex_normals, mesh.faces, mesh.visual.uv, image, roughness))
+    for light in lights:
+        strength = float(light.radiance.max())
+        if light.direction is not None:
+            node = pyrender.DirectionalLight(color=light.radiance / strength, intensity=strength)
+            scene.add(node, pose=_light_pose(light.direction, np.zeros(3)))
+        else:
+            node = pyrender.PointLight(color=light.radiance / strength, intensity=strength)
+            scene.add(node, pose=_light_pose(light.position, np.zeros(3)))
+    return scene, scene.add(_pyrender_camera(np.eye(3)))
+
+
+def _floor_loss(obj: SyntheticObject, lights: list[_Light], ambient: np.ndarray, rng: np.random.Generator, res: float = 0.002):
+    """Irradiance lost on the floor around the object: its shadows and a contact occlusion under it.
+
+    Returns (loss raster (H, W, 3), floor (x, y) of raster pixel (0, 0), metres per pixel).
+    """
+    vertices, faces = obj.mesh.vertices, obj.mesh.faces
+    floor = obj.floor_z
+    height = vertices[:, 2] - floor
+    shadows = []  # (floor xy of every vertex, irradiance it blocks, blur sigma in metres)
+    for light in lights:
+        if light.direction is not None and light.direction[2] > 0.05:
+            xy = vertices[:, :2] - height[:, None] * light.direction[:2] / light.direction[2]
+            shadows.append((xy, light.direction[2] * light.radiance / np.pi, rng.uniform(0.002, 0.008)))
+    lit = ambient + _irradiance(lights, np.array([[0.0, 0.0, floor]]), np.array([0.0, 0.0, 1.0]))[0]
+    shadows.append((vertices[:, :2], 0.5 * lit, 0.3 * float(np.ptp(vertices[:, :2], 0).min()) + 0.01))  # contact
+    lo = np.min([xy.min(0) - 3 * s for xy, _, s in shadows], 0)
+    hi = np.max([xy.max(0) + 3 * s for xy, _, s in shadows], 0)
+    size = np.ceil((hi - lo) / res).astype(int) + 1
+    loss = np.zeros((size[1], size[0], 3), np.float32)
+    low = height[faces].max(1) < 0.01  # faces touching the floor make the contact footprint
+    for k, (xy, blocked, sigma) in enumerate(shadows):
+        mask = np.zeros(loss.shape[:2], np.uint8)
+        tris = np.round((xy[faces[low] if k == len(shadows) - 1 else faces] - lo) / res * 16).astype(np.int32)
+        for tri in tris:
+            cv2.fillConvexPoly(mask, tri, 255, cv2.LINE_8, 4)
+        mask = cv2.GaussianBlur(mask.astype(np.float32) / 255, (0, 0), sigma / res)
+        loss += mask[..., None] * blocked.astype(np.float32)
+    return loss, lo, res
+
+
+@dataclass
+class _Room:
+    """Floor and four walls around the object, drawn flat-shaded (fast) with lighting applied on the CPU:
+    baked into the wall textures, per pixel on the floor (point-light falloff, shadows, contact occlusion)."""
+
+    scene: pyrender.Scene
+    camera: pyrender.Node
+    floor_z: float
+    half: float
+    lights: list[_Light]
+    floor_light: np.ndarray  # (3,) ambient + directional irradiance of the unshadowed floor
+    loss: np.ndarray | None
+    loss_origin: np.ndarray
+    loss_res: float
+
+    def shade_floor(self, image: np.ndarray, T_cam_obj: np.ndarray, K: np.ndarray) -> None:
+        """Multiply the floor pixels of a flat-shaded view (float32 RGB, in place) by their lighting."""
+        h, w = image.shape[:2]
+        rays = _pixel_grid(w, h) @ (np.linalg.inv(K).T @ T_cam_obj[:3, :3]).astype(np.float32)
+        center = inverse(T_cam_obj)[:3, 3].astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (self.floor_z - center[2]) / rays[..., 2]
+        hit = center + s[..., None] * rays
+        floor = (s > 0) & (np.abs(hit[..., 0]) < self.half) & (np.abs(hit[..., 1]) < self.half)
+        hit[~floor] = 0
+        point_lights = [light for light in self.lights if light.position is not None]
+        light = self.floor_light + _irradiance(point_lights, hit, np.array([0.0, 0.0, 1.0]))
+        if self.loss is not None:
+            grid = (hit[..., :2] - self.loss_origin) / self.loss_res
+            grid[~floor] = -1
+            light -= cv2.remap(self.loss, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR, borderValue=0)
+        factor = np.where(floor[..., None], np.clip(light, 0.02, None) ** np.float32(1 / 2.2), np.float32(1))
+        image *= factor
+
+
+@lru_cache(maxsize=4)
+def _pixel_grid(w: int, h: int) -> np.ndarray:
+    """(h, w, 3) homogeneous pixel coordinates (x, y, 1), float32."""
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return np.stack([u, v, np.ones_like(u)], -1)
+
+
+def _make_room(rng: np.random.Generator, obj: SyntheticObject, ambient: np.ndarray, lights: list[_Light], config: BackgroundConfig, shadows: bool) -> _Room:
+    half = rng.uniform(*config.room_half_size)
+    height = rng.uniform(2.0, 3.0)
+    floor_z = obj.floor_z
+    side = 1024
+    up = np.array([0.0, 0.0, 1.0])
+    directional = [light for light in lights if light.direction is not None]
+    scene = pyrender.Scene(bg_color=[0.5, 0.5, 0.5, 1.0])
+    quads = [_quad(np.array([-half, -half, floor_z]), np.array([2 * half, 0, 0]), np.array([0, 2 * half, 0]))]
+    for k in range(4):  # the wall at x = +half, turned by k quarter turns, facing inwards
+        c, s = np.cos(k * np.pi / 2), np.sin(k * np.pi / 2)
+        Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+        quads.append(_quad(Rz @ [half, half, floor_z], Rz @ [0, -2 * half, 0], height * up))
+    for k, part in enumerate(quads):
+        if rng.random() < config.photo_prob:
+            image = _photo_texture(rng, side, side, surfaces_only=k == 0)
+        else:
+            image = _procedural_texture(rng, side, side)
+        if k > 0:  # walls: bake the light at the wall centre
+            center = part.vertices.mean(0, keepdims=True)
+            light = ambient + _irradiance(lights, center, part.normals[0])[0]
+            image = np.clip(image * light.astype(np.float32) ** (1 / 2.2), 0, 255)
+        density = config.floor_texels_per_metre * (1.0 if k == 0 else 0.5)
+        uv = part.uv * np.array(part.extent) * density / side
+        scene.add(_pyrender_mesh(part.vertices, part.normals, part.faces, uv, image.astype(np.uint8), 1.0, pyrender.GLTF.MIRRORED_REPEAT))
+    camera = scene.add(_pyrender_camera(np.eye(3)))
+    floor_light = ambient + _irradiance(directional, np.zeros((1, 3)), up)[0]
+    loss, origin, res = _floor_loss(obj, lights, ambient, rng) if shadows else (None, np.zeros(2), 1.0)
+    return _Room(scene, camera, floor_z, half, lights, floor_light.astype(np.float32), loss, origin.astype(np.float32), res)
 
 
 def mask_box(mask: np.ndarray) -> np.ndarray:
@@ -659,10 +779,13 @@ def render_sequence(
 ) -> PosedSequence:
     """Render `obj` at object-to-camera `poses` with intrinsics K ((3, 3) or (N, 3, 3)) into a scan.
 
-    Writes out_dir/images/NNNNNN.png, the object masks out_dir/masks/NNNNNN.png (visible object pixels),
-    the mesh as out_dir/mesh/model.obj (+ material and texture) and scan.json whose 2D boxes are the
-    tight boxes of the masks; returns read_scan(out_dir).
+    Writes out_dir/images/NNNNNN.png, the masks of the object's pixels out_dir/masks/NNNNNN.png, the mesh
+    as out_dir/mesh/model.obj (+ material and texture) and scan.json, whose 2D boxes are the tight boxes
+    of the masks; returns read_scan(out_dir). The object is PBR-shaded by pyrender under random lights
+    and composited (anti-aliased) over the background; its mask is the pixels it covers at least half.
     """
+    if background.kind not in ("room", "image"):
+        raise ValueError(f"unknown background kind {background.kind!r}")
     out_dir = Path(out_dir)
     poses = np.asarray(poses, float)
     Ks = np.broadcast_to(np.asarray(K, float), (len(poses), 3, 3)).copy()
@@ -671,37 +794,28 @@ def render_sequence(
     for sub in ("images", "masks", "mesh"):
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
 
-    if background.kind not in ("room", "image"):
-        raise ValueError(f"unknown background kind {background.kind!r}")
-    scene = pyrender.Scene(bg_color=[0, 0, 0, 0], ambient_light=np.full(3, scene_rng.uniform(*lighting.ambient)))
-    if background.kind == "room":
-        _add_room(scene, scene_rng, obj.floor_z, background)
-    obj_node = scene.add(_object_mesh(obj, scene_rng.uniform(*sensor.roughness)))
-    _add_lights(scene, scene_rng, lighting)
-    cam_node = scene.add(_pyrender_camera(Ks[0]))
-    flags = pyrender.RenderFlags.RGBA if background.kind == "image" else pyrender.RenderFlags.NONE
-    if lighting.shadows and background.kind == "room":
-        flags |= pyrender.RenderFlags.SHADOWS_DIRECTIONAL
+    ambient, lights = _random_lights(scene_rng, lighting, np.array([0.0, 0.0, obj.floor_z]))
+    scene, camera = _object_scene(obj, ambient, lights, scene_rng.uniform(*sensor.roughness))
+    room = _make_room(scene_rng, obj, ambient, lights, background, lighting.shadows) if background.kind == "room" else None
 
     names, boxes = [], []
     renderer = pyrender.OffscreenRenderer(width, height)
     try:
         for i, (T, K_i) in enumerate(zip(poses, Ks)):
-            cam_node.camera = _pyrender_camera(K_i)
-            scene.set_pose(cam_node, inverse(T) @ _GL_FROM_CV)
-            color, _ = renderer.render(scene, flags)
-            seg, _ = renderer.render(scene, pyrender.RenderFlags.SEG, {obj_node: (255, 255, 255)})
-            mask = seg[..., 0] > 127
-            image = color.astype(np.float32)
-            if background.kind == "image":
-                alpha = image[..., 3:] / 255
+            camera.camera = _pyrender_camera(K_i)
+            scene.set_pose(camera, inverse(T) @ _GL_FROM_CV)
+            color = renderer.render(scene, pyrender.RenderFlags.RGBA)[0].astype(np.float32)
+            mask = color[..., 3] > 127
+            if room is not None:
+                back = room.render(renderer, T, K_i)
+            else:
                 back = make_texture(frame_rng, height, width, background.photo_prob, text=frame_rng.random() < 0.3)
-                image = image[..., :3] + back.astype(np.float32) * (1 - alpha)
+            image = color[..., :3] + back * (1 - color[..., 3:] / 255)  # colour is premultiplied by coverage
             sigma = frame_rng.uniform(*sensor.blur_sigma)
             if sigma > 0.05:
                 image = cv2.GaussianBlur(image, (0, 0), sigma)
             if sensor.noise_std > 0:
-                image += frame_rng.normal(0, sensor.noise_std, image.shape).astype(np.float32)
+                image += frame_rng.standard_normal(image.shape, np.float32) * sensor.noise_std
             name = f"{i:06d}.png"
             image = np.clip(image + 0.5, 0, 255).astype(np.uint8)
             cv2.imwrite(str(out_dir / "images" / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
@@ -712,9 +826,7 @@ def render_sequence(
         renderer.delete()
 
     obj.mesh.export(out_dir / "mesh" / "model.obj")
-    write_scan_manifest(
-        out_dir, obj.name, obj.box, names, Ks, poses, np.stack(boxes), mesh="mesh/model.obj", diameter=obj.diameter
-    )
+    write_scan_manifest(out_dir, obj.name, obj.box, names, Ks, poses, np.stack(boxes), mesh="mesh/model.obj", diameter=obj.diameter)
     return read_scan(out_dir)
 
 
@@ -736,12 +848,11 @@ def render_demo(out_root: Path | str, seed: int = 0, n_scan: int = 60, n_query: 
     out_root = Path(out_root)
     obj = make_object(kind, seed)
     K = camera_matrix((640, 480), 60.0)
-    center = np.array([0.0, 0.0, 0.0])
     reach = max(0.3, 1.9 * obj.diameter)
-    scan = orbit_poses(n_scan, reach, (20, 50), rings=2, roll_deg=3, look_jitter=0.01, center=center, seed=seed)
+    scan = orbit_poses(n_scan, reach, (20, 50), rings=2, roll_deg=3, look_jitter=0.01, seed=seed)
     query = orbit_poses(
         n_query, (0.9 * reach, 1.15 * reach), (25, 45), rings=1, waves=2, azimuth_offset_deg=97.0,
-        elevation_jitter_deg=4, roll_deg=15, look_jitter=0.02, center=center, seed=seed + 1,
+        elevation_jitter_deg=4, roll_deg=15, look_jitter=0.02, seed=seed + 1,
     )
     render_sequence(out_root / "scan", obj, scan, K, seed=2 * seed)
     render_sequence(out_root / "query", obj, query, K, seed=2 * seed + 1)

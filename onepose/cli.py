@@ -1,0 +1,172 @@
+"""Command line: `onepose map | localize | eval | render-demo | demo`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .bundle import BundleError, load_bundle, save_bundle
+from .features import FeatureConfig
+from .localize import LocalizeConfig, Localizer
+from .mapping import MappingConfig, build_bundle
+from .pair_matching import PairMatcherConfig
+from .pnp import PnPConfig
+from .readers import parse_slice, read_bop_scene, read_onepose_sequence, read_scan
+from .sequence import DataError, PosedSequence, check_intrinsics, read_image
+
+
+def add_data_args(p: argparse.ArgumentParser, query: bool) -> None:
+    p.add_argument("--format", choices=["bop", "onepose", "scan"], required=True)
+    p.add_argument("--root", type=Path, help="bop: dataset root holding models/ and test/<scene>/")
+    p.add_argument("--scene", type=int, help="bop: scene id")
+    p.add_argument("--object", type=int, help="bop: object id")
+    p.add_argument("--split", default="test", help="bop: split folder")
+    p.add_argument("--map-seq", type=Path, help="onepose/scan: mapping sequence directory")
+    p.add_argument("--map-frames", type=parse_slice, default=None, help="frame positions START:STOP:STEP")
+    if query:
+        p.add_argument("--query-seq", type=Path, help="onepose/scan: query sequence directory")
+        p.add_argument("--query-frames", type=parse_slice, default=None, help="frame positions START:STOP:STEP")
+
+
+def read_data(args: argparse.Namespace, which: str) -> PosedSequence:
+    frames = getattr(args, f"{which}_frames")
+    if args.format == "bop":
+        missing = [n for n in ("root", "scene", "object") if getattr(args, n) is None]
+        if missing:
+            raise SystemExit(f"--format bop needs --{' --'.join(missing)}")
+        return read_bop_scene(args.root, args.scene, args.object, frames, args.split)
+    seq_dir = getattr(args, f"{which}_seq")
+    if seq_dir is None:
+        raise SystemExit(f"--format {args.format} needs --{which}-seq")
+    seq = read_onepose_sequence(seq_dir) if args.format == "onepose" else read_scan(seq_dir)
+    return seq if frames is None else seq.subset(range(len(seq))[frames])
+
+
+def mapping_config(args: argparse.Namespace) -> MappingConfig:
+    return MappingConfig(
+        features=FeatureConfig(args.features, max_keypoints=args.max_keypoints),
+        pair_matcher=None if args.pair_matcher is None else PairMatcherConfig(args.pair_matcher),
+    )
+
+
+def add_mapping_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--features", default="xfeat", help="xfeat | sift | aliked-n16 (mapping features)")
+    p.add_argument("--max-keypoints", type=int, default=2048)
+    p.add_argument("--pair-matcher", choices=["lighterglue", "lightglue", "nn"], default=None, help="default: the feature's own")
+
+
+def cmd_map(args: argparse.Namespace) -> None:
+    seq = read_data(args, "map")
+    bundle = build_bundle(seq, mapping_config(args))
+    save_bundle(bundle, args.out)
+    print(json.dumps({"bundle": str(args.out), **bundle.meta["stats"]}, indent=1))
+
+
+def cmd_localize(args: argparse.Namespace) -> None:
+    bundle = load_bundle(args.bundle)
+    fx, fy, cx, cy = (float(v) for v in args.intrinsics.split(","))
+    K = check_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), "--intrinsics")
+    box = None if args.box is None else np.array([float(v) for v in args.box.split(",")])
+    image = read_image(args.image)
+    result = Localizer(bundle, args.method, LocalizeConfig(pnp=PnPConfig(threshold_px=args.pnp_threshold)))(image, K, box)
+    out = {
+        "status": result.status,
+        "T_cam_obj": None if result.T_cam_obj is None else result.T_cam_obj.tolist(),
+        "num_keypoints": result.num_keypoints,
+        "num_matches": result.num_matches,
+        "num_inliers": result.num_inliers,
+        "reprojection_error_px": result.reprojection_error,
+        "timings_ms": result.timings_ms,
+    }
+    if args.overlay:
+        from .viz import save_overlay
+
+        save_overlay(args.overlay, image, K, None, result.T_cam_obj, bundle.box, f"{args.method}: {result.status}")
+    print(json.dumps(out, indent=1))
+    if not result.success:
+        sys.exit(3)
+
+
+def cmd_eval(args: argparse.Namespace) -> None:
+    from .evaluate import EvalConfig, evaluate, results_table
+
+    map_seq, query = read_data(args, "map"), read_data(args, "query")
+    config = EvalConfig(
+        methods=args.method or ["avg-nn"],
+        box=args.box,
+        mapping=mapping_config(args),
+        localize=LocalizeConfig(pnp=PnPConfig(threshold_px=args.pnp_threshold)),
+    )
+    dataset = {"format": args.format, "scene": args.scene, "object": args.object}
+    results = evaluate(map_seq, query, config, args.out, dataset)
+    print(results_table(results))
+    print(f"\nwrote {args.out / 'results.json'}")
+
+
+def cmd_render_demo(args: argparse.Namespace) -> None:
+    from .synthetic import render_demo
+
+    scan, query = render_demo(args.out, seed=args.seed)
+    print(f"scan: {scan}\nquery: {query}")
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    from .demo import run_demo
+
+    run_demo(args.out, seed=args.seed, methods=args.method or None)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="onepose", description="One-shot object pose estimation without CAD models")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("map", help="build a bundle from a posed scan")
+    add_data_args(p, query=False)
+    add_mapping_args(p)
+    p.add_argument("--out", type=Path, required=True, help="bundle file (.safetensors)")
+    p.set_defaults(func=cmd_map)
+
+    p = sub.add_parser("localize", help="estimate the object pose in one image")
+    p.add_argument("--bundle", type=Path, required=True)
+    p.add_argument("--image", type=Path, required=True)
+    p.add_argument("--intrinsics", required=True, help="fx,fy,cx,cy of the image")
+    p.add_argument("--box", help="x0,y0,x1,y1 of the object; default: the full frame")
+    p.add_argument("--method", default="avg-nn")
+    p.add_argument("--pnp-threshold", type=float, default=8.0, help="RANSAC threshold in crop pixels")
+    p.add_argument("--overlay", type=Path, help="write an image with the predicted 3D box")
+    p.set_defaults(func=cmd_localize)
+
+    p = sub.add_parser("eval", help="map one sequence, localize another, report cm-deg / ADD and timings")
+    add_data_args(p, query=True)
+    add_mapping_args(p)
+    p.add_argument("--box", choices=["gt", "full", "given"], default="gt")
+    p.add_argument("--method", action="append", help="[feature:]matcher, repeatable (avg-nn, 2d2d-interval, 2d2d-retrieval, sift:avg-nn, ...)")
+    p.add_argument("--pnp-threshold", type=float, default=8.0)
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("render-demo", help="render the demo's synthetic scan and query sequence")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_render_demo)
+
+    p = sub.add_parser("demo", help="render, map and localize a synthetic object end to end")
+    p.add_argument("--out", type=Path, default=Path("outputs/demo"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--method", action="append")
+    p.set_defaults(func=cmd_demo)
+
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except (DataError, BundleError, ValueError) as e:
+        print(f"onepose {args.command}: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,26 @@
+"""End-to-end demo on a rendered object: render scan + test sequence, map, localize every test frame."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from .evaluate import EvalConfig, evaluate, results_table
+from .readers import read_scan
+from .synthetic import render_demo
+
+DEMO_METHODS = ["avg-nn", "2d2d-retrieval"]
+
+
+def run_demo(out_dir: Path | str, seed: int = 0, methods: list[str] | None = None) -> dict:
+    out_dir = Path(out_dir)
+    t0 = time.perf_counter()
+    scan_dir, query_dir = render_demo(out_dir / "data", seed=seed)
+    scan, query = read_scan(scan_dir), read_scan(query_dir)
+    print(f"rendered {len(scan)} scan frames and {len(query)} test frames of '{scan.name}' in {time.perf_counter() - t0:.1f} s")
+    results = evaluate(scan, query, EvalConfig(methods=methods or DEMO_METHODS, box="gt"), out_dir, {"format": "scan", "seed": seed})
+    stats = results["mapping"]["xfeat"]
+    print(f"map: {stats['points']} points from {stats['images']} images, mean track length {stats['mean_track_length']:.1f}, {stats['seconds']:.1f} s")
+    print(results_table(results))
+    print(f"\nresults: {out_dir / 'results.json'}  overlays: {out_dir / 'overlays'}  plot: {out_dir / 'accuracy.png'}")
+    return results

@@ -1,0 +1,130 @@
+"""Evaluation: map a posed sequence, localize a query sequence with several methods, write metrics and figures."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from . import metrics, viz
+from .bundle import Bundle, save_bundle
+from .localize import LocalizeConfig, Localizer
+from .mapping import MappingConfig, build_bundle, object_crop_box
+from .sequence import PosedSequence
+
+BOX_MODES = ("gt", "full", "given")
+CURVE_THRESHOLDS = np.arange(1, 11)
+
+
+def parse_method(name: str) -> tuple[str, str]:
+    """'[feature:]matcher' -> (feature, matcher); XFeat when no feature is named (e.g. 'sift:avg-nn')."""
+    feature, _, matcher = name.rpartition(":")
+    return feature or "xfeat", matcher
+
+
+@dataclass
+class EvalConfig:
+    methods: list[str] = field(default_factory=lambda: ["avg-nn"])
+    box: str = "gt"  # gt: projected 3D box with the GT pose; full: whole frame; given: the sequence's 2D boxes
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    localize: LocalizeConfig = field(default_factory=LocalizeConfig)
+    num_overlays: int = 8  # query frames drawn per method, evenly spaced
+
+
+def machine_info() -> dict:
+    cpu = platform.processor()
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(), "python": platform.python_version(), "torch": torch.__version__}
+
+
+def mapping_for(feature: str, base: MappingConfig) -> MappingConfig:
+    """The base mapping config for another feature type, with that feature's default pair matcher."""
+    if feature == base.features.name:
+        return base
+    return replace(base, features=replace(base.features, name=feature), pair_matcher=None)
+
+
+def query_box(seq: PosedSequence, i: int, mode: str) -> np.ndarray | None:
+    if mode == "gt":
+        return object_crop_box(seq.K[i], seq.T_cam_obj[i], seq.box)
+    if mode == "full":
+        return None
+    if seq.boxes2d is None or np.isnan(seq.boxes2d[i]).any():
+        raise ValueError(f"{seq.name} frame {seq.frame_ids[i]}: --box given but the sequence has no 2D box for it")
+    return seq.boxes2d[i]
+
+
+def evaluate_method(bundle: Bundle, method: str, query: PosedSequence, config: EvalConfig, points: np.ndarray | None, out_dir: Path) -> tuple[dict, np.ndarray]:
+    _, matcher = parse_method(method)
+    localizer = Localizer(bundle, matcher, config.localize)
+    records, timings, inliers = [], [], []
+    overlay_ids = set(np.linspace(0, len(query) - 1, min(config.num_overlays, len(query))).round().astype(int).tolist())
+    for i in tqdm(range(len(query)), desc=method, unit="frame", leave=False):
+        image = query.load_image(i)
+        result = localizer(image, query.K[i], query_box(query, i, config.box))
+        records.append((result.T_cam_obj, query.T_cam_obj[i]))
+        timings.append(result.timings_ms)
+        inliers.append(result.num_inliers)
+        if i in overlay_ids:
+            t_err, R_err = metrics.pose_errors(result.T_cam_obj, query.T_cam_obj[i])
+            text = f"{method} {query.frame_ids[i]}: " + (f"{t_err:.1f}cm {R_err:.1f}deg, {result.num_inliers} inl" if result.success else result.status)
+            viz.save_overlay(out_dir / "overlays" / method.replace(":", "_") / f"{query.frame_ids[i]}.jpg", image, query.K[i], query.T_cam_obj[i], result.T_cam_obj, query.box, text)
+    summary = metrics.summarize(records, query.diameter, points=points, symmetric=query.symmetric)
+    stages = timings[0].keys() if timings else []
+    summary["timing_ms"] = {f"{s}_p50" if s == "total" else s: metrics.percentiles([t[s] for t in timings])["p50"] for s in stages}
+    summary["timing_ms"]["total_p90"] = metrics.percentiles([t["total"] for t in timings])["p90"]
+    summary["median_inliers"] = float(np.median(inliers)) if inliers else None
+    errors = metrics.frame_errors(records)
+    return summary, np.maximum(errors["t_err_cm"], errors["R_err_deg"])
+
+
+def evaluate(map_seq: PosedSequence, query: PosedSequence, config: EvalConfig, out_dir: Path | str, dataset: dict | None = None) -> dict:
+    if config.box not in BOX_MODES:
+        raise ValueError(f"unknown box mode {config.box!r}; choose one of {BOX_MODES}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    points = metrics.load_model_points(query.mesh_path, query.mesh_scale) if query.mesh_path else None
+    bundles: dict[str, Bundle] = {}
+    mapping_info = {}
+    results: dict = {"methods": {}, "dataset": dataset or {}, "machine": machine_info(), "box": config.box}
+    curves = {}
+    for method in config.methods:
+        feature, _ = parse_method(method)
+        if feature not in bundles:
+            mapping = mapping_for(feature, config.mapping)
+            t0 = time.perf_counter()
+            bundles[feature] = build_bundle(map_seq, mapping)
+            save_bundle(bundles[feature], out_dir / "bundles" / f"{feature}.safetensors")
+            mapping_info[feature] = {**bundles[feature].meta["stats"], "seconds": time.perf_counter() - t0, "config": asdict(mapping)}
+        summary, max_err = evaluate_method(bundles[feature], method, query, config, points, out_dir)
+        results["methods"][method] = summary
+        curves[method] = (CURVE_THRESHOLDS, metrics.accuracy_curve(max_err, CURVE_THRESHOLDS))
+    results["mapping"] = mapping_info
+    results["dataset"].update({"map_frames": len(map_seq), "query_frames": len(query), "object": query.name})
+    (out_dir / "results.json").write_text(json.dumps(results, indent=1, default=float))
+    (out_dir / "results.md").write_text(results_table(results) + "\n")
+    viz.plot_accuracy(curves, out_dir / "accuracy.png", title=f"{query.name} ({config.box} box)", xlabel="threshold k (k cm, k deg)")
+    return results
+
+
+def results_table(results: dict) -> str:
+    rows = []
+    for name, r in results["methods"].items():
+        m, t = r["metrics"], r["timing_ms"]
+        rows.append({
+            "method": name, "frames": r["frames"], "failures": r["failures"],
+            "1cm1deg": m["1cm1deg"], "3cm3deg": m["3cm3deg"], "5cm5deg": m["5cm5deg"], "ADD-0.1d": m["add_0.1d"],
+            "ms total p50": t["total_p50"], "ms features": t.get("features"), "ms matching": t.get("matching"), "ms pnp": t.get("pnp"),
+        })
+    return viz.markdown_table(rows, list(rows[0]) if rows else ["method"])
+

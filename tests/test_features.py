@@ -1,0 +1,68 @@
+import numpy as np
+import pytest
+
+from onepose.features import FeatureConfig, load_extractor
+from onepose.pair_matching import PairMatcher, PairMatcherConfig, mutual_nn
+
+
+def textured_image(seed: int = 0, size: int = 256) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    small = rng.integers(0, 255, (size // 8, size // 8, 3), dtype=np.uint8)
+    import cv2
+
+    return cv2.resize(small, (size, size), interpolation=cv2.INTER_CUBIC)
+
+
+@pytest.mark.parametrize("name,dim", [("xfeat", 64), ("sift", 128), ("aliked-n16", 128)])
+def test_extractor_outputs(name, dim):
+    extractor = load_extractor(FeatureConfig(name, max_keypoints=300))
+    image = textured_image()
+    f = extractor(image)
+    assert 20 < len(f) <= 300
+    assert f.descriptors.shape == (len(f), dim) and f.descriptors.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(f.descriptors, axis=1), 1, atol=1e-4)
+    assert f.keypoints.min() >= -0.5 and f.keypoints[:, 0].max() <= 255.5 and f.keypoints[:, 1].max() <= 255.5
+    assert f.image_size == (256, 256)
+
+
+@pytest.mark.parametrize("name", ["xfeat", "sift"])
+def test_keypoints_follow_a_shift(name):
+    """Keypoints are in input-image pixels: shifting the image shifts matched keypoints by the same amount."""
+    extractor = load_extractor(FeatureConfig(name, max_keypoints=500))
+    image = textured_image(1, 320)
+    shifted = np.zeros_like(image)
+    shifted[:, 16:] = image[:, :-16]
+    a, b = extractor(image), extractor(shifted)
+    matches, _ = mutual_nn(a.descriptors, b.descriptors, 0.9)
+    delta = b.keypoints[matches[:, 1]] - a.keypoints[matches[:, 0]]
+    assert len(matches) > 30
+    np.testing.assert_allclose(np.median(delta, axis=0), [16, 0], atol=0.75)
+
+
+def test_lighterglue_matches_shifted_image():
+    extractor = load_extractor(FeatureConfig("xfeat", max_keypoints=500))
+    image = textured_image(2, 320)
+    shifted = np.zeros_like(image)
+    shifted[8:] = image[:-8]
+    a, b = extractor(image), extractor(shifted)
+    matches, scores = PairMatcher(PairMatcherConfig("lighterglue"), "xfeat")(a, b)
+    delta = b.keypoints[matches[:, 1]] - a.keypoints[matches[:, 0]]
+    assert len(matches) > 50 and np.mean(np.abs(delta - [0, 8]).max(1) < 2) > 0.9
+
+
+def test_mutual_nn_threshold_and_ratio():
+    d0 = np.eye(3, dtype=np.float32)
+    d1 = np.array([[1, 0, 0], [0, 0.8, 0.6], [0, 0.6, 0.8]], np.float32)
+    matches, scores = mutual_nn(d0, d1)
+    assert {tuple(m) for m in matches} == {(0, 0), (1, 1), (2, 2)}
+    np.testing.assert_allclose(sorted(scores), [0.8, 0.8, 1.0], atol=1e-6)
+    matches, _ = mutual_nn(d0, d1, min_similarity=0.9)
+    assert {tuple(m) for m in matches} == {(0, 0)}
+    # rows 1 and 2 each have two candidates at distances 0.63 and 0.89: ratio 0.71
+    assert len(mutual_nn(d0, d1, ratio=0.8)[0]) == 3
+    assert {tuple(m) for m in mutual_nn(d0, d1, ratio=0.6)[0]} == {(0, 0)}
+
+
+def test_unknown_feature_rejected():
+    with pytest.raises(ValueError, match="unknown feature type"):
+        load_extractor(FeatureConfig("superpoint"))
