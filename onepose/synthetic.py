@@ -75,12 +75,13 @@ def default_data_root() -> Path:
 
 
 @lru_cache(maxsize=2)
-def photo_paths(surfaces_only: bool = False) -> tuple[Path, ...]:
-    """Sample photos shipped by installed packages (missing packages are skipped)."""
+def photo_paths(surfaces: bool = False) -> tuple[Path, ...]:
+    """Sample photos shipped by installed packages (missing packages are skipped): object photos, or
+    self-similar surface photos (bricks, grass, gravel) that are kept for floors and walls."""
     paths = []
     for package, rel, surface in _PHOTOS:
         spec = importlib.util.find_spec(package)
-        if spec is None or not spec.submodule_search_locations or (surfaces_only and not surface):
+        if spec is None or not spec.submodule_search_locations or surface != surfaces:
             continue
         path = Path(list(spec.submodule_search_locations)[0]) / rel
         if path.is_file():
@@ -96,7 +97,7 @@ def _load_photo(path: Path) -> np.ndarray:
 
 def _palette(rng: np.random.Generator, n: int) -> np.ndarray:
     """n random RGB colours (float 0-255) with varied hue, saturation and brightness."""
-    hsv = np.stack([rng.uniform(0, 180, n), rng.uniform(40, 255, n), rng.uniform(40, 255, n)], -1)
+    hsv = np.stack([rng.uniform(0, 180, n), rng.uniform(70, 255, n), rng.uniform(60, 255, n)], -1)
     hsv[rng.integers(n), 2] = rng.uniform(10, 60)  # one dark and one light colour for contrast
     hsv[rng.integers(n), 1:] = (rng.uniform(0, 40), rng.uniform(215, 255))
     return cv2.cvtColor(hsv.astype(np.uint8)[None], cv2.COLOR_HSV2RGB)[0].astype(np.float32)
@@ -116,14 +117,15 @@ def _noise(rng: np.random.Generator, h: int, w: int, octaves: int = 6, persisten
 
 
 def _colormap(values: np.ndarray, colors: np.ndarray) -> np.ndarray:
-    """Map values in [0, 1] through a piecewise-linear gradient of colours."""
-    stops = np.linspace(0, 1, len(colors))
-    return np.stack([np.interp(values, stops, colors[:, c]) for c in range(3)], -1).astype(np.float32)
+    """Map values in [0, 1] through a piecewise-linear gradient of colours (256-entry lookup table)."""
+    stops, levels = np.linspace(0, 1, len(colors)), np.linspace(0, 1, 256)
+    lut = np.stack([np.interp(levels, stops, colors[:, c]) for c in range(3)], -1).astype(np.float32)
+    return lut[np.clip(values * 255 + 0.5, 0, 255).astype(np.uint8)]
 
 
-def _photo_texture(rng: np.random.Generator, h: int, w: int, surfaces_only: bool = False) -> np.ndarray:
-    """Random crop of a shipped photo with colour jitter, resized to (h, w)."""
-    paths = photo_paths(surfaces_only) or photo_paths()
+def _photo_texture(rng: np.random.Generator, h: int, w: int, surfaces: bool = False) -> np.ndarray:
+    """Random crop of a shipped photo with colour jitter (greyscale ones get a random duotone), (h, w, 3) float32."""
+    paths = photo_paths(surfaces) or photo_paths(not surfaces)
     photo = _load_photo(paths[rng.integers(len(paths))])
     ph, pw = photo.shape[:2]
     aspect = w / h
@@ -132,61 +134,82 @@ def _photo_texture(rng: np.random.Generator, h: int, w: int, surfaces_only: bool
     y0, x0 = rng.uniform(0, ph - ch), rng.uniform(0, pw - cw)
     crop = photo[int(y0) : int(y0 + ch), int(x0) : int(x0 + cw)]
     image = cv2.resize(crop, (w, h), interpolation=cv2.INTER_AREA if ch > h else cv2.INTER_CUBIC).astype(np.float32)
-    if rng.random() < 0.5:
-        image = image[:, ::-1]
-    if np.ptp(image - image.mean(-1, keepdims=True)) < 10 and rng.random() < 0.6:  # greyscale photo: tint it
-        image = _colormap(image.mean(-1) / 255, _palette(rng, 3)[np.argsort(rng.random(3))])
-    gain = rng.uniform(0.8, 1.2, 3) * rng.uniform(0.85, 1.15)
+    if np.abs(image - image.mean(-1, keepdims=True)).max() < 10:
+        hue = rng.uniform(0, 180)
+        hsv = np.array([[hue, rng.uniform(120, 255), rng.uniform(10, 50)], [(hue + rng.uniform(-30, 30)) % 180, rng.uniform(30, 150), rng.uniform(200, 255)]])
+        image = _colormap(image[..., 0] / 255, cv2.cvtColor(hsv.astype(np.uint8)[None], cv2.COLOR_HSV2RGB)[0].astype(np.float32))
+    gain = rng.uniform(0.85, 1.15, 3) * rng.uniform(0.9, 1.1)
     return np.clip(image * gain, 0, 255)
 
 
-def _procedural_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-    """Coloured multi-scale noise, optionally covered with colour blobs or polygons."""
-    colors = _palette(rng, 5)
-    image = _colormap(_noise(rng, h, w, persistence=rng.uniform(0.45, 0.7)), colors)
-    image += (_noise(rng, h, w, octaves=8, persistence=0.8)[..., None] - 0.5) * rng.uniform(20, 60)
-    style = rng.choice(["noise", "blobs", "polygons"])
-    n = int(rng.uniform(20, 60) * h * w / 512**2) + 3
-    size = max(h, w)
-    for _ in range(n if style != "noise" else 0):
+def _draw_shapes(rng: np.random.Generator, image: np.ndarray, colors: np.ndarray, n: int) -> None:
+    """Draw n random ellipses, polygons, rectangles and lines of many sizes in place."""
+    h, w = image.shape[:2]
+    for _ in range(n):
         color = colors[rng.integers(len(colors))].tolist()
-        center = (int(rng.uniform(0, w)), int(rng.uniform(0, h)))
-        if style == "blobs":
-            axes = tuple(int(a) for a in rng.uniform(0.01, 0.08, 2) * size)
-            thickness = -1 if rng.random() < 0.7 else int(rng.integers(2, 6))
-            cv2.ellipse(image, center, axes, rng.uniform(0, 180), 0, 360, color, thickness, cv2.LINE_AA)
-        else:
-            k = int(rng.integers(3, 7))
-            pts = np.array(center) + rng.normal(0, 0.05 * size, (k, 2))
+        center = np.array([rng.uniform(0, w), rng.uniform(0, h)])
+        size = np.exp(rng.uniform(np.log(0.006), np.log(0.1))) * max(h, w)
+        thickness = -1 if rng.random() < 0.7 else max(1, int(size * rng.uniform(0.05, 0.2)))
+        kind = rng.integers(4)
+        if kind == 0:
+            axes = tuple(int(a) for a in size * rng.uniform(0.3, 1.0, 2))
+            cv2.ellipse(image, tuple(int(c) for c in center), axes, rng.uniform(0, 180), 0, 360, color, thickness, cv2.LINE_AA)
+        elif kind == 1:
+            pts = center + rng.normal(0, size, (int(rng.integers(3, 7)), 2))
             cv2.fillPoly(image, [pts.astype(np.int32)], color, cv2.LINE_AA)
+        elif kind == 2:
+            half = size * rng.uniform(0.3, 1.0, 2)
+            p0, p1 = (center - half).astype(int), (center + half).astype(int)
+            cv2.rectangle(image, tuple(int(c) for c in p0), tuple(int(c) for c in p1), color, thickness, cv2.LINE_AA)
+        else:
+            end = center + rng.normal(0, 2 * size, 2)
+            thick = max(1, int(size * rng.uniform(0.03, 0.15)))
+            cv2.line(image, tuple(int(c) for c in center), tuple(int(c) for c in end), color, thick, cv2.LINE_AA)
+
+
+def _procedural_texture(rng: np.random.Generator, h: int, w: int, shapes: bool = True) -> np.ndarray:
+    """Coloured (optionally posterised) multi-scale noise, under shapes of many sizes, (h, w, 3) float32."""
+    colors = _palette(rng, 6)
+    values = _noise(rng, h, w, persistence=rng.uniform(0.5, 0.75))
+    if rng.random() < 0.5:
+        levels = int(rng.integers(3, 7))
+        values = np.minimum(np.floor(values * levels), levels - 1) / (levels - 1)
+    image = _colormap(values, colors)
+    image += (_noise(rng, h, w, octaves=8, persistence=0.85)[..., None] - 0.5) * rng.uniform(20, 50)
+    if shapes:
+        _draw_shapes(rng, image, colors, int(rng.uniform(30, 90) * h * w / 512**2) + 2)
     return np.clip(image, 0, 255)
 
 
 def _draw_text(rng: np.random.Generator, image: np.ndarray, colors: np.ndarray, n: int) -> None:
-    """Draw n random words (letters and digits) in place, upright or sideways."""
-    fonts = [0, 1, 2, 3, 4, 6, 7]
-    alphabet = string.ascii_letters + string.digits
+    """Draw n random words (letters and digits) in place (uint8), upright or sideways."""
+    alphabet = list(string.ascii_letters + string.digits)
     canvas = np.ascontiguousarray(np.rot90(image)) if rng.random() < 0.3 else image
     h, w = canvas.shape[:2]
     for _ in range(n):
-        word = "".join(rng.choice(list(alphabet), int(rng.integers(3, 12))))
-        font = int(rng.choice(fonts)) | (cv2.FONT_ITALIC if rng.random() < 0.2 else 0)
-        scale = rng.uniform(0.03, 0.12) * min(h, w) / 22
+        word = "".join(rng.choice(alphabet, int(rng.integers(3, 12))))
+        font = int(rng.choice([0, 1, 2, 3, 4, 6, 7])) | (cv2.FONT_ITALIC if rng.random() < 0.2 else 0)
+        scale = np.exp(rng.uniform(np.log(0.02), np.log(0.12))) * min(h, w) / 22
         thickness = max(1, int(scale * rng.uniform(1, 3)))
         org = (int(rng.uniform(-0.1, 0.9) * w), int(rng.uniform(0.05, 1.0) * h))
-        color = colors[rng.integers(len(colors))].tolist()
-        cv2.putText(canvas, word, org, font, scale, color, thickness, cv2.LINE_AA)
+        cv2.putText(canvas, word, org, font, scale, colors[rng.integers(len(colors))].tolist(), thickness, cv2.LINE_AA)
     if canvas is not image:
         image[:] = np.rot90(canvas, -1)
 
 
 def make_texture(rng: np.random.Generator, h: int, w: int, photo_prob: float = 0.5, text: bool = True) -> np.ndarray:
-    """Well-textured RGB uint8 image (h, w): a photo crop or procedural pattern, with text overlays."""
+    """Well-textured RGB uint8 image (h, w): a photo crop or a procedural pattern, with shapes and text on top."""
     h, w = max(int(h), 16), max(int(w), 16)
-    image = _photo_texture(rng, h, w) if rng.random() < photo_prob and photo_paths() else _procedural_texture(rng, h, w)
-    image = np.ascontiguousarray(image.astype(np.uint8))
+    colors = _palette(rng, 5)
+    if rng.random() < photo_prob and photo_paths():
+        image = _photo_texture(rng, h, w)
+        if rng.random() < 0.5:
+            _draw_shapes(rng, image, colors, int(rng.uniform(5, 25) * h * w / 512**2) + 1)
+    else:
+        image = _procedural_texture(rng, h, w)
+    image = np.ascontiguousarray(np.clip(image, 0, 255).astype(np.uint8))
     if text and rng.random() < 0.8:
-        _draw_text(rng, image, _palette(rng, 4), int(rng.uniform(4, 16) * np.sqrt(h * w) / 512) + 1)
+        _draw_text(rng, image, colors, int(rng.uniform(4, 16) * np.sqrt(h * w) / 512) + 1)
     return image
 
 
@@ -299,7 +322,7 @@ def _capsule_parts(radius: float, length: float) -> list[_Part]:
 def _bottle_parts(rng: np.random.Generator, height: float, max_radius: float) -> list[_Part]:
     """Smooth random profile of revolution with flat bottom and top."""
     knots = np.linspace(0, 1, 6)
-    radii = max_radius * np.clip(rng.uniform(0.35, 1.0, 6), 0.35, 1.0)
+    radii = max_radius * rng.uniform(0.35, 1.0, 6)
     radii[0] = max(radii[0], 0.7 * max_radius)  # stable base
     t = np.linspace(0, 1, 40)
     r = np.interp(t, knots, radii)
@@ -373,7 +396,9 @@ def _pack(sizes: list[tuple[int, int]], pad: int) -> tuple[list[tuple[int, int]]
     return corners, (width, y + shelf)
 
 
-def _textured_mesh(rng: np.random.Generator, parts: list[_Part], photo_prob: float = 0.5) -> tuple:
+def _textured_mesh(
+    rng: np.random.Generator, parts: list[_Part], photo_prob: float = 0.5
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, Image.Image]:
     """Concatenate parts into (vertices, faces, normals, uv, atlas image), a distinct texture per part."""
     density = TEXELS_PER_METRE
     area = sum(p.extent[0] * p.extent[1] for p in parts) * density**2
@@ -472,11 +497,12 @@ def camera_matrix(image_size: tuple[int, int] = (640, 480), fov_deg: float = 60.
     return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, roll_deg: float = 0.0, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-    """Object-to-camera pose (OpenCV axes) of a camera at `eye` looking at `target`, image up ~ `up`."""
+def look_at(eye: np.ndarray, target: np.ndarray, roll_deg: float = 0.0, up: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """Object-to-camera pose (OpenCV axes) of a camera at `eye` looking at `target`, image up ~ `up`, then rolled."""
+    eye = np.asarray(eye, float)
     z = np.asarray(target, float) - eye
     z /= np.linalg.norm(z)
-    x = np.cross(z, up)
+    x = np.cross(z, np.asarray(up, float))
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     roll = np.radians(roll_deg)
@@ -520,7 +546,7 @@ def orbit_poses(
             elevation.append(np.full(m, lo + (hi - lo) * r / (rings - 1)))
     azimuth, elevation = np.radians(np.concatenate(azimuth)), np.concatenate(elevation)
     elevation = np.radians(np.clip(elevation + rng.uniform(-1, 1, n) * elevation_jitter_deg, -85, 85))
-    dist = rng.uniform(*radius, n) if isinstance(radius, tuple) else np.full(n, float(radius))
+    dist = np.full(n, float(radius)) if np.ndim(radius) == 0 else rng.uniform(*radius, n)
     center = np.asarray(center, float)
     direction = np.stack([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)], -1)
     targets = center + rng.uniform(-1, 1, (n, 3)) * look_jitter
@@ -625,7 +651,10 @@ def _light_pose(source: np.ndarray, target: np.ndarray) -> np.ndarray:
 def _pyrender_mesh(
     vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray, uv: np.ndarray, image: np.ndarray, roughness: float, wrap: int = pyrender.GLTF.REPEAT
 ) -> pyrender.Mesh:
-    texture = pyrender.Texture(source=image, source_channels="RGB", sampler=pyrender.Sampler(wrapS=wrap, wrapT=wrap))
+    if image.shape[1] * 3 % 4:  # OpenGL unpacks texture rows 4-byte aligned: pad RGB rows by going RGBA
+        image = np.concatenate([image, np.full(image.shape[:2] + (1,), 255, np.uint8)], -1)
+    channels = "RGBA" if image.shape[2] == 4 else "RGB"
+    texture = pyrender.Texture(source=image, source_channels=channels, sampler=pyrender.Sampler(wrapS=wrap, wrapT=wrap))
     material = pyrender.MetallicRoughnessMaterial(baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=roughness, alphaMode="OPAQUE")
     primitive = pyrender.Primitive(positions=vertices, normals=normals, texcoord_0=uv, indices=faces, material=material)
     mesh = pyrender.Mesh([primitive])
@@ -638,12 +667,12 @@ def _pyrender_camera(K: np.ndarray) -> pyrender.IntrinsicsCamera:
     return pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, znear=0.01, zfar=50.0)
 
 
-def _object_scene(obj: SyntheticObject, ambient: np.ndarray, lights: list[_Light], roughness: float) -> tuple[pyrender.Scene, pyrender.Node]:
-    """The object alone (PBR-shaded, transparent background) with its lights, and the camera node."""
+def _object_scene(obj: SyntheticObject, ambient: np.ndarray, lights: list[_Light], roughness: float) -> tuple[pyrender.Scene, pyrender.Node, pyrender.Node]:
+    """Scene (transparent background) with the object and its lights; returns it, the object node, the camera node."""
     scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=ambient)
     mesh = obj.mesh
     image = np.asarray(mesh.visual.material.image.convert("RGB"))
-    scene.add(_pyrender_mesh(mesh.vertices, mesh.vertex_normals, mesh.faces, mesh.visual.uv, image, roughness))
+    obj_node = scene.add(_pyrender_mesh(mesh.vertices, mesh.vertex_normals, mesh.faces, mesh.visual.uv, image, roughness))
     for light in lights:
         strength = float(light.radiance.max())
         if light.direction is not None:
@@ -652,10 +681,12 @@ def _object_scene(obj: SyntheticObject, ambient: np.ndarray, lights: list[_Light
         else:
             node = pyrender.PointLight(color=light.radiance / strength, intensity=strength)
             scene.add(node, pose=_light_pose(light.position, np.zeros(3)))
-    return scene, scene.add(_pyrender_camera(np.eye(3)))
+    return scene, obj_node, scene.add(_pyrender_camera(np.eye(3)))
 
 
-def _floor_loss(obj: SyntheticObject, lights: list[_Light], ambient: np.ndarray, rng: np.random.Generator, res: float = 0.002):
+def _floor_loss(
+    obj: SyntheticObject, lights: list[_Light], ambient: np.ndarray, rng: np.random.Generator, res: float = 0.002
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Irradiance lost on the floor around the object: its shadows and a contact occlusion under it.
 
     Returns (loss raster (H, W, 3), floor (x, y) of raster pixel (0, 0), metres per pixel).
@@ -690,8 +721,7 @@ class _Room:
     """Floor and four walls around the object, drawn flat-shaded (fast) with lighting applied on the CPU:
     baked into the wall textures, per pixel on the floor (point-light falloff, shadows, contact occlusion)."""
 
-    scene: pyrender.Scene
-    camera: pyrender.Node
+    meshes: list[pyrender.Mesh]
     floor_z: float
     half: float
     lights: list[_Light]
@@ -701,13 +731,16 @@ class _Room:
     loss_res: float
 
     def shade_floor(self, image: np.ndarray, T_cam_obj: np.ndarray, K: np.ndarray) -> None:
-        """Multiply the floor pixels of a flat-shaded view (float32 RGB, in place) by their lighting."""
-        h, w = image.shape[:2]
-        rays = _pixel_grid(w, h) @ (np.linalg.inv(K).T @ T_cam_obj[:3, :3]).astype(np.float32)
+        """Multiply the floor pixels of a flat-shaded view (float32 RGB, in place) by their lighting.
+
+        The lighting is smooth, so it is computed at half resolution and interpolated."""
+        h, w = (image.shape[0] + 1) // 2, (image.shape[1] + 1) // 2
+        K_half = np.diag([0.5, 0.5, 1.0]) @ K + np.array([[0, 0, -0.25], [0, 0, -0.25], [0, 0, 0]])
+        rays = _pixel_grid(w, h) @ (np.linalg.inv(K_half).T @ T_cam_obj[:3, :3]).astype(np.float32)
         center = inverse(T_cam_obj)[:3, 3].astype(np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
             s = (self.floor_z - center[2]) / rays[..., 2]
-        hit = center + s[..., None] * rays
+            hit = center + s[..., None] * rays
         floor = (s > 0) & (np.abs(hit[..., 0]) < self.half) & (np.abs(hit[..., 1]) < self.half)
         hit[~floor] = 0
         point_lights = [light for light in self.lights if light.position is not None]
@@ -717,7 +750,7 @@ class _Room:
             grid[~floor] = -1
             light -= cv2.remap(self.loss, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR, borderValue=0)
         factor = np.where(floor[..., None], np.clip(light, 0.02, None) ** np.float32(1 / 2.2), np.float32(1))
-        image *= factor
+        image *= cv2.resize(factor, image.shape[1::-1], interpolation=cv2.INTER_LINEAR)
 
 
 @lru_cache(maxsize=4)
@@ -727,35 +760,39 @@ def _pixel_grid(w: int, h: int) -> np.ndarray:
     return np.stack([u, v, np.ones_like(u)], -1)
 
 
-def _make_room(rng: np.random.Generator, obj: SyntheticObject, ambient: np.ndarray, lights: list[_Light], config: BackgroundConfig, shadows: bool) -> _Room:
+def _make_room(
+    scene: pyrender.Scene, rng: np.random.Generator, obj: SyntheticObject, ambient: np.ndarray, lights: list[_Light], config: BackgroundConfig, shadows: bool
+) -> _Room:
+    """Add a random room (hidden) to the scene."""
     half = rng.uniform(*config.room_half_size)
     height = rng.uniform(2.0, 3.0)
     floor_z = obj.floor_z
     side = 1024
     up = np.array([0.0, 0.0, 1.0])
     directional = [light for light in lights if light.direction is not None]
-    scene = pyrender.Scene(bg_color=[0.5, 0.5, 0.5, 1.0])
     quads = [_quad(np.array([-half, -half, floor_z]), np.array([2 * half, 0, 0]), np.array([0, 2 * half, 0]))]
     for k in range(4):  # the wall at x = +half, turned by k quarter turns, facing inwards
         c, s = np.cos(k * np.pi / 2), np.sin(k * np.pi / 2)
         Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
         quads.append(_quad(Rz @ [half, half, floor_z], Rz @ [0, -2 * half, 0], height * up))
+    meshes = []
     for k, part in enumerate(quads):
         if rng.random() < config.photo_prob:
-            image = _photo_texture(rng, side, side, surfaces_only=k == 0)
+            image = _photo_texture(rng, side, side, surfaces=k == 0 or rng.random() < 0.5)
         else:
-            image = _procedural_texture(rng, side, side)
+            image = _procedural_texture(rng, side, side, shapes=k > 0)  # calm floors, walls with posters
         if k > 0:  # walls: bake the light at the wall centre
             center = part.vertices.mean(0, keepdims=True)
             light = ambient + _irradiance(lights, center, part.normals[0])[0]
             image = np.clip(image * light.astype(np.float32) ** (1 / 2.2), 0, 255)
         density = config.floor_texels_per_metre * (1.0 if k == 0 else 0.5)
         uv = part.uv * np.array(part.extent) * density / side
-        scene.add(_pyrender_mesh(part.vertices, part.normals, part.faces, uv, image.astype(np.uint8), 1.0, pyrender.GLTF.MIRRORED_REPEAT))
-    camera = scene.add(_pyrender_camera(np.eye(3)))
+        meshes.append(_pyrender_mesh(part.vertices, part.normals, part.faces, uv, image.astype(np.uint8), 1.0, pyrender.GLTF.MIRRORED_REPEAT))
+        meshes[-1].is_visible = False
+        scene.add(meshes[-1])
     floor_light = ambient + _irradiance(directional, np.zeros((1, 3)), up)[0]
     loss, origin, res = _floor_loss(obj, lights, ambient, rng) if shadows else (None, np.zeros(2), 1.0)
-    return _Room(scene, camera, floor_z, half, lights, floor_light.astype(np.float32), loss, origin.astype(np.float32), res)
+    return _Room(meshes, floor_z, half, lights, floor_light.astype(np.float32), loss, origin.astype(np.float32), res)
 
 
 def mask_box(mask: np.ndarray) -> np.ndarray:
@@ -782,7 +819,7 @@ def render_sequence(
     Writes out_dir/images/NNNNNN.png, the masks of the object's pixels out_dir/masks/NNNNNN.png, the mesh
     as out_dir/mesh/model.obj (+ material and texture) and scan.json, whose 2D boxes are the tight boxes
     of the masks; returns read_scan(out_dir). The object is PBR-shaded by pyrender under random lights
-    and composited (anti-aliased) over the background; its mask is the pixels it covers at least half.
+    and composited (anti-aliased) over the background; its mask is the pixels whose centre it covers.
     """
     if background.kind not in ("room", "image"):
         raise ValueError(f"unknown background kind {background.kind!r}")
@@ -795,8 +832,8 @@ def render_sequence(
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
 
     ambient, lights = _random_lights(scene_rng, lighting, np.array([0.0, 0.0, obj.floor_z]))
-    scene, camera = _object_scene(obj, ambient, lights, scene_rng.uniform(*sensor.roughness))
-    room = _make_room(scene_rng, obj, ambient, lights, background, lighting.shadows) if background.kind == "room" else None
+    scene, obj_node, camera = _object_scene(obj, ambient, lights, scene_rng.uniform(*sensor.roughness))
+    room = _make_room(scene, scene_rng, obj, ambient, lights, background, lighting.shadows) if background.kind == "room" else None
 
     names, boxes = [], []
     renderer = pyrender.OffscreenRenderer(width, height)
@@ -805,9 +842,15 @@ def render_sequence(
             camera.camera = _pyrender_camera(K_i)
             scene.set_pose(camera, inverse(T) @ _GL_FROM_CV)
             color = renderer.render(scene, pyrender.RenderFlags.RGBA)[0].astype(np.float32)
-            mask = color[..., 3] > 127
-            if room is not None:
-                back = room.render(renderer, T, K_i)
+            # single-sample pass: exactly the pixels whose centre the object covers
+            mask = renderer.render(scene, pyrender.RenderFlags.SEG, {obj_node: (255, 255, 255)})[0][..., 0] > 127
+            if room is not None:  # second pass: the room alone, flat-shaded, then lit on the CPU
+                for mesh in [obj_node.mesh, *room.meshes]:
+                    mesh.is_visible = not mesh.is_visible
+                back = renderer.render(scene, pyrender.RenderFlags.FLAT)[0].astype(np.float32)
+                for mesh in [obj_node.mesh, *room.meshes]:
+                    mesh.is_visible = not mesh.is_visible
+                room.shade_floor(back, T, K_i)
             else:
                 back = make_texture(frame_rng, height, width, background.photo_prob, text=frame_rng.random() < 0.3)
             image = color[..., :3] + back * (1 - color[..., 3:] / 255)  # colour is premultiplied by coverage

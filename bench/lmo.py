@@ -1,0 +1,94 @@
+"""LM-O benchmark: every object of test scene 2, mapped from frames 0:200:4, queried on 2:200:4 with GT boxes.
+
+    python bench/lmo.py --out bench/results/lmo [--objects 5 8] [--method avg-nn ...]
+
+Each object's run is kept in OUT/obj_XX/ (results.json, overlays, plot); a finished object is not rerun
+unless --force. The summary table (per object and mean) goes to OUT/summary.md and OUT/summary.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from onepose.evaluate import EvalConfig, evaluate, machine_info
+from onepose.readers import list_bop_objects, read_bop_scene
+from onepose.viz import markdown_table
+
+DEFAULT_METHODS = ["avg-nn", "2d2d-interval", "2d2d-retrieval", "sift:avg-nn", "sift:2d2d-retrieval", "aliked-n16:2d2d-retrieval"]
+NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
+
+
+def default_root() -> Path:
+    env = os.environ.get("ONEPOSE_SHARED_DATA")
+    base = Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "data"
+    return base / "bop" / "lmo"
+
+
+def summarize(out: Path, objects: list[int], methods: list[str]) -> tuple[str, dict]:
+    rows, summary = [], {"objects": {}, "mean": {}, "machine": machine_info()}
+    columns = ["object", "method", "1cm1deg", "3cm3deg", "5cm5deg", "ADD-0.1d", "ms total", "ms features", "ms matching", "ms pnp", "points"]
+    per_method: dict[str, list[dict]] = {m: [] for m in methods}
+    for obj in objects:
+        path = out / f"obj_{obj:02d}" / "results.json"
+        if not path.is_file():
+            continue
+        res = json.loads(path.read_text())
+        summary["objects"][obj] = res
+        for m in methods:
+            if m not in res["methods"]:
+                continue
+            r = res["methods"][m]
+            feature = m.rpartition(":")[0] or "xfeat"
+            row = {
+                "object": f"{obj} {NAMES.get(obj, '')}", "method": m,
+                "1cm1deg": r["metrics"]["1cm1deg"], "3cm3deg": r["metrics"]["3cm3deg"], "5cm5deg": r["metrics"]["5cm5deg"],
+                "ADD-0.1d": r["metrics"]["add_0.1d"], "ms total": r["timing_ms"]["total_p50"], "ms features": r["timing_ms"].get("features"),
+                "ms matching": r["timing_ms"].get("matching"), "ms pnp": r["timing_ms"].get("pnp"), "points": res["mapping"][feature]["points"],
+            }
+            rows.append(row)
+            per_method[m].append(row)
+    for m, mrows in per_method.items():
+        if mrows:
+            mean = {c: float(np.mean([r[c] for r in mrows if r[c] is not None])) for c in columns[2:]}
+            summary["mean"][m] = {**mean, "objects": len(mrows)}
+            rows.append({"object": f"mean ({len(mrows)})", "method": m, **mean})
+    return markdown_table(rows, columns), summary
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--root", type=Path, default=default_root())
+    parser.add_argument("--out", type=Path, default=Path("bench/results/lmo"))
+    parser.add_argument("--objects", type=int, nargs="*")
+    parser.add_argument("--method", action="append")
+    parser.add_argument("--force", action="store_true")
+    args = parser.parse_args()
+    if not (args.root / "test" / "000002").is_dir():
+        sys.exit(f"LM-O scene 2 not found under {args.root}: set ONEPOSE_SHARED_DATA or pass --root")
+    methods = args.method or DEFAULT_METHODS
+    objects = args.objects or list_bop_objects(args.root, 2)
+    for obj in objects:
+        out = args.out / f"obj_{obj:02d}"
+        if (out / "results.json").is_file() and not args.force:
+            print(f"object {obj}: done already ({out})")
+            continue
+        t0 = time.perf_counter()
+        map_seq = read_bop_scene(args.root, 2, obj, slice(0, 200, 4))
+        query = read_bop_scene(args.root, 2, obj, slice(2, 200, 4))
+        evaluate(map_seq, query, EvalConfig(methods=methods, box="gt"), out, {"format": "bop", "scene": 2, "object": obj})
+        print(f"object {obj}: {time.perf_counter() - t0:.0f} s", flush=True)
+    table, summary = summarize(args.out, objects, methods)
+    (args.out / "summary.md").write_text(f"# LM-O scene 2, GT boxes, map 0:200:4, query 2:200:4\n\nmachine: {summary['machine']}\n\n{table}\n")
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

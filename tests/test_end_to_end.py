@@ -1,0 +1,59 @@
+"""Map a small rendered scan and localize a separate rendered test sequence, through the library and the CLI."""
+
+import json
+
+import numpy as np
+import pytest
+
+from onepose.bundle import load_bundle
+from onepose.cli import main
+from onepose.evaluate import EvalConfig, evaluate
+from onepose.readers import read_scan
+from onepose.synthetic import render_demo
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def demo_data(tmp_path_factory):
+    return render_demo(tmp_path_factory.mktemp("demo"), seed=3, n_scan=36, n_query=12)
+
+
+def test_map_and_localize_rendered_object(demo_data, tmp_path):
+    scan, query = read_scan(demo_data[0]), read_scan(demo_data[1])
+    results = evaluate(scan, query, EvalConfig(methods=["avg-nn"], num_overlays=2), tmp_path)
+    stats = results["mapping"]["xfeat"]
+    assert stats["points"] > 300 and stats["mean_reprojection_px"] < 2.0
+    r = results["methods"]["avg-nn"]
+    assert r["frames"] == 12
+    assert r["metrics"]["5cm5deg"] >= 0.9, r
+    assert r["metrics"]["add_0.1d"] >= 0.9, r
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["methods"]["avg-nn"]["metrics"] == r["metrics"]
+    assert (tmp_path / "accuracy.png").stat().st_size > 1000
+    assert len(list((tmp_path / "overlays" / "avg-nn").glob("*.jpg"))) == 2
+    bundle = load_bundle(tmp_path / "bundles" / "xfeat.safetensors")
+    assert np.all(bundle.box.contains(bundle.points3d.astype(np.float64)))
+    assert bundle.track_lengths().min() >= 2
+
+
+def test_cli_map_then_localize(demo_data, tmp_path, capsys):
+    bundle_path = tmp_path / "object.safetensors"
+    main(["map", "--format", "scan", "--map-seq", str(demo_data[0]), "--map-frames", "::2", "--pair-matcher", "nn", "--out", str(bundle_path)])
+    assert json.loads(capsys.readouterr().out)["points"] > 100
+    query = read_scan(demo_data[1])
+    K = query.K[0]
+    box = ",".join(str(v) for v in query.boxes2d[0])
+    main(["localize", "--bundle", str(bundle_path), "--image", str(query.image_paths[0]), "--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}", "--box", box])
+    out = json.loads(capsys.readouterr().out)
+    assert out["status"] == "ok"
+    T = np.array(out["T_cam_obj"])
+    assert np.linalg.norm(T[:3, 3] - query.T_cam_obj[0][:3, 3]) < 0.05
+
+
+def test_cli_reports_bad_input(tmp_path, capsys):
+    (tmp_path / "broken.safetensors").write_bytes(b"\x00" * 64)
+    with pytest.raises(SystemExit) as e:
+        main(["localize", "--bundle", str(tmp_path / "broken.safetensors"), "--image", "x.png", "--intrinsics", "1,1,0,0"])
+    assert e.value.code == 2
+    assert "broken.safetensors" in capsys.readouterr().err
