@@ -80,9 +80,11 @@ def evaluate_method(bundle: Bundle, method: str, query: PosedSequence, config: E
             text = f"{method} {query.frame_ids[i]}: " + (f"{t_err:.1f}cm {R_err:.1f}deg, {result.num_inliers} inl" if result.success else result.status)
             viz.save_overlay(out_dir / "overlays" / method.replace(":", "_") / f"{query.frame_ids[i]}.jpg", image, query.K[i], query.T_cam_obj[i], result.T_cam_obj, query.box, text)
     summary = metrics.summarize(records, query.diameter, points=points, symmetric=query.symmetric)
-    stages = timings[0].keys() if timings else []
-    summary["timing_ms"] = {f"{s}_p50" if s == "total" else s: metrics.percentiles([t[s] for t in timings])["p50"] for s in stages}
-    summary["timing_ms"]["total_p90"] = metrics.percentiles([t["total"] for t in timings])["p90"]
+    summary["timing_ms"] = {
+        f"{stage}_{p}": value
+        for stage in (timings[0] if timings else [])
+        for p, value in metrics.percentiles([t[stage] for t in timings]).items()
+    }
     summary["median_inliers"] = float(np.median(inliers)) if inliers else None
     errors = metrics.frame_errors(records)
     return summary, np.maximum(errors["t_err_cm"], errors["R_err_deg"])
@@ -124,7 +126,8 @@ def results_table(results: dict) -> str:
         rows.append({
             "method": name, "frames": r["frames"], "failures": r["failures"],
             "1cm1deg": m["1cm1deg"], "3cm3deg": m["3cm3deg"], "5cm5deg": m["5cm5deg"], "ADD-0.1d": m["add_0.1d"],
-            "ms total p50": t["total_p50"], "ms features": t.get("features"), "ms matching": t.get("matching"), "ms pnp": t.get("pnp"),
+            "ms total p50": t["total_p50"], "ms total p90": t["total_p90"],
+            "ms features": t["features_p50"], "ms matching": t["matching_p50"], "ms pnp": t["pnp_p50"],
         })
     return viz.markdown_table(rows, list(rows[0]) if rows else ["method"])
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -36,6 +37,17 @@ class MappingConfig:
     retrieval_clusters: int = 32
 
 
+Progress = Callable[[str, float], None]  # (stage, fraction of the whole mapping in [0, 1])
+# share of the total time each stage takes, to turn per-stage progress into one fraction
+_STAGES = {"features": (0.0, 0.3), "matching": (0.3, 0.85), "triangulation": (0.85, 1.0)}
+
+
+def _report(progress: Progress | None, stage: str, done: int, total: int) -> None:
+    if progress is not None:
+        lo, hi = _STAGES[stage]
+        progress(stage, lo + (hi - lo) * done / max(total, 1))
+
+
 @dataclass
 class MappingImage:
     crop_K: np.ndarray
@@ -49,21 +61,25 @@ def object_crop_box(K: np.ndarray, T_cam_obj: np.ndarray, box: Box3D) -> np.ndar
     return geometry.square_box(geometry.box_from_projection(K, T_cam_obj, box.corners()))
 
 
-def extract_mapping_images(seq: PosedSequence, config: MappingConfig) -> list[MappingImage]:
+def extract_mapping_images(seq: PosedSequence, config: MappingConfig, progress: Progress | None = None) -> list[MappingImage]:
     extractor = load_extractor(config.features)
     images = []
     for i in tqdm(range(len(seq)), desc="features", unit="img", leave=False):
+        _report(progress, "features", i, len(seq))
         box2d = object_crop_box(seq.K[i], seq.T_cam_obj[i], seq.box)
         crop, K_crop, A = geometry.crop(seq.load_image(i), seq.K[i], box2d, (config.crop_size, config.crop_size))
         images.append(MappingImage(K_crop, seq.T_cam_obj[i], float(A[0, 0]), extractor(crop)))
     return images
 
 
-def match_pairs(images: list[MappingImage], pairs: list[tuple[int, int]], config: MappingConfig) -> dict[tuple[int, int], np.ndarray]:
+def match_pairs(
+    images: list[MappingImage], pairs: list[tuple[int, int]], config: MappingConfig, progress: Progress | None = None
+) -> dict[tuple[int, int], np.ndarray]:
     """Matches of each pair that agree with the known epipolar geometry."""
     matcher = PairMatcher(config.pair_matcher or default_pair_matcher(config.features.name), config.features.name)
     verified = {}
-    for i, j in tqdm(pairs, desc="matching", unit="pair", leave=False):
+    for n, (i, j) in enumerate(tqdm(pairs, desc="matching", unit="pair", leave=False)):
+        _report(progress, "matching", n, len(pairs))
         a, b = images[i], images[j]
         matches, _ = matcher(a.features, b.features)
         if len(matches) == 0:
@@ -101,10 +117,11 @@ def select_points(xyz: np.ndarray, tracks: list[np.ndarray], errors: np.ndarray,
     return keep_arr
 
 
-def build_bundle(seq: PosedSequence, config: MappingConfig = MappingConfig()) -> Bundle:
-    images = extract_mapping_images(seq, config)
+def build_bundle(seq: PosedSequence, config: MappingConfig = MappingConfig(), progress: Progress | None = None) -> Bundle:
+    images = extract_mapping_images(seq, config, progress)
     pairs = pairs_from_poses(seq.T_cam_obj, config.num_neighbors, config.min_rotation_deg, config.max_rotation_deg)
-    verified = match_pairs(images, pairs, config)
+    verified = match_pairs(images, pairs, config, progress)
+    _report(progress, "triangulation", 0, 1)
     keypoints = [im.features.keypoints for im in images]
     tracks = build_tracks([len(k) for k in keypoints], verified)
     K = np.stack([im.crop_K for im in images])

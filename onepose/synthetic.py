@@ -136,8 +136,10 @@ def _photo_texture(rng: np.random.Generator, h: int, w: int, surfaces: bool = Fa
     image = cv2.resize(crop, (w, h), interpolation=cv2.INTER_AREA if ch > h else cv2.INTER_CUBIC).astype(np.float32)
     if np.abs(image - image.mean(-1, keepdims=True)).max() < 10:
         hue = rng.uniform(0, 180)
-        hsv = np.array([[hue, rng.uniform(120, 255), rng.uniform(10, 50)], [(hue + rng.uniform(-30, 30)) % 180, rng.uniform(30, 150), rng.uniform(200, 255)]])
-        image = _colormap(image[..., 0] / 255, cv2.cvtColor(hsv.astype(np.uint8)[None], cv2.COLOR_HSV2RGB)[0].astype(np.float32))
+        dark = [hue, rng.uniform(120, 255), rng.uniform(10, 50)]
+        light = [(hue + rng.uniform(-30, 30)) % 180, rng.uniform(30, 150), rng.uniform(200, 255)]
+        duotone = cv2.cvtColor(np.array([[dark, light]], np.uint8), cv2.COLOR_HSV2RGB)[0].astype(np.float32)
+        image = _colormap(image[..., 0] / 255, duotone)
     gain = rng.uniform(0.85, 1.15, 3) * rng.uniform(0.9, 1.1)
     return np.clip(image * gain, 0, 255)
 
@@ -229,9 +231,8 @@ class _Part:
     extent: tuple[float, float]  # (width along u, height along v), metres
 
     def transformed(self, R: np.ndarray, t: np.ndarray, scale: float = 1.0) -> _Part:
-        return _Part(
-            scale * self.vertices @ R.T + t, self.normals @ R.T, self.faces, self.uv, (scale * self.extent[0], scale * self.extent[1])
-        )
+        extent = (scale * self.extent[0], scale * self.extent[1])
+        return _Part(scale * self.vertices @ R.T + t, self.normals @ R.T, self.faces, self.uv, extent)
 
 
 def _grid_faces(nu: int, nv: int) -> np.ndarray:
@@ -403,7 +404,7 @@ def _textured_mesh(
     density = TEXELS_PER_METRE
     area = sum(p.extent[0] * p.extent[1] for p in parts) * density**2
     density *= min(1.0, np.sqrt(MAX_ATLAS_TEXELS / 1.3 / area))
-    sizes = [(int(np.clip(p.extent[0] * density, 16, MAX_TEXTURE_SIDE)), int(np.clip(p.extent[1] * density, 16, MAX_TEXTURE_SIDE))) for p in parts]
+    sizes = [tuple(int(np.clip(e * density, 16, MAX_TEXTURE_SIDE)) for e in p.extent) for p in parts]
     pad = 4
     corners, (aw, ah) = _pack(sizes, pad)
     atlas = np.zeros((ah, aw, 3), np.uint8)
@@ -441,7 +442,9 @@ class SyntheticObject:
         return float(self.mesh.vertices[:, 2].min())
 
 
-def _finish(name: str, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, uv: np.ndarray, image: Image.Image) -> SyntheticObject:
+def _finish(
+    name: str, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, uv: np.ndarray, image: Image.Image
+) -> SyntheticObject:
     """Object with its mesh centred on its bounding box."""
     lo, hi = vertices.min(0), vertices.max(0)
     visual = trimesh.visual.TextureVisuals(uv=uv, image=image)
@@ -497,7 +500,9 @@ def camera_matrix(image_size: tuple[int, int] = (640, 480), fov_deg: float = 60.
     return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, roll_deg: float = 0.0, up: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at(
+    eye: np.ndarray, target: np.ndarray, roll_deg: float = 0.0, up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+) -> np.ndarray:
     """Object-to-camera pose (OpenCV axes) of a camera at `eye` looking at `target`, image up ~ `up`, then rolled."""
     eye = np.asarray(eye, float)
     z = np.asarray(target, float) - eye
@@ -649,13 +654,22 @@ def _light_pose(source: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 def _pyrender_mesh(
-    vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray, uv: np.ndarray, image: np.ndarray, roughness: float, wrap: int = pyrender.GLTF.REPEAT
+    vertices: np.ndarray,
+    normals: np.ndarray,
+    faces: np.ndarray,
+    uv: np.ndarray,
+    image: np.ndarray,
+    roughness: float,
+    wrap: int = pyrender.GLTF.REPEAT,
 ) -> pyrender.Mesh:
+    """Opaque textured PBR mesh (RGB uint8 texture)."""
     if image.shape[1] * 3 % 4:  # OpenGL unpacks texture rows 4-byte aligned: pad RGB rows by going RGBA
         image = np.concatenate([image, np.full(image.shape[:2] + (1,), 255, np.uint8)], -1)
     channels = "RGBA" if image.shape[2] == 4 else "RGB"
     texture = pyrender.Texture(source=image, source_channels=channels, sampler=pyrender.Sampler(wrapS=wrap, wrapT=wrap))
-    material = pyrender.MetallicRoughnessMaterial(baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=roughness, alphaMode="OPAQUE")
+    material = pyrender.MetallicRoughnessMaterial(
+        baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=roughness, alphaMode="OPAQUE"
+    )
     primitive = pyrender.Primitive(positions=vertices, normals=normals, texcoord_0=uv, indices=faces, material=material)
     mesh = pyrender.Mesh([primitive])
     mesh._bounds = primitive.bounds  # pyrender 0.1.45 computes Mesh.bounds with np.infty, gone in NumPy 2
@@ -667,21 +681,35 @@ def _pyrender_camera(K: np.ndarray) -> pyrender.IntrinsicsCamera:
     return pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, znear=0.01, zfar=50.0)
 
 
-def _object_scene(obj: SyntheticObject, ambient: np.ndarray, lights: list[_Light], roughness: float) -> tuple[pyrender.Scene, pyrender.Node, pyrender.Node]:
+def _object_scene(
+    obj: SyntheticObject, ambient: np.ndarray, lights: list[_Light], roughness: float
+) -> tuple[pyrender.Scene, pyrender.Node, pyrender.Node]:
     """Scene (transparent background) with the object and its lights; returns it, the object node, the camera node."""
     scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=ambient)
     mesh = obj.mesh
     image = np.asarray(mesh.visual.material.image.convert("RGB"))
     obj_node = scene.add(_pyrender_mesh(mesh.vertices, mesh.vertex_normals, mesh.faces, mesh.visual.uv, image, roughness))
-    for light in lights:
+    for k, light in enumerate(lights):
         strength = float(light.radiance.max())
         if light.direction is not None:
-            node = pyrender.DirectionalLight(color=light.radiance / strength, intensity=strength)
-            scene.add(node, pose=_light_pose(light.direction, np.zeros(3)))
+            source = pyrender.DirectionalLight(color=light.radiance / strength, intensity=strength)
+            scene.add_node(_LightNode(k, light=source, matrix=_light_pose(light.direction, np.zeros(3))))
         else:
-            node = pyrender.PointLight(color=light.radiance / strength, intensity=strength)
-            scene.add(node, pose=_light_pose(light.position, np.zeros(3)))
+            source = pyrender.PointLight(color=light.radiance / strength, intensity=strength)
+            scene.add_node(_LightNode(k, light=source, matrix=_light_pose(light.position, np.zeros(3))))
     return scene, obj_node, scene.add(_pyrender_camera(np.eye(3)))
+
+
+class _LightNode(pyrender.Node):
+    """pyrender sums the lights in the order of a set; hashing by index makes that order, and so the
+    floating-point rounding of the image, the same in every run."""
+
+    def __init__(self, index: int, **kwargs):
+        super().__init__(**kwargs)
+        self._index = index
+
+    def __hash__(self) -> int:
+        return self._index
 
 
 def _floor_loss(
@@ -761,7 +789,13 @@ def _pixel_grid(w: int, h: int) -> np.ndarray:
 
 
 def _make_room(
-    scene: pyrender.Scene, rng: np.random.Generator, obj: SyntheticObject, ambient: np.ndarray, lights: list[_Light], config: BackgroundConfig, shadows: bool
+    scene: pyrender.Scene,
+    rng: np.random.Generator,
+    obj: SyntheticObject,
+    ambient: np.ndarray,
+    lights: list[_Light],
+    config: BackgroundConfig,
+    shadows: bool,
 ) -> _Room:
     """Add a random room (hidden) to the scene."""
     half = rng.uniform(*config.room_half_size)
@@ -787,9 +821,11 @@ def _make_room(
             image = np.clip(image * light.astype(np.float32) ** (1 / 2.2), 0, 255)
         density = config.floor_texels_per_metre * (1.0 if k == 0 else 0.5)
         uv = part.uv * np.array(part.extent) * density / side
-        meshes.append(_pyrender_mesh(part.vertices, part.normals, part.faces, uv, image.astype(np.uint8), 1.0, pyrender.GLTF.MIRRORED_REPEAT))
-        meshes[-1].is_visible = False
-        scene.add(meshes[-1])
+        image = image.astype(np.uint8)
+        mesh = _pyrender_mesh(part.vertices, part.normals, part.faces, uv, image, 1.0, pyrender.GLTF.MIRRORED_REPEAT)
+        mesh.is_visible = False
+        scene.add(mesh)
+        meshes.append(mesh)
     floor_light = ambient + _irradiance(directional, np.zeros((1, 3)), up)[0]
     loss, origin, res = _floor_loss(obj, lights, ambient, rng) if shadows else (None, np.zeros(2), 1.0)
     return _Room(meshes, floor_z, half, lights, floor_light.astype(np.float32), loss, origin.astype(np.float32), res)
@@ -869,7 +905,8 @@ def render_sequence(
         renderer.delete()
 
     obj.mesh.export(out_dir / "mesh" / "model.obj")
-    write_scan_manifest(out_dir, obj.name, obj.box, names, Ks, poses, np.stack(boxes), mesh="mesh/model.obj", diameter=obj.diameter)
+    boxes = np.stack(boxes)
+    write_scan_manifest(out_dir, obj.name, obj.box, names, Ks, poses, boxes, mesh="mesh/model.obj", diameter=obj.diameter)
     return read_scan(out_dir)
 
 
@@ -882,7 +919,9 @@ def load_mask(seq: PosedSequence, i: int) -> np.ndarray:
     return mask > 127
 
 
-def render_demo(out_root: Path | str, seed: int = 0, n_scan: int = 60, n_query: int = 30, kind: str = "box") -> tuple[Path, Path]:
+def render_demo(
+    out_root: Path | str, seed: int = 0, n_scan: int = 60, n_query: int = 30, kind: str = "box"
+) -> tuple[Path, Path]:
     """Render a scan (out_root/scan) and a separate test sequence (out_root/query) of one textured object.
 
     The scan circles the object twice (elevations 20 and 50 deg); the query flies a wavy orbit between

@@ -38,21 +38,28 @@ def draw_box(
 def overlay(
     image: np.ndarray,
     K: np.ndarray,
-    T_gt: np.ndarray,
+    T_gt: np.ndarray | None,
     T_pred: np.ndarray | None,
     box: Box3D,
     text: str = "",
     success_k: float = 5.0,
 ) -> np.ndarray:
-    """Copy of `image` with the GT box in green and the prediction in blue (within success_k cm-deg) or red."""
+    """Copy of `image` with the GT box in green and the prediction in blue (within success_k cm-deg) or red.
+
+    Without a GT pose (live use) the prediction is drawn in blue.
+    """
     out = np.ascontiguousarray(image, dtype=np.uint8).copy()
-    draw_box(out, K, T_gt, box, GREEN)
-    t_err, R_err = pose_errors(T_pred, T_gt)
-    if np.isnan(t_err):
+    if T_pred is None:
         label = f"{text} no pose".strip()
+    elif T_gt is None:
+        draw_box(out, K, T_pred, box, BLUE)
+        label = text
     else:
+        t_err, R_err = pose_errors(T_pred, T_gt)
         draw_box(out, K, T_pred, box, BLUE if cmdeg_success(t_err, R_err, success_k) else RED)
         label = f"{text} {t_err:.1f}cm {R_err:.1f}deg".strip()
+    if T_gt is not None:
+        draw_box(out, K, T_gt, box, GREEN)
     scale = max(0.4, out.shape[0] / 1000)
     (w, h), baseline = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
     cv2.rectangle(out, (0, 0), (w + 8, h + baseline + 8), BLACK, -1)
@@ -64,7 +71,7 @@ def save_overlay(
     path: Path | str,
     image: np.ndarray,
     K: np.ndarray,
-    T_gt: np.ndarray,
+    T_gt: np.ndarray | None,
     T_pred: np.ndarray | None,
     box: Box3D,
     text: str = "",

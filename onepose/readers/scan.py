@@ -85,8 +85,7 @@ def read_scan(scan_dir: Path | str) -> PosedSequence:
     )
 
 
-def write_scan_manifest(
-    scan_dir: Path,
+def scan_manifest(
     name: str,
     box: Box3D,
     image_names: list[str],
@@ -97,15 +96,15 @@ def write_scan_manifest(
     mesh_scale: float = 1.0,
     diameter: float | None = None,
     symmetric: bool = False,
-) -> Path:
-    """Write scan.json for images already stored under scan_dir (names relative to it)."""
+) -> dict:
+    """The scan.json content for images stored under the scan directory (names relative to it)."""
     frames = []
     for i, image in enumerate(image_names):
         box2d = None if boxes2d is None or np.isnan(boxes2d[i]).any() else boxes2d[i].tolist()
         frames.append(
             {"id": Path(image).stem, "image": image, "K": K[i].tolist(), "T_cam_obj": T_cam_obj[i].tolist(), "box2d": box2d}
         )
-    meta = {
+    return {
         "format": SCAN_FORMAT,
         "version": SCAN_VERSION,
         "name": name,
@@ -116,8 +115,12 @@ def write_scan_manifest(
         "symmetric": symmetric,
         "frames": frames,
     }
+
+
+def write_scan_manifest(scan_dir: Path, *args, **kwargs) -> Path:
+    """Write scan.json (atomically) for images already stored under scan_dir; arguments as scan_manifest."""
     path = Path(scan_dir) / MANIFEST
     tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(meta, indent=1))
+    tmp.write_text(json.dumps(scan_manifest(*args, **kwargs), indent=1))
     tmp.replace(path)
     return path

@@ -1,0 +1,163 @@
+"""`python -m services.client register | objects | stream | loadtest` against running services."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import cv2
+import grpc
+import numpy as np
+
+from onepose import viz
+from onepose.readers import read_bop_scene
+from onepose.sequence import Box3D, DataError, check_intrinsics
+
+from ..common.api import pb
+from .client import OnePoseClient, make_frame, pose_matrix, read_sequence_dir, sequence_frames
+from .loadtest import loadtest
+
+BOX_SOURCES = {"auto": pb.BOX_SOURCE_UNSPECIFIED, "frame": pb.BOX_SOURCE_FRAME, "full": pb.BOX_SOURCE_FULL}
+
+
+def load_sequence(args: argparse.Namespace):
+    if args.bop_root:
+        return read_bop_scene(args.bop_root, args.scene, args.object, None)
+    return read_sequence_dir(args.path)
+
+
+def video_frames(path: Path, K: np.ndarray):
+    capture = cv2.VideoCapture(str(path))
+    if not capture.isOpened():
+        raise DataError(f"{path}: cannot open video")
+    n = 0
+    while True:
+        ok, bgr = capture.read()
+        if not ok:
+            return
+        yield make_frame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), K, f"{n:06d}"), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        n += 1
+
+
+def cmd_register(client: OnePoseClient, args) -> None:
+    seq = load_sequence(args)
+    upload = client.register_scan(seq, args.object_id, feature=args.feature, replace=args.replace)
+    print(f"uploaded {len(seq)} frames as {args.object_id} (job {upload.job_id})")
+    if not args.no_wait:
+        final = client.wait_for_job(upload.job_id)
+        print(f"job {final.job_id}: {pb.JobState.Name(final.state)} {final.message}")
+        if final.state != pb.JOB_STATE_SUCCEEDED:
+            sys.exit(1)
+
+
+def cmd_objects(client: OnePoseClient, args) -> None:
+    for info in client.list_objects():
+        print(f"{info.object_id}\tv{info.version}\t{pb.ObjectStatus.Name(info.status)}\t{info.stats.points} points\t{info.error}")
+
+
+def cmd_stream(client: OnePoseClient, args) -> None:
+    """Stream a sequence directory or a video; writes poses.json and an overlay video of the predicted box."""
+    if args.video:
+        fx, fy, cx, cy = (float(v) for v in args.intrinsics.split(","))
+        K = check_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), "--intrinsics")
+        pairs = list(video_frames(args.video, K))
+        frames = [frame for frame, _ in pairs]
+        views = {frame.frame_id: (image, K) for frame, image in pairs}
+    else:
+        seq = read_sequence_dir(args.path)
+        frames = list(sequence_frames(seq, with_pose=False))
+        views = {fid: (seq.load_image(i), seq.K[i]) for i, fid in enumerate(seq.frame_ids)}
+    info = client.get_object(args.object_id)
+    box = Box3D(np.array(info.box.min), np.array(info.box.max))
+    args.out.mkdir(parents=True, exist_ok=True)
+    poses, writer = [], None
+    for response in client.stream_poses([args.object_id], frames, matcher=args.matcher, box_source=BOX_SOURCES[args.box]):
+        entry = {"frame_id": response.frame_id, "status": pb.PoseStatus.Name(response.status)}
+        if response.status != pb.POSE_STATUS_SKIPPED:
+            r = response.results[0]
+            T = pose_matrix(r.pose) if r.status == pb.POSE_STATUS_OK else None
+            entry.update(pose_status=pb.PoseStatus.Name(r.status), inliers=r.num_inliers, total_ms=response.timings.total_ms,
+                         T_cam_obj=None if T is None else T.tolist())
+            image, K = views[response.frame_id]
+            drawn = viz.overlay(image, K, None, T, box, response.frame_id)
+            if writer is None:
+                writer = cv2.VideoWriter(str(args.out / "overlay.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), args.video_fps, (drawn.shape[1], drawn.shape[0]))
+            writer.write(cv2.cvtColor(drawn, cv2.COLOR_RGB2BGR))
+        poses.append(entry)
+    if writer is not None:
+        writer.release()
+    (args.out / "poses.json").write_text(json.dumps(poses, indent=1))
+    found = sum(1 for p in poses if p.get("pose_status") == "POSE_STATUS_OK")
+    print(f"{len(poses)} responses, {found} poses; wrote {args.out / 'poses.json'} and {args.out / 'overlay.mp4'}")
+
+
+def cmd_loadtest(client: OnePoseClient, args) -> None:
+    seq = read_sequence_dir(args.path)
+    frames = list(sequence_frames(seq, with_pose=False))
+    result = loadtest(client, args.object_id, frames, args.streams, args.fps, args.duration, args.matcher, BOX_SOURCES[args.box])
+    rows = [{
+        "streams": result["streams"], "target fps": result["target_fps"], "achieved fps/stream": result["achieved_fps_per_stream"],
+        "p50 ms": result["latency_ms"]["p50"], "p95 ms": result["latency_ms"]["p95"], "p99 ms": result["latency_ms"]["p99"],
+        "skipped": result["skipped"], "errors": sum(result["errors"].values()),
+    }]
+    print(viz.markdown_table(rows, list(rows[0])))
+    print("server stage p50 ms:", {k: round(v, 1) for k, v in result["server_stage_ms_p50"].items() if v is not None})
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=1))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m services.client")
+    parser.add_argument("--mapper", default=os.environ.get("ONEPOSE_MAPPER", "127.0.0.1:50051"))
+    parser.add_argument("--localizer", default=os.environ.get("ONEPOSE_LOCALIZER", "127.0.0.1:50052"))
+    parser.add_argument("--token", default=os.environ.get("ONEPOSE_TOKEN"))
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("register", help="upload a scan (scan/OnePose layout directory, or a BOP object) and map it")
+    p.add_argument("path", nargs="?", type=Path)
+    p.add_argument("--object-id", required=True)
+    p.add_argument("--feature", default="xfeat")
+    p.add_argument("--replace", action="store_true", help="upload a new version of an existing object")
+    p.add_argument("--no-wait", action="store_true")
+    p.add_argument("--bop-root", type=Path)
+    p.add_argument("--scene", type=int)
+    p.add_argument("--object", type=int)
+    p.set_defaults(func=cmd_register)
+
+    p = sub.add_parser("objects", help="list registered objects")
+    p.set_defaults(func=cmd_objects)
+
+    for name, func, help_text in (("stream", cmd_stream, "stream frames, save poses + overlay video"), ("loadtest", cmd_loadtest, "concurrent streams at a fixed rate")):
+        p = sub.add_parser(name, help=help_text)
+        p.add_argument("path", nargs="?", type=Path, help="sequence directory (scan or OnePose layout)")
+        p.add_argument("--object-id", required=True)
+        p.add_argument("--matcher", default="avg-nn")
+        p.add_argument("--box", choices=sorted(BOX_SOURCES), default="auto")
+        p.set_defaults(func=func)
+        if name == "stream":
+            p.add_argument("--video", type=Path)
+            p.add_argument("--intrinsics", help="fx,fy,cx,cy of the video")
+            p.add_argument("--video-fps", type=float, default=10.0)
+            p.add_argument("--out", type=Path, default=Path("outputs/stream"))
+        else:
+            p.add_argument("--streams", type=int, default=2)
+            p.add_argument("--fps", type=float, default=5.0)
+            p.add_argument("--duration", type=float, default=10.0)
+            p.add_argument("--out", type=Path)
+
+    args = parser.parse_args(argv)
+    with OnePoseClient(args.mapper, args.localizer, args.token) as client:
+        try:
+            args.func(client, args)
+        except grpc.RpcError as e:
+            sys.exit(f"{args.command}: {e.code().name}: {e.details()}")
+        except DataError as e:
+            sys.exit(f"{args.command}: {e}")
+
+
+if __name__ == "__main__":
+    main()

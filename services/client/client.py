@@ -1,0 +1,175 @@
+"""Typed Python client of the mapper and localizer services."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+import cv2
+import grpc
+import numpy as np
+from tqdm import tqdm
+
+from onepose.readers import read_onepose_sequence, read_scan
+from onepose.sequence import Box3D, DataError, PosedSequence
+
+from ..common.api import box3d_to_proto, matrix_to_pose, pb, pb_grpc
+
+MiB = 1024 * 1024
+TERMINAL = (pb.JOB_STATE_SUCCEEDED, pb.JOB_STATE_FAILED)
+
+
+def encode_image(image: np.ndarray, quality: int = 90) -> bytes:
+    ok, data = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise DataError("image could not be encoded as JPEG")
+    return data.tobytes()
+
+
+def make_frame(
+    image: np.ndarray | bytes,
+    K: np.ndarray,
+    frame_id: str,
+    size: tuple[int, int] | None = None,
+    box: np.ndarray | None = None,
+    pose: np.ndarray | None = None,
+    timestamp: float | None = None,
+) -> pb.Frame:
+    """A Frame message; `image` is an RGB array (JPEG-encoded here) or already-encoded JPEG/PNG bytes with `size`."""
+    if isinstance(image, np.ndarray):
+        size = (image.shape[1], image.shape[0])
+        image = encode_image(image)
+    if size is None:
+        raise ValueError("size (width, height) is needed with encoded image bytes")
+    frame = pb.Frame(
+        image=image, width=size[0], height=size[1], frame_id=frame_id, timestamp=time.time() if timestamp is None else timestamp,
+        intrinsics=pb.Intrinsics(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2]),
+    )
+    if box is not None and not np.isnan(box).any():
+        frame.box.CopyFrom(pb.Box2D(x0=box[0], y0=box[1], x1=box[2], y1=box[3]))
+    if pose is not None:
+        frame.camera_pose.CopyFrom(matrix_to_pose(pose))
+    return frame
+
+
+def sequence_frames(seq: PosedSequence, with_pose: bool, with_box: bool = True) -> Iterator[pb.Frame]:
+    """Frames of a sequence, sending the image files' own bytes when they are JPEG or PNG."""
+    for i, path in enumerate(seq.image_paths):
+        data = Path(path).read_bytes()
+        if data.startswith(b"\x89PNG") or data.startswith(b"\xff\xd8"):
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+            if image is None:
+                raise DataError(f"{path}: image cannot be decoded")
+            image_or_bytes, size = data, (image.shape[1], image.shape[0])
+        else:
+            image_or_bytes, size = seq.load_image(i), None
+        box = seq.boxes2d[i] if with_box and seq.boxes2d is not None else None
+        yield make_frame(image_or_bytes, seq.K[i], seq.frame_ids[i], size, box, seq.T_cam_obj[i] if with_pose else None)
+
+
+def read_sequence_dir(path: Path | str) -> PosedSequence:
+    """A scan-layout (scan.json) or OnePose-layout (color/, intrin_ba/, poses_ba/) directory."""
+    path = Path(path)
+    if (path / "scan.json").is_file():
+        return read_scan(path)
+    if (path / "color").is_dir():
+        return read_onepose_sequence(path)
+    raise DataError(f"{path}: neither a scan (scan.json) nor a OnePose sequence (color/)")
+
+
+class OnePoseClient:
+    def __init__(self, mapper: str | None = "127.0.0.1:50051", localizer: str | None = "127.0.0.1:50052", token: str | None = None, max_message_bytes: int = 8 * MiB):
+        options = [("grpc.max_send_message_length", max_message_bytes), ("grpc.max_receive_message_length", max_message_bytes)]
+        self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        self._channels = []
+        if mapper:
+            channel = grpc.insecure_channel(mapper, options=options)
+            self._channels.append(channel)
+            self.mapper = pb_grpc.MapperStub(channel)
+        if localizer:
+            # round_robin spreads streams over every address a (headless) DNS name resolves to
+            channel = grpc.insecure_channel(localizer, options=[*options, ("grpc.lb_policy_name", "round_robin")])
+            self._channels.append(channel)
+            self.localizer = pb_grpc.LocalizerStub(channel)
+
+    def close(self) -> None:
+        for channel in self._channels:
+            channel.close()
+
+    def __enter__(self) -> OnePoseClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # --- mapping ------------------------------------------------------------------------------
+
+    def register_scan(
+        self, seq: PosedSequence, object_id: str, name: str | None = None, feature: str = "xfeat", replace: bool = False, progress: bool = True, box: Box3D | None = None
+    ) -> pb.UploadScanResponse:
+        header = pb.ScanHeader(object_id=object_id, name=name or seq.name, box=box3d_to_proto(box or seq.box), feature=feature, replace=replace)
+
+        def requests() -> Iterator[pb.UploadScanRequest]:
+            yield pb.UploadScanRequest(header=header)
+            for frame in tqdm(sequence_frames(seq, with_pose=True), total=len(seq), desc=f"upload {object_id}", unit="frame", disable=not progress):
+                yield pb.UploadScanRequest(frame=frame)
+
+        return self.mapper.UploadScan(requests(), metadata=self.metadata)
+
+    def watch_job(self, job_id: str, timeout: float | None = None) -> Iterator[pb.JobProgress]:
+        return self.mapper.WatchJob(pb.WatchJobRequest(job_id=job_id), metadata=self.metadata, timeout=timeout)
+
+    def wait_for_job(self, job_id: str, progress: bool = True, timeout: float | None = 3600) -> pb.JobProgress:
+        last = None
+        with tqdm(total=100, desc=f"map {job_id}", unit="%", disable=not progress) as bar:
+            for last in self.watch_job(job_id, timeout):
+                bar.n = round(100 * last.fraction)
+                bar.set_postfix_str(last.stage)
+                bar.refresh()
+        if last is None or last.state not in TERMINAL:
+            raise RuntimeError(f"job {job_id} ended without a final state")
+        return last
+
+    def get_object(self, object_id: str) -> pb.ObjectInfo:
+        return self.mapper.GetObject(pb.GetObjectRequest(object_id=object_id), metadata=self.metadata)
+
+    def list_objects(self, page_size: int = 100) -> Iterator[pb.ObjectInfo]:
+        token = ""
+        while True:
+            page = self.mapper.ListObjects(pb.ListObjectsRequest(page_size=page_size, page_token=token), metadata=self.metadata)
+            yield from page.objects
+            token = page.next_page_token
+            if not token:
+                return
+
+    def delete_object(self, object_id: str) -> None:
+        self.mapper.DeleteObject(pb.DeleteObjectRequest(object_id=object_id), metadata=self.metadata)
+
+    def remap_object(self, object_id: str, feature: str = "") -> pb.UploadScanResponse:
+        return self.mapper.RemapObject(pb.RemapObjectRequest(object_id=object_id, feature=feature), metadata=self.metadata)
+
+    # --- localization -------------------------------------------------------------------------
+
+    def localize(self, object_id: str, frame: pb.Frame, matcher: str = "avg-nn", box_source: int = pb.BOX_SOURCE_UNSPECIFIED, timeout: float = 30) -> pb.LocalizeResponse:
+        request = pb.LocalizeRequest(object_id=object_id, frame=frame, options=pb.LocalizeOptions(matcher=matcher, box_source=box_source))
+        return self.localizer.Localize(request, metadata=self.metadata, timeout=timeout)
+
+    def stream_poses(
+        self, object_ids: list[str], frames: Iterable[pb.Frame], matcher: str = "avg-nn", box_source: int = pb.BOX_SOURCE_UNSPECIFIED
+    ) -> Iterator[pb.StreamPosesResponse]:
+        """Responses as they come: one per processed frame, plus SKIPPED ones for frames dropped by latest-frame-wins."""
+
+        def requests() -> Iterator[pb.StreamPosesRequest]:
+            yield pb.StreamPosesRequest(config=pb.StreamConfig(object_ids=object_ids, options=pb.LocalizeOptions(matcher=matcher, box_source=box_source)))
+            for frame in frames:
+                yield pb.StreamPosesRequest(frame=frame)
+
+        return self.localizer.StreamPoses(requests(), metadata=self.metadata)
+
+
+def pose_matrix(pose: pb.Pose) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(pose.rotation).reshape(3, 3)
+    T[:3, 3] = pose.translation
+    return T

@@ -1,0 +1,96 @@
+"""Load test of a running localizer: N concurrent StreamPoses streams at F fps for D seconds (loopback only)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import grpc
+import numpy as np
+
+from ..common.api import pb
+from .client import OnePoseClient
+
+
+@dataclass
+class StreamStats:
+    sent: int = 0
+    ok: int = 0
+    not_found: int = 0
+    skipped: int = 0
+    latencies_ms: list[float] = field(default_factory=list)
+    server_ms: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in ("decode", "features", "matching", "pnp", "total")})
+    errors: Counter = field(default_factory=Counter)
+
+
+def run_stream(client: OnePoseClient, object_id: str, frames: list[pb.Frame], fps: float, duration_s: float, matcher: str, box_source: int, name: str) -> StreamStats:
+    stats = StreamStats()
+    sent_at: dict[str, float] = {}
+    lock = threading.Lock()
+
+    def paced():
+        start = time.perf_counter()
+        n = 0
+        while (now := time.perf_counter()) - start < duration_s:
+            frame = pb.Frame()
+            frame.CopyFrom(frames[n % len(frames)])
+            frame.frame_id = f"{name}-{n}"
+            with lock:
+                sent_at[frame.frame_id] = time.perf_counter()
+                stats.sent += 1
+            yield frame
+            n += 1
+            time.sleep(max(0.0, start + n / fps - time.perf_counter()))
+
+    try:
+        for response in client.stream_poses([object_id], paced(), matcher=matcher, box_source=box_source):
+            with lock:
+                t_sent = sent_at.pop(response.frame_id, None)
+            if response.status == pb.POSE_STATUS_SKIPPED:
+                stats.skipped += 1
+                continue
+            if t_sent is not None:
+                stats.latencies_ms.append((time.perf_counter() - t_sent) * 1000)
+            result = response.results[0]
+            stats.ok += result.status == pb.POSE_STATUS_OK
+            stats.not_found += result.status == pb.POSE_STATUS_NOT_FOUND
+            t = response.timings
+            for key, value in (("decode", t.decode_ms), ("features", t.features_ms), ("matching", t.matching_ms), ("pnp", t.pnp_ms), ("total", t.total_ms)):
+                stats.server_ms[key].append(value)
+    except grpc.RpcError as e:
+        stats.errors[e.code().name] += 1
+    return stats
+
+
+def loadtest(client: OnePoseClient, object_id: str, frames: list[pb.Frame], streams: int, fps: float, duration_s: float, matcher: str = "avg-nn", box_source: int = pb.BOX_SOURCE_UNSPECIFIED) -> dict:
+    results: list[StreamStats] = [StreamStats() for _ in range(streams)]
+
+    def worker(k: int) -> None:
+        results[k] = run_stream(client, object_id, frames, fps, duration_s, matcher, box_source, f"s{k}")
+
+    threads = [threading.Thread(target=worker, args=(k,), daemon=True) for k in range(streams)]
+    t0 = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=duration_s + 120)
+    wall = time.perf_counter() - t0
+    latencies = np.array([v for r in results for v in r.latencies_ms])
+    processed = sum(r.ok + r.not_found for r in results)
+
+    def pct(values, q):
+        return float(np.percentile(values, q)) if len(values) else None
+
+    server = {k: pct([v for r in results for v in r.server_ms[k]], 50) for k in ("decode", "features", "matching", "pnp", "total")}
+    return {
+        "streams": streams, "target_fps": fps, "duration_s": duration_s, "wall_s": wall,
+        "sent": sum(r.sent for r in results), "processed": processed, "poses": sum(r.ok for r in results),
+        "skipped": sum(r.skipped for r in results), "errors": dict(sum((r.errors for r in results), Counter())),
+        "achieved_fps_per_stream": processed / streams / duration_s if streams else 0.0,
+        "achieved_fps_total": processed / duration_s,
+        "latency_ms": {"p50": pct(latencies, 50), "p95": pct(latencies, 95), "p99": pct(latencies, 99)},
+        "server_stage_ms_p50": server,
+        "transport_ms_p50": None if server["total"] is None or not len(latencies) else pct(latencies, 50) - server["total"],
+    }

@@ -1,0 +1,79 @@
+"""Generated gRPC code (produced by `make protos`) and conversions between its messages and library types."""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    from services._proto.onepose.v1 import onepose_pb2 as pb
+    from services._proto.onepose.v1 import onepose_pb2_grpc as pb_grpc
+except ImportError as e:  # pragma: no cover - a checkout that skipped the build step
+    raise ImportError("generated gRPC code is missing: run `make protos` (part of `make install`)") from e
+
+from onepose.sequence import Box3D, DataError, check_intrinsics, check_pose, decode_image
+
+__all__ = ["pb", "pb_grpc", "frame_image", "frame_intrinsics", "frame_box", "pose_to_matrix", "matrix_to_pose", "box3d_from_proto", "box3d_to_proto"]
+
+
+def _finite(values, n: int, what: str) -> np.ndarray:
+    arr = np.asarray(list(values), dtype=np.float64)
+    if arr.shape != (n,):
+        raise DataError(f"{what}: expected {n} values, got {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise DataError(f"{what}: contains NaN or infinity")
+    return arr
+
+
+def frame_intrinsics(frame: pb.Frame, where: str) -> np.ndarray:
+    if not frame.HasField("intrinsics"):
+        raise DataError(f"{where}: intrinsics are missing")
+    i = frame.intrinsics
+    fx, fy, cx, cy = _finite([i.fx, i.fy, i.cx, i.cy], 4, f"{where} intrinsics")
+    return check_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), where)
+
+
+def frame_image(frame: pb.Frame, where: str, max_side: int) -> np.ndarray:
+    """Decoded RGB image, checked against the declared size and the size limit before decoding."""
+    if frame.width == 0 or frame.height == 0:
+        raise DataError(f"{where}: width and height must be set")
+    if max(frame.width, frame.height) > max_side:
+        raise DataError(f"{where}: frame {frame.width}x{frame.height} exceeds the {max_side} px limit per side")
+    if not frame.image:
+        raise DataError(f"{where}: image bytes are empty")
+    image = decode_image(frame.image, where)
+    if image.shape[1] != frame.width or image.shape[0] != frame.height:
+        raise DataError(f"{where}: image is {image.shape[1]}x{image.shape[0]} but the frame declares {frame.width}x{frame.height}")
+    return image
+
+
+def frame_box(frame: pb.Frame, where: str) -> np.ndarray | None:
+    if not frame.HasField("box"):
+        return None
+    b = _finite([frame.box.x0, frame.box.y0, frame.box.x1, frame.box.y1], 4, f"{where} box")
+    if b[2] <= b[0] or b[3] <= b[1]:
+        raise DataError(f"{where}: box must have x1 > x0 and y1 > y0, got {b.tolist()}")
+    if b[2] < 0 or b[3] < 0 or b[0] > frame.width or b[1] > frame.height:
+        raise DataError(f"{where}: box {b.tolist()} lies outside the {frame.width}x{frame.height} frame")
+    return b
+
+
+def pose_to_matrix(pose: pb.Pose, where: str) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = _finite(pose.rotation, 9, f"{where} pose rotation").reshape(3, 3)
+    T[:3, 3] = _finite(pose.translation, 3, f"{where} pose translation")
+    return check_pose(T, where)
+
+
+def matrix_to_pose(T: np.ndarray) -> pb.Pose:
+    return pb.Pose(rotation=T[:3, :3].reshape(-1).tolist(), translation=T[:3, 3].tolist())
+
+
+def box3d_from_proto(box: pb.Box3D, where: str) -> Box3D:
+    lo, hi = _finite(box.min, 3, f"{where} box min"), _finite(box.max, 3, f"{where} box max")
+    if np.any(hi <= lo):
+        raise DataError(f"{where}: 3D box must have max > min on every axis")
+    return Box3D(lo, hi)
+
+
+def box3d_to_proto(box: Box3D) -> pb.Box3D:
+    return pb.Box3D(min=box.min.tolist(), max=box.max.tolist())

@@ -1,0 +1,115 @@
+"""`python -m services.demo`: the end-to-end demo through the services, on the embedded defaults.
+
+Starts a mapper and a localizer on 127.0.0.1 (local-filesystem store, in-process job queue, bearer token),
+renders a textured object, registers its scan through the mapping API, waits on the job, streams the
+separate test sequence through StreamPoses, prints accuracy and latency, and shuts everything down.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import secrets
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from onepose import metrics, viz
+from onepose.readers import read_scan
+from onepose.synthetic import render_demo
+
+from .client.client import OnePoseClient, pose_matrix, sequence_frames
+from .common.api import pb
+from .common.config import ServiceConfig
+from .localizer.server import create_server as create_localizer
+from .mapper.server import create_server as create_mapper
+
+OBJECT_ID = "demo-object"
+
+
+def run(out_dir: Path, seed: int = 0, matcher: str = "avg-nn") -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_hex(16)
+    config = replace(ServiceConfig(), store="file://" + str((out_dir / "store").resolve()), queue="inprocess", auth_tokens=(token,), metrics_port=0)
+    mapper, _ = create_mapper(config, "127.0.0.1:0")
+    localizer, _ = create_localizer(config, "127.0.0.1:0")
+    mapper.start()
+    localizer.start()
+    print(f"mapper on 127.0.0.1:{mapper.port}, localizer on 127.0.0.1:{localizer.port} (store {config.store}, in-process queue)")
+    try:
+        t0 = time.perf_counter()
+        scan_dir, query_dir = render_demo(out_dir / "data", seed=seed)
+        scan, query = read_scan(scan_dir), read_scan(query_dir)
+        print(f"rendered {len(scan)} scan frames and {len(query)} test frames of '{scan.name}' in {time.perf_counter() - t0:.1f} s")
+        with OnePoseClient(f"127.0.0.1:{mapper.port}", f"127.0.0.1:{localizer.port}", token=token) as client:
+            upload = client.register_scan(scan, OBJECT_ID, replace=True)
+            final = client.wait_for_job(upload.job_id)
+            if final.state != pb.JOB_STATE_SUCCEEDED:
+                raise SystemExit(f"mapping failed: {final.message}")
+            info = client.get_object(OBJECT_ID)
+            print(f"object {OBJECT_ID} v{info.version}: {info.stats.points} points from {info.stats.images} images, mapped in {info.stats.mapping_seconds:.1f} s")
+            results = stream_lockstep(client, query, matcher)
+        summary = report(query, results, out_dir, matcher)
+    finally:
+        localizer.stop(grace_s=2)
+        mapper.stop(grace_s=2)
+    return summary
+
+
+def stream_lockstep(client: OnePoseClient, query, matcher: str) -> list[tuple[pb.StreamPosesResponse, float]]:
+    """Stream every test frame, sending the next one when the previous answer arrives (no frame is dropped)."""
+    turn = threading.Semaphore(1)
+    sent: dict[str, float] = {}
+
+    def frames():
+        for frame in sequence_frames(query, with_pose=False):
+            turn.acquire()
+            sent[frame.frame_id] = time.perf_counter()
+            yield frame
+
+    out = []
+    for response in client.stream_poses([OBJECT_ID], frames(), matcher=matcher, box_source=pb.BOX_SOURCE_FRAME):
+        out.append((response, (time.perf_counter() - sent[response.frame_id]) * 1000))
+        turn.release()
+    return out
+
+
+def report(query, results, out_dir: Path, matcher: str) -> dict:
+    index = {fid: i for i, fid in enumerate(query.frame_ids)}
+    records, server_ms, client_ms = [], [], []
+    for response, round_trip in results:
+        i = index[response.frame_id]
+        r = response.results[0]
+        T = pose_matrix(r.pose) if r.status == pb.POSE_STATUS_OK else None
+        records.append((T, query.T_cam_obj[i]))
+        server_ms.append(response.timings.total_ms)
+        client_ms.append(round_trip)
+        if i % max(1, len(query) // 6) == 0:
+            viz.save_overlay(out_dir / "overlays" / f"{response.frame_id}.jpg", query.load_image(i), query.K[i], query.T_cam_obj[i], T, query.box, f"{matcher} via StreamPoses")
+    points = metrics.load_model_points(query.mesh_path, query.mesh_scale) if query.mesh_path else None
+    summary = metrics.summarize(records, query.diameter, points=points)
+    summary["latency_ms"] = {"server": metrics.percentiles(server_ms), "round_trip": metrics.percentiles(client_ms)}
+    rows = [{
+        "method": f"{matcher} (StreamPoses)", "frames": summary["frames"], "failures": summary["failures"],
+        **summary["metrics"], "server ms p50": summary["latency_ms"]["server"]["p50"], "round trip ms p50": summary["latency_ms"]["round_trip"]["p50"],
+        "round trip ms p90": summary["latency_ms"]["round_trip"]["p90"],
+    }]
+    print(viz.markdown_table(rows, list(rows[0])))
+    (out_dir / "results.json").write_text(json.dumps(summary, indent=1))
+    print(f"\nresults: {out_dir / 'results.json'}  overlays: {out_dir / 'overlays'}")
+    return summary
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("outputs/demo"))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--matcher", default="avg-nn")
+    args = parser.parse_args()
+    run(args.out, args.seed, args.matcher)
+
+
+if __name__ == "__main__":
+    main()
+

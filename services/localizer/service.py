@@ -1,0 +1,235 @@
+"""Stateless localizer gRPC service: bundles from object storage through a bounded cache, poses for frames.
+
+Nothing about a client survives its stream: per-stream state (the objects, their localizers, the pending
+frame) lives in the stream's handler. Any replica can serve any stream.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import grpc
+
+from onepose.bundle import Bundle, bundle_from_bytes
+from onepose.features import FeatureConfig, load_extractor
+from onepose.localize import LocalizationResult, Localizer
+from onepose.matchers import MATCHERS
+from onepose.sequence import DataError
+
+from ..common import catalog
+from ..common.api import frame_box, frame_image, frame_intrinsics, matrix_to_pose, pb, pb_grpc
+from ..common.cache import LRUCache, VersionResolver
+from ..common.config import ServiceConfig
+from ..common.errors import LimitExceeded, grpc_errors
+from ..common.server import ACTIVE_STREAMS, CACHE_BYTES, CACHE_EVENTS, FRAMES_SKIPPED, elapsed_ms, observe_stages
+from ..common.storage import ObjectStore
+
+log = logging.getLogger("onepose.localizer")
+
+
+@dataclass
+class PendingFrame:
+    frame: pb.Frame
+    received: float  # perf_counter at receipt
+
+
+class LatestFrame:
+    """A one-frame mailbox: a newer frame replaces the pending one, whose id is reported as skipped.
+
+    The reader of a stream never blocks and memory stays bounded however fast the client sends.
+    """
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._pending: PendingFrame | None = None
+        self._skipped: list[str] = []
+        self._closed = False
+
+    def put(self, frame: pb.Frame) -> None:
+        with self._cond:
+            if self._pending is not None:
+                self._skipped.append(self._pending.frame.frame_id)
+            self._pending = PendingFrame(frame, time.perf_counter())
+            self._cond.notify()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+
+    def take(self, timeout: float = 1.0) -> tuple[list[str], PendingFrame | None, bool]:
+        """(skipped frame ids, next frame or None, closed); waits up to timeout for something to happen."""
+        with self._cond:
+            if self._pending is None and not self._skipped and not self._closed:
+                self._cond.wait(timeout)
+            skipped, self._skipped = self._skipped, []
+            pending, self._pending = self._pending, None
+            return skipped, pending, self._closed and pending is None
+
+
+class LocalizerService(pb_grpc.LocalizerServicer):
+    def __init__(self, config: ServiceConfig, store: ObjectStore):
+        self.config = config
+        self.store = store
+        self.cache: LRUCache[Bundle] = LRUCache(config.cache_bytes, self._load_bundle, lambda b: b.nbytes())
+        self.versions = VersionResolver(lambda object_id: catalog.published_version(store, object_id), ttl_s=config.version_ttl_s)
+        self._streams = 0
+        self._streams_lock = threading.Lock()
+        load_extractor(FeatureConfig())  # the default model is loaded before the server reports SERVING
+
+    def ready(self) -> bool:
+        self.store.ping()
+        return True
+
+    def _load_bundle(self, key: tuple[str, int]) -> Bundle:
+        object_id, version = key
+        CACHE_EVENTS.labels("miss").inc()
+        bundle = bundle_from_bytes(self.store.get(catalog.bundle_key(object_id, version)), f"object {object_id} v{version}")
+        log.info("loaded bundle", extra={"fields": {"object_id": object_id, "version": version, "bytes": bundle.nbytes()}})
+        return bundle
+
+    def bundle(self, object_id: str) -> tuple[int, Bundle]:
+        version = self.versions.current(catalog.validate_object_id(object_id))
+        misses = self.cache.stats().misses
+        bundle = self.cache.get((object_id, version))
+        if self.cache.stats().misses == misses:
+            CACHE_EVENTS.labels("hit").inc()
+        CACHE_BYTES.set(self.cache.stats().bytes)
+        return version, bundle
+
+    def _options(self, options: pb.LocalizeOptions) -> tuple[str, int]:
+        matcher = options.matcher or "avg-nn"
+        if matcher not in MATCHERS:
+            raise DataError(f"unknown matcher {matcher!r}; choose one of {sorted(MATCHERS)}")
+        return matcher, options.box_source
+
+    def _localize(self, localizers: dict, object_ids: list[str], matcher: str, box_source: int, pending: PendingFrame) -> pb.StreamPosesResponse:
+        frame = pending.frame
+        where = f"frame {frame.frame_id or '(no id)'}"
+        t0 = time.perf_counter()
+        image = frame_image(frame, where, self.config.max_frame_side)
+        K = frame_intrinsics(frame, where)
+        box = frame_box(frame, where)
+        if box_source == pb.BOX_SOURCE_FRAME and box is None:
+            raise DataError(f"{where}: the stream asks for frame boxes but this frame has none")
+        if box_source == pb.BOX_SOURCE_FULL:
+            box = None
+        timings = {"decode": elapsed_ms(t0), "crop": 0.0, "features": 0.0, "matching": 0.0, "pnp": 0.0}
+        results = []
+        for object_id in object_ids:
+            version, bundle = self.bundle(object_id)
+            key = (object_id, version, matcher)
+            if key not in localizers:
+                localizers.update({key: Localizer(bundle, matcher)})
+                for stale in [k for k in localizers if k[0] == object_id and k[1] != version]:
+                    del localizers[stale]  # a new version was published: drop the old one
+            result: LocalizationResult = localizers[key](image, K, box)
+            for stage in ("crop", "features", "matching", "pnp"):
+                timings[stage] += result.timings_ms[stage]
+            results.append(pose_result(object_id, version, result))
+        timings["total"] = elapsed_ms(pending.received)
+        observe_stages(timings)
+        return pb.StreamPosesResponse(frame_id=frame.frame_id, results=results, timings=stage_timings(timings), status=pb.POSE_STATUS_OK)
+
+    @grpc_errors
+    def Localize(self, request, context):
+        matcher, box_source = self._options(request.options)
+        response = self._localize({}, [request.object_id], matcher, box_source, PendingFrame(request.frame, time.perf_counter()))
+        return pb.LocalizeResponse(frame_id=response.frame_id, result=response.results[0], timings=response.timings)
+
+    @grpc_errors
+    def StreamPoses(self, request_iterator, context):
+        first = next(request_iterator, None)
+        if first is None or first.WhichOneof("item") != "config":
+            raise DataError("the first StreamPoses message must be a config")
+        object_ids = list(dict.fromkeys(first.config.object_ids))
+        if not object_ids:
+            raise DataError("stream config names no object")
+        if len(object_ids) > self.config.max_stream_objects:
+            raise LimitExceeded(f"a stream may track at most {self.config.max_stream_objects} objects")
+        matcher, box_source = self._options(first.config.options)
+        for object_id in object_ids:
+            self.bundle(object_id)  # fail fast: NOT_FOUND / FAILED_PRECONDITION / UNAVAILABLE before any frame
+        with self._open_stream():
+            yield from self._serve_stream(request_iterator, context, object_ids, matcher, box_source)
+
+    @contextmanager
+    def _open_stream(self):
+        with self._streams_lock:
+            if self._streams >= self.config.max_streams:
+                raise LimitExceeded(f"the localizer is serving its limit of {self.config.max_streams} streams; retry later")
+            self._streams += 1
+            ACTIVE_STREAMS.set(self._streams)
+        try:
+            yield
+        finally:
+            with self._streams_lock:
+                self._streams -= 1
+                ACTIVE_STREAMS.set(self._streams)
+
+    @property
+    def active_streams(self) -> int:
+        return self._streams
+
+    def _serve_stream(self, requests: Iterator[pb.StreamPosesRequest], context, object_ids, matcher, box_source):
+        mailbox = LatestFrame()
+        errors: list[Exception] = []
+
+        def read() -> None:
+            try:
+                for n, request in enumerate(requests):
+                    if request.WhichOneof("item") != "frame":
+                        raise DataError(f"message {n + 2}: only frames may follow the stream config")
+                    mailbox.put(request.frame)
+            except grpc.RpcError:
+                pass  # the client went away: the handler sees the closed mailbox / inactive context
+            except Exception as e:  # noqa: BLE001 - reported on the stream
+                errors.append(e)
+            finally:
+                mailbox.close()
+
+        reader = threading.Thread(target=read, daemon=True, name="stream-reader")
+        context.add_callback(mailbox.close)
+        reader.start()
+        localizers: dict = {}
+        while context.is_active():
+            skipped, pending, closed = mailbox.take()
+            for frame_id in skipped:
+                FRAMES_SKIPPED.inc()
+                yield pb.StreamPosesResponse(frame_id=frame_id, status=pb.POSE_STATUS_SKIPPED)
+            if errors:
+                raise errors[0]
+            if pending is not None:
+                yield self._localize(localizers, object_ids, matcher, box_source, pending)
+            elif closed:
+                break
+        reader.join(timeout=1.0)
+
+
+def pose_result(object_id: str, version: int, result: LocalizationResult) -> pb.PoseResult:
+    out = pb.PoseResult(
+        object_id=object_id, object_version=version, num_matches=result.num_matches, num_inliers=result.num_inliers,
+        reprojection_error=result.reprojection_error or 0.0, detail=result.status,
+    )
+    if result.success:
+        out.status = pb.POSE_STATUS_OK
+        out.pose.CopyFrom(matrix_to_pose(result.T_cam_obj))
+    else:
+        out.status = pb.POSE_STATUS_NOT_FOUND
+    return out
+
+
+def stage_timings(t: dict[str, float]) -> pb.StageTimings:
+    return pb.StageTimings(
+        decode_ms=t["decode"], crop_ms=t["crop"], features_ms=t["features"], matching_ms=t["matching"], pnp_ms=t["pnp"], total_ms=t["total"]
+    )
+
+
+def add_to_server(service: LocalizerService, server: grpc.Server) -> None:
+    pb_grpc.add_LocalizerServicer_to_server(service, server)
+

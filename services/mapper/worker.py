@@ -1,0 +1,20 @@
+"""`python -m services.mapper.worker`: an RQ worker executing mapping jobs (run as many as needed, anywhere)."""
+
+from __future__ import annotations
+
+from ..common.config import ServiceConfig
+from ..common.jobs import run_worker
+from ..common.server import setup_logging, start_metrics
+
+
+def main() -> None:
+    config = ServiceConfig()
+    if not config.queue.startswith("redis://"):
+        raise SystemExit("ONEPOSE_QUEUE must be a redis:// URL for separate workers (inprocess runs jobs in the mapper)")
+    setup_logging(config.log_level)
+    start_metrics(config.metrics_port)
+    run_worker(config.queue, "onepose-mapping")
+
+
+if __name__ == "__main__":
+    main()
