@@ -1,0 +1,1 @@
+"""Infrastructure shared by the OnePose services: object storage, caches, job queue."""

@@ -1,0 +1,393 @@
+"""Background jobs (mapping): an in-process thread pool by default, RQ over Redis when distributed.
+
+A job is named by import path, "package.module:function", and must live under an allow-listed package
+prefix ($ONEPOSE_JOB_MODULES, default "services."), checked where it is submitted and again where it runs,
+so a message in the queue cannot run arbitrary code. Job functions look like
+
+    def build_map(progress: Callable[[str, float, str], None], **kwargs) -> dict
+
+with JSON-serialisable kwargs and result; progress(stage, fraction, message) is visible through status().
+Nothing is pickled: RQ jobs use rq's JSONSerializer.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import importlib
+import json
+import os
+import signal
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import redis
+import rq
+from rq.exceptions import DuplicateJobError, NoSuchJobError
+from rq.job import Job as RQJob
+from rq.job import JobStatus as RQState
+from rq.results import Result
+from rq.serializers import JSONSerializer
+
+JOB_MODULES_ENV = "ONEPOSE_JOB_MODULES"
+DEFAULT_JOB_MODULES = ("services.",)
+
+QUEUED, RUNNING, SUCCEEDED, FAILED = "queued", "running", "succeeded", "failed"
+
+
+@dataclass
+class JobStatus:
+    job_id: str
+    state: str  # "queued" | "running" | "succeeded" | "failed"
+    stage: str  # last progress() report
+    fraction: float
+    message: str
+    attempt: int  # 1 for the first run, counts up on retries; 0 while never started
+    error: str | None  # set when state is "failed"
+    result: dict | None  # set when state is "succeeded"
+
+
+class JobNotFound(KeyError):
+    """No job with this id (never submitted, or expired)."""
+
+
+class JobQueue(Protocol):
+    def submit(self, func: str, kwargs: dict, job_id: str, retries: int = 2) -> str:
+        """Queue `func(progress, **kwargs)` under `job_id`, retried up to `retries` times on failure.
+        Job ids are idempotency keys: submitting an id the queue still knows returns it unchanged."""
+
+    def status(self, job_id: str) -> JobStatus:
+        """JobNotFound for unknown ids."""
+
+    def depth(self) -> int:
+        """Jobs waiting to start."""
+
+    def close(self) -> None: ...
+
+
+def allowed_job_modules() -> tuple[str, ...]:
+    """Package prefixes job functions may come from: $ONEPOSE_JOB_MODULES (comma-separated) or services."""
+    env = os.environ.get(JOB_MODULES_ENV, "")
+    return tuple(p.strip() for p in env.split(",") if p.strip()) or DEFAULT_JOB_MODULES
+
+
+def check_job_func(func: str, allowed: Sequence[str]) -> str:
+    """`func` if it is a 'package.module:function' path under an allowed prefix, else ValueError.
+    Nothing is imported, so an API process can check jobs it never runs."""
+    module, _, name = func.partition(":")
+    if not (module and name.isidentifier() and all(p.isidentifier() for p in module.split("."))):
+        raise ValueError(f"job function must look like 'package.module:function', got {func!r}")
+    if not any(module.startswith(p) or module == p.rstrip(".") for p in allowed):
+        raise ValueError(f"job function {func!r} is not under an allowed package {tuple(allowed)}")
+    return func
+
+
+def resolve_job_func(func: str, allowed: Sequence[str]) -> Callable[..., dict]:
+    module, _, name = check_job_func(func, allowed).partition(":")
+    fn = getattr(importlib.import_module(module), name, None)
+    if not callable(fn):
+        raise ValueError(f"job function {func!r} does not exist")
+    return fn
+
+
+def _json_copy(value: Any, what: str) -> Any:
+    """Round-trip through JSON: both queues accept and return exactly what RQ's serializer can carry."""
+    try:
+        return json.loads(json.dumps(value))
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"{what} must be JSON-serialisable: {e}") from e
+
+
+def _error_text(e: BaseException) -> str:
+    return f"{type(e).__name__}: {e}"
+
+
+def _checked_result(result: Any) -> dict:
+    if not isinstance(result, dict):
+        raise TypeError(f"job functions must return a dict, got {type(result).__name__}")
+    return _json_copy(result, "job result")
+
+
+# --------------------------------------------------------------------------------------------- in-process
+
+
+class InProcessQueue:
+    """Jobs run on a thread pool in this process (single-node deployments, tests). Lost on exit."""
+
+    def __init__(self, workers: int = 1, allowed_modules: Sequence[str] | None = None):
+        self._allowed = tuple(allowed_modules) if allowed_modules is not None else allowed_job_modules()
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="onepose-job")
+        self._lock = threading.Lock()
+        self._jobs: dict[str, JobStatus] = {}
+
+    def submit(self, func: str, kwargs: dict, job_id: str, retries: int = 2) -> str:
+        fn = resolve_job_func(func, self._allowed)
+        kwargs = _json_copy(kwargs, "job kwargs")
+        with self._lock:  # held until the status exists, so the job cannot update it before
+            if job_id in self._jobs:
+                return job_id
+            self._pool.submit(self._run, job_id, fn, kwargs, retries)  # RuntimeError once closed
+            self._jobs[job_id] = JobStatus(job_id, QUEUED, "", 0.0, "", 0, None, None)
+        return job_id
+
+    def _update(self, job_id: str, **changes: Any) -> None:
+        with self._lock:
+            self._jobs[job_id] = dataclasses.replace(self._jobs[job_id], **changes)
+
+    def _run(self, job_id: str, fn: Callable[..., dict], kwargs: dict, retries: int) -> None:
+        def progress(stage: str, fraction: float, message: str = "") -> None:
+            self._update(job_id, stage=stage, fraction=_clamp(fraction), message=message)
+
+        for attempt in range(1, retries + 2):
+            self._update(job_id, state=RUNNING, attempt=attempt, stage="", fraction=0.0, message="")
+            try:
+                result = _checked_result(fn(progress, **kwargs))
+            except Exception as e:
+                if attempt > retries:
+                    self._update(job_id, state=FAILED, error=_error_text(e))
+                continue
+            self._update(job_id, state=SUCCEEDED, fraction=1.0, result=result)
+            return
+
+    def status(self, job_id: str) -> JobStatus:
+        with self._lock:
+            if job_id not in self._jobs:
+                raise JobNotFound(job_id)
+            return dataclasses.replace(self._jobs[job_id])
+
+    def depth(self) -> int:
+        with self._lock:
+            return sum(s.state == QUEUED for s in self._jobs.values())
+
+    def close(self) -> None:
+        """Drop jobs not yet started and wait for the running ones."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _clamp(fraction: float) -> float:
+    return min(1.0, max(0.0, float(fraction)))
+
+
+# --------------------------------------------------------------------------------------------------- RQ
+
+# rq states not listed here (queued, scheduled for a retry interval, deferred, rate limited...) are waiting
+_STATES = {
+    RQState.STARTED: RUNNING,
+    RQState.FINISHED: SUCCEEDED,
+    RQState.FAILED: FAILED,
+    RQState.STOPPED: FAILED,
+    RQState.CANCELED: FAILED,
+}
+
+
+class _GuardedJob(RQJob):
+    """An rq Job that only ever calls the entry point below: rq would otherwise import and run whatever
+    function name a message in Redis carries."""
+
+    @property
+    def func(self):
+        if self.func_name != _RQ_ENTRY:
+            raise PermissionError(f"refusing to run {self.func_name!r}: jobs must go through {_RQ_ENTRY}")
+        return super().func
+
+
+def _rq_entry(func: str, kwargs: dict) -> dict:
+    """Runs inside the rq work horse: resolves `func` against this worker's allow-list, counts the
+    attempt and stores progress in job.meta, which status() reads from any process."""
+    job = rq.get_current_job()
+    fn = resolve_job_func(func, allowed_job_modules())
+    meta = job.meta
+    meta.update(attempt=int(meta.get("attempt", 0)) + 1, stage="", fraction=0.0, message="", error=None)
+    job.save_meta()
+
+    def progress(stage: str, fraction: float, message: str = "") -> None:
+        meta.update(stage=stage, fraction=_clamp(fraction), message=message)
+        job.save_meta()
+
+    try:
+        return _checked_result(fn(progress, **kwargs))
+    except BaseException as e:  # includes rq's JobTimeoutException
+        meta["error"] = _error_text(e)
+        job.save_meta()
+        raise
+
+
+_RQ_ENTRY = f"{__name__}.{_rq_entry.__name__}"
+
+
+class RQQueue:
+    """Jobs in Redis, run by `run_worker` processes anywhere; survives restarts of both sides."""
+
+    def __init__(
+        self,
+        redis_url: str,
+        name: str = "onepose-mapping",
+        job_timeout_s: int = 3600,
+        result_ttl_s: int = 7 * 24 * 3600,
+        allowed_modules: Sequence[str] | None = None,
+    ):
+        self._allowed = tuple(allowed_modules) if allowed_modules is not None else allowed_job_modules()
+        self._redis = redis.Redis.from_url(redis_url)
+        self._queue = rq.Queue(name, connection=self._redis, serializer=JSONSerializer, job_class=_GuardedJob)
+        self.job_timeout_s = job_timeout_s
+        self.result_ttl_s = result_ttl_s
+
+    def submit(self, func: str, kwargs: dict, job_id: str, retries: int = 2) -> str:
+        check_job_func(func, self._allowed)
+        try:
+            self._queue.enqueue_call(
+                _RQ_ENTRY,
+                kwargs={"func": func, "kwargs": _json_copy(kwargs, "job kwargs")},
+                job_id=job_id,
+                timeout=self.job_timeout_s,
+                result_ttl=self.result_ttl_s,
+                failure_ttl=self.result_ttl_s,
+                retry=rq.Retry(max=retries) if retries > 0 else None,
+                meta={"attempt": 0},
+                unique=True,  # atomic: two API replicas submitting one id enqueue it once
+            )
+        except DuplicateJobError:
+            pass
+        return job_id
+
+    def status(self, job_id: str) -> JobStatus:
+        try:
+            job = _GuardedJob.fetch(job_id, connection=self._redis, serializer=JSONSerializer)
+        except NoSuchJobError:
+            raise JobNotFound(job_id) from None
+        state = _STATES.get(job.get_status(refresh=False), QUEUED)
+        meta = job.meta
+        error = result = None
+        if state == FAILED:
+            # the entry point's message, else rq's (a job abandoned by a dead worker never reached it)
+            error = meta.get("error") or _last_line(job.latest_result())
+        elif state == SUCCEEDED:
+            result = job.return_value()
+        return JobStatus(
+            job_id=job_id,
+            state=state,
+            stage=str(meta.get("stage", "")),
+            fraction=1.0 if state == SUCCEEDED else float(meta.get("fraction", 0.0)),
+            message=str(meta.get("message", "")),
+            attempt=int(meta.get("attempt", 0)),
+            error=error,
+            result=result,
+        )
+
+    def depth(self) -> int:
+        return self._queue.count
+
+    def close(self) -> None:
+        self._redis.close()
+
+
+def _last_line(result: Result | None) -> str:
+    text = (result.exc_string if result is not None else None) or "job failed"
+    return text.strip().splitlines()[-1]
+
+
+class _Worker(rq.Worker):
+    """rq's forking worker with a configurable abandoned-job delay (rq fixes the grace at 60 s; see
+    WorkerTiming), and a work horse that dies with it."""
+
+    def __init__(self, *args: Any, heartbeat_grace_s: int, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.heartbeat_grace_s = heartbeat_grace_s
+
+    def get_heartbeat_ttl(self, job: RQJob, working_time: float = 0.0) -> int:
+        # rq shrinks this as the job nears its timeout; a job overrunning it (the horse is only killed at
+        # timeout + 60 s) would then look abandoned and run twice, so the TTL stays constant here.
+        return int(self.job_monitoring_interval) + self.heartbeat_grace_s
+
+    def handle_job_failure(self, job: RQJob, queue: rq.Queue, *args: Any, **kwargs: Any) -> None:
+        if not self.is_horse:
+            # A horse that died (OOM, timeout kill) left attempt/progress in Redis; this process's copy of
+            # the job predates them, and saving it for the retry would roll them back.
+            job.get_meta(refresh=True)
+        super().handle_job_failure(job, queue, *args, **kwargs)
+
+    def subscribe(self) -> None:
+        """rq's command channel, polled every second instead of every 60 s: redis-py 8's
+        PubSubWorkerThread.stop() joins without a timeout, so a warm shutdown would otherwise hang for up
+        to a minute after the unsubscribe."""
+        self.pubsub = self.connection.pubsub()
+        self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
+        self.pubsub_thread = self.pubsub.run_in_thread(
+            sleep_time=1, daemon=True, exception_handler=self._pubsub_exception_handler
+        )
+
+    def setup_work_horse_signals(self) -> None:
+        super().setup_work_horse_signals()
+        # The horse runs in its own process group; without this it would outlive a SIGKILLed worker and
+        # keep running a job that a cleanup is about to hand to another worker.
+        if sys.platform.startswith("linux"):
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+            if os.getppid() != self.pid:  # the worker died before prctl took effect
+                os._exit(1)
+
+
+@dataclass(frozen=True)
+class WorkerTiming:
+    """How fast the job of a SIGKILLed worker is handed to another: its StartedJobRegistry entry expires
+    heartbeat_grace_s to heartbeat_interval_s + heartbeat_grace_s after the kill, and a live worker notices
+    at its next maintenance (every maintenance_interval_s; an idle one checks every poll_timeout_s, a busy
+    one when its job ends). Smaller is faster recovery for more Redis traffic; the grace must cover a
+    stalled heartbeat (a Redis failover, a paused VM) or a live job would be run twice."""
+
+    heartbeat_interval_s: int = 10
+    heartbeat_grace_s: int = 20
+    maintenance_interval_s: int = 30
+    poll_timeout_s: int = 20
+
+    @classmethod
+    def from_env(cls) -> WorkerTiming:
+        """Defaults overridden by $ONEPOSE_WORKER_HEARTBEAT_S, _HEARTBEAT_GRACE_S, _MAINTENANCE_S, _POLL_S."""
+        env = {
+            "heartbeat_interval_s": "ONEPOSE_WORKER_HEARTBEAT_S",
+            "heartbeat_grace_s": "ONEPOSE_WORKER_HEARTBEAT_GRACE_S",
+            "maintenance_interval_s": "ONEPOSE_WORKER_MAINTENANCE_S",
+            "poll_timeout_s": "ONEPOSE_WORKER_POLL_S",
+        }
+        return cls(**{field: int(os.environ[var]) for field, var in env.items() if os.environ.get(var)})
+
+
+def run_worker(
+    redis_url: str,
+    name: str = "onepose-mapping",
+    burst: bool = False,
+    *,
+    timing: WorkerTiming | None = None,
+    worker_name: str | None = None,
+    logging_level: str | None = "INFO",
+) -> bool:
+    """Run an RQ worker on queue `name` until stopped (SIGTERM: finish the current job first, then exit),
+    or until the queue is empty with `burst`. Returns whether any job ran.
+
+    `timing` defaults to WorkerTiming.from_env(). Jobs may only come from this process' $ONEPOSE_JOB_MODULES.
+    """
+    timing = timing or WorkerTiming.from_env()
+    worker = _Worker(
+        [name],
+        name=worker_name,
+        connection=redis.Redis.from_url(redis_url),
+        serializer=JSONSerializer,
+        job_class=_GuardedJob,
+        job_monitoring_interval=timing.heartbeat_interval_s,
+        maintenance_interval=timing.maintenance_interval_s,
+        worker_ttl=timing.poll_timeout_s + 15,  # rq blocks on Redis for worker_ttl - 15 s when idle
+        heartbeat_grace_s=timing.heartbeat_grace_s,
+    )
+    return worker.work(burst=burst, logging_level=logging_level)
+
+
+def queue_from_url(url: str) -> JobQueue:
+    """'' or 'inprocess' -> InProcessQueue; 'redis://...' / 'rediss://...' -> RQQueue."""
+    if url in ("", "inprocess"):
+        return InProcessQueue()
+    if url.startswith(("redis://", "rediss://", "unix://")):
+        return RQQueue(url)
+    raise ValueError(f"unsupported job queue URL {url!r} (use 'inprocess' or redis://host:port/db)")

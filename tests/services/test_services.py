@@ -1,0 +1,498 @@
+"""Integration tests of the mapper and localizer gRPC servers on 127.0.0.1 (real servers, real storage)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from onepose.bundle import bundle_to_bytes
+from onepose.mapping import MappingConfig, build_bundle
+from onepose.pair_matching import PairMatcherConfig
+from onepose.readers import read_scan
+from onepose.synthetic import render_demo
+from services.client.client import OnePoseClient, make_frame, pose_matrix, sequence_frames
+from services.common import catalog
+from services.common.api import pb
+from services.common.config import ServiceConfig
+from services.common.storage import LocalStore, S3Store
+from services.localizer.server import create_server as create_localizer
+from services.mapper.server import create_server as create_mapper
+
+
+TOKEN = "test-token"
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="session")
+def scans(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scans")
+    scan_dir, query_dir = render_demo(root, seed=5, n_scan=24, n_query=6)
+    return read_scan(scan_dir), read_scan(query_dir)
+
+
+@pytest.fixture(scope="session")
+def bundle_bytes(scans) -> bytes:
+    """One bundle built by the library, published directly where a test is not about mapping."""
+    return bundle_to_bytes(build_bundle(scans[0], MappingConfig(pair_matcher=PairMatcherConfig("nn"))))
+
+
+def publish_object(store, object_id: str, bundle: bytes, box, version: int = 1) -> None:
+    record = catalog.ObjectRecord(object_id=object_id, name=object_id, feature="xfeat", box_min=box.min.tolist(), box_max=box.max.tolist())
+    record.pending_version = version
+    catalog.write_record(store, record)
+    catalog.publish(store, object_id, version, bundle, {"points": 1})
+
+
+def base_config(store_url: str, **overrides) -> ServiceConfig:
+    return replace(ServiceConfig(), store=store_url, queue="inprocess", auth_tokens=(TOKEN,), metrics_port=0, mapping_pair_matcher="nn", version_ttl_s=0.5, **overrides)
+
+
+class Services:
+    def __init__(self, config: ServiceConfig):
+        self.config = config
+        self.mapper, self.mapper_service = create_mapper(config, "127.0.0.1:0")
+        self.localizer, self.localizer_service = create_localizer(config, "127.0.0.1:0")
+        self.mapper.start()
+        self.localizer.start()
+        self.client = OnePoseClient(f"127.0.0.1:{self.mapper.port}", f"127.0.0.1:{self.localizer.port}", token=TOKEN)
+
+    def stop(self) -> None:
+        self.client.close()
+        self.localizer.stop(grace_s=1)
+        self.mapper.stop(grace_s=1)
+
+
+@pytest.fixture
+def services(tmp_path):
+    s = Services(base_config("file://" + str(tmp_path / "store")))
+    yield s
+    s.stop()
+
+
+@pytest.fixture
+def ready(services, scans, bundle_bytes):
+    """Services with one published object 'obj-a'."""
+    publish_object(services.mapper_service.store, "obj-a", bundle_bytes, scans[0].box)
+    return services
+
+
+def query_frames(scans, with_box: bool = True) -> list[pb.Frame]:
+    return list(sequence_frames(scans[1], with_pose=False, with_box=with_box))
+
+
+def assert_code(call, code: grpc.StatusCode, text: str):
+    with pytest.raises(grpc.RpcError) as e:
+        result = call()
+        if hasattr(result, "__iter__") and not isinstance(result, (bytes, str)):
+            list(result)
+    assert e.value.code() == code, (e.value.code(), e.value.details())
+    assert text in e.value.details(), e.value.details()
+
+
+def pose_error_cm(response_pose, T_gt) -> float:
+    return float(np.linalg.norm(pose_matrix(response_pose)[:3, 3] - T_gt[:3, 3]) * 100)
+
+
+def test_register_map_localize_stream(services, scans):
+    client = services.client
+    upload = client.register_scan(scans[0], "obj-a", progress=False)
+    assert upload.object.status == pb.OBJECT_STATUS_QUEUED and upload.object.pending_version == 1
+    final = client.wait_for_job(upload.job_id, progress=False, timeout=300)
+    assert final.state == pb.JOB_STATE_SUCCEEDED, final.message
+    info = client.get_object("obj-a")
+    assert info.status == pb.OBJECT_STATUS_READY and info.version == 1 and info.stats.points > 300
+    assert [o.object_id for o in client.list_objects()] == ["obj-a"]
+
+    frames = query_frames(scans)
+    response = client.localize("obj-a", frames[0], box_source=pb.BOX_SOURCE_FRAME)
+    assert response.result.status == pb.POSE_STATUS_OK and response.result.object_version == 1
+    assert pose_error_cm(response.result.pose, scans[1].T_cam_obj[0]) < 3
+    assert response.timings.features_ms > 0 and response.timings.total_ms >= response.timings.features_ms
+
+    turn = threading.Semaphore(1)
+
+    def lockstep():
+        for frame in frames:
+            turn.acquire()
+            yield frame
+
+    answers = []
+    for r in client.stream_poses(["obj-a"], lockstep()):
+        answers.append(r)
+        turn.release()
+    assert [a.frame_id for a in answers] == [f.frame_id for f in frames]
+    ok = [a for a in answers if a.results[0].status == pb.POSE_STATUS_OK]
+    assert len(ok) >= 5
+    for a in ok:
+        assert pose_error_cm(a.results[0].pose, scans[1].T_cam_obj[int(a.frame_id)]) < 5
+
+
+def test_health_reflection_and_auth(ready, scans):
+    channel = grpc.insecure_channel(f"127.0.0.1:{ready.localizer.port}")
+    health = health_pb2_grpc.HealthStub(channel)
+    assert health.Check(health_pb2.HealthCheckRequest(service="onepose.v1.Localizer")).status == health_pb2.HealthCheckResponse.SERVING
+    frame = query_frames(scans)[0]
+    anonymous = OnePoseClient(f"127.0.0.1:{ready.mapper.port}", f"127.0.0.1:{ready.localizer.port}")
+    wrong = OnePoseClient(f"127.0.0.1:{ready.mapper.port}", f"127.0.0.1:{ready.localizer.port}", token="nope")
+    for client in (anonymous, wrong):
+        assert_code(lambda: client.localize("obj-a", frame), grpc.StatusCode.UNAUTHENTICATED, "bearer token")
+        assert_code(lambda: client.get_object("obj-a"), grpc.StatusCode.UNAUTHENTICATED, "bearer token")
+        assert_code(lambda: client.stream_poses(["obj-a"], iter([frame])), grpc.StatusCode.UNAUTHENTICATED, "bearer token")
+    from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+    stub = reflection_pb2_grpc.ServerReflectionStub(channel)
+    reply = next(stub.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")]), metadata=ready.client.metadata))
+    assert "onepose.v1.Localizer" in {s.name for s in reply.list_services_response.service}
+    assert ready.client.localize("obj-a", frame).result.status == pb.POSE_STATUS_OK
+    channel.close()
+
+
+def corrupt(frame: pb.Frame, **changes) -> pb.Frame:
+    out = pb.Frame()
+    out.CopyFrom(frame)
+    for key, value in changes.items():
+        if key == "fx":
+            out.intrinsics.fx = value
+        else:
+            setattr(out, key, value)
+    return out
+
+
+@pytest.mark.parametrize(
+    "make_request,code,text",
+    [
+        (lambda f: ("obj-a", corrupt(f, image=b"\x89PNG not really")), grpc.StatusCode.INVALID_ARGUMENT, "cannot be decoded"),
+        (lambda f: ("obj-a", corrupt(f, fx=float("nan"))), grpc.StatusCode.INVALID_ARGUMENT, "NaN"),
+        (lambda f: ("obj-a", corrupt(f, fx=-5.0)), grpc.StatusCode.INVALID_ARGUMENT, "non-positive focal length"),
+        (lambda f: ("obj-a", corrupt(f, width=f.width + 1)), grpc.StatusCode.INVALID_ARGUMENT, "declares"),
+        (lambda f: ("obj-a", corrupt(f, width=9000, height=9000)), grpc.StatusCode.INVALID_ARGUMENT, "limit per side"),
+        (lambda f: ("obj-a", corrupt(f, image=b"")), grpc.StatusCode.INVALID_ARGUMENT, "empty"),
+        (lambda f: ("no-such-object", f), grpc.StatusCode.NOT_FOUND, "no-such-object"),
+        (lambda f: ("../../etc", f), grpc.StatusCode.INVALID_ARGUMENT, "invalid object id"),
+        (lambda f: ("obj-a", corrupt(f, image=os.urandom(9 * 1024 * 1024))), grpc.StatusCode.RESOURCE_EXHAUSTED, ""),
+    ],
+)
+def test_localize_bad_input_then_serves(ready, scans, make_request, code, text):
+    frame = query_frames(scans)[0]
+    object_id, bad = make_request(frame)
+    assert_code(lambda: ready.client.localize(object_id, bad), code, text)
+    assert ready.client.localize("obj-a", frame).result.status == pb.POSE_STATUS_OK
+
+
+def test_bad_stream_requests(ready, scans):
+    frame = query_frames(scans)[0]
+    client = ready.client
+    assert_code(lambda: client.stream_poses(["obj-a"], iter([frame]), matcher="superglue"), grpc.StatusCode.INVALID_ARGUMENT, "unknown matcher")
+    assert_code(lambda: client.stream_poses(["missing"], iter([frame])), grpc.StatusCode.NOT_FOUND, "missing")
+    assert_code(lambda: client.stream_poses(["obj-a"], iter([corrupt(frame, image=b"junk")])), grpc.StatusCode.INVALID_ARGUMENT, "cannot be decoded")
+    frameless = corrupt(frame)
+    frameless.ClearField("box")
+    assert_code(lambda: client.stream_poses(["obj-a"], iter([frameless]), box_source=pb.BOX_SOURCE_FRAME), grpc.StatusCode.INVALID_ARGUMENT, "has none")
+    record = catalog.read_record(ready.mapper_service.store, "obj-a")
+    record.object_id = "not-ready"
+    record.version, record.versions = 0, []
+    catalog.write_record(ready.mapper_service.store, record)
+    assert_code(lambda: client.stream_poses(["not-ready"], iter([frame])), grpc.StatusCode.FAILED_PRECONDITION, "no published version")
+    assert [r.status for r in client.stream_poses(["obj-a"], iter([frame]))] == [pb.POSE_STATUS_OK]
+
+
+def upload(client: OnePoseClient, header: pb.ScanHeader, frames):
+    def requests():
+        yield pb.UploadScanRequest(header=header)
+        for f in frames:
+            yield pb.UploadScanRequest(frame=f)
+
+    return client.mapper.UploadScan(requests(), metadata=client.metadata)
+
+
+def scan_frames(scans) -> list[pb.Frame]:
+    return list(sequence_frames(scans[0], with_pose=True))
+
+
+def test_upload_errors_leave_stored_data_intact(ready, scans):
+    store = ready.mapper_service.store
+    client = ready.client
+    before = sorted(store.list("objects/"))
+    header = pb.ScanHeader(object_id="obj-a", name="a", box=pb.Box3D(min=scans[0].box.min.tolist(), max=scans[0].box.max.tolist()), replace=True)
+    frames = scan_frames(scans)[:5]
+    nan_pose = corrupt(frames[2])
+    nan_pose.camera_pose.translation[0] = float("nan")
+    skewed = corrupt(frames[2])
+    skewed.camera_pose.rotation[0] = 3.0
+    cases = [
+        ([*frames[:2], nan_pose], grpc.StatusCode.INVALID_ARGUMENT, "NaN"),
+        ([*frames[:2], skewed], grpc.StatusCode.INVALID_ARGUMENT, "non-rigid"),
+        ([*frames[:2], corrupt(frames[2], image=b"\xff\xd8 broken jpeg")], grpc.StatusCode.INVALID_ARGUMENT, "cannot be decoded"),
+        (frames[:2], grpc.StatusCode.INVALID_ARGUMENT, "at least 3"),
+    ]
+    for bad_frames, code, text in cases:
+        assert_code(lambda: upload(client, header, bad_frames), code, text)
+        assert sorted(store.list("objects/")) == before  # nothing half-written, nothing lost
+    no_replace = pb.ScanHeader()
+    no_replace.CopyFrom(header)
+    no_replace.replace = False
+    assert_code(lambda: upload(client, no_replace, frames), grpc.StatusCode.ALREADY_EXISTS, "exists")
+    bad_id = pb.ScanHeader(object_id="A/../b", box=header.box)
+    assert_code(lambda: upload(client, bad_id, frames), grpc.StatusCode.INVALID_ARGUMENT, "invalid object id")
+    no_box = pb.ScanHeader(object_id="obj-b")
+    assert_code(lambda: upload(client, no_box, frames), grpc.StatusCode.INVALID_ARGUMENT, "box is missing")
+    assert_code(
+        lambda: client.mapper.UploadScan(iter([pb.UploadScanRequest(frame=frames[0])]), metadata=client.metadata),
+        grpc.StatusCode.INVALID_ARGUMENT, "must be a header",
+    )
+    assert sorted(store.list("objects/")) == before
+    assert client.get_object("obj-a").version == 1
+    assert client.localize("obj-a", query_frames(scans)[0]).result.status == pb.POSE_STATUS_OK
+
+
+def test_upload_limits(tmp_path, scans):
+    s = Services(base_config("file://" + str(tmp_path / "store"), max_scan_frames=4, max_scan_bytes=10**9))
+    try:
+        header = pb.ScanHeader(object_id="big", box=pb.Box3D(min=scans[0].box.min.tolist(), max=scans[0].box.max.tolist()))
+        frames = scan_frames(scans)
+        assert_code(lambda: upload(s.client, header, frames[:6]), grpc.StatusCode.RESOURCE_EXHAUSTED, "limit of 4 frames")
+        assert s.mapper_service.store.list("objects/") == []
+    finally:
+        s.stop()
+    s = Services(base_config("file://" + str(tmp_path / "store2"), max_scan_bytes=len(frames[0].image) * 2))
+    try:
+        assert_code(lambda: upload(s.client, header, frames[:6]), grpc.StatusCode.RESOURCE_EXHAUSTED, "bytes")
+        assert s.mapper_service.store.list("objects/") == []
+        assert_code(lambda: upload(s.client, header, []), grpc.StatusCode.INVALID_ARGUMENT, "at least 3")
+    finally:
+        s.stop()
+
+
+def test_truncated_upload_stores_nothing(ready, scans):
+    store = ready.mapper_service.store
+    before = sorted(store.list("objects/"))
+    header = pb.ScanHeader(object_id="obj-cut", box=pb.Box3D(min=scans[0].box.min.tolist(), max=scans[0].box.max.tolist()))
+    frames = scan_frames(scans)
+
+    def requests():
+        yield pb.UploadScanRequest(header=header)
+        for f in frames[:4]:
+            yield pb.UploadScanRequest(frame=f)
+        raise RuntimeError("client crashed mid-upload")
+
+    with pytest.raises(grpc.RpcError) as e:
+        ready.client.mapper.UploadScan(requests(), metadata=ready.client.metadata)
+    assert e.value.code() in (grpc.StatusCode.CANCELLED, grpc.StatusCode.UNKNOWN)  # the client library reports its own failure as UNKNOWN
+    deadline = time.time() + 5
+    while sorted(store.list("objects/")) != before and time.time() < deadline:
+        time.sleep(0.1)
+    assert sorted(store.list("objects/")) == before
+    assert_code(lambda: ready.client.get_object("obj-cut"), grpc.StatusCode.NOT_FOUND, "obj-cut")
+
+
+def test_latest_frame_wins(ready, scans):
+    frames = query_frames(scans)
+    burst = []
+    for n in range(24):
+        f = corrupt(frames[n % len(frames)])
+        f.frame_id = f"b{n:02d}"
+        burst.append(f)
+    answers = list(ready.client.stream_poses(["obj-a"], iter(burst)))
+    ids = [a.frame_id for a in answers]
+    assert sorted(ids) == sorted(f.frame_id for f in burst)  # every frame answered exactly once
+    skipped = [a for a in answers if a.status == pb.POSE_STATUS_SKIPPED]
+    processed = [a for a in answers if a.status == pb.POSE_STATUS_OK]
+    assert len(skipped) >= 12 and len(processed) >= 1
+    assert processed[-1].frame_id == "b23"  # the newest frame is always processed
+    assert all(not a.results for a in skipped)
+
+
+def test_stream_limit_and_disconnect_release(tmp_path, scans, bundle_bytes):
+    s = Services(base_config("file://" + str(tmp_path / "store"), max_streams=2))
+    try:
+        publish_object(s.localizer_service.store, "obj-a", bundle_bytes, scans[0].box)
+        frame = query_frames(scans)[0]
+        stops = [threading.Event() for _ in range(2)]
+
+        def held(stop):
+            yield frame
+            stop.wait(10)
+
+        calls = [s.client.stream_poses(["obj-a"], held(stop)) for stop in stops]
+        firsts = [next(c) for c in calls]  # both streams are open and answering
+        assert all(f.status == pb.POSE_STATUS_OK for f in firsts)
+        assert s.localizer_service.active_streams == 2
+        assert_code(lambda: s.client.stream_poses(["obj-a"], iter([frame])), grpc.StatusCode.RESOURCE_EXHAUSTED, "limit of 2 streams")
+        calls[0].cancel()  # a client disconnecting mid-stream
+        deadline = time.time() + 5
+        while s.localizer_service.active_streams > 1 and time.time() < deadline:
+            time.sleep(0.05)
+        assert s.localizer_service.active_streams == 1
+        assert [r.status for r in s.client.stream_poses(["obj-a"], iter([frame]))] == [pb.POSE_STATUS_OK]
+        stops[1].set()
+        list(calls[1])
+        assert s.localizer_service.active_streams == 0
+    finally:
+        s.stop()
+
+
+def test_cache_hit_miss_new_version_and_eviction(tmp_path, scans, bundle_bytes):
+    bundle_size = len(bundle_bytes)
+    s = Services(base_config("file://" + str(tmp_path / "store"), cache_bytes=int(bundle_size * 1.5)))
+    try:
+        store = s.localizer_service.store
+        cache = s.localizer_service.cache
+        for object_id in ("obj-a", "obj-b"):
+            publish_object(store, object_id, bundle_bytes, scans[0].box)
+        frame = query_frames(scans)[0]
+        assert s.client.localize("obj-a", frame).result.object_version == 1
+        assert (cache.stats().misses, cache.stats().hits) == (1, 0)
+        assert s.client.localize("obj-a", frame).result.status == pb.POSE_STATUS_OK
+        assert (cache.stats().misses, cache.stats().hits) == (1, 1)
+        assert s.client.localize("obj-b", frame).result.status == pb.POSE_STATUS_OK  # evicts obj-a: only one fits
+        assert cache.stats().evictions == 1 and cache.stats().entries == 1
+        assert s.client.localize("obj-a", frame).result.status == pb.POSE_STATUS_OK
+        assert cache.stats().misses == 3
+        # a new version is picked up without a restart, once the version TTL has passed
+        record = catalog.read_record(store, "obj-a")
+        record.pending_version = 2
+        catalog.write_record(store, record)
+        catalog.publish(store, "obj-a", 2, bundle_bytes, {"points": 1})
+        deadline = time.time() + 5
+        version = 1
+        while version != 2 and time.time() < deadline:
+            version = s.client.localize("obj-a", frame).result.object_version
+            time.sleep(0.1)
+        assert version == 2
+    finally:
+        s.stop()
+
+
+def test_store_outage_cached_objects_still_localize(tmp_path, scans, bundle_bytes):
+    port = free_port()
+    moto = subprocess.Popen([str(Path(sys.executable).parent / "moto_server"), "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        endpoint = f"http://127.0.0.1:{port}"
+        os.environ.setdefault("AWS_ACCESS_KEY_ID", "test")
+        os.environ.setdefault("AWS_SECRET_ACCESS_KEY", "test")
+        os.environ.setdefault("AWS_DEFAULT_REGION", "us-east-1")
+        deadline = time.time() + 20
+        while True:
+            try:
+                store = S3Store("outage", endpoint_url=endpoint, create_bucket=True)
+                break
+            except Exception:
+                if time.time() > deadline:
+                    raise
+                time.sleep(0.2)
+        for object_id in ("cached", "uncached"):
+            publish_object(store, object_id, bundle_bytes, scans[0].box)
+        os.environ["ONEPOSE_S3_ENDPOINT"] = endpoint
+        s = Services(base_config("s3://outage"))
+        try:
+            frame = query_frames(scans)[0]
+            assert s.client.localize("cached", frame).result.status == pb.POSE_STATUS_OK
+            moto.send_signal(signal.SIGKILL)
+            moto.wait()
+            time.sleep(0.6)  # past the version TTL: the localizer must try the store again
+            assert s.client.localize("cached", frame).result.status == pb.POSE_STATUS_OK
+            assert_code(lambda: s.client.localize("uncached", frame), grpc.StatusCode.UNAVAILABLE, "")
+            assert_code(lambda: s.client.get_object("cached"), grpc.StatusCode.UNAVAILABLE, "")
+        finally:
+            s.stop()
+    finally:
+        os.environ.pop("ONEPOSE_S3_ENDPOINT", None)
+        if moto.poll() is None:
+            moto.kill()
+
+
+def test_killed_worker_job_is_retried_and_never_half_published(tmp_path, scans, redis_url):
+    """A mapping worker SIGKILLed mid-job: the job runs again on another worker, and until it finishes the
+    object has no published version (no reader sees a partial bundle)."""
+    store_url = "file://" + str(tmp_path / "store")
+    s = Services(replace(base_config(store_url), queue=redis_url))
+    env = {**os.environ, "ONEPOSE_STORE": store_url, "ONEPOSE_QUEUE": redis_url, "ONEPOSE_MAPPING_PAIR_MATCHER": "nn", "TQDM_DISABLE": "1"}
+    worker_cmd = [sys.executable, "-m", "services.mapper.worker"]
+    first = subprocess.Popen(worker_cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    second = None
+    try:
+        up = s.client.register_scan(scans[0], "obj-k", progress=False)
+        deadline = time.time() + 120
+        for progress in s.client.watch_job(up.job_id, timeout=120):
+            if progress.state == pb.JOB_STATE_RUNNING and progress.stage in ("features", "matching"):
+                break
+            assert time.time() < deadline
+        os.killpg(first.pid, signal.SIGKILL)
+        first.wait()
+        store = LocalStore(tmp_path / "store")
+        assert s.client.get_object("obj-k").version == 0
+        assert not store.exists(catalog.bundle_key("obj-k", 1)) or catalog.read_record(store, "obj-k").version == 0
+        second = subprocess.Popen(worker_cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        final = s.client.wait_for_job(up.job_id, progress=False, timeout=240)
+        assert final.state == pb.JOB_STATE_SUCCEEDED, final.message
+        assert final.attempt >= 2
+        info = s.client.get_object("obj-k")
+        assert info.version == 1 and info.status == pb.OBJECT_STATUS_READY
+        assert s.client.localize("obj-k", query_frames(scans)[0]).result.status == pb.POSE_STATUS_OK
+    finally:
+        for p in (first, second):
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+        s.stop()
+
+
+def test_delete_and_remap(ready, scans):
+    client = ready.client
+    scan_dir = Path(scans[0].image_paths[0]).parents[1]
+    for path in scan_dir.rglob("*"):  # the stored scan of version 1, as an upload leaves it
+        if path.is_file() and path.parent.name != "mesh":
+            ready.mapper_service.store.put(catalog.scan_prefix("obj-a", 1) + str(path.relative_to(scan_dir)), path.read_bytes())
+    remap = client.remap_object("obj-a")
+    final = client.wait_for_job(remap.job_id, progress=False, timeout=300)
+    assert final.state == pb.JOB_STATE_SUCCEEDED, final.message
+    assert client.get_object("obj-a").version == 2
+    client.delete_object("obj-a")
+    assert_code(lambda: client.get_object("obj-a"), grpc.StatusCode.NOT_FOUND, "obj-a")
+    assert ready.mapper_service.store.list("objects/") == []
+    assert_code(lambda: client.delete_object("obj-a"), grpc.StatusCode.NOT_FOUND, "obj-a")
+
+
+def test_list_objects_pages(ready, scans, bundle_bytes):
+    for n in range(5):
+        publish_object(ready.mapper_service.store, f"obj-{n}", bundle_bytes, scans[0].box)
+    page = ready.client.mapper.ListObjects(pb.ListObjectsRequest(page_size=2), metadata=ready.client.metadata)
+    assert [o.object_id for o in page.objects] == ["obj-0", "obj-1"] and page.next_page_token == "obj-1"
+    assert [o.object_id for o in ready.client.list_objects(page_size=2)] == ["obj-0", "obj-1", "obj-2", "obj-3", "obj-4", "obj-a"]
+    assert_code(lambda: ready.client.mapper.ListObjects(pb.ListObjectsRequest(page_size=501), metadata=ready.client.metadata), grpc.StatusCode.INVALID_ARGUMENT, "page_size")
+
+
+def test_loadtest_reports(ready, scans):
+    from services.client.loadtest import loadtest
+
+    result = loadtest(ready.client, "obj-a", query_frames(scans), streams=2, fps=4, duration_s=3)
+    assert result["errors"] == {} and result["processed"] >= 2
+    assert result["sent"] == result["processed"] + result["skipped"]
+    assert result["latency_ms"]["p50"] > 0 and result["latency_ms"]["p99"] >= result["latency_ms"]["p50"]
+    json.dumps(result)
+
+
+def test_make_frame_round_trip():
+    image = np.zeros((20, 30, 3), np.uint8)
+    frame = make_frame(image, np.array([[10.0, 0, 15], [0, 10, 10], [0, 0, 1]]), "x", box=np.array([1, 2, 3, 4.0]))
+    assert (frame.width, frame.height) == (30, 20) and frame.box.x1 == 3 and frame.image[:2] == b"\xff\xd8"
