@@ -104,6 +104,7 @@ class LocalStore:
             fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=_TMP_SUFFIX)
             try:
                 with os.fdopen(fd, "wb") as f:
+                    os.fchmod(f.fileno(), 0o644)  # mkstemp's 0600 would hide it from other users of the volume
                     f.write(data)
                     f.flush()
                     os.fsync(f.fileno())

@@ -32,10 +32,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _find_binary(name: str) -> str:
+def _find_binary(name: str, install: str) -> str:
     path = shutil.which(name) or shutil.which(name, path=str(Path(sys.executable).parent))
     if path is None:
-        message = f"{name} not found (install it: apt-get install redis-server / pip install 'moto[server]')"
+        message = f"{name} not found on PATH or next to {sys.executable} (install it: {install})"
         if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
             pytest.fail(message)
         pytest.skip(message)
@@ -71,9 +71,13 @@ def unused_port() -> int:
 
 @pytest.fixture(scope="session")
 def redis_url(tmp_path_factory) -> Iterator[str]:
+    """The Redis that .ci/run started (ONEPOSE_TEST_REDIS_URL), else one of our own."""
     import redis
 
-    binary = _find_binary("redis-server")
+    if os.environ.get("ONEPOSE_TEST_REDIS_URL"):
+        yield os.environ["ONEPOSE_TEST_REDIS_URL"]
+        return
+    binary = _find_binary("redis-server", "apt-get install redis-server")
     port = free_port()
     url = f"redis://127.0.0.1:{port}/0"
     client = redis.Redis.from_url(url, socket_timeout=1)
@@ -92,7 +96,14 @@ def redis_url(tmp_path_factory) -> Iterator[str]:
 
 @pytest.fixture(scope="session")
 def s3_endpoint(tmp_path_factory) -> Iterator[str]:
-    binary = _find_binary("moto_server")
+    """The S3 test server that .ci/run started (ONEPOSE_TEST_S3_ENDPOINT), else one of our own."""
+    if os.environ.get("ONEPOSE_TEST_S3_ENDPOINT"):
+        with pytest.MonkeyPatch.context() as mp:
+            for k, v in _FAKE_AWS.items():
+                mp.setenv(k, v)
+            yield os.environ["ONEPOSE_TEST_S3_ENDPOINT"]
+        return
+    binary = _find_binary("moto_server", "pip install 'moto[server]'")
     port = free_port()
     url = f"http://127.0.0.1:{port}"
 

@@ -427,7 +427,11 @@ def test_killed_worker_job_is_retried_and_never_half_published(tmp_path, scans, 
     object has no published version (no reader sees a partial bundle)."""
     store_url = "file://" + str(tmp_path / "store")
     s = Services(replace(base_config(store_url), queue=redis_url))
-    env = {**os.environ, "ONEPOSE_STORE": store_url, "ONEPOSE_QUEUE": redis_url, "ONEPOSE_MAPPING_PAIR_MATCHER": "nn", "TQDM_DISABLE": "1"}
+    env = {
+        **os.environ, "ONEPOSE_STORE": store_url, "ONEPOSE_QUEUE": redis_url, "ONEPOSE_MAPPING_PAIR_MATCHER": "nn", "TQDM_DISABLE": "1",
+        # short heartbeats so the abandoned job is noticed within seconds, not the production ~minute
+        "ONEPOSE_WORKER_HEARTBEAT_S": "1", "ONEPOSE_WORKER_HEARTBEAT_GRACE_S": "2", "ONEPOSE_WORKER_MAINTENANCE_S": "1", "ONEPOSE_WORKER_POLL_S": "1",
+    }
     worker_cmd = [sys.executable, "-m", "services.mapper.worker"]
     first = subprocess.Popen(worker_cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     second = None
@@ -496,3 +500,44 @@ def test_make_frame_round_trip():
     image = np.zeros((20, 30, 3), np.uint8)
     frame = make_frame(image, np.array([[10.0, 0, 15], [0, 10, 10], [0, 0, 1]]), "x", box=np.array([1, 2, 3, 4.0]))
     assert (frame.width, frame.height) == (30, 20) and frame.box.x1 == 3 and frame.image[:2] == b"\xff\xd8"
+
+
+def test_metrics_endpoint_counts_frames(ready, scans):
+    import urllib.request
+
+    from prometheus_client import start_http_server
+
+    port = free_port()
+    start_http_server(port, addr="127.0.0.1")
+    ready.client.localize("obj-a", query_frames(scans)[0])
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    assert 'onepose_stage_seconds_count{stage="features"}' in text
+    assert 'onepose_bundle_cache_total{result="miss"}' in text
+    assert "onepose_active_streams" in text
+
+
+def test_graceful_shutdown_drains_streams(tmp_path, scans, bundle_bytes):
+    s = Services(base_config("file://" + str(tmp_path / "store")))
+    publish_object(s.localizer_service.store, "obj-a", bundle_bytes, scans[0].box)
+    frames = query_frames(scans)
+    release = threading.Event()
+
+    def slow():
+        yield frames[0]
+        release.wait(10)
+        yield frames[1]
+
+    call = s.client.stream_poses(["obj-a"], slow())
+    assert next(call).status == pb.POSE_STATUS_OK
+    stopper = threading.Thread(target=s.localizer.stop, kwargs={"grace_s": 10})
+    stopper.start()
+    time.sleep(0.3)
+    health = health_pb2_grpc.HealthStub(grpc.insecure_channel(f"127.0.0.1:{s.localizer.port}"))
+    release.set()
+    rest = list(call)  # the open stream finishes its work inside the grace period
+    assert [r.frame_id for r in rest] == [frames[1].frame_id] and rest[0].status == pb.POSE_STATUS_OK
+    stopper.join(timeout=15)
+    with pytest.raises(grpc.RpcError):
+        health.Check(health_pb2.HealthCheckRequest(), timeout=2)
+    s.client.close()
+    s.mapper.stop(grace_s=1)

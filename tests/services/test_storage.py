@@ -116,6 +116,7 @@ def test_local_put_is_atomic(local_store):
     assert not bad, f"partial reads of sizes {bad[:5]}"
     assert len(seen) > 1
     assert local_store.list("") == ["big"]  # no temp files left behind
+    assert (local_store.root / "big").stat().st_mode & 0o777 == 0o644
 
 
 def test_local_key_conflict_is_a_store_error(local_store):
