@@ -143,6 +143,18 @@ class GrpcServer:
         self.stop()
 
 
+def serve(name: str, create: Callable[[ServiceConfig], tuple[GrpcServer, object]]):
+    """Run a server built by `create` from the environment's config until SIGTERM/SIGINT; returns its service."""
+    config = ServiceConfig()
+    setup_logging(config.log_level)
+    start_metrics(config.metrics_port)
+    server, service = create(config)
+    server.start()
+    logging.getLogger(f"onepose.{name}").info(f"{name} serving", extra={"fields": {"port": server.port, **config.describe()}})
+    server.wait_for_signal()
+    return service
+
+
 def start_metrics(port: int) -> None:
     if port:
         start_http_server(port)

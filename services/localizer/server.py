@@ -2,14 +2,10 @@
 
 from __future__ import annotations
 
-import logging
-
 from ..common.config import ServiceConfig
-from ..common.server import GrpcServer, setup_logging, start_metrics
+from ..common.server import GrpcServer, serve
 from ..common.storage import store_from_url
 from .service import LocalizerService, add_to_server
-
-log = logging.getLogger("onepose.localizer")
 
 
 def create_server(config: ServiceConfig, address: str | None = None) -> tuple[GrpcServer, LocalizerService]:
@@ -20,10 +16,4 @@ def create_server(config: ServiceConfig, address: str | None = None) -> tuple[Gr
 
 
 def main() -> None:
-    config = ServiceConfig()
-    setup_logging(config.log_level)
-    start_metrics(config.metrics_port)
-    server, _ = create_server(config)
-    server.start()
-    log.info("localizer serving", extra={"fields": {"port": server.port, **config.describe()}})
-    server.wait_for_signal()
+    serve("localizer", create_server)

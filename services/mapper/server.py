@@ -2,15 +2,11 @@
 
 from __future__ import annotations
 
-import logging
-
 from ..common.config import ServiceConfig
 from ..common.jobs import queue_from_url
-from ..common.server import GrpcServer, setup_logging, start_metrics
+from ..common.server import GrpcServer, serve
 from ..common.storage import store_from_url
 from .service import MapperService, add_to_server
-
-log = logging.getLogger("onepose.mapper")
 
 
 def create_server(config: ServiceConfig, address: str | None = None) -> tuple[GrpcServer, MapperService]:
@@ -21,11 +17,5 @@ def create_server(config: ServiceConfig, address: str | None = None) -> tuple[Gr
 
 
 def main() -> None:
-    config = ServiceConfig()
-    setup_logging(config.log_level)
-    start_metrics(config.metrics_port)
-    server, service = create_server(config)
-    server.start()
-    log.info("mapper serving", extra={"fields": {"port": server.port, **config.describe()}})
-    server.wait_for_signal()
+    service = serve("mapper", create_server)
     service.queue.close()
