@@ -21,7 +21,8 @@ from onepose.evaluate import EvalConfig, evaluate, machine_info
 from onepose.readers import list_bop_objects, read_bop_scene
 from onepose.viz import markdown_table
 
-DEFAULT_METHODS = ["avg-nn", "2d2d-interval", "2d2d-retrieval", "sift:avg-nn", "sift:2d2d-retrieval", "aliked-n16:2d2d-retrieval"]
+DEFAULT_METHODS = ["avg-nn", "2d2d-interval", "2d2d-retrieval", "sift:avg-nn"]
+# slower extras, run with --method: "sift:2d2d-retrieval", "aliked-n16:2d2d-retrieval" (ALIKED + LightGlue, ~1 s per query)
 NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
 
 
@@ -49,8 +50,8 @@ def summarize(out: Path, objects: list[int], methods: list[str]) -> tuple[str, d
             row = {
                 "object": f"{obj} {NAMES.get(obj, '')}", "method": m,
                 "1cm1deg": r["metrics"]["1cm1deg"], "3cm3deg": r["metrics"]["3cm3deg"], "5cm5deg": r["metrics"]["5cm5deg"],
-                "ADD-0.1d": r["metrics"]["add_0.1d"], "ms total": r["timing_ms"]["total_p50"], "ms features": r["timing_ms"].get("features"),
-                "ms matching": r["timing_ms"].get("matching"), "ms pnp": r["timing_ms"].get("pnp"), "points": res["mapping"][feature]["points"],
+                "ADD-0.1d": r["metrics"]["add_0.1d"], "ms total": r["timing_ms"]["total_p50"], "ms features": r["timing_ms"]["features_p50"],
+                "ms matching": r["timing_ms"]["matching_p50"], "ms pnp": r["timing_ms"]["pnp_p50"], "points": res["mapping"][feature]["points"],
             }
             rows.append(row)
             per_method[m].append(row)
