@@ -585,15 +585,15 @@ class LightingConfig:
     point: tuple[int, int] = (0, 2)
     exposure: tuple[float, float] = (0.8, 1.3)  # irradiance of the floor under the object; 1 shows textures as they are
     shadows: bool = True  # object shadows and contact occlusion on the floor
+    roughness: tuple[float, float] = (0.35, 0.85)  # of the object's material: lower gives sharper highlights
 
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """Per-frame image degradations (0 disables) and the object's material."""
+    """Per-frame image degradations (0 disables)."""
 
     blur_sigma: tuple[float, float] = (0.0, 0.7)  # Gaussian blur sigma range, pixels
     noise_std: float = 2.0  # Gaussian pixel noise, 0-255 units
-    roughness: tuple[float, float] = (0.35, 0.85)  # object material roughness range
 
 
 @dataclass(frozen=True)
@@ -724,7 +724,7 @@ def _floor_loss(
     height = vertices[:, 2] - floor
     shadows = []  # (floor xy of every vertex, irradiance it blocks, blur sigma in metres)
     for light in lights:
-        if light.direction is not None and light.direction[2] > 0.05:
+        if light.direction is not None and light.direction[2] > 0.25:  # lower lights: long, faint shadows
             xy = vertices[:, :2] - height[:, None] * light.direction[:2] / light.direction[2]
             shadows.append((xy, light.direction[2] * light.radiance / np.pi, rng.uniform(0.002, 0.008)))
     lit = ambient + _irradiance(lights, np.array([[0.0, 0.0, floor]]), np.array([0.0, 0.0, 1.0]))[0]
@@ -801,7 +801,6 @@ def _make_room(
     half = rng.uniform(*config.room_half_size)
     height = rng.uniform(2.0, 3.0)
     floor_z = obj.floor_z
-    side = 1024
     up = np.array([0.0, 0.0, 1.0])
     directional = [light for light in lights if light.direction is not None]
     quads = [_quad(np.array([-half, -half, floor_z]), np.array([2 * half, 0, 0]), np.array([0, 2 * half, 0]))]
@@ -811,6 +810,7 @@ def _make_room(
         quads.append(_quad(Rz @ [half, half, floor_z], Rz @ [0, -2 * half, 0], height * up))
     meshes = []
     for k, part in enumerate(quads):
+        side = 1024 if k == 0 else 512  # the walls are far
         if rng.random() < config.photo_prob:
             image = _photo_texture(rng, side, side, surfaces=k == 0 or rng.random() < 0.5)
         else:
@@ -868,7 +868,7 @@ def render_sequence(
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
 
     ambient, lights = _random_lights(scene_rng, lighting, np.array([0.0, 0.0, obj.floor_z]))
-    scene, obj_node, camera = _object_scene(obj, ambient, lights, scene_rng.uniform(*sensor.roughness))
+    scene, obj_node, camera = _object_scene(obj, ambient, lights, scene_rng.uniform(*lighting.roughness))
     room = _make_room(scene, scene_rng, obj, ambient, lights, background, lighting.shadows) if background.kind == "room" else None
 
     names, boxes = [], []
@@ -904,10 +904,26 @@ def render_sequence(
     finally:
         renderer.delete()
 
-    obj.mesh.export(out_dir / "mesh" / "model.obj")
+    write_obj(obj.mesh, out_dir / "mesh" / "model.obj")
     boxes = np.stack(boxes)
     write_scan_manifest(out_dir, obj.name, obj.box, names, Ks, poses, boxes, mesh="mesh/model.obj", diameter=obj.diameter)
     return read_scan(out_dir)
+
+
+def write_obj(mesh: trimesh.Trimesh, path: Path) -> None:
+    """Write a textured mesh as OBJ + MTL + PNG texture (faster than trimesh's PNG encoding)."""
+    path = Path(path)
+    texture = path.with_suffix(".png")
+    image = np.asarray(mesh.visual.material.image.convert("RGB"))
+    cv2.imwrite(str(texture), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    path.with_suffix(".mtl").write_text(f"newmtl texture\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {texture.name}\n")
+    f = mesh.faces + 1
+    lines = [f"mtllib {path.with_suffix('.mtl').name}", "usemtl texture"]
+    lines += [f"v {x:.7g} {y:.7g} {z:.7g}" for x, y, z in mesh.vertices]
+    lines += [f"vt {u:.7g} {v:.7g}" for u, v in mesh.visual.uv]
+    lines += [f"vn {x:.5g} {y:.5g} {z:.5g}" for x, y, z in mesh.vertex_normals]
+    lines += [f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}" for a, b, c in f]
+    path.write_text("\n".join(lines) + "\n")
 
 
 def load_mask(seq: PosedSequence, i: int) -> np.ndarray:

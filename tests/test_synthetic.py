@@ -1,5 +1,4 @@
-import json
-
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -17,9 +16,17 @@ NO_DEGRADATION = S.SensorConfig(blur_sigma=(0.0, 0.0), noise_std=0.0)
 @pytest.fixture(scope="module")
 def box_scan(tmp_path_factory):
     obj = S.make_object("box", 1)
-    poses = S.orbit_poses(4, 0.5, (20, 50), roll_deg=20, look_jitter=0.03, seed=0)
+    poses = S.orbit_poses(4, 2 * obj.diameter, (20, 50), roll_deg=20, look_jitter=0.03, seed=0)
     seq = S.render_sequence(tmp_path_factory.mktemp("box") / "scan", obj, poses, K, seed=3)
     return obj, poses, seq
+
+
+def _on_mask(mask: np.ndarray, K: np.ndarray, T: np.ndarray, vertices: np.ndarray) -> float:
+    """Fraction of vertices projecting onto the mask (grown by a pixel for vertices on the silhouette)."""
+    uv, depth = project(K, T, vertices)
+    assert np.all(depth > 0)
+    x, y = np.round(uv).astype(int).T
+    return float(cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8))[y, x].mean())
 
 
 def _pixel_centres(h: int, w: int) -> np.ndarray:
@@ -44,8 +51,7 @@ def test_mask_is_the_projected_silhouette(box_scan):
 
 def test_scan_round_trip(box_scan):
     obj, poses, seq = box_scan
-    scan_dir = seq.image_paths[0].parents[1]
-    again = read_scan(scan_dir)
+    again = read_scan(seq.image_paths[0].parents[1])
     assert len(again) == len(poses) == 4
     np.testing.assert_allclose(again.T_cam_obj, poses, atol=1e-12)
     np.testing.assert_allclose(again.K, np.broadcast_to(K, (4, 3, 3)))
@@ -54,16 +60,13 @@ def test_scan_round_trip(box_scan):
     assert np.all(again.box.contains(obj.mesh.vertices))
     for i in range(len(again)):
         assert again.load_image(i).shape == (480, 640, 3)
-        mask = S.load_mask(again, i)
-        np.testing.assert_allclose(again.boxes2d[i], S.mask_box(mask))
+        np.testing.assert_allclose(again.boxes2d[i], S.mask_box(S.load_mask(again, i)))
     # the saved mesh is the rendered one: all its vertices project onto the object mask
     mesh = trimesh.load(again.mesh_path, force="mesh")
     np.testing.assert_allclose(mesh.bounds, obj.mesh.bounds, atol=1e-6)
     assert mesh.visual.uv is not None and mesh.visual.material.image is not None
     for i in range(len(again)):
-        uv, depth = project(again.K[i], again.T_cam_obj[i], mesh.vertices)
-        x, y = np.round(uv).astype(int).T
-        assert np.all(depth > 0) and S.load_mask(again, i)[y, x].mean() > 0.97
+        assert _on_mask(S.load_mask(again, i), again.K[i], again.T_cam_obj[i], mesh.vertices) == 1.0
 
 
 def test_rendering_is_deterministic(tmp_path):
@@ -75,7 +78,7 @@ def test_rendering_is_deterministic(tmp_path):
     for i in range(2):
         assert a.image_paths[i].read_bytes() == b.image_paths[i].read_bytes()
         assert not np.array_equal(a.load_image(i), c.load_image(i))
-    assert json.loads((tmp_path / "a" / "scan.json").read_text()) != {}
+    assert (tmp_path / "a" / "scan.json").read_text() == (tmp_path / "b" / "scan.json").read_text()
 
 
 @pytest.mark.parametrize("kind", S.PROCEDURAL_KINDS)
@@ -109,7 +112,7 @@ def test_orbit_poses_look_at_the_object():
     centres = np.stack([camera_center(T) for T in poses])
     np.testing.assert_allclose(np.linalg.norm(centres, axis=1), 0.5)
     elevation = np.degrees(np.arcsin(centres[:, 2] / 0.5))
-    np.testing.assert_allclose(np.sort(np.unique(elevation.round(6))), [20, 50])
+    np.testing.assert_allclose(np.unique(elevation.round(6)), [20, 50])
     azimuth = np.sort(np.degrees(np.arctan2(centres[:, 1], centres[:, 0])) % 360)
     assert np.diff(np.concatenate([azimuth, azimuth[:1] + 360])).max() <= 15 + 1e-6  # a full turn
     uv, depth = project(K, poses[0], np.zeros((1, 3)))
@@ -127,11 +130,12 @@ def test_demo_sequences(tmp_path):
     assert scan.mesh_path.is_file() and query.mesh_path.is_file()
     for T in query.T_cam_obj:
         nearest = min(
-            (np.linalg.norm(camera_center(T) - camera_center(S_)), rotation_angle_deg(T[:3, :3], S_[:3, :3])) for S_ in scan.T_cam_obj
+            (np.linalg.norm(camera_center(T) - camera_center(T_scan)), rotation_angle_deg(T[:3, :3], T_scan[:3, :3]))
+            for T_scan in scan.T_cam_obj
         )
         assert nearest[0] > 0.01 or nearest[1] > 2  # a new viewpoint...
-        up = camera_center(T) / np.linalg.norm(camera_center(T))
-        assert 15 <= np.degrees(np.arcsin(up[2])) <= 55  # ...inside the scanned elevations
+        direction = camera_center(T) / np.linalg.norm(camera_center(T))
+        assert 15 <= np.degrees(np.arcsin(direction[2])) <= 55  # ...within the scanned elevations
     assert not np.array_equal(scan.load_image(0), query.load_image(0))
     assert np.all(np.isfinite(scan.boxes2d)) and np.all(np.isfinite(query.boxes2d))
 
@@ -159,9 +163,7 @@ def test_ycb_mesh_renders(shared_data, tmp_path, name):
     for i in range(len(seq)):
         mask = S.load_mask(seq, i)
         assert mask.sum() > 2000
-        uv, _ = project(seq.K[i], seq.T_cam_obj[i], mesh.vertices)
-        x, y = np.round(uv).astype(int).T
-        assert mask[y, x].mean() > 0.97
+        assert _on_mask(mask, seq.K[i], seq.T_cam_obj[i], mesh.vertices) > 0.999
         colours = seq.load_image(i)[mask].astype(float)
         assert colours.std(0).mean() > 10  # the photo texture shows
     if name == "YcbBanana":
