@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from onepose.evaluate import EvalConfig, evaluate, machine_info
+from onepose.mapping import MappingConfig
+from onepose.pair_matching import PairMatcherConfig
 from onepose.readers import list_bop_objects, read_bop_scene
 from onepose.viz import markdown_table
 
@@ -70,6 +72,7 @@ def main() -> None:
     parser.add_argument("--objects", type=int, nargs="*")
     parser.add_argument("--method", action="append")
     parser.add_argument("--force", action="store_true")
+    parser.add_argument("--pair-matcher", choices=["lighterglue", "nn"], help="XFeat mapping pair matcher (default: LighterGlue)")
     args = parser.parse_args()
     if not (args.root / "test" / "000002").is_dir():
         sys.exit(f"LM-O scene 2 not found under {args.root}: set ONEPOSE_SHARED_DATA or pass --root")
@@ -83,10 +86,16 @@ def main() -> None:
         t0 = time.perf_counter()
         map_seq = read_bop_scene(args.root, 2, obj, slice(0, 200, 4))
         query = read_bop_scene(args.root, 2, obj, slice(2, 200, 4))
-        evaluate(map_seq, query, EvalConfig(methods=methods, box="gt"), out, {"format": "bop", "scene": 2, "object": obj})
+        mapping = MappingConfig(pair_matcher=PairMatcherConfig(args.pair_matcher) if args.pair_matcher else None)
+        evaluate(map_seq, query, EvalConfig(methods=methods, box="gt", mapping=mapping), out, {"format": "bop", "scene": 2, "object": obj})
         print(f"object {obj}: {time.perf_counter() - t0:.0f} s", flush=True)
     table, summary = summarize(args.out, objects, methods)
-    (args.out / "summary.md").write_text(f"# LM-O scene 2, GT boxes, map 0:200:4, query 2:200:4\n\nmachine: {summary['machine']}\n\n{table}\n")
+    matcher = args.pair_matcher or "lighterglue"
+    (args.out / "summary.md").write_text(
+        f"# LM-O scene 2, GT boxes, map 0:200:4, query 2:200:4, XFeat mapping pairs matched with {matcher}\n\n"
+        f"Command: `python bench/lmo.py --out {args.out}" + (f" --pair-matcher {args.pair_matcher}" if args.pair_matcher else "") + "`\n\n"
+        f"machine: {summary['machine']}\n\n{table}\n"
+    )
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
     print(table)
 
