@@ -541,3 +541,17 @@ def test_graceful_shutdown_drains_streams(tmp_path, scans, bundle_bytes):
         health.Check(health_pb2.HealthCheckRequest(), timeout=2)
     s.client.close()
     s.mapper.stop(grace_s=1)
+
+
+def test_client_cli_stream_writes_poses_and_video(ready, scans, tmp_path, capsys):
+    from services.client.__main__ import main
+
+    query_dir = Path(scans[1].image_paths[0]).parents[1]
+    address = ["--mapper", f"127.0.0.1:{ready.mapper.port}", "--localizer", f"127.0.0.1:{ready.localizer.port}", "--token", TOKEN]
+    main([*address, "stream", str(query_dir), "--object-id", "obj-a", "--out", str(tmp_path)])
+    poses = json.loads((tmp_path / "poses.json").read_text())
+    assert sorted(p["frame_id"] for p in poses) == sorted(scans[1].frame_ids)
+    assert any(p.get("pose_status") == "POSE_STATUS_OK" for p in poses)
+    assert (tmp_path / "overlay.mp4").stat().st_size > 1000
+    main([*address, "objects"])
+    assert "obj-a\tv1\tOBJECT_STATUS_READY" in capsys.readouterr().out
