@@ -76,8 +76,7 @@ def evaluate_method(bundle: Bundle, method: str, query: PosedSequence, config: E
         timings.append(result.timings_ms)
         inliers.append(result.num_inliers)
         if i in overlay_ids:
-            t_err, R_err = metrics.pose_errors(result.T_cam_obj, query.T_cam_obj[i])
-            text = f"{method} {query.frame_ids[i]}: " + (f"{t_err:.1f}cm {R_err:.1f}deg, {result.num_inliers} inl" if result.success else result.status)
+            text = f"{method} {query.frame_ids[i]}: " + (f"{result.num_inliers} inliers" if result.success else result.status)
             viz.save_overlay(out_dir / "overlays" / method.replace(":", "_") / f"{query.frame_ids[i]}.jpg", image, query.K[i], query.T_cam_obj[i], result.T_cam_obj, query.box, text)
     summary = metrics.summarize(records, query.diameter, points=points, symmetric=query.symmetric)
     summary["timing_ms"] = {

@@ -49,6 +49,8 @@ def overlay(
     Without a GT pose (live use) the prediction is drawn in blue.
     """
     out = np.ascontiguousarray(image, dtype=np.uint8).copy()
+    if T_gt is not None:
+        draw_box(out, K, T_gt, box, GREEN, thickness=3)  # under the prediction, wider, so both stay visible
     if T_pred is None:
         label = f"{text} no pose".strip()
     elif T_gt is None:
@@ -56,10 +58,8 @@ def overlay(
         label = text
     else:
         t_err, R_err = pose_errors(T_pred, T_gt)
-        draw_box(out, K, T_pred, box, BLUE if cmdeg_success(t_err, R_err, success_k) else RED)
+        draw_box(out, K, T_pred, box, BLUE if cmdeg_success(t_err, R_err, success_k) else RED, thickness=1)
         label = f"{text} {t_err:.1f}cm {R_err:.1f}deg".strip()
-    if T_gt is not None:
-        draw_box(out, K, T_gt, box, GREEN)
     scale = max(0.4, out.shape[0] / 1000)
     (w, h), baseline = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
     cv2.rectangle(out, (0, 0), (w + 8, h + baseline + 8), BLACK, -1)
