@@ -33,7 +33,7 @@ def run_stream(client: OnePoseClient, object_id: str, frames: list[pb.Frame], fp
     def paced():
         start = time.perf_counter()
         n = 0
-        while (now := time.perf_counter()) - start < duration_s:
+        while time.perf_counter() - start < duration_s:
             frame = pb.Frame()
             frame.CopyFrom(frames[n % len(frames)])
             frame.frame_id = f"{name}-{n}"

@@ -17,7 +17,7 @@ from onepose.readers.scan import scan_manifest
 from onepose.sequence import DataError
 
 from ..common import catalog
-from ..common.api import box3d_from_proto, box3d_to_proto, frame_box, frame_image, frame_intrinsics, pb, pb_grpc, pose_to_matrix
+from ..common.api import box3d_from_proto, frame_box, frame_image, frame_intrinsics, pb, pb_grpc, pose_to_matrix
 from ..common.config import ServiceConfig
 from ..common.errors import AlreadyExists, LimitExceeded, grpc_errors
 from ..common.jobs import JobQueue
@@ -80,7 +80,7 @@ class MapperService(pb_grpc.MapperServicer):
         if request.WhichOneof("item") != "header":
             raise DataError("the first UploadScan message must be a header")
         header = request.header
-        object_id = catalog.validate_object_id(header.object_id)
+        catalog.validate_object_id(header.object_id)
         feature = header.feature or "xfeat"
         if feature not in EXTRACTORS:
             raise DataError(f"unknown feature {feature!r}; choose one of {sorted(EXTRACTORS)}")
