@@ -57,3 +57,32 @@ def test_cli_reports_bad_input(tmp_path, capsys):
         main(["localize", "--bundle", str(tmp_path / "broken.safetensors"), "--image", "x.png", "--intrinsics", "1,1,0,0"])
     assert e.value.code == 2
     assert "broken.safetensors" in capsys.readouterr().err
+
+
+def write_onepose_layout(seq, out_dir):
+    """The OnePose dataset layout of a sequence: color/, intrin_ba/, poses_ba/ and box3d_corners.txt above."""
+    import shutil
+
+    for sub in ("color", "intrin_ba", "poses_ba"):
+        (out_dir / sub).mkdir(parents=True)
+    for i, path in enumerate(seq.image_paths):
+        shutil.copy(path, out_dir / "color" / f"{i}.png")
+        np.savetxt(out_dir / "intrin_ba" / f"{i}.txt", seq.K[i])
+        np.savetxt(out_dir / "poses_ba" / f"{i}.txt", seq.T_cam_obj[i])
+    np.savetxt(out_dir.parent / "box3d_corners.txt", seq.box.corners())
+    return out_dir
+
+
+def test_cli_eval_onepose_layout(demo_data, tmp_path, capsys):
+    scan, query = read_scan(demo_data[0]), read_scan(demo_data[1])
+    map_dir = write_onepose_layout(scan, tmp_path / "object" / "seq-1")
+    query_dir = write_onepose_layout(query, tmp_path / "object" / "seq-2")
+    out = tmp_path / "eval"
+    main(["eval", "--format", "onepose", "--map-seq", str(map_dir), "--query-seq", str(query_dir), "--map-frames", "::2",
+          "--query-frames", "0:6", "--pair-matcher", "nn", "--method", "avg-nn", "--out", str(out)])
+    results = json.loads((out / "results.json").read_text())
+    r = results["methods"]["avg-nn"]
+    assert r["frames"] == 6 and results["dataset"]["map_frames"] == 18
+    assert r["metrics"]["5cm5deg"] >= 0.8 and r["metrics"]["add_0.1d"] is None  # no mesh in this layout
+    assert set(r["timing_ms"]) >= {"total_p50", "features_p50", "matching_p50", "pnp_p50"}
+    assert "| avg-nn |" in capsys.readouterr().out
