@@ -12,6 +12,7 @@ import grpc
 from onepose.bundle import BundleError
 from onepose.sequence import DataError
 
+from .jobs import JobNotFound
 from .storage import KeyNotFound, StoreUnavailable
 
 log = logging.getLogger("onepose.services")
@@ -31,6 +32,7 @@ class AlreadyExists(Exception):
 
 STATUS_OF: list[tuple[type[BaseException], grpc.StatusCode]] = [
     (KeyNotFound, grpc.StatusCode.NOT_FOUND),
+    (JobNotFound, grpc.StatusCode.NOT_FOUND),
     (StoreUnavailable, grpc.StatusCode.UNAVAILABLE),
     (LimitExceeded, grpc.StatusCode.RESOURCE_EXHAUSTED),
     (NotReady, grpc.StatusCode.FAILED_PRECONDITION),

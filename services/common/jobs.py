@@ -12,6 +12,7 @@ Nothing is pickled: RQ jobs use rq's JSONSerializer.
 
 from __future__ import annotations
 
+import collections
 import ctypes
 import dataclasses
 import importlib
@@ -116,13 +117,19 @@ def _checked_result(result: Any) -> dict:
 
 
 class InProcessQueue:
-    """Jobs run on a thread pool in this process (single-node deployments, tests). Lost on exit."""
+    """Jobs run on a thread pool in this process (single-node deployments, tests). Lost on exit.
 
-    def __init__(self, workers: int = 1, allowed_modules: Sequence[str] | None = None):
+    Statuses of finished jobs are kept for the `keep_finished` most recent ones, so a long-running
+    embedded mapper does not grow without bound.
+    """
+
+    def __init__(self, workers: int = 1, allowed_modules: Sequence[str] | None = None, keep_finished: int = 1000):
         self._allowed = tuple(allowed_modules) if allowed_modules is not None else allowed_job_modules()
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="onepose-job")
         self._lock = threading.Lock()
         self._jobs: dict[str, JobStatus] = {}
+        self._finished: collections.deque[str] = collections.deque()
+        self._keep_finished = keep_finished
 
     def submit(self, func: str, kwargs: dict, job_id: str, retries: int = 2) -> str:
         fn = resolve_job_func(func, self._allowed)
@@ -137,6 +144,10 @@ class InProcessQueue:
     def _update(self, job_id: str, **changes: Any) -> None:
         with self._lock:
             self._jobs[job_id] = dataclasses.replace(self._jobs[job_id], **changes)
+            if changes.get("state") in (SUCCEEDED, FAILED):
+                self._finished.append(job_id)
+                while len(self._finished) > self._keep_finished:
+                    self._jobs.pop(self._finished.popleft(), None)
 
     def _run(self, job_id: str, fn: Callable[..., dict], kwargs: dict, retries: int) -> None:
         def progress(stage: str, fraction: float, message: str = "") -> None:

@@ -103,6 +103,20 @@ def test_inprocess_fails_after_retries(inprocess, tmp_path):
     assert (st.state, st.attempt, st.error) == ("failed", 2, "RuntimeError: planned failure 2")
 
 
+def test_inprocess_forgets_oldest_finished_jobs():
+    q = InProcessQueue(workers=1, allowed_modules=TEST_MODULES, keep_finished=3)
+    try:
+        for n in range(5):
+            q.submit(f"{F}:add", {"a": n, "b": 0}, f"j{n}")
+        wait_state(q, "j4", {"succeeded"})
+        for n in (0, 1):
+            with pytest.raises(JobNotFound):
+                q.status(f"j{n}")
+        assert [q.status(f"j{n}").result for n in (2, 3, 4)] == [{"sum": 2}, {"sum": 3}, {"sum": 4}]
+    finally:
+        q.close()
+
+
 def test_inprocess_rejects_bad_submissions(inprocess):
     with pytest.raises(ValueError, match="not under an allowed package"):
         inprocess.submit("os:system", {"command": "true"}, "x")

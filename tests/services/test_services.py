@@ -477,6 +477,10 @@ def test_delete_and_remap(ready, scans):
     assert_code(lambda: client.delete_object("obj-a"), grpc.StatusCode.NOT_FOUND, "obj-a")
 
 
+def test_watch_unknown_job_is_not_found(ready):
+    assert_code(lambda: ready.client.watch_job("map-nothing-v1-00000000"), grpc.StatusCode.NOT_FOUND, "map-nothing-v1-00000000")
+
+
 def test_list_objects_pages(ready, scans, bundle_bytes):
     for n in range(5):
         publish_object(ready.mapper_service.store, f"obj-{n}", bundle_bytes, scans[0].box)
