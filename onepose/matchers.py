@@ -61,17 +61,22 @@ class TwoDTwoDMatcher:
 
     def __call__(self, query: Features, bundle: Bundle) -> Correspondences:
         crop = bundle.meta["crop_size"]
-        best: dict[int, tuple[int, float]] = {}  # query keypoint -> (point, score)
+        q_ids, p_ids, scores = [], [], []
         for ref in self.select_references(query, bundle):
             s = bundle.image_slice(int(ref))
             ref_features = Features(bundle.keypoints[s], bundle.descriptors[s].astype(np.float32), np.ones(s.stop - s.start, np.float32), (crop, crop))
-            matches, scores = self.pair_matcher(query, ref_features)
-            points = bundle.keypoint_point3d[s][matches[:, 1]] if len(matches) else np.zeros(0, np.int32)
-            for (q, _), p, sc in zip(matches, points, scores):
-                if p >= 0 and (q not in best or sc > best[q][1]):
-                    best[int(q)] = (int(p), float(sc))
-        q_ids = np.array(sorted(best), np.int64)
-        return Correspondences(q_ids, np.array([best[q][0] for q in q_ids], np.int64), np.array([best[q][1] for q in q_ids], np.float32))
+            matches, match_scores = self.pair_matcher(query, ref_features)
+            points = bundle.keypoint_point3d[s][matches[:, 1]]
+            lifted = points >= 0
+            q_ids.append(matches[lifted, 0])
+            p_ids.append(points[lifted])
+            scores.append(match_scores[lifted])
+        q, p, sc = (np.concatenate(a) if a else np.zeros(0) for a in (q_ids, p_ids, scores))
+        # a query keypoint matched in several references keeps its most confident 3D point
+        order = np.argsort(-sc, kind="stable")
+        _, first = np.unique(q[order], return_index=True)
+        keep = order[first]
+        return Correspondences(q[keep].astype(np.int64), p[keep].astype(np.int64), sc[keep].astype(np.float32))
 
 
 MatcherFactory = Callable[[str], Matcher2D3D]  # feature name -> matcher

@@ -27,7 +27,7 @@ STAGE_SECONDS = Histogram(
 )
 ACTIVE_STREAMS = Gauge("onepose_active_streams", "Open StreamPoses streams")
 FRAMES_SKIPPED = Counter("onepose_frames_skipped_total", "Frames dropped because a newer one arrived")
-CACHE_EVENTS = Counter("onepose_bundle_cache_total", "Bundle cache lookups", ["result"])
+CACHE_EVENTS = Counter("onepose_bundle_cache_total", "Bundle cache lookups and the loads (misses) they caused", ["event"])
 CACHE_BYTES = Gauge("onepose_bundle_cache_bytes", "Bytes of bundles held by the cache")
 QUEUE_DEPTH = Gauge("onepose_mapping_queue_depth", "Mapping jobs waiting")
 

@@ -88,17 +88,15 @@ class LocalizerService(pb_grpc.LocalizerServicer):
 
     def _load_bundle(self, key: tuple[str, int]) -> Bundle:
         object_id, version = key
-        CACHE_EVENTS.labels("miss").inc()
+        CACHE_EVENTS.labels("load").inc()
         bundle = bundle_from_bytes(self.store.get(catalog.bundle_key(object_id, version)), f"object {object_id} v{version}")
         log.info("loaded bundle", extra={"fields": {"object_id": object_id, "version": version, "bytes": bundle.nbytes()}})
         return bundle
 
     def bundle(self, object_id: str) -> tuple[int, Bundle]:
         version = self.versions.current(catalog.validate_object_id(object_id))
-        misses = self.cache.stats().misses
+        CACHE_EVENTS.labels("lookup").inc()
         bundle = self.cache.get((object_id, version))
-        if self.cache.stats().misses == misses:
-            CACHE_EVENTS.labels("hit").inc()
         CACHE_BYTES.set(self.cache.stats().bytes)
         return version, bundle
 

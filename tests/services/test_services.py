@@ -384,14 +384,14 @@ def test_cache_hit_miss_new_version_and_eviction(tmp_path, scans, bundle_bytes):
         s.stop()
 
 
-def test_store_outage_cached_objects_still_localize(tmp_path, scans, bundle_bytes):
+def test_store_outage_cached_objects_still_localize(tmp_path, scans, bundle_bytes, monkeypatch):
     port = free_port()
     moto = subprocess.Popen([str(Path(sys.executable).parent / "moto_server"), "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         endpoint = f"http://127.0.0.1:{port}"
-        os.environ.setdefault("AWS_ACCESS_KEY_ID", "test")
-        os.environ.setdefault("AWS_SECRET_ACCESS_KEY", "test")
-        os.environ.setdefault("AWS_DEFAULT_REGION", "us-east-1")
+        for key, value in (("AWS_ACCESS_KEY_ID", "test"), ("AWS_SECRET_ACCESS_KEY", "test"), ("AWS_DEFAULT_REGION", "us-east-1")):
+            monkeypatch.setenv(key, value)
+        monkeypatch.setenv("ONEPOSE_S3_ENDPOINT", endpoint)
         deadline = time.time() + 20
         while True:
             try:
@@ -403,7 +403,6 @@ def test_store_outage_cached_objects_still_localize(tmp_path, scans, bundle_byte
                 time.sleep(0.2)
         for object_id in ("cached", "uncached"):
             publish_object(store, object_id, bundle_bytes, scans[0].box)
-        os.environ["ONEPOSE_S3_ENDPOINT"] = endpoint
         s = Services(base_config("s3://outage"))
         try:
             frame = query_frames(scans)[0]
@@ -417,7 +416,6 @@ def test_store_outage_cached_objects_still_localize(tmp_path, scans, bundle_byte
         finally:
             s.stop()
     finally:
-        os.environ.pop("ONEPOSE_S3_ENDPOINT", None)
         if moto.poll() is None:
             moto.kill()
 
@@ -516,7 +514,7 @@ def test_metrics_endpoint_counts_frames(ready, scans):
     ready.client.localize("obj-a", query_frames(scans)[0])
     text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
     assert 'onepose_stage_seconds_count{stage="features"}' in text
-    assert 'onepose_bundle_cache_total{result="miss"}' in text
+    assert 'onepose_bundle_cache_total{event="load"}' in text and 'onepose_bundle_cache_total{event="lookup"}' in text
     assert "onepose_active_streams" in text
 
 
