@@ -89,14 +89,18 @@ def evaluate_method(bundle: Bundle, method: str, query: PosedSequence, config: E
     return summary, np.maximum(errors["t_err_cm"], errors["R_err_deg"])
 
 
-def evaluate(map_seq: PosedSequence, query: PosedSequence, config: EvalConfig, out_dir: Path | str, dataset: dict | None = None) -> dict:
+def evaluate(
+    map_seq: PosedSequence, query: PosedSequence, config: EvalConfig, out_dir: Path | str, dataset: dict | None = None,
+    bundles: dict[str, Bundle] | None = None,
+) -> dict:
+    """bundles: prebuilt bundles by feature name (e.g. to compare matchers on one map); the others are built."""
     if config.box not in BOX_MODES:
         raise ValueError(f"unknown box mode {config.box!r}; choose one of {BOX_MODES}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     points = metrics.load_model_points(query.mesh_path, query.mesh_scale) if query.mesh_path else None
-    bundles: dict[str, Bundle] = {}
-    mapping_info = {}
+    bundles = dict(bundles or {})
+    mapping_info = {feature: {**b.meta["stats"], "prebuilt": True} for feature, b in bundles.items()}
     results: dict = {"methods": {}, "dataset": dataset or {}, "machine": machine_info(), "box": config.box}
     curves = {}
     for method in config.methods:

@@ -910,6 +910,30 @@ def render_sequence(
     return read_scan(out_dir)
 
 
+def render_depth(obj: SyntheticObject, poses: np.ndarray, K: np.ndarray, image_size: tuple[int, int] = (640, 480)) -> np.ndarray:
+    """(N, H, W) float32 depth (metres along the optical axis) of the object alone at `poses`; 0 off the object.
+
+    Used for visibility: a 3D point is seen by a view when its depth matches the rendered surface.
+    """
+    poses = np.asarray(poses, float)
+    Ks = np.broadcast_to(np.asarray(K, float), (len(poses), 3, 3))
+    scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=np.ones(3))
+    mesh = obj.mesh
+    image = np.asarray(mesh.visual.material.image.convert("RGB"))
+    scene.add(_pyrender_mesh(mesh.vertices, mesh.vertex_normals, mesh.faces, mesh.visual.uv, image, 0.5))
+    camera = scene.add(_pyrender_camera(np.eye(3)))
+    renderer = pyrender.OffscreenRenderer(*image_size)
+    try:
+        depths = []
+        for T, K_i in zip(poses, Ks):
+            camera.camera = _pyrender_camera(K_i)
+            scene.set_pose(camera, inverse(T) @ _GL_FROM_CV)
+            depths.append(renderer.render(scene, pyrender.RenderFlags.DEPTH_ONLY).astype(np.float32))
+    finally:
+        renderer.delete()
+    return np.stack(depths)
+
+
 def write_obj(mesh: trimesh.Trimesh, path: Path) -> None:
     """Write a textured mesh as OBJ + MTL + PNG texture (faster than trimesh's PNG encoding)."""
     path = Path(path)

@@ -1,0 +1,198 @@
+"""GATs: the OnePose 2D-3D matcher. Query keypoint descriptors are matched directly to 3D points, each point
+represented by its own descriptor plus a few of its track's 2D descriptors (the leaves of its graph).
+
+Layers: [aggregation, self, cross] x num_stages. Aggregation attends from each 3D point to its leaves
+(and itself); self and cross are linear (elu + 1) attention with an MLP merge, as in LoFTR / SuperGlue's
+attentional propagation. A final projection, L2 normalisation and a dual-softmax give the confidence matrix;
+mutual nearest neighbours above a threshold are the matches.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+
+
+@dataclass(frozen=True)
+class GATsConfig:
+    descriptor_dim: int = 64  # input descriptors (XFeat)
+    model_dim: int = 64
+    num_heads: int = 4
+    num_stages: int = 3
+    num_leaves: int = 8  # sampled track descriptors per 3D point
+    aggregation: bool = True  # False: mean descriptors + self/cross layers only (the paper's ablation)
+    temperature: float = 0.1
+    match_threshold: float = 0.2
+
+
+class LinearAttention(nn.Module):
+    """O(N) attention with the elu + 1 feature map (Katharopoulos et al., used by LoFTR and OnePose)."""
+
+    def forward(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        # q (B, N, H, d), k and v (B, S, H, d)
+        q, k = F.elu(q) + 1, F.elu(k) + 1
+        kv = torch.einsum("bshd,bshv->bhdv", k, v / v.shape[1])
+        normaliser = 1 / (torch.einsum("bnhd,bhd->bnh", q, k.sum(1)) + 1e-6)
+        return torch.einsum("bnhd,bhdv,bnh->bnhv", q, kv, normaliser) * v.shape[1]
+
+
+class Propagation(nn.Module):
+    """x <- x + MLP([x, attention(x, source)]): one self (source = x) or cross layer."""
+
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        self.num_heads = num_heads
+        self.q, self.k, self.v = (nn.Linear(dim, dim, bias=False) for _ in range(3))
+        self.merge = nn.Linear(dim, dim, bias=False)
+        self.attention = LinearAttention()
+        self.mlp = nn.Sequential(nn.Linear(2 * dim, 2 * dim, bias=False), nn.LayerNorm(2 * dim), nn.ReLU(), nn.Linear(2 * dim, dim, bias=False))
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
+        b, h = x.shape[0], self.num_heads
+        q = self.q(x).view(b, -1, h, x.shape[-1] // h)
+        k = self.k(source).view(b, -1, h, x.shape[-1] // h)
+        v = self.v(source).view(b, -1, h, x.shape[-1] // h)
+        message = self.norm(self.merge(self.attention(q, k, v).reshape(b, -1, x.shape[-1])))
+        return x + self.mlp(torch.cat([x, message], -1))
+
+
+class Aggregation(nn.Module):
+    """Each 3D point attends over itself and its leaves (padded leaves masked out), then a residual MLP."""
+
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        self.num_heads = num_heads
+        self.q, self.k, self.v = (nn.Linear(dim, dim, bias=False) for _ in range(3))
+        self.mlp = nn.Sequential(nn.Linear(2 * dim, 2 * dim, bias=False), nn.LayerNorm(2 * dim), nn.ReLU(), nn.Linear(2 * dim, dim, bias=False))
+
+    def forward(self, points: torch.Tensor, leaves: torch.Tensor, leaf_mask: torch.Tensor) -> torch.Tensor:
+        # points (B, M, D), leaves (B, M, L, D), leaf_mask (B, M, L) True for real leaves
+        b, m, d = points.shape
+        h = self.num_heads
+        nodes = torch.cat([points[:, :, None], leaves], 2)  # the point itself is always a valid node
+        mask = torch.cat([torch.ones_like(leaf_mask[..., :1]), leaf_mask], -1)
+        q = self.q(points).view(b, m, h, d // h)
+        k = self.k(nodes).view(b, m, -1, h, d // h)
+        v = self.v(nodes).view(b, m, -1, h, d // h)
+        scores = torch.einsum("bmhd,bmlhd->bmhl", q, k) / (d // h) ** 0.5
+        scores = scores.masked_fill(~mask[:, :, None], float("-inf"))
+        message = torch.einsum("bmhl,bmlhd->bmhd", scores.softmax(-1), v).reshape(b, m, d)
+        return points + self.mlp(torch.cat([points, message], -1))
+
+
+def dual_softmax(similarity: torch.Tensor) -> torch.Tensor:
+    """Confidence = softmax over query keypoints x softmax over 3D points, for (..., N, M) similarities.
+
+    One exp serves both softmaxes (the strided column softmax alone costs more than the rest of the model);
+    this is stable for similarities of unit vectors over a temperature (range 2 / temperature)."""
+    e = (similarity - similarity.amax((-2, -1), keepdim=True)).exp()
+    return e * e / (e.sum(-1, keepdim=True) * e.sum(-2, keepdim=True))
+
+
+class GATs(nn.Module):
+    def __init__(self, config: GATsConfig = GATsConfig()):
+        super().__init__()
+        self.config = config
+        c = config
+        self.input_2d = nn.Linear(c.descriptor_dim, c.model_dim)
+        self.input_3d = nn.Linear(c.descriptor_dim, c.model_dim)  # points and leaves share the 3D side's input map
+        self.stages = nn.ModuleList()
+        for _ in range(c.num_stages):
+            stage = nn.ModuleDict({"self": Propagation(c.model_dim, c.num_heads), "cross": Propagation(c.model_dim, c.num_heads)})
+            if c.aggregation:
+                stage["aggregation"] = Aggregation(c.model_dim, c.num_heads)
+            self.stages.append(stage)
+        self.output_2d = nn.Linear(c.model_dim, c.model_dim)
+        self.output_3d = nn.Linear(c.model_dim, c.model_dim)
+        self.start_as_identity()
+
+    def start_as_identity(self) -> None:
+        """Initialise to match with the raw descriptors (Avg + NN through a dual-softmax): identity input and
+        output maps, and each residual block's last layer at zero. Training then starts from the baseline
+        instead of from random similarities, which a CPU training budget cannot afford to unlearn."""
+        for layer in (self.input_2d, self.input_3d, self.output_2d, self.output_3d):
+            nn.init.zeros_(layer.bias)
+            nn.init.zeros_(layer.weight)
+            n = min(layer.weight.shape)
+            layer.weight.data[:n, :n] = torch.eye(n)
+        for module in self.modules():
+            if isinstance(module, (Propagation, Aggregation)):
+                nn.init.zeros_(module.mlp[-1].weight)
+
+    def forward(self, query: torch.Tensor, points: torch.Tensor, leaves: torch.Tensor, leaf_mask: torch.Tensor) -> torch.Tensor:
+        """query (B, N, Din) keypoint descriptors; points (B, M, Din) mean track descriptors; leaves (B, M, L, Din)
+        with leaf_mask (B, M, L). Returns the (B, N, M) dual-softmax confidence matrix."""
+        x2d, x3d = self.input_2d(query), self.input_3d(points)
+        leaves = self.input_3d(leaves)
+        for stage in self.stages:
+            if "aggregation" in stage:
+                x3d = stage["aggregation"](x3d, leaves, leaf_mask)
+            x2d, x3d = stage["self"](x2d, x2d), stage["self"](x3d, x3d)
+            x2d, x3d = stage["cross"](x2d, x3d), stage["cross"](x3d, x2d)
+        f2d = F.normalize(self.output_2d(x2d), dim=-1)
+        f3d = F.normalize(self.output_3d(x3d), dim=-1)
+        return dual_softmax(torch.einsum("bnd,bmd->bnm", f2d, f3d) / self.config.temperature)
+
+
+def sample_leaves(track_offsets: np.ndarray, track_descriptors: np.ndarray, num_leaves: int, rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(P, L, D) leaf descriptors and (P, L) mask: up to num_leaves track descriptors per point, zero-padded.
+
+    rng None takes evenly spaced track members (deterministic, for inference); else a random subset (training)."""
+    lengths = np.diff(track_offsets)
+    count = np.minimum(lengths, num_leaves)
+    slots = np.arange(num_leaves)
+    mask = slots[None] < count[:, None]
+    if rng is None:
+        members = slots[None] * lengths[:, None] // np.maximum(count[:, None], 1)
+    else:  # random keys, members past the track's end sorted last
+        keys = rng.random((len(lengths), max(int(lengths.max(initial=0)), num_leaves)))
+        keys[np.arange(keys.shape[1])[None] >= lengths[:, None]] = 2.0
+        members = np.argsort(keys, axis=1)[:, :num_leaves]
+    index = track_offsets[:-1, None] + np.where(mask, members, 0)
+    leaves = np.zeros((len(lengths), num_leaves, track_descriptors.shape[1]), np.float32)
+    leaves[mask] = track_descriptors[index[mask]]
+    return leaves, mask
+
+
+def mutual_matches(confidence: torch.Tensor, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 2) mutual-argmax index pairs of a (N, M) confidence matrix above threshold, and their confidences."""
+    if confidence.numel() == 0:
+        return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
+    best_point = confidence.argmax(1)
+    best_query = confidence.argmax(0)
+    rows = torch.arange(confidence.shape[0])
+    scores = confidence[rows, best_point]
+    keep = (best_query[best_point] == rows) & (scores > threshold)
+    return torch.stack([rows[keep], best_point[keep]], 1).numpy(), scores[keep].numpy()
+
+
+def save_model(model: GATs, path: Path | str, extra: dict | None = None) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    metadata = {"config": json.dumps(asdict(model.config)), "info": json.dumps(extra or {})}
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(path), metadata=metadata)
+    return path
+
+
+def load_model(path: Path | str) -> GATs:
+    """Weights from safetensors (no pickle); the architecture comes from the file's metadata."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: GATs weights not found")
+    with safe_open(str(path), "pt") as f:
+        config = GATsConfig(**json.loads(f.metadata()["config"]))
+    model = GATs(config)
+    model.load_state_dict(load_file(str(path)))
+    return model.eval()

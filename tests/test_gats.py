@@ -1,0 +1,215 @@
+"""GATs matcher: model shapes and masking, dual-softmax, GT assignment, training, shipped weights."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from onepose import geometry
+from onepose.bundle import load_bundle, save_bundle
+from onepose.features import Features
+from onepose.gats import WEIGHTS_DIR, GATs, GATsConfig, dual_softmax, load_model, mutual_matches, sample_leaves, save_model
+from onepose.gats_data import assign_ground_truth, visible_points
+from onepose.mapping import MappingConfig, build_bundle
+from onepose.matchers import KMeansNNMatcher, load_matcher
+from onepose.pair_matching import PairMatcherConfig
+from onepose.readers import read_scan
+from onepose.synthetic import render_demo
+from onepose.train_gats import Sample, focal_loss, to_tensors
+
+SMALL = GATsConfig(model_dim=32, num_heads=2, num_stages=2, num_leaves=4)
+
+
+def randomized(model: GATs) -> GATs:
+    """A model with random weights everywhere (the identity initialisation would hide the leaves' effect)."""
+    torch.manual_seed(1)
+    for param in model.parameters():
+        torch.nn.init.normal_(param, std=0.2)
+    return model.eval()
+
+
+def random_inputs(n: int = 50, m: int = 40, leaves: int = 4, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    q = torch.nn.functional.normalize(torch.randn(1, n, 64, generator=g), dim=-1)
+    p = torch.nn.functional.normalize(torch.randn(1, m, 64, generator=g), dim=-1)
+    lv = torch.nn.functional.normalize(torch.randn(1, m, leaves, 64, generator=g), dim=-1)
+    mask = torch.rand(1, m, leaves, generator=g) > 0.4
+    return q, p, lv, mask
+
+
+def test_model_output_shape_and_range():
+    model = randomized(GATs(SMALL))
+    q, p, lv, mask = random_inputs()
+    with torch.no_grad():
+        c = model(q, p, lv, mask)
+    assert c.shape == (1, 50, 40)
+    assert torch.all(c >= 0) and torch.all(c <= 1)
+
+
+@pytest.mark.parametrize("aggregation", [True, False])
+def test_padded_leaves_do_not_change_the_output(aggregation):
+    model = randomized(GATs(GATsConfig(**{**SMALL.__dict__, "aggregation": aggregation})))
+    q, p, lv, mask = random_inputs()
+    garbage = lv.clone()
+    garbage[~mask] = 1e3 * torch.randn(int((~mask).sum()), 64)
+    with torch.no_grad():
+        assert torch.allclose(model(q, p, lv, mask), model(q, p, garbage, mask), atol=1e-6)
+
+
+def test_real_leaves_change_the_output():
+    model = randomized(GATs(SMALL))
+    q, p, lv, mask = random_inputs()
+    mask[:] = True
+    other = torch.nn.functional.normalize(torch.randn_like(lv), dim=-1)
+    with torch.no_grad():
+        assert not torch.allclose(model(q, p, lv, mask), model(q, p, other, mask))
+
+
+def test_dual_softmax_is_the_product_of_row_and_column_softmaxes():
+    sim = torch.randn(2, 30, 20) * 4
+    c = dual_softmax(sim)
+    assert torch.allclose(c, sim.softmax(-1) * sim.softmax(-2), atol=1e-6)
+    # each row's and each column's confidences are at most a probability distribution
+    assert torch.all(c.sum(-1) <= 1 + 1e-5) and torch.all(c.sum(-2) <= 1 + 1e-5)
+    # a dominant entry wins its row and its column
+    sim = torch.zeros(1, 5, 6)
+    sim[0, 2, 4] = 10
+    assert dual_softmax(sim)[0].argmax() == 2 * 6 + 4
+
+
+def test_mutual_matches_need_agreement_and_threshold():
+    c = torch.tensor([[0.9, 0.05, 0.0], [0.8, 0.1, 0.05], [0.0, 0.0, 0.3]])
+    matches, scores = mutual_matches(c, 0.2)
+    assert matches.tolist() == [[0, 0], [2, 2]]  # row 1's best column prefers row 0; row 2 passes 0.2
+    assert mutual_matches(c, 0.5)[0].tolist() == [[0, 0]]
+
+
+def test_sample_leaves_pads_and_masks():
+    offsets = np.array([0, 2, 7, 7 + 12])
+    desc = np.arange(19 * 3, dtype=np.float32).reshape(19, 3)
+    leaves, mask = sample_leaves(offsets, desc, 4)
+    assert leaves.shape == (3, 4, 3) and mask.tolist() == [[True, True, False, False], [True] * 4, [True] * 4]
+    assert np.all(leaves[0, 2:] == 0)
+    assert leaves[0, :2].tolist() == desc[:2].tolist()
+    # deterministic members are spread over the whole track; random ones are distinct members of it
+    assert {tuple(r) for r in leaves[2]} <= {tuple(r) for r in desc[7:19]} and leaves[2, 0, 0] != leaves[2, 3, 0]
+    rand, rmask = sample_leaves(offsets, desc, 4, np.random.default_rng(0))
+    assert (rmask == mask).all()
+    members = {tuple(r) for r in rand[1]}
+    assert len(members) == 4 and members <= {tuple(r) for r in desc[2:7]}
+
+
+def test_ground_truth_assignment_on_a_known_case():
+    # a plane of points at z = 1 m in front of a camera; the second half hidden behind a nearer surface
+    K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
+    T = np.eye(4)
+    xy = np.stack(np.meshgrid(np.linspace(-0.3, 0.3, 5), np.linspace(-0.3, 0.3, 5)), -1).reshape(-1, 2)
+    points = np.concatenate([xy, np.ones((25, 1))], 1)
+    depth = np.ones((100, 100), np.float32)
+    depth[:, 50:] = 0.5  # right half of the image sees a surface at 0.5 m: points there are occluded
+    visible = visible_points(points, K, T, depth, tolerance=0.015)
+    uv, _ = geometry.project(K, T, points)
+    assert visible.tolist() == (uv[:, 0] < 49.5).tolist()
+    # keypoints: exact hits of points 0 and 1 (visible), a 2.5 px offset of point 5, one far from all,
+    # and one on an occluded point
+    occluded = int(np.flatnonzero(~visible)[0])
+    keypoints = np.array([uv[0], uv[1], uv[5] + [2.5, 0], [3.0, 97.0], uv[occluded]])
+    assignment = assign_ground_truth(keypoints, uv, visible, radius=3.0)
+    assert assignment.tolist() == [0, 1, 5, -1, -1]
+    assert assign_ground_truth(keypoints, uv, visible, radius=2.0).tolist() == [0, 1, -1, -1, -1]
+
+
+def test_focal_loss_prefers_confident_correct_matches():
+    assignment = torch.tensor([0, 1, -1])
+    good = torch.tensor([[0.9, 0.01], [0.01, 0.9], [0.01, 0.01]])
+    bad = torch.tensor([[0.01, 0.9], [0.9, 0.01], [0.5, 0.01]])
+    assert focal_loss(good, assignment, 0.5, 2.0) < focal_loss(bad, assignment, 0.5, 2.0)
+
+
+def test_a_tiny_training_run_lowers_the_loss():
+    """Matched keypoints' descriptors are a fixed rotation of their point's plus noise: raw similarities fail,
+    the model must learn the map."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    rotation = np.linalg.qr(rng.standard_normal((64, 64)))[0].astype(np.float32)
+    model = GATs(SMALL)
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+
+    def sample() -> Sample:
+        m, n = 30, 40
+        points = rng.standard_normal((m, 64)).astype(np.float32)
+        points /= np.linalg.norm(points, axis=1, keepdims=True)
+        assignment = np.full(n, -1)
+        assignment[:20] = rng.permutation(m)[:20]
+        query = rng.standard_normal((n, 64)).astype(np.float32)
+        query[:20] = points[assignment[:20]] @ rotation + 0.3 * query[:20] / 8
+        query /= np.linalg.norm(query, axis=1, keepdims=True)
+        leaves = np.repeat(points[:, None], 4, 1)
+        return Sample(query, points, leaves, np.ones((m, 4), bool), assignment)
+
+    fixed = [sample() for _ in range(4)]
+
+    def loss_of(s: Sample) -> torch.Tensor:
+        return focal_loss(model(*to_tensors(s, torch.device("cpu")))[0], torch.from_numpy(s.assignment), 0.5, 2.0)
+
+    with torch.no_grad():
+        before = float(sum(loss_of(s) for s in fixed))
+    for _ in range(60):
+        loss = loss_of(sample())
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        after = float(sum(loss_of(s) for s in fixed))
+    assert after < 0.5 * before
+
+
+def test_save_and_load_round_trip(tmp_path):
+    model = randomized(GATs(SMALL))
+    path = save_model(model, tmp_path / "m.safetensors", {"note": "test"})
+    loaded = load_model(path)
+    assert loaded.config == SMALL
+    q, p, lv, mask = random_inputs()
+    with torch.no_grad():
+        assert torch.equal(model(q, p, lv, mask), loaded(q, p, lv, mask))
+    with pytest.raises(FileNotFoundError):
+        load_model(tmp_path / "missing.safetensors")
+
+
+@pytest.mark.parametrize("variant", ["gats", "avg-attn"])
+def test_shipped_weights_load_and_infer_deterministically(variant):
+    path = WEIGHTS_DIR / f"{variant}_xfeat.safetensors"
+    assert path.is_file(), f"{path} must ship with the repository"
+    model = load_model(path)
+    assert model.config.aggregation == (variant == "gats")
+    q, p, lv, mask = random_inputs(200, 300, model.config.num_leaves)
+    with torch.no_grad():
+        assert torch.equal(model(q, p, lv, mask), model(q, p, lv, mask))
+
+
+def tiny_bundle_features(bundle, image: int) -> Features:
+    s = bundle.image_slice(image)
+    d = bundle.descriptors[s].astype(np.float32)
+    return Features(bundle.keypoints[s], d, np.ones(len(d), np.float32), (512, 512))
+
+
+def test_learned_and_kmeans_matchers_on_a_mapping_image(demo_bundle_path):
+    """A mapping image's own keypoints must mostly match the points their tracks built."""
+    bundle = load_bundle(demo_bundle_path)
+    features = tiny_bundle_features(bundle, 5)
+    truth = bundle.keypoint_point3d[bundle.image_slice(5)]
+    for matcher in (load_matcher("gats", "xfeat"), KMeansNNMatcher()):
+        corr = matcher(features, bundle)
+        assert len(corr) > 20
+        assert (truth[corr.keypoint_ids] == corr.point_ids).mean() > 0.5
+    with pytest.raises(ValueError, match="xfeat"):
+        load_matcher("gats", "sift")
+
+
+@pytest.fixture(scope="module")
+def demo_bundle_path(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("gats_demo")
+    scan_dir, _ = render_demo(root, seed=3, n_scan=16, n_query=1)
+    bundle = build_bundle(read_scan(scan_dir), MappingConfig(pair_matcher=PairMatcherConfig("nn")))
+    return save_bundle(bundle, root / "bundle.safetensors")
