@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from . import geometry
 from .bundle import Bundle
-from .features import FeatureConfig, load_extractor
+from .features import FeatureConfig, Features, load_extractor
 from .matchers import Correspondences, load_matcher
 from .pnp import PnPConfig, solve_pnp
 
@@ -19,6 +19,17 @@ class LocalizeConfig:
     crop_size: int = 512
     pnp: PnPConfig = field(default_factory=PnPConfig)
     min_matches: int = 6
+    # Test-time rotation search: quarter turns of the crop to try, keeping the one with the most 2D-3D matches.
+    # XFeat descriptors are not rotation invariant; (0, 1, 2, 3) covers objects turned in the image at 4x the
+    # feature and matching cost.
+    rotations: tuple[int, ...] = (0,)
+
+
+def unrotate_keypoints(keypoints: np.ndarray, turns: int, size: int) -> np.ndarray:
+    """Keypoints of np.rot90(crop, turns) (counter-clockwise quarter turns of a size x size crop) in crop pixels."""
+    for _ in range(turns % 4):
+        keypoints = np.stack([size - 1 - keypoints[:, 1], keypoints[:, 0]], 1)
+    return keypoints
 
 
 @dataclass
@@ -32,6 +43,8 @@ class LocalizationResult:
     crop_box: np.ndarray  # [x0, y0, x1, y1] in the original image
     timings_ms: dict[str, float]
     correspondences: Correspondences | None = None
+    keypoints_image: np.ndarray | None = None  # (M, 2) matched keypoints in original-image pixels, as correspondences
+    inliers: np.ndarray | None = None  # (M,) bool PnP inlier mask over correspondences
 
     @property
     def success(self) -> bool:
@@ -52,6 +65,8 @@ class Localizer:
         self.config = config
         self.extractor = load_extractor(FeatureConfig(**bundle.meta["features"]))
         self.matcher = load_matcher(method, bundle.feature_name)
+        if not config.rotations:
+            raise ValueError("LocalizeConfig.rotations needs at least one quarter-turn count, e.g. (0,)")
 
     def __call__(self, image: np.ndarray, K: np.ndarray, box2d: np.ndarray | None = None) -> LocalizationResult:
         """box2d: [x0, y0, x1, y1] of the object in `image`; None localizes in the full frame."""
@@ -66,17 +81,33 @@ class Localizer:
 
         size = self.config.crop_size
         box = full_frame_box(image.shape) if box2d is None else geometry.square_box(np.asarray(box2d, float))
-        crop, K_crop, _ = geometry.crop(image, K, box, (size, size))
+        crop, K_crop, A = geometry.crop(image, K, box, (size, size))
         lap("crop")
-        features = self.extractor(crop)
-        lap("features")
-        corr = self.matcher(features, self.bundle)
-        lap("matching")
-        status, T, inliers, error = "too_few_matches", None, 0, None
+        features, corr = self.match_best_rotation(crop, timings)
+        tick = time.perf_counter()
+        status, T, inliers, error = "too_few_matches", None, np.zeros(len(corr), bool), None
         if len(corr) >= self.config.min_matches:
             result = solve_pnp(features.keypoints[corr.keypoint_ids], self.bundle.points3d[corr.point_ids], K_crop, (size, size), self.config.pnp)
-            T, inliers, error = result.T_cam_obj, result.num_inliers, result.reprojection_error
+            T, inliers, error = result.T_cam_obj, result.inliers, result.reprojection_error
             status = "ok" if T is not None else "pnp_failed"
         lap("pnp")
+        # crop pixels -> image pixels (the crop is an axis-aligned scale + shift), e.g. for optical flow
+        keypoints_image = (features.keypoints[corr.keypoint_ids] - A[:2, 2]) / np.diag(A)[:2]
         timings["total"] = (time.perf_counter() - t0) * 1000
-        return LocalizationResult(T, status, len(features), len(corr), inliers, error, box, timings, corr)
+        return LocalizationResult(T, status, len(features), len(corr), int(inliers.sum()), error, box, timings, corr, keypoints_image, inliers)
+
+    def match_best_rotation(self, crop: np.ndarray, timings: dict[str, float]) -> tuple[Features, Correspondences]:
+        timings["features"] = timings["matching"] = 0.0
+        best: tuple[Features, Correspondences] | None = None
+        for turns in self.config.rotations:
+            t0 = time.perf_counter()
+            features = self.extractor(np.ascontiguousarray(np.rot90(crop, turns)) if turns % 4 else crop)
+            if turns % 4:
+                features = replace(features, keypoints=unrotate_keypoints(features.keypoints, turns, crop.shape[0]).astype(np.float32))
+            t1 = time.perf_counter()
+            corr = self.matcher(features, self.bundle)
+            timings["features"] += (t1 - t0) * 1000
+            timings["matching"] += (time.perf_counter() - t1) * 1000
+            if best is None or len(corr) > len(best[1]):
+                best = (features, corr)
+        return best  # type: ignore[return-value]  # rotations is non-empty (checked in __init__)

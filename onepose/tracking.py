@@ -1,0 +1,360 @@
+"""Pose tracking of one object in one stream: estimator keyframes, optical flow in between, online map, window BA.
+
+Per frame: the previous frame's points (keyframe inliers with their bundle 3D points, plus points of
+the online map) are followed by pyramidal Lucas-Kanade (forward-backward checked) and the pose comes
+from PnP against their 3D points; this costs a few milliseconds instead of the estimator's hundred.
+Every few frames the estimator runs in the tracked pose's box; its inliers, the tracked points and
+points triangulated between the last two keyframes inside the object's 3D box go into a sliding-window
+bundle adjustment (pycolmap; bundle points fixed, so the object frame cannot drift). Sanity checks
+(inliers, reprojection error, pose jump) send the tracker back to the estimator: first in the last
+pose's box (or the client's box), then the bundle-only detector over the whole frame.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import pycolmap
+
+from . import geometry
+from .bundle import Bundle
+from .detection import Detection, Detector, DetectorConfig
+from .localize import LocalizationResult, LocalizeConfig, Localizer
+from .mapping import object_crop_box
+from .pnp import PnPConfig, solve_pnp
+
+STATES = ("tracked", "estimated", "lost")
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    localize: LocalizeConfig = field(default_factory=LocalizeConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    keyframe_interval: int = 10  # tracked frames between estimator keyframes
+    min_keyframe_inliers: int = 15  # estimator poses with fewer inliers start or refresh no track
+    max_keyframe_jump_deg: float = 10.0  # an estimate this far from the tracked pose is rejected as keyframe
+    max_keyframe_jump_diameters: float = 0.3  # likewise for translation, in object diameters
+    # optical flow
+    lk_window: int = 21
+    lk_levels: int = 3
+    max_flow_error_px: float = 1.0  # forward-backward disagreement
+    max_points: int = 500
+    # tracked pose sanity checks
+    pnp_threshold_px: float = 3.0  # full-image pixels
+    min_track_inliers: int = 12
+    min_inlier_ratio: float = 0.5
+    max_reprojection_px: float = 2.0
+    max_jump_deg: float = 10.0  # per frame
+    max_jump_diameters: float = 0.25  # per frame
+    # online map and bundle adjustment
+    new_corners: int = 150  # candidate corners per keyframe inside the projected 3D box
+    min_parallax_deg: float = 2.0
+    max_triangulation_px: float = 2.0
+    ba_window: int = 10  # keyframes
+    ba_loss_scale_px: float = 2.0  # Cauchy loss: outliers in the window barely pull
+
+
+@dataclass
+class TrackResult:
+    T_cam_obj: np.ndarray | None
+    state: str  # tracked | estimated | lost
+    box: np.ndarray | None  # tight box of the projected 3D box of the pose, else the last box tried
+    num_inliers: int
+    timings_ms: dict[str, float]
+    detection: Detection | None = None  # when the detector ran on this frame
+    num_map_points: int = 0  # online map points triangulated in this track
+
+    @property
+    def success(self) -> bool:
+        return self.T_cam_obj is not None
+
+
+@dataclass
+class Keyframe:
+    T_cam_obj: np.ndarray
+    K: np.ndarray
+    image_size: tuple[int, int]  # (width, height)
+    uv: list[np.ndarray]  # observations, full-image pixels
+    point_ids: list[np.ndarray]  # ids into the tracker's map: < P bundle points, >= P online points
+
+
+@dataclass
+class TrackedPoints:
+    """Points followed frame to frame. point_ids -1: a candidate corner, not triangulated yet."""
+
+    uv: np.ndarray  # (N, 2) float32, in the last frame
+    point_ids: np.ndarray  # (N,) int64
+    origin_uv: np.ndarray  # (N, 2) where a candidate was first seen, in the last keyframe
+
+    @staticmethod
+    def empty() -> TrackedPoints:
+        return TrackedPoints(np.zeros((0, 2), np.float32), np.zeros(0, np.int64), np.zeros((0, 2), np.float32))
+
+    def select(self, keep: np.ndarray) -> TrackedPoints:
+        return TrackedPoints(self.uv[keep], self.point_ids[keep], self.origin_uv[keep])
+
+    def __len__(self) -> int:
+        return len(self.uv)
+
+
+def pose_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(rotation degrees, translation metres) between two object-to-camera poses."""
+    return geometry.rotation_angle_deg(T_a[:3, :3], T_b[:3, :3]), float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
+
+
+class Tracker:
+    """Tracks one object through the frames of one stream; all state lives in the instance."""
+
+    def __init__(self, bundle: Bundle, method: str = "avg-nn", config: TrackerConfig = TrackerConfig()):
+        self.bundle = bundle
+        self.config = config
+        self.localizer = Localizer(bundle, method, config.localize)
+        self.detector = Detector(bundle, method, config.detector, config.localize.crop_size)
+        self.corners = bundle.box.corners()
+        self.diameter = float(np.linalg.norm(bundle.box.max - bundle.box.min))
+        self.flow_params = dict(
+            winSize=(config.lk_window, config.lk_window), maxLevel=config.lk_levels,
+            criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03),
+        )
+        self.track_pnp = PnPConfig(threshold_px=config.pnp_threshold_px, max_iterations=1000, min_inliers=config.min_track_inliers)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the stream: the next frame starts from the estimator."""
+        self.T_cam_obj: np.ndarray | None = None
+        self.last_box: np.ndarray | None = None
+        self._new_track()
+
+    def _new_track(self) -> None:
+        self.prev_gray: np.ndarray | None = None
+        self.points = TrackedPoints.empty()
+        self.keyframes: deque[Keyframe] = deque(maxlen=self.config.ba_window)
+        self.online_xyz = np.zeros((0, 3))
+        self.frames_since_keyframe = 0
+
+    def xyz(self, point_ids: np.ndarray) -> np.ndarray:
+        P = len(self.bundle.points3d)
+        out = np.empty((len(point_ids), 3))
+        bundle_ids = point_ids < P
+        out[bundle_ids] = self.bundle.points3d[point_ids[bundle_ids]]
+        out[~bundle_ids] = self.online_xyz[point_ids[~bundle_ids] - P]
+        return out
+
+    def __call__(self, image: np.ndarray, K: np.ndarray, box2d: np.ndarray | None = None) -> TrackResult:
+        """box2d: the client's box of the object, used instead of predicted or detected boxes when given."""
+        t0 = time.perf_counter()
+        timings: dict[str, float] = {}
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+        state, num_inliers, detection = "lost", 0, None
+        if self.T_cam_obj is not None and self.prev_gray is not None and len(self.points):
+            T, num_inliers = self._track(gray, K, timings)
+            if T is not None:
+                self.T_cam_obj, state = T, "tracked"
+                self.frames_since_keyframe += 1
+                if self.frames_since_keyframe >= self.config.keyframe_interval:
+                    box = box2d if box2d is not None else object_crop_box(K, T, self.bundle.box)
+                    estimate = self._estimate(image, K, box, timings)
+                    if estimate is not None and self._agrees(estimate.T_cam_obj, T):
+                        num_inliers = self._add_keyframe(gray, K, estimate, timings)
+                        state = "estimated"
+                    else:  # keep tracking; retry at the next frame
+                        self.frames_since_keyframe = self.config.keyframe_interval - 1
+        if state == "lost":
+            state, num_inliers, detection = self._reinitialise(image, gray, K, box2d, timings)
+        self.prev_gray = gray
+        box = geometry.box_from_projection(K, self.T_cam_obj, self.corners) if state != "lost" else self.last_box
+        timings["total"] = (time.perf_counter() - t0) * 1000
+        return TrackResult(
+            self.T_cam_obj if state != "lost" else None, state, box, num_inliers, timings, detection, len(self.online_xyz)
+        )
+
+    # ------------------------------------------------------------------------------------------
+    # tracking
+    # ------------------------------------------------------------------------------------------
+
+    def _track(self, gray: np.ndarray, K: np.ndarray, timings: dict) -> tuple[np.ndarray | None, int]:
+        t0 = time.perf_counter()
+        p0 = self.points.uv.reshape(-1, 1, 2)
+        p1, status, _ = cv2.calcOpticalFlowPyrLK(self.prev_gray, gray, p0, None, **self.flow_params)
+        back, status_back, _ = cv2.calcOpticalFlowPyrLK(gray, self.prev_gray, p1, None, **self.flow_params)
+        p1, back = p1.reshape(-1, 2), back.reshape(-1, 2)
+        h, w = gray.shape
+        good = (
+            (status.ravel() == 1) & (status_back.ravel() == 1)
+            & (np.linalg.norm(back - self.points.uv, axis=1) < self.config.max_flow_error_px)
+            & (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] <= h - 1)
+        )
+        timings["flow"] = (time.perf_counter() - t0) * 1000
+        points = self.points.select(good)
+        points.uv = p1[good]
+        known = np.flatnonzero(points.point_ids >= 0)
+        result = solve_pnp(points.uv[known], self.xyz(points.point_ids[known]), K, (w, h), self.track_pnp)
+        timings["pnp"] = (time.perf_counter() - t0) * 1000 - timings["flow"]
+        if not self._plausible_track(result, len(known)):
+            return None, result.num_inliers
+        keep = np.ones(len(points), bool)
+        keep[known[~result.inliers]] = False  # known outliers leave; candidates stay until triangulated
+        self.points = points.select(keep)
+        return result.T_cam_obj, result.num_inliers
+
+    def _plausible_track(self, result, num_known: int) -> bool:
+        c = self.config
+        if result.T_cam_obj is None or result.num_inliers < c.min_track_inliers:
+            return False
+        if result.num_inliers < c.min_inlier_ratio * num_known or result.reprojection_error > c.max_reprojection_px:
+            return False
+        rot, trans = pose_change(result.T_cam_obj, self.T_cam_obj)
+        return rot <= c.max_jump_deg and trans <= c.max_jump_diameters * self.diameter
+
+    def _agrees(self, T_estimate: np.ndarray, T_tracked: np.ndarray) -> bool:
+        rot, trans = pose_change(T_estimate, T_tracked)
+        return rot <= self.config.max_keyframe_jump_deg and trans <= self.config.max_keyframe_jump_diameters * self.diameter
+
+    # ------------------------------------------------------------------------------------------
+    # estimator keyframes
+    # ------------------------------------------------------------------------------------------
+
+    def _estimate(self, image: np.ndarray, K: np.ndarray, box: np.ndarray, timings: dict) -> LocalizationResult | None:
+        result = self.localizer(image, K, box)
+        timings["estimate"] = timings.get("estimate", 0.0) + result.timings_ms["total"]
+        self.last_box = box
+        if not result.success or result.num_inliers < self.config.min_keyframe_inliers:
+            return None
+        return result
+
+    def _reinitialise(self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, box2d: np.ndarray | None, timings: dict):
+        """A fresh track from the estimator: the client's box, else the last pose's box, else a detection."""
+        self._new_track()
+        estimate, detection = None, None
+        if box2d is not None:
+            estimate = self._estimate(image, K, np.asarray(box2d, float), timings)
+        else:
+            if self.T_cam_obj is not None:
+                estimate = self._estimate(image, K, object_crop_box(K, self.T_cam_obj, self.bundle.box), timings)
+            if estimate is None:
+                detection = self.detector(image, K)
+                timings["detect"] = detection.timings_ms["total"]
+                if detection.success:
+                    estimate = self._estimate(image, K, geometry.square_box(detection.box), timings)
+        if estimate is None:
+            self.T_cam_obj = None
+            return "lost", 0, detection
+        self.T_cam_obj = estimate.T_cam_obj
+        return "estimated", self._add_keyframe(gray, K, estimate, timings), detection
+
+    def _add_keyframe(self, gray: np.ndarray, K: np.ndarray, estimate: LocalizationResult, timings: dict) -> int:
+        """Merge the estimate's inliers with the tracked points, triangulate, adjust the window, seed corners."""
+        t0 = time.perf_counter()
+        inliers = estimate.inliers
+        uv = estimate.keypoints_image[inliers].astype(np.float32)
+        ids = estimate.correspondences.point_ids[inliers].astype(np.int64)
+        tracked = self.points
+        # tracked points keep their identity unless the estimator re-found the same 3D point
+        known = (tracked.point_ids >= 0) & ~np.isin(tracked.point_ids, ids)
+        keyframe = Keyframe(estimate.T_cam_obj.copy(), K.copy(), gray.shape[::-1], [uv, tracked.uv[known]], [ids, tracked.point_ids[known]])
+        self.keyframes.append(keyframe)
+        new_uv, new_ids = self._triangulate(tracked.select(tracked.point_ids < 0), keyframe)
+        if len(self.keyframes) >= 2:
+            self._adjust_window()
+        self.T_cam_obj = keyframe.T_cam_obj
+        all_uv = np.concatenate([uv, tracked.uv[known], new_uv])
+        all_ids = np.concatenate([ids, tracked.point_ids[known], new_ids])
+        order = np.arange(len(all_uv))[: self.config.max_points]
+        candidates = self._corners(gray, K, keyframe.T_cam_obj, all_uv)
+        self.points = TrackedPoints(
+            np.concatenate([all_uv[order], candidates]).astype(np.float32),
+            np.concatenate([all_ids[order], np.full(len(candidates), -1, np.int64)]),
+            np.concatenate([all_uv[order], candidates]).astype(np.float32),
+        )
+        self.frames_since_keyframe = 0
+        timings["keyframe"] = (time.perf_counter() - t0) * 1000
+        return len(uv)
+
+    def _corners(self, gray: np.ndarray, K: np.ndarray, T: np.ndarray, existing: np.ndarray) -> np.ndarray:
+        """Corners inside the projected 3D box, away from points already tracked: candidates for the online map."""
+        if self.config.new_corners <= 0:
+            return np.zeros((0, 2), np.float32)
+        mask = np.zeros(gray.shape, np.uint8)
+        uv, depth = geometry.project(K, T, self.corners)
+        if depth.min() <= 0:
+            return np.zeros((0, 2), np.float32)
+        cv2.fillConvexPoly(mask, cv2.convexHull(uv.round().astype(np.int32)), 255)
+        for x, y in existing.round().astype(int):
+            cv2.circle(mask, (int(x), int(y)), 5, 0, -1)
+        corners = cv2.goodFeaturesToTrack(gray, self.config.new_corners, 0.01, 7, mask=mask)
+        return np.zeros((0, 2), np.float32) if corners is None else corners.reshape(-1, 2).astype(np.float32)
+
+    def _triangulate(self, candidates: TrackedPoints, keyframe: Keyframe) -> tuple[np.ndarray, np.ndarray]:
+        """Candidates followed since the previous keyframe -> online map points inside the 3D box."""
+        empty = np.zeros((0, 2), np.float32), np.zeros(0, np.int64)
+        if len(self.keyframes) < 2 or not len(candidates):
+            return empty
+        previous = self.keyframes[-2]
+        P0, P1 = previous.K @ previous.T_cam_obj[:3], keyframe.K @ keyframe.T_cam_obj[:3]
+        X = cv2.triangulatePoints(P0, P1, candidates.origin_uv.T.astype(np.float64), candidates.uv.T.astype(np.float64))
+        X = (X[:3] / X[3]).T
+        ok = np.isfinite(X).all(1) & self.bundle.box.contains(X)
+        for kf, uv in ((previous, candidates.origin_uv), (keyframe, candidates.uv)):
+            proj, depth = geometry.project(kf.K, kf.T_cam_obj, X)
+            ok &= (depth > 0) & (np.linalg.norm(proj - uv, axis=1) < self.config.max_triangulation_px)
+        rays0 = X - geometry.camera_center(previous.T_cam_obj)
+        rays1 = X - geometry.camera_center(keyframe.T_cam_obj)
+        cos = np.sum(rays0 * rays1, 1) / np.maximum(np.linalg.norm(rays0, axis=1) * np.linalg.norm(rays1, axis=1), 1e-12)
+        ok &= cos < np.cos(np.radians(self.config.min_parallax_deg))
+        if not ok.any():
+            return empty
+        ids = len(self.bundle.points3d) + len(self.online_xyz) + np.arange(int(ok.sum()))
+        self.online_xyz = np.concatenate([self.online_xyz, X[ok]])
+        previous.uv.append(candidates.origin_uv[ok])
+        previous.point_ids.append(ids)
+        keyframe.uv.append(candidates.uv[ok])
+        keyframe.point_ids.append(ids)
+        return candidates.uv[ok], ids
+
+    def _adjust_window(self) -> None:
+        """pycolmap BA over the window's keyframe poses and online points; bundle points stay fixed."""
+        rec = pycolmap.Reconstruction()
+        config = pycolmap.BundleAdjustmentConfig()
+        P = len(self.bundle.points3d)
+        tracks: dict[int, list[tuple[int, int]]] = {}
+        for image_id, kf in enumerate(self.keyframes, start=1):
+            (w, h), K = kf.image_size, kf.K
+            rec.add_camera_with_trivial_rig(
+                pycolmap.Camera(model="PINHOLE", width=w, height=h, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera_id=image_id)
+            )
+            uv, ids = np.concatenate(kf.uv).astype(np.float64), np.concatenate(kf.point_ids)
+            image = pycolmap.Image(name=str(image_id), keypoints=uv, camera_id=image_id, image_id=image_id)
+            rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(kf.T_cam_obj[:3, :3]), kf.T_cam_obj[:3, 3]))
+            config.add_image(image_id)
+            config.set_constant_cam_intrinsics(image_id)
+            for k, pid in enumerate(ids.tolist()):
+                tracks.setdefault(pid, []).append((image_id, k))
+        colmap_ids = {}
+        for pid, elements in tracks.items():
+            if len(elements) < 2:
+                continue  # a point seen once constrains nothing (and pycolmap refuses it)
+            track = pycolmap.Track()
+            for image_id, k in elements:
+                track.add_element(image_id, k)
+            xyz = self.bundle.points3d[pid] if pid < P else self.online_xyz[pid - P]
+            colmap_ids[pid] = rec.add_point3D(np.asarray(xyz, np.float64), track)
+            (config.add_constant_point if pid < P else config.add_variable_point)(colmap_ids[pid])
+        options = pycolmap.BundleAdjustmentOptions()
+        options.print_summary = False
+        options.refine_focal_length = False
+        options.refine_extra_params = False
+        options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+        options.ceres.loss_function_scale = self.config.ba_loss_scale_px
+        options.ceres.solver_options.max_num_iterations = 20
+        pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+        for image_id, kf in enumerate(self.keyframes, start=1):
+            T = np.eye(4)
+            T[:3] = rec.image(image_id).cam_from_world().matrix()
+            kf.T_cam_obj = T
+        for pid, colmap_id in colmap_ids.items():
+            if pid >= P:
+                self.online_xyz[pid - P] = rec.point3D(colmap_id).xyz
