@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from lmo import NAMES, default_root  # noqa: E402
 
 from onepose.bundle import load_bundle  # noqa: E402
-from onepose.evaluate import EvalConfig, evaluate, machine_info, parse_method  # noqa: E402
+from onepose.evaluate import EvalConfig, evaluate, machine_info, parse_method, results_table  # noqa: E402
 from onepose.gats_data import TrainingDataConfig, object_seed, render_object_scans  # noqa: E402
 from onepose.mapping import MappingConfig  # noqa: E402
 from onepose.pair_matching import PairMatcherConfig  # noqa: E402
@@ -55,19 +55,28 @@ def synthetic_objects(data: Path, count: int) -> list[tuple[str, Path]]:
 
 
 def run(out: Path, map_seq, query, methods: list[str], dataset: dict, bundle_dir: Path | None) -> None:
+    """Evaluate the methods not yet in out/results.json, against the bundles of earlier runs when present."""
     path = out / "results.json"
-    if path.is_file() and set(methods) <= set(json.loads(path.read_text())["methods"]):
+    previous = json.loads(path.read_text()) if path.is_file() else {"methods": {}, "mapping": {}}
+    done = previous["methods"]
+    missing = [m for m in methods if m not in done]
+    if not missing:
         print(f"{out}: done already")
         return
     bundles = {}
-    for feature in {parse_method(m)[0] for m in methods}:
-        # prebuilt maps of the same mapping config (e.g. bench/lmo.py --pair-matcher nn) save the mapping time
-        prebuilt = (bundle_dir / f"{feature}.safetensors") if bundle_dir else None
-        if prebuilt is not None and prebuilt.is_file():
-            bundles[feature] = load_bundle(prebuilt)
+    for feature in {parse_method(m)[0] for m in missing}:
+        # the map an earlier run of this object used, or prebuilt maps of the same mapping config
+        for folder in (out / "bundles", bundle_dir):
+            if folder is not None and (folder / f"{feature}.safetensors").is_file():
+                bundles[feature] = load_bundle(folder / f"{feature}.safetensors")
+                break
     t0 = time.perf_counter()
-    evaluate(map_seq, query, EvalConfig(methods=methods, box="gt", mapping=MAPPING, num_overlays=4), out, dataset, bundles)
-    print(f"{out}: {time.perf_counter() - t0:.0f} s", flush=True)
+    results = evaluate(map_seq, query, EvalConfig(methods=missing, box="gt", mapping=MAPPING, num_overlays=4), out, dataset, bundles)
+    results["methods"] = {**done, **results["methods"]}
+    results["mapping"] = {**previous["mapping"], **results["mapping"]}
+    path.write_text(json.dumps(results, indent=1, default=float))
+    (out / "results.md").write_text(results_table(results) + "\n")
+    print(f"{out}: {missing} in {time.perf_counter() - t0:.0f} s", flush=True)
 
 
 def rows_of(folder: Path, methods: list[str], label) -> tuple[list[dict], dict[str, list[dict]]]:

@@ -30,7 +30,7 @@ class GATsConfig:
     num_stages: int = 3
     num_leaves: int = 8  # sampled track descriptors per 3D point
     aggregation: bool = True  # False: mean descriptors + self/cross layers only (the paper's ablation)
-    temperature: float = 0.1
+    temperature: float = 0.05  # with identity initialisation this already beats Avg + NN on validation F1
     match_threshold: float = 0.2
 
 
@@ -93,10 +93,12 @@ class Aggregation(nn.Module):
 def dual_softmax(similarity: torch.Tensor) -> torch.Tensor:
     """Confidence = softmax over query keypoints x softmax over 3D points, for (..., N, M) similarities.
 
-    One exp serves both softmaxes (the strided column softmax alone costs more than the rest of the model);
-    this is stable for similarities of unit vectors over a temperature (range 2 / temperature)."""
+    One exp against the global maximum serves both softmaxes (torch's softmax over the strided dim -2 alone
+    costs more than the rest of the model on a CPU). Exact while the similarity range stays within ~80
+    (unit vectors over a temperature >= 0.025); beyond, far-off rows or columns underflow to zero confidence."""
     e = (similarity - similarity.amax((-2, -1), keepdim=True)).exp()
-    return e * e / (e.sum(-1, keepdim=True) * e.sum(-2, keepdim=True))
+    tiny = torch.finfo(e.dtype).tiny
+    return e * e / (e.sum(-1, keepdim=True).clamp_min(tiny) * e.sum(-2, keepdim=True).clamp_min(tiny))
 
 
 class GATs(nn.Module):

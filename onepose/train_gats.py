@@ -1,6 +1,6 @@
 """Train the GATs matcher on the synthetic data of `onepose.gats_data` (CPU or GPU, reproducible from a seed).
 
-    python -m onepose.train_gats --data DATA --out runs/gats --steps 6000
+    python -m onepose.train_gats --data DATA --out runs/gats
 
 Writes out/log.jsonl (loss, validation precision/recall), out/checkpoint.pt (resumable; tensors only, loaded
 with weights_only=True) and out/best.safetensors (best validation F1) that `onepose/weights/` ships.
@@ -25,16 +25,17 @@ from .pair_matching import mutual_nn
 @dataclass(frozen=True)
 class TrainConfig:
     model: GATsConfig = field(default_factory=GATsConfig)
-    steps: int = 6000
+    steps: int = 2400
     batch_size: int = 4  # samples per optimiser step (gradient accumulation: samples differ in size)
     lr: float = 1e-3
-    lr_decay_every: int = 2000  # halve the learning rate every this many steps
+    lr_decay_every: int = 800  # halve the learning rate every this many steps
     grad_clip: float = 0.5
     focal_alpha: float = 0.5
     focal_gamma: float = 2.0
-    max_keypoints: int = 1000  # 2D and 3D subsampled per sample, as the reference code pads to 1000 / 2000
-    max_points: int = 2000
-    val_every: int = 250
+    # 2D and 3D subsampled per sample (the reference code pads to 1000 / 2000; smaller here for CPU training)
+    max_keypoints: int = 768
+    max_points: int = 1536
+    val_every: int = 200
     seed: int = 0
 
 
