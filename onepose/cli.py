@@ -91,13 +91,50 @@ def cmd_localize(args: argparse.Namespace) -> None:
         sys.exit(3)
 
 
+def query_breaks(args: argparse.Namespace, query_len: int) -> set[int]:
+    """Query positions that start a new shot: the cut recorded in a synthetic video's video.json."""
+    from .video import read_video_events
+
+    events = read_video_events(args.query_seq) if args.format == "scan" and args.query_seq else None
+    if not events or events.get("cut") is None:
+        return set()
+    positions = list(range(len(events["blur_px"])))
+    if args.query_frames is not None:
+        positions = positions[args.query_frames]
+    cut = events["cut"]
+    return {k for k, pos in enumerate(positions[:query_len]) if pos >= cut and (k == 0 or positions[k - 1] < cut)}
+
+
+def cmd_eval_track(args: argparse.Namespace) -> None:
+    from .track_eval import TrackEvalConfig, evaluate_track, track_table
+    from .tracking import TrackerConfig
+
+    if args.box is not None:
+        raise SystemExit("onepose eval --track uses no GT or given box: drop --box")
+    if args.method and len(args.method) > 1:
+        raise SystemExit("onepose eval --track takes one --method")
+    map_seq, query = read_data(args, "map"), read_data(args, "query")
+    config = TrackEvalConfig(
+        method=(args.method or ["avg-nn"])[0],
+        mapping=mapping_config(args),
+        tracker=TrackerConfig(localize=LocalizeConfig(pnp=PnPConfig(threshold_px=args.pnp_threshold))),
+        baseline=not args.no_baseline,
+    )
+    dataset = {"format": args.format, "scene": args.scene, "object": args.object}
+    results = evaluate_track(map_seq, query, config, args.out, dataset, args.bundle, query_breaks(args, len(query)))
+    print(track_table(results))
+    print(f"\nwrote {args.out / 'results.json'}")
+
+
 def cmd_eval(args: argparse.Namespace) -> None:
     from .evaluate import EvalConfig, evaluate, results_table
 
+    if args.track:
+        return cmd_eval_track(args)
     map_seq, query = read_data(args, "map"), read_data(args, "query")
     config = EvalConfig(
         methods=args.method or ["avg-nn"],
-        box=args.box,
+        box=args.box or "gt",
         mapping=mapping_config(args),
         localize=LocalizeConfig(pnp=PnPConfig(threshold_px=args.pnp_threshold)),
     )
@@ -143,10 +180,13 @@ def main(argv: list[str] | None = None) -> None:
     p = sub.add_parser("eval", help="map one sequence, localize another, report cm-deg / ADD and timings")
     add_data_args(p, query=True)
     add_mapping_args(p)
-    p.add_argument("--box", choices=["gt", "full", "given"], default="gt")
+    p.add_argument("--box", choices=["gt", "full", "given"], default=None, help="default gt; not with --track")
     p.add_argument("--method", action="append", help="[feature:]matcher, repeatable (avg-nn, 2d2d-interval, 2d2d-retrieval, sift:avg-nn, ...)")
     p.add_argument("--pnp-threshold", type=float, default=8.0)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--track", action="store_true", help="query frames in order through the Tracker, no GT box; vs per-frame detection")
+    p.add_argument("--bundle", type=Path, help="--track: reuse this bundle when it exists, else map and save it there")
+    p.add_argument("--no-baseline", action="store_true", help="--track: skip the per-frame (detector + estimator) run")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("render-demo", help="render the demo's synthetic scan and query sequence")

@@ -8,7 +8,7 @@ points; the window whose pose has the most PnP inliers wins, and the box is its 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -26,7 +26,7 @@ class DetectorConfig:
     confident_inliers: int = 40  # stop at the first scale that reaches this many
     max_box_scale: float = 1.5  # reject boxes larger than this times the image's longer side
     # windows without the object give few inliers among many matches: a RANSAC that gives up sooner
-    pnp: PnPConfig = PnPConfig(max_iterations=1000)
+    pnp: PnPConfig = field(default_factory=lambda: PnPConfig(max_iterations=1000))
 
 
 @dataclass
@@ -105,3 +105,9 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> float:
     inter = ix * iy
     union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
     return float(inter / union) if union > 0 else 0.0
+
+
+def localize_without_box(detector: Detector, localizer: Localizer, image: np.ndarray, K: np.ndarray) -> tuple[Detection, LocalizationResult | None]:
+    """Box-free estimation of one frame: the detector's box, then the estimator in it."""
+    detection = detector(image, K)
+    return detection, localizer(image, K, geometry.square_box(detection.box)) if detection.success else None

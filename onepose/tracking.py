@@ -116,10 +116,10 @@ class Tracker:
         self.detector = Detector(bundle, method, config.detector, config.localize.crop_size)
         self.corners = bundle.box.corners()
         self.diameter = float(np.linalg.norm(bundle.box.max - bundle.box.min))
-        self.flow_params = dict(
-            winSize=(config.lk_window, config.lk_window), maxLevel=config.lk_levels,
-            criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03),
-        )
+        self.flow_params = {
+            "winSize": (config.lk_window, config.lk_window), "maxLevel": config.lk_levels,
+            "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03),
+        }
         self.track_pnp = PnPConfig(threshold_px=config.pnp_threshold_px, max_iterations=1000, min_inliers=config.min_track_inliers)
         self.reset()
 
@@ -220,6 +220,8 @@ class Tracker:
 
     def _estimate(self, image: np.ndarray, K: np.ndarray, box: np.ndarray, timings: dict) -> LocalizationResult | None:
         result = self.localizer(image, K, box)
+        for stage in ("crop", "features", "matching", "pnp"):
+            timings[stage] = timings.get(stage, 0.0) + result.timings_ms[stage]
         timings["estimate"] = timings.get("estimate", 0.0) + result.timings_ms["total"]
         self.last_box = box
         if not result.success or result.num_inliers < self.config.min_keyframe_inliers:

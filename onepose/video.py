@@ -18,7 +18,15 @@ import numpy as np
 from . import geometry
 from .readers import read_scan
 from .sequence import PosedSequence
-from .synthetic import SyntheticObject, camera_matrix, look_at, make_object, make_texture, orbit_poses, render_sequence
+from .synthetic import (
+    SyntheticObject,
+    camera_matrix,
+    look_at,
+    make_object,
+    make_texture,
+    orbit_poses,
+    render_sequence,
+)
 
 
 @dataclass(frozen=True)
@@ -49,7 +57,7 @@ def handheld_poses(n: int, reach: float, config: VideoConfig, seed: int = 0) -> 
     elevation = 35 + 12 * _smooth_noise(rng, n, (150.0, 61.0))
     radius = reach * (1 + 0.12 * _smooth_noise(rng, n, (120.0, 45.0)))
     roll = 10 * _smooth_noise(rng, n, (100.0, 33.0))
-    cut = None if config.cut_at is None else int(round(config.cut_at * n))
+    cut = None if config.cut_at is None else round(config.cut_at * n)
     if cut is not None:  # an edit: the rest of the video is seen from elsewhere
         azimuth[cut:] += rng.uniform(100, 160)
         elevation[cut:] += rng.choice([-1, 1]) * 10
@@ -72,7 +80,7 @@ def motion_blur(image: np.ndarray, motion_px: np.ndarray) -> np.ndarray:
     kernel = np.zeros((size, size), np.float32)
     c = size // 2
     d = motion_px / 2
-    cv2.line(kernel, (int(round(c - d[0])), int(round(c - d[1]))), (int(round(c + d[0])), int(round(c + d[1]))), 1.0, 1, cv2.LINE_AA)
+    cv2.line(kernel, (round(c - d[0]), round(c - d[1])), (round(c + d[0]), round(c + d[1])), 1.0, 1, cv2.LINE_AA)
     return cv2.filter2D(image, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REFLECT)
 
 
@@ -94,7 +102,7 @@ def render_video(out_dir: Path | str, obj: SyntheticObject, config: VideoConfig 
     rng = np.random.default_rng(seed + 7919)
     w, h = config.image_size
     occluder = make_texture(rng, h, w, photo_prob=1.0, text=False)
-    occ = (0, 0) if config.occlusion is None else tuple(int(round(f * n)) for f in config.occlusion)
+    occ = (0, 0) if config.occlusion is None else tuple(round(f * n) for f in config.occlusion)
     centre = np.stack([geometry.project(K, T, np.zeros((1, 3)))[0][0] for T in poses])
     blur_px, cover = [], []
     for i in range(n):

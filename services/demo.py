@@ -1,8 +1,10 @@
 """`python -m services.demo`: the end-to-end demo through the services, on the embedded defaults.
 
 Starts a mapper and a localizer on 127.0.0.1 (local-filesystem store, in-process job queue, bearer token),
-renders a textured object, registers its scan through the mapping API, waits on the job, streams the
-separate test sequence through StreamPoses, prints accuracy and latency, and shuts everything down.
+renders a textured object, registers its scan through the mapping API, waits on the job, streams a
+separate hand-held test video (motion blur, an occluder, a cut) through StreamPoses WITHOUT boxes (the
+localizer detects and tracks), prints accuracy, tracked/estimated/lost counts and latency, and shuts
+everything down.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from pathlib import Path
 
 from onepose import metrics, viz
 from onepose.readers import read_scan
-from onepose.synthetic import render_demo
+from onepose.video import VideoConfig, render_video_case
 
 from .client.client import OnePoseClient, pose_matrix, sequence_frames
 from .common.api import pb
@@ -26,6 +28,8 @@ from .localizer.server import create_server as create_localizer
 from .mapper.server import create_server as create_mapper
 
 OBJECT_ID = "demo-object"
+VIDEO = VideoConfig(frames=90)
+TRACK_STATES = {pb.TRACK_STATE_TRACKED: "tracked", pb.TRACK_STATE_ESTIMATED: "estimated", pb.TRACK_STATE_LOST: "lost"}
 
 
 def run(out_dir: Path, seed: int = 0, matcher: str = "avg-nn") -> dict:
@@ -39,7 +43,7 @@ def run(out_dir: Path, seed: int = 0, matcher: str = "avg-nn") -> dict:
     print(f"mapper on 127.0.0.1:{mapper.port}, localizer on 127.0.0.1:{localizer.port} (store {config.store}, in-process queue)")
     try:
         t0 = time.perf_counter()
-        scan_dir, query_dir = render_demo(out_dir / "data", seed=seed)
+        scan_dir, query_dir = render_video_case(out_dir / "data", "box", seed, VIDEO)
         scan, query = read_scan(scan_dir), read_scan(query_dir)
         print(f"rendered {len(scan)} scan frames and {len(query)} test frames of '{scan.name}' in {time.perf_counter() - t0:.1f} s")
         with OnePoseClient(f"127.0.0.1:{mapper.port}", f"127.0.0.1:{localizer.port}", token=token) as client:
@@ -69,7 +73,7 @@ def stream_lockstep(client: OnePoseClient, query, matcher: str) -> list[tuple[pb
             yield frame
 
     out = []
-    for response in client.stream_poses([OBJECT_ID], frames(), matcher=matcher, box_source=pb.BOX_SOURCE_FRAME):
+    for response in client.stream_poses([OBJECT_ID], frames(), matcher=matcher, box_source=pb.BOX_SOURCE_DETECT):
         out.append((response, (time.perf_counter() - sent[response.frame_id]) * 1000))
         turn.release()
     return out
@@ -78,6 +82,7 @@ def stream_lockstep(client: OnePoseClient, query, matcher: str) -> list[tuple[pb
 def report(query, results, out_dir: Path, matcher: str) -> dict:
     index = {fid: i for i, fid in enumerate(query.frame_ids)}
     records, server_ms, client_ms = [], [], []
+    state_ms: dict[str, list[float]] = {name: [] for name in TRACK_STATES.values()}
     for response, round_trip in results:
         i = index[response.frame_id]
         r = response.results[0]
@@ -85,15 +90,20 @@ def report(query, results, out_dir: Path, matcher: str) -> dict:
         records.append((T, query.T_cam_obj[i]))
         server_ms.append(response.timings.total_ms)
         client_ms.append(round_trip)
+        state_ms.setdefault(TRACK_STATES.get(r.track_state, "untracked"), []).append(response.timings.total_ms)
         if i % max(1, len(query) // 6) == 0:
             viz.save_overlay(out_dir / "overlays" / f"{response.frame_id}.jpg", query.load_image(i), query.K[i], query.T_cam_obj[i], T, query.box, f"{matcher} via StreamPoses")
     points = metrics.load_model_points(query.mesh_path, query.mesh_scale) if query.mesh_path else None
     summary = metrics.summarize(records, query.diameter, points=points)
     summary["latency_ms"] = {"server": metrics.percentiles(server_ms), "round_trip": metrics.percentiles(client_ms)}
+    summary["track_states"] = {name: len(ms) for name, ms in state_ms.items()}
+    summary["server_ms_by_state"] = {name: metrics.percentiles(ms) for name, ms in state_ms.items()}
     rows = [{
-        "method": f"{matcher} (StreamPoses)", "frames": summary["frames"], "failures": summary["failures"],
-        **summary["metrics"], "server ms p50": summary["latency_ms"]["server"]["p50"], "round trip ms p50": summary["latency_ms"]["round_trip"]["p50"],
-        "round trip ms p90": summary["latency_ms"]["round_trip"]["p90"],
+        "method": f"{matcher} (StreamPoses, no boxes)", "frames": summary["frames"], "failures": summary["failures"],
+        **summary["metrics"], **summary["track_states"],
+        "server ms p50 tracked": summary["server_ms_by_state"]["tracked"]["p50"],
+        "server ms p50 estimated": summary["server_ms_by_state"]["estimated"]["p50"],
+        "round trip ms p50": summary["latency_ms"]["round_trip"]["p50"], "round trip ms p90": summary["latency_ms"]["round_trip"]["p90"],
     }]
     print(viz.markdown_table(rows, list(rows[0])))
     (out_dir / "results.json").write_text(json.dumps(summary, indent=1))

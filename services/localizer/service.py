@@ -1,7 +1,8 @@
 """Stateless localizer gRPC service: bundles from object storage through a bounded cache, poses for frames.
 
-Nothing about a client survives its stream: per-stream state (the objects, their localizers, the pending
-frame) lives in the stream's handler. Any replica can serve any stream.
+Nothing about a client survives its stream: per-stream state (the objects, their trackers or localizers,
+the pending frame) lives in the stream's handler. Any replica can serve any stream. Streams track by
+default (one `onepose.tracking.Tracker` per object); `StreamConfig.disable_tracking` estimates every frame.
 """
 
 from __future__ import annotations
@@ -16,20 +17,37 @@ from dataclasses import dataclass
 import grpc
 
 from onepose.bundle import Bundle, bundle_from_bytes
+from onepose.detection import Detector, localize_without_box
 from onepose.features import FeatureConfig, load_extractor
-from onepose.localize import LocalizationResult, Localizer
+from onepose.localize import LocalizationResult, Localizer, full_frame_box
 from onepose.matchers import MATCHERS
 from onepose.sequence import DataError
+from onepose.tracking import Tracker, TrackResult
 
 from ..common import catalog
-from ..common.api import frame_box, frame_image, frame_intrinsics, matrix_to_pose, pb, pb_grpc
+from ..common.api import (
+    frame_box,
+    frame_image,
+    frame_intrinsics,
+    matrix_to_pose,
+    pb,
+    pb_grpc,
+)
 from ..common.cache import LRUCache, VersionResolver
 from ..common.config import ServiceConfig
 from ..common.errors import LimitExceeded, grpc_errors
-from ..common.server import ACTIVE_STREAMS, CACHE_BYTES, CACHE_EVENTS, FRAMES_SKIPPED, elapsed_ms, observe_stages
+from ..common.server import (
+    ACTIVE_STREAMS,
+    CACHE_BYTES,
+    CACHE_EVENTS,
+    FRAMES_SKIPPED,
+    elapsed_ms,
+    observe_stages,
+)
 from ..common.storage import ObjectStore
 
 log = logging.getLogger("onepose.localizer")
+STAGES = ("crop", "features", "matching", "pnp", "flow", "detect")
 
 
 @dataclass
@@ -106,7 +124,23 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             raise DataError(f"unknown matcher {matcher!r}; choose one of {sorted(MATCHERS)}")
         return matcher, options.box_source
 
-    def _localize(self, localizers: dict, object_ids: list[str], matcher: str, box_source: int, pending: PendingFrame) -> pb.StreamPosesResponse:
+    def _engine(self, engines: dict, object_id: str, matcher: str, kind: str):
+        """The stream's Localizer / Detector / Tracker of an object, rebuilt when a new version is published."""
+        version, bundle = self.bundle(object_id)
+        key = (object_id, version, matcher, kind)
+        if key not in engines:
+            for stale in [k for k in engines if k[0] == object_id and k[1] != version]:
+                del engines[stale]  # a new version was published: drop the old one (a tracker starts over)
+            if kind == "tracker":
+                engines[key] = Tracker(bundle, matcher)
+            elif kind == "detector":
+                engines[key] = Detector(bundle, matcher)
+            else:
+                engines[key] = Localizer(bundle, matcher)
+        return version, engines[key]
+
+    def _localize(self, engines: dict, object_ids: list[str], matcher: str, box_source: int, pending: PendingFrame, tracking: bool = False) -> pb.StreamPosesResponse:
+        """One frame for every object: from the stream's trackers when tracking, else estimated from scratch."""
         frame = pending.frame
         where = f"frame {frame.frame_id or '(no id)'}"
         t0 = time.perf_counter()
@@ -115,20 +149,30 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         box = frame_box(frame, where)
         if box_source == pb.BOX_SOURCE_FRAME and box is None:
             raise DataError(f"{where}: the stream asks for frame boxes but this frame has none")
-        if box_source == pb.BOX_SOURCE_FULL:
+        if box_source == pb.BOX_SOURCE_DETECT:
             box = None
-        timings = {"decode": elapsed_ms(t0), "crop": 0.0, "features": 0.0, "matching": 0.0, "pnp": 0.0}
+        if box_source == pb.BOX_SOURCE_FULL:
+            box = full_frame_box(image.shape) if tracking else None
+        timings = {"decode": elapsed_ms(t0), **dict.fromkeys(STAGES, 0.0)}
         results = []
         for object_id in object_ids:
-            version, bundle = self.bundle(object_id)
-            key = (object_id, version, matcher)
-            if key not in localizers:
-                localizers.update({key: Localizer(bundle, matcher)})
-                for stale in [k for k in localizers if k[0] == object_id and k[1] != version]:
-                    del localizers[stale]  # a new version was published: drop the old one
-            result: LocalizationResult = localizers[key](image, K, box)
-            for stage in ("crop", "features", "matching", "pnp"):
-                timings[stage] += result.timings_ms[stage]
+            if tracking:
+                version, tracker = self._engine(engines, object_id, matcher, "tracker")
+                track: TrackResult = tracker(image, K, box)
+                add_stages(timings, track.timings_ms)
+                results.append(track_pose_result(object_id, version, track))
+                continue
+            version, localizer = self._engine(engines, object_id, matcher, "localizer")
+            if box_source == pb.BOX_SOURCE_DETECT:
+                _, detector = self._engine(engines, object_id, matcher, "detector")
+                detection, result = localize_without_box(detector, localizer, image, K)
+                timings["detect"] += detection.timings_ms["total"]
+                if result is None:
+                    results.append(pb.PoseResult(object_id=object_id, object_version=version, status=pb.POSE_STATUS_NOT_FOUND, detail="not_detected"))
+                    continue
+            else:
+                result = localizer(image, K, box)
+            add_stages(timings, result.timings_ms)
             results.append(pose_result(object_id, version, result))
         timings["total"] = elapsed_ms(pending.received)
         observe_stages(timings)
@@ -154,7 +198,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         for object_id in object_ids:
             self.bundle(object_id)  # fail fast: NOT_FOUND / FAILED_PRECONDITION / UNAVAILABLE before any frame
         with self._open_stream():
-            yield from self._serve_stream(request_iterator, context, object_ids, matcher, box_source)
+            yield from self._serve_stream(request_iterator, context, object_ids, matcher, box_source, not first.config.disable_tracking)
 
     @contextmanager
     def _open_stream(self):
@@ -174,7 +218,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
     def active_streams(self) -> int:
         return self._streams
 
-    def _serve_stream(self, requests: Iterator[pb.StreamPosesRequest], context, object_ids, matcher, box_source):
+    def _serve_stream(self, requests: Iterator[pb.StreamPosesRequest], context, object_ids, matcher, box_source, tracking: bool):
         mailbox = LatestFrame()
         errors: list[Exception] = []
 
@@ -194,7 +238,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         reader = threading.Thread(target=read, daemon=True, name="stream-reader")
         context.add_callback(mailbox.close)
         reader.start()
-        localizers: dict = {}
+        engines: dict = {}  # per stream: one tracker (or localizer) per object, gone with the stream
         while context.is_active():
             skipped, pending, closed = mailbox.take()
             for frame_id in skipped:
@@ -203,7 +247,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             if errors:
                 raise errors[0]
             if pending is not None:
-                yield self._localize(localizers, object_ids, matcher, box_source, pending)
+                yield self._localize(engines, object_ids, matcher, box_source, pending, tracking)
             elif closed:
                 break
         reader.join(timeout=1.0)
@@ -222,9 +266,28 @@ def pose_result(object_id: str, version: int, result: LocalizationResult) -> pb.
     return out
 
 
+TRACK_STATES = {"tracked": pb.TRACK_STATE_TRACKED, "estimated": pb.TRACK_STATE_ESTIMATED, "lost": pb.TRACK_STATE_LOST}
+
+
+def track_pose_result(object_id: str, version: int, track: TrackResult) -> pb.PoseResult:
+    out = pb.PoseResult(object_id=object_id, object_version=version, num_inliers=track.num_inliers, detail=track.state, track_state=TRACK_STATES[track.state])
+    if track.success:
+        out.status = pb.POSE_STATUS_OK
+        out.pose.CopyFrom(matrix_to_pose(track.T_cam_obj))
+    else:
+        out.status = pb.POSE_STATUS_NOT_FOUND
+    return out
+
+
+def add_stages(timings: dict[str, float], stages: dict[str, float]) -> None:
+    for stage in STAGES:
+        timings[stage] += stages.get(stage, 0.0)
+
+
 def stage_timings(t: dict[str, float]) -> pb.StageTimings:
     return pb.StageTimings(
-        decode_ms=t["decode"], crop_ms=t["crop"], features_ms=t["features"], matching_ms=t["matching"], pnp_ms=t["pnp"], total_ms=t["total"]
+        decode_ms=t["decode"], crop_ms=t["crop"], features_ms=t["features"], matching_ms=t["matching"], pnp_ms=t["pnp"],
+        flow_ms=t["flow"], detect_ms=t["detect"], total_ms=t["total"],
     )
 
 

@@ -1,0 +1,79 @@
+"""StreamPoses with tracking: one Tracker per stream and object, states in the responses, boxes honoured."""
+
+from __future__ import annotations
+
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_services import Services, base_config, pose_error_cm, publish_object
+
+from onepose.bundle import bundle_to_bytes
+from services.client.client import sequence_frames
+from services.common.api import pb
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tracking_case import tracking_case
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def tracking_services(tmp_path):
+    s = Services(base_config("file://" + str(tmp_path / "store")))
+    case = tracking_case()
+    publish_object(s.mapper_service.store, "obj-t", bundle_to_bytes(case.bundle), case.bundle.box)
+    yield s, case
+    s.stop()
+
+
+def stream(services, frames, box_source, disable_tracking=False):
+    """Lockstep StreamPoses (the next frame goes when the previous answer came): no frame is skipped."""
+    turn = threading.Semaphore(1)
+
+    def requests():
+        options = pb.LocalizeOptions(matcher="avg-nn", box_source=box_source)
+        yield pb.StreamPosesRequest(config=pb.StreamConfig(object_ids=["obj-t"], options=options, disable_tracking=disable_tracking))
+        for frame in frames:
+            turn.acquire()
+            yield pb.StreamPosesRequest(frame=frame)
+
+    answers = []
+    for response in services.client.localizer.StreamPoses(requests(), metadata=services.client.metadata):
+        answers.append(response)
+        turn.release()
+    return answers
+
+
+def test_stream_tracks_without_boxes(tracking_services):
+    services, case = tracking_services
+    frames = list(sequence_frames(case.video, with_pose=False, with_box=False))[:16]
+    answers = stream(services, frames, pb.BOX_SOURCE_DETECT)
+    assert [a.frame_id for a in answers] == [f.frame_id for f in frames]
+    states = [a.results[0].track_state for a in answers]
+    assert states[0] == pb.TRACK_STATE_ESTIMATED
+    assert states.count(pb.TRACK_STATE_TRACKED) >= 10, states
+    for a in answers:
+        r = a.results[0]
+        assert r.status == pb.POSE_STATUS_OK and r.detail in ("tracked", "estimated")
+        assert pose_error_cm(r.pose, case.video.T_cam_obj[int(a.frame_id)]) < 3
+    tracked_ms = np.median([a.timings.total_ms for a, s in zip(answers, states) if s == pb.TRACK_STATE_TRACKED])
+    assert tracked_ms < answers[0].timings.total_ms / 4
+    assert answers[0].timings.detect_ms > 0 and any(a.timings.flow_ms > 0 for a in answers[1:])
+
+
+def test_stream_without_tracking_and_client_boxes(tracking_services):
+    services, case = tracking_services
+    frames = list(sequence_frames(case.video, with_pose=False, with_box=True))[:3]
+    untracked = stream(services, frames, pb.BOX_SOURCE_FRAME, disable_tracking=True)
+    assert all(a.results[0].track_state == pb.TRACK_STATE_UNSPECIFIED for a in untracked)
+    assert all(a.results[0].status == pb.POSE_STATUS_OK for a in untracked)
+    # a tracking stream honours the client's box: a wrong box finds nothing, the right one re-initialises
+    wrong = pb.Frame()
+    wrong.CopyFrom(frames[0])
+    wrong.box.CopyFrom(pb.Box2D(x0=0, y0=0, x1=20, y1=20))
+    answers = stream(services, [wrong, frames[1]], pb.BOX_SOURCE_FRAME)
+    assert answers[0].results[0].track_state == pb.TRACK_STATE_LOST and answers[0].results[0].status == pb.POSE_STATUS_NOT_FOUND
+    assert answers[1].results[0].track_state == pb.TRACK_STATE_ESTIMATED

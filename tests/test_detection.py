@@ -1,0 +1,50 @@
+"""Bundle-only detector: window tiling, IoU, and box accuracy on rendered frames."""
+
+import numpy as np
+import pytest
+from tracking_case import tracking_case
+
+from onepose import geometry
+from onepose.detection import Detector, box_iou, windows
+
+
+def test_windows_tile_the_image():
+    assert len(windows((480, 640), 1.0, 0.5)) == 1
+    tiles = windows((480, 640), 0.5, 0.5)
+    covered = np.zeros((480, 640), bool)
+    for x0, y0, x1, y1 in tiles:
+        assert x1 - x0 == pytest.approx(320) and y1 - y0 == pytest.approx(320)
+        covered[max(0, int(np.ceil(y0))) : int(y1) + 1, max(0, int(np.ceil(x0))) : int(x1) + 1] = True
+    assert covered.all()
+    assert len(tiles) == 6  # 3 across, 2 down at half overlap
+
+
+def test_box_iou():
+    a = np.array([0, 0, 10, 10.0])
+    assert box_iou(a, a) == pytest.approx(1.0)
+    assert box_iou(a, np.array([5, 0, 15, 10.0])) == pytest.approx(50 / 150)
+    assert box_iou(a, np.array([20, 20, 30, 30.0])) == 0.0
+
+
+@pytest.mark.slow
+def test_detector_finds_the_rendered_object():
+    case = tracking_case()
+    video, events = case.video, case.events
+    detector = Detector(case.bundle)
+    frames = [i for i in range(0, len(video), 6) if events["occluded_share"][i] == 0][:6]
+    ious = []
+    for i in frames:
+        detection = detector(video.load_image(i), video.K[i])
+        gt = geometry.box_from_projection(video.K[i], video.T_cam_obj[i], video.box.corners())
+        ious.append(box_iou(detection.box, gt) if detection.success else 0.0)
+    assert np.mean(np.array(ious) >= 0.5) >= 5 / 6, ious
+    assert np.median(ious) > 0.7, ious
+
+
+@pytest.mark.slow
+def test_detector_reports_no_box_without_the_object():
+    case = tracking_case()
+    rng = np.random.default_rng(0)
+    noise = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    detection = Detector(case.bundle)(noise, case.video.K[0])
+    assert not detection.success and detection.box is None and detection.windows == 7

@@ -1,0 +1,127 @@
+"""Tracker on rendered video with a known answer: accuracy, re-initialisation after occlusion and cut, no drift."""
+
+import numpy as np
+import pytest
+from tracking_case import tracking_case
+
+from onepose import metrics
+from onepose.readers import read_scan
+from onepose.synthetic import camera_matrix, make_object, orbit_poses, render_sequence
+from onepose.track_eval import jitter
+from onepose.tracking import Tracker, TrackerConfig, pose_change
+
+pytestmark = pytest.mark.slow
+
+
+def _rotation(deg: float, axis: int = 1) -> np.ndarray:
+    a = np.radians(deg)
+    c, s = np.cos(a), np.sin(a)
+    i, j = [k for k in range(3) if k != axis]
+    T = np.eye(4)
+    T[i, i], T[i, j], T[j, i], T[j, j] = c, -s, s, c
+    return T
+
+
+def test_pose_change_and_jitter_known_values():
+    T = np.eye(4)
+    T[:3, 3] = [0, 0, 0.5]
+    moved = _rotation(3.0) @ T
+    moved[:3, 3] += [0.01, 0, 0]
+    rot, trans = pose_change(T, moved)
+    assert rot == pytest.approx(3.0, abs=1e-6) and trans == pytest.approx(np.linalg.norm(moved[:3, 3] - T[:3, 3]))
+    gt = np.stack([T, moved, moved])
+    assert jitter([T, moved, moved], gt)["deg_p50"] == pytest.approx(0.0, abs=1e-6)
+    # a prediction that stands still while the object turns by 3 deg jitters by 3 deg; a break skips the pair
+    assert jitter([T, T, None], gt)["deg_p50"] == pytest.approx(3.0, abs=1e-6)
+    assert jitter([T, T, None], gt, breaks={1})["pairs"] == 0
+
+
+def test_tracker_follows_video_and_reinitialises_after_occlusion_and_cut():
+    case = tracking_case()
+    video, events = case.video, case.events
+    tracker = Tracker(case.bundle)
+    results = [tracker(video.load_image(i), video.K[i]) for i in range(len(video))]
+    states = [r.state for r in results]
+    hidden = {i for i, share in enumerate(events["occluded_share"]) if share >= 1.0}
+    cut = events["cut"]
+    assert hidden and cut is not None
+
+    assert states.count("tracked") >= 0.5 * len(states), states
+    # the occluded object is noticed: no pose while it is fully hidden, for at least one frame
+    assert any(states[i] == "lost" for i in hidden), states
+    # ... and found again, from the estimator, within 3 frames of reappearing
+    back = max(hidden) + 1
+    assert "estimated" in states[back : back + 4], states[back - 2 : back + 6]
+    # across the cut the flow cannot follow: the cut frame is re-estimated (or lost), never "tracked"
+    assert states[cut] != "tracked", states[cut - 2 : cut + 3]
+
+    t_err, R_err = np.array([metrics.pose_errors(r.T_cam_obj, T) for r, T in zip(results, video.T_cam_obj)]).T
+    visible = np.array([i not in hidden for i in range(len(video))])
+    ok = visible & np.isfinite(t_err)
+    assert ok.sum() >= 0.8 * visible.sum()
+    assert np.median(t_err[ok]) < 1.0 and np.median(R_err[ok]) < 2.0, (np.median(t_err[ok]), np.median(R_err[ok]))
+    assert metrics.cmdeg_success(t_err[visible], R_err[visible], 5).mean() >= 0.8
+    # the tracked frames are accurate too (no drift between keyframes)
+    tracked = np.array([s == "tracked" for s in states])
+    assert np.percentile(R_err[tracked], 90) < 5.0
+
+    ms = {s: np.median([r.timings_ms["total"] for r in results if r.state == s]) for s in ("tracked", "estimated")}
+    assert ms["tracked"] < ms["estimated"] / 4, ms
+    assert any(r.num_map_points > 0 for r in results), "no online map point was triangulated"
+
+
+def test_tracker_notices_frames_it_cannot_follow():
+    """Frames far apart (like LM-O's ~27 deg steps): flow must fail loudly, not drift."""
+    case = tracking_case()
+    video = case.video
+    order = [0, 30, 5, 40, 12, 52, 20, 58]  # large viewpoint jumps between consecutive calls
+    tracker = Tracker(case.bundle)
+    states = []
+    for i in order:
+        result = tracker(video.load_image(i), video.K[i])
+        states.append(result.state)
+        if result.state == "tracked":
+            rot, _ = pose_change(result.T_cam_obj, video.T_cam_obj[i])
+            assert rot < 5.0, f"frame {i} tracked with a {rot:.1f} deg error"
+    assert states.count("estimated") >= len(order) - 2, states
+
+
+def test_trackers_share_no_state_and_reset_restarts():
+    case = tracking_case()
+    video = case.video
+    a, b = Tracker(case.bundle), Tracker(case.bundle)
+    assert a(video.load_image(0), video.K[0]).state == "estimated"
+    assert a(video.load_image(1), video.K[1]).state == "tracked"
+    assert b(video.load_image(1), video.K[1]).state == "estimated"  # b never saw frame 0
+    a.reset()
+    assert a.T_cam_obj is None
+    assert a(video.load_image(2), video.K[2]).state == "estimated"
+
+
+def test_client_box_is_used_for_estimation():
+    case = tracking_case()
+    video = case.video
+    tracker = Tracker(case.bundle)
+    far_away = np.array([0, 0, 20, 20.0])  # a wrong client box: the estimator looks only there and finds nothing
+    assert tracker(video.load_image(0), video.K[0], far_away).state == "lost"
+    assert tracker(video.load_image(0), video.K[0], video.boxes2d[0]).state == "estimated"
+
+
+def test_window_ba_does_not_drift_on_a_static_object(tmp_path):
+    """A static camera over many frames (fresh sensor noise each): keyframes + BA keep the pose in place."""
+    obj = make_object("box", 1)
+    K = camera_matrix((640, 480), 60.0)
+    pose = orbit_poses(1, max(0.3, 1.9 * obj.diameter), (35, 35), rings=1, seed=4)[0]
+    seq = render_sequence(tmp_path / "static", obj, np.repeat(pose[None], 36, 0), K, seed=5)
+    seq = read_scan(tmp_path / "static")
+    tracker = Tracker(tracking_case().bundle, config=TrackerConfig(keyframe_interval=5))
+    results = [tracker(seq.load_image(i), seq.K[i]) for i in range(len(seq))]
+    assert all(r.success for r in results)
+    assert sum(r.state == "estimated" for r in results) >= 5  # keyframes kept coming
+    assert len(tracker.keyframes) >= 5  # and the BA window holds them
+    first = results[0].T_cam_obj
+    for r in results:
+        rot, trans = pose_change(r.T_cam_obj, pose)
+        assert rot < 1.5 and trans < 0.01, (rot, trans)
+        rot_first, trans_first = pose_change(r.T_cam_obj, first)
+        assert rot_first < 1.0 and trans_first < 0.005, (rot_first, trans_first)
