@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 
 PROTO_OUT := services/_proto/onepose/v1/onepose_pb2.py
 
-.PHONY: install protos demo demo-library test bench-lmo clean
+.PHONY: install protos demo demo-library test bench-lmo gats-data train-gats clean
 
 install: $(STAMP) $(PROTO_OUT)
 
@@ -38,6 +38,21 @@ test: install
 
 bench-lmo: install
 	$(PY) bench/lmo.py --out bench/results/lmo
+
+# Retrain the shipped GATs weights (onepose/weights/MODEL_CARD.md): synthetic objects rendered and mapped in two
+# parallel shards, then the model and the no-aggregation ablation trained side by side, one thread each.
+GATS_DATA ?= outputs/gats-data
+GATS_OBJECTS ?= 140
+gats-data: install
+	$(PY) -m onepose.gats_data --out $(GATS_DATA) --split val --count 12
+	$(PY) -m onepose.gats_data --out $(GATS_DATA) --split train --count $(GATS_OBJECTS) --shard 0/2 & \
+	$(PY) -m onepose.gats_data --out $(GATS_DATA) --split train --count $(GATS_OBJECTS) --shard 1/2; wait
+
+train-gats: gats-data
+	$(PY) -m onepose.train_gats --data $(GATS_DATA) --out outputs/runs/gats --threads 1 --seed 0 & \
+	$(PY) -m onepose.train_gats --data $(GATS_DATA) --out outputs/runs/avg-attn --no-aggregation --threads 1 --seed 0; wait
+	cp outputs/runs/gats/best.safetensors onepose/weights/gats_xfeat.safetensors
+	cp outputs/runs/avg-attn/best.safetensors onepose/weights/avg-attn_xfeat.safetensors
 
 clean:
 	rm -rf $(VENV) outputs

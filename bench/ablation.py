@@ -89,7 +89,8 @@ def rows_of(folder: Path, methods: list[str], label) -> tuple[list[dict], dict[s
             r, t = res["methods"][m]["metrics"], res["methods"][m]["timing_ms"]
             row = {
                 "object": label(path.parent.name), "method": m, "1cm1deg": r["1cm1deg"], "3cm3deg": r["3cm3deg"], "5cm5deg": r["5cm5deg"],
-                "ADD-0.1d": r["add_0.1d"], "ms matching": t["matching_p50"], "ms total": t["total_p50"],
+                "ADD-0.1d": r["add_0.1d"], "match precision": res["methods"][m]["match_precision"],
+                "correct matches": res["methods"][m]["median_correct_matches"], "ms matching": t["matching_p50"], "ms total": t["total_p50"],
                 "points": res["mapping"][parse_method(m)[0]]["points"],
             }
             rows.append(row)
@@ -98,7 +99,7 @@ def rows_of(folder: Path, methods: list[str], label) -> tuple[list[dict], dict[s
 
 
 def summarize(out: Path, methods: list[str]) -> tuple[str, dict]:
-    columns = ["1cm1deg", "3cm3deg", "5cm5deg", "ADD-0.1d", "ms matching", "ms total"]
+    columns = ["1cm1deg", "3cm3deg", "5cm5deg", "ADD-0.1d", "match precision", "correct matches", "ms matching", "ms total"]
     text, summary = [], {"machine": machine_info(), "mean": {}}
     for split, label in (("synthetic", str), ("lmo", lambda name: f"{int(name[4:])} {NAMES.get(int(name[4:]), '')}")):
         rows, per_method = rows_of(out / split, methods, label)
@@ -107,7 +108,7 @@ def summarize(out: Path, methods: list[str]) -> tuple[str, dict]:
         means = []
         for m, mrows in per_method.items():
             if mrows:
-                mean = {c: float(np.mean([r[c] for r in mrows])) for c in columns}
+                mean = {c: float(np.mean([r[c] for r in mrows if r[c] is not None] or [np.nan])) for c in columns}
                 summary["mean"].setdefault(split, {})[m] = {**mean, "objects": len(mrows)}
                 means.append({"method": f"{LABELS.get(m, m)} (`{m}`)", "objects": len(mrows), **mean})
         text.append(f"## {split}: mean over objects\n\n" + markdown_table(means, ["method", "objects", *columns]))

@@ -13,9 +13,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import metrics, viz
+from . import geometry, metrics, viz
 from .bundle import Bundle, save_bundle
-from .localize import LocalizeConfig, Localizer
+from .localize import LocalizationResult, LocalizeConfig, Localizer
 from .mapping import MappingConfig, build_bundle, object_crop_box
 from .sequence import PosedSequence
 
@@ -64,10 +64,20 @@ def query_box(seq: PosedSequence, i: int, mode: str) -> np.ndarray | None:
     return seq.boxes2d[i]
 
 
+def correct_matches(result: LocalizationResult, bundle: Bundle, K: np.ndarray, T_gt: np.ndarray, config: LocalizeConfig) -> int:
+    """Matches whose 3D point reprojects with the GT pose within the PnP threshold (crop pixels)."""
+    if result.correspondences is None or result.keypoints_image is None or not len(result.correspondences):
+        return 0
+    uv, _ = geometry.project(K, T_gt, bundle.points3d[result.correspondences.point_ids])
+    crop_per_image_px = config.crop_size / (result.crop_box[2] - result.crop_box[0])
+    error = np.linalg.norm(uv - result.keypoints_image, axis=1) * crop_per_image_px
+    return int((error < config.pnp.threshold_px).sum())
+
+
 def evaluate_method(bundle: Bundle, method: str, query: PosedSequence, config: EvalConfig, points: np.ndarray | None, out_dir: Path) -> tuple[dict, np.ndarray]:
     _, matcher = parse_method(method)
     localizer = Localizer(bundle, matcher, config.localize)
-    records, timings, inliers = [], [], []
+    records, timings, inliers, correct, precision = [], [], [], [], []
     overlay_ids = set(np.linspace(0, len(query) - 1, min(config.num_overlays, len(query))).round().astype(int).tolist())
     for i in tqdm(range(len(query)), desc=method, unit="frame", leave=False):
         image = query.load_image(i)
@@ -75,6 +85,10 @@ def evaluate_method(bundle: Bundle, method: str, query: PosedSequence, config: E
         records.append((result.T_cam_obj, query.T_cam_obj[i]))
         timings.append(result.timings_ms)
         inliers.append(result.num_inliers)
+        n_correct = correct_matches(result, bundle, query.K[i], query.T_cam_obj[i], config.localize)
+        correct.append(n_correct)
+        if result.num_matches:
+            precision.append(n_correct / result.num_matches)
         if i in overlay_ids:
             text = f"{method} {query.frame_ids[i]}: " + (f"{result.num_inliers} inliers" if result.success else result.status)
             viz.save_overlay(out_dir / "overlays" / method.replace(":", "_") / f"{query.frame_ids[i]}.jpg", image, query.K[i], query.T_cam_obj[i], result.T_cam_obj, query.box, text)
@@ -85,6 +99,9 @@ def evaluate_method(bundle: Bundle, method: str, query: PosedSequence, config: E
         for p, value in metrics.percentiles([t[stage] for t in timings]).items()
     }
     summary["median_inliers"] = float(np.median(inliers)) if inliers else None
+    # matcher diagnostics against the GT pose, independent of RANSAC
+    summary["median_correct_matches"] = float(np.median(correct)) if correct else None
+    summary["match_precision"] = float(np.mean(precision)) if precision else None
     errors = metrics.frame_errors(records)
     return summary, np.maximum(errors["t_err_cm"], errors["R_err_deg"])
 
@@ -131,6 +148,7 @@ def results_table(results: dict) -> str:
             "1cm1deg": m["1cm1deg"], "3cm3deg": m["3cm3deg"], "5cm5deg": m["5cm5deg"], "ADD-0.1d": m["add_0.1d"],
             "ms total p50": t["total_p50"], "ms total p90": t["total_p90"],
             "ms features": t["features_p50"], "ms matching": t["matching_p50"], "ms pnp": t["pnp_p50"],
+            "match precision": r.get("match_precision"), "correct matches": r.get("median_correct_matches"),
         })
     return viz.markdown_table(rows, list(rows[0]) if rows else ["method"])
 
