@@ -59,6 +59,15 @@ def add_mapping_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pair-matcher", choices=["lighterglue", "lightglue", "nn"], default=None, help="default: the feature's own")
 
 
+def localize_config(args: argparse.Namespace) -> LocalizeConfig:
+    return LocalizeConfig(pnp=PnPConfig(threshold_px=args.pnp_threshold), rotations=(0, 1, 2, 3) if args.rotation_search else (0,))
+
+
+def add_localize_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--pnp-threshold", type=float, default=8.0, help="RANSAC threshold in crop pixels")
+    p.add_argument("--rotation-search", action="store_true", help="try the crop in 4 quarter turns (objects rotated in the image), 4x the cost")
+
+
 def cmd_map(args: argparse.Namespace) -> None:
     seq = read_data(args, "map")
     bundle = build_bundle(seq, mapping_config(args))
@@ -72,7 +81,7 @@ def cmd_localize(args: argparse.Namespace) -> None:
     K = check_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), "--intrinsics")
     box = None if args.box is None else np.array([float(v) for v in args.box.split(",")])
     image = read_image(args.image)
-    result = Localizer(bundle, args.method, LocalizeConfig(pnp=PnPConfig(threshold_px=args.pnp_threshold)))(image, K, box)
+    result = Localizer(bundle, args.method, localize_config(args))(image, K, box)
     out = {
         "status": result.status,
         "T_cam_obj": None if result.T_cam_obj is None else result.T_cam_obj.tolist(),
@@ -117,7 +126,7 @@ def cmd_eval_track(args: argparse.Namespace) -> None:
     config = TrackEvalConfig(
         method=(args.method or ["avg-nn"])[0],
         mapping=mapping_config(args),
-        tracker=TrackerConfig(localize=LocalizeConfig(pnp=PnPConfig(threshold_px=args.pnp_threshold))),
+        tracker=TrackerConfig(localize=localize_config(args)),
         baseline=not args.no_baseline,
     )
     dataset = {"format": args.format, "scene": args.scene, "object": args.object}
@@ -136,7 +145,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
         methods=args.method or ["avg-nn"],
         box=args.box or "gt",
         mapping=mapping_config(args),
-        localize=LocalizeConfig(pnp=PnPConfig(threshold_px=args.pnp_threshold)),
+        localize=localize_config(args),
     )
     dataset = {"format": args.format, "scene": args.scene, "object": args.object}
     results = evaluate(map_seq, query, config, args.out, dataset)
@@ -173,7 +182,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--intrinsics", required=True, help="fx,fy,cx,cy of the image")
     p.add_argument("--box", help="x0,y0,x1,y1 of the object; default: the full frame")
     p.add_argument("--method", default="avg-nn")
-    p.add_argument("--pnp-threshold", type=float, default=8.0, help="RANSAC threshold in crop pixels")
+    add_localize_args(p)
     p.add_argument("--overlay", type=Path, help="write an image with the predicted 3D box")
     p.set_defaults(func=cmd_localize)
 
@@ -181,8 +190,8 @@ def main(argv: list[str] | None = None) -> None:
     add_data_args(p, query=True)
     add_mapping_args(p)
     p.add_argument("--box", choices=["gt", "full", "given"], default=None, help="default gt; not with --track")
-    p.add_argument("--method", action="append", help="[feature:]matcher, repeatable (avg-nn, 2d2d-interval, 2d2d-retrieval, sift:avg-nn, ...)")
-    p.add_argument("--pnp-threshold", type=float, default=8.0)
+    p.add_argument("--method", action="append", help="[feature:]matcher, repeatable (avg-nn, gats, avg-attn, kmeans-nn, 2d2d-interval, 2d2d-retrieval, sift:avg-nn, ...)")
+    add_localize_args(p)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--track", action="store_true", help="query frames in order through the Tracker, no GT box; vs per-frame detection")
     p.add_argument("--bundle", type=Path, help="--track: reuse this bundle when it exists, else map and save it there")

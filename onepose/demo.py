@@ -9,7 +9,7 @@ from .evaluate import EvalConfig, evaluate, results_table
 from .readers import read_scan
 from .synthetic import render_demo
 
-DEMO_METHODS = ["avg-nn", "2d2d-retrieval"]
+DEMO_METHODS = ["avg-nn", "gats", "2d2d-retrieval"]
 
 
 def run_demo(out_dir: Path | str, seed: int = 0, methods: list[str] | None = None) -> dict:
