@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from onepose.evaluate import machine_info
+from onepose.mapping import MappingConfig
+from onepose.pair_matching import PairMatcherConfig
 from onepose.readers import list_bop_objects, read_bop_scene, read_scan
 from onepose.track_eval import TrackEvalConfig, evaluate_track, track_rows
 from onepose.video import VideoConfig, read_video_events, render_video_case
@@ -32,7 +34,7 @@ from lmo import NAMES, default_root
 BUDGET_MS = 1000 / 30
 
 
-def run_synthetic(kind: str, seed: int, frames: int, out: Path, data: Path, force: bool) -> None:
+def run_synthetic(kind: str, seed: int, frames: int, out: Path, data: Path, mapping: MappingConfig, force: bool) -> None:
     if (out / "results.json").is_file() and not force:
         return
     scan_dir, video_dir = data / "scan", data / "video"
@@ -41,7 +43,8 @@ def run_synthetic(kind: str, seed: int, frames: int, out: Path, data: Path, forc
     events = read_video_events(video_dir)
     breaks = set() if events["cut"] is None else {events["cut"]}
     dataset = {"format": "scan", "kind": kind, "seed": seed, "video": {k: events[k] for k in ("cut", "occlusion", "config")}}
-    evaluate_track(read_scan(scan_dir), read_scan(video_dir), TrackEvalConfig(), out, dataset, data / "xfeat.safetensors", breaks)
+    config = TrackEvalConfig(mapping=mapping)
+    evaluate_track(read_scan(scan_dir), read_scan(video_dir), config, out, dataset, data / "xfeat.safetensors", breaks)
 
 
 def run_lmo(root: Path, obj: int, out: Path, bundles: Path, force: bool) -> None:
@@ -102,6 +105,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=Path("outputs/bench-track"), help="rendered synthetic sequences")
     parser.add_argument("--synthetic", nargs="*", default=None, help="object kinds (default: box cylinder composite)")
     parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--pair-matcher", default="nn", help="synthetic mapping pair matcher (nn | lighterglue | default)")
     parser.add_argument("--lmo", nargs="*", type=int, default=None, help="LM-O object ids (default: every object of scene 2)")
     parser.add_argument("--root", type=Path, default=default_root())
     parser.add_argument("--lmo-bundles", type=Path, default=Path("bench/results/lmo"), help="bench/lmo.py output with bundles")
@@ -110,7 +114,8 @@ def main() -> None:
     t0 = time.perf_counter()
     if args.synthetic is not None:
         for seed, kind in enumerate(args.synthetic or ["box", "cylinder", "composite"]):
-            run_synthetic(kind, seed, args.frames, args.out / "synthetic" / kind, args.data / kind, args.force)
+            mapping = MappingConfig(pair_matcher=None if args.pair_matcher == "default" else PairMatcherConfig(args.pair_matcher))
+            run_synthetic(kind, seed, args.frames, args.out / "synthetic" / kind, args.data / kind, mapping, args.force)
     if args.lmo is not None:
         for obj in args.lmo or list_bop_objects(args.root, 2):
             run_lmo(args.root, obj, args.out / "lmo" / f"obj_{obj:02d}", args.lmo_bundles, args.force)

@@ -85,8 +85,14 @@ def run_tracker(tracker: Tracker, query: PosedSequence) -> tuple[dict, list]:
             detections.append(box_iou(result.detection.box, gt_box(query, i)) if result.detection.success else 0.0)
         box_ious.append(box_iou(result.box, gt_box(query, i)) if result.success else 0.0)
     n = len(query)
+    # per state: how many of its frames are right (a tracker that drifts shows as wrong "tracked" frames)
+    errors = metrics.frame_errors(list(zip(poses, query.T_cam_obj)))
+    t_err, R_err = errors["t_err_cm"], errors["R_err_deg"]
+    good = metrics.cmdeg_success(t_err, R_err, 5)
     run = {
         "states": {s: states.count(s) / n for s in STATES} if n else {},
+        "5cm5deg_by_state": {s: float(np.mean([g for g, st in zip(good, states) if st == s])) if s in states else None for s in STATES},
+        "errors_per_frame": {"t_err_cm": t_err.tolist(), "R_err_deg": R_err.tolist()},
         "timing_ms": {s: timing(v) for s, v in ms.items()},
         "detections": len(detections),
         "detection_success": float(np.mean(np.array(detections) >= 0.5)) if detections else None,
@@ -129,7 +135,7 @@ def obtain_bundle(map_seq: PosedSequence, config: TrackEvalConfig, bundle_path: 
     bundle = build_bundle(map_seq, mapping)
     path = bundle_path or out_dir / "bundles" / f"{feature}.safetensors"
     save_bundle(bundle, path)
-    return bundle, {"bundle": str(path), "reused": False, "seconds": time.perf_counter() - t0, **bundle.meta["stats"]}
+    return bundle, {"bundle": str(path), "reused": False, "seconds": time.perf_counter() - t0, "config": asdict(mapping), **bundle.meta["stats"]}
 
 
 def evaluate_track(
@@ -175,6 +181,7 @@ def track_rows(results: dict, label: str | None = None) -> list[dict]:
             "run": name, "frames": r["frames"], "1cm1deg": m["1cm1deg"], "3cm3deg": m["3cm3deg"], "5cm5deg": m["5cm5deg"],
             "ADD-0.1d": m["add_0.1d"], "jitter deg p50": j["deg_p50"], "jitter cm p50": j["cm_p50"],
             "tracked": states["tracked"], "estimated": states["estimated"], "lost": states.get("lost"),
+            "tracked 5cm5deg": r.get("5cm5deg_by_state", {}).get("tracked"),
             "detect ok": r["detection_success"], "detections": r["detections"],
             "ms tracked p50": t.get("tracked", {}).get("p50"), "ms tracked p95": t.get("tracked", {}).get("p95"),
             "ms estimated p50": t["estimated"]["p50"], "ms estimated p95": t["estimated"]["p95"],

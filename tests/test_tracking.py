@@ -1,10 +1,14 @@
 """Tracker on rendered video with a known answer: accuracy, re-initialisation after occlusion and cut, no drift."""
 
+import json
+
 import numpy as np
 import pytest
 from tracking_case import tracking_case
 
 from onepose import metrics
+from onepose.bundle import save_bundle
+from onepose.cli import main
 from onepose.readers import read_scan
 from onepose.synthetic import camera_matrix, make_object, orbit_poses, render_sequence
 from onepose.track_eval import jitter
@@ -125,3 +129,24 @@ def test_window_ba_does_not_drift_on_a_static_object(tmp_path):
         assert rot < 1.5 and trans < 0.01, (rot, trans)
         rot_first, trans_first = pose_change(r.T_cam_obj, first)
         assert rot_first < 1.0 and trans_first < 0.005, (rot_first, trans_first)
+
+
+def test_cli_eval_track_uses_no_gt_box(tmp_path, capsys):
+    case = tracking_case()
+    bundle_path = tmp_path / "object.safetensors"
+    save_bundle(case.bundle, bundle_path)
+    cut = case.events["cut"]
+    args = ["eval", "--track", "--format", "scan", "--map-seq", str(case.root / "scan"), "--query-seq", str(case.root / "video")]
+    main([*args, "--query-frames", f"{cut - 5}:{cut + 5}", "--bundle", str(bundle_path), "--out", str(tmp_path / "out")])
+    assert "per-frame" in capsys.readouterr().out
+    results = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert results["mapping"]["reused"] and results["dataset"]["breaks"] == [5]
+    tracking, per_frame = results["runs"]["tracking"], results["runs"]["per-frame"]
+    assert tracking["frames"] == per_frame["frames"] == 10
+    assert sum(tracking["states"].values()) == pytest.approx(1.0)
+    assert tracking["state_per_frame"][5] != "tracked"  # the cut
+    assert per_frame["detection_success"] >= 0.8 and per_frame["metrics"]["5cm5deg"] >= 0.8
+    assert tracking["metrics"]["5cm5deg"] >= 0.8
+    assert (tmp_path / "out" / "results.md").read_text().startswith("| run |")
+    with pytest.raises(SystemExit):
+        main([*args, "--box", "gt", "--out", str(tmp_path / "x")])

@@ -1,16 +1,18 @@
-"""One small rendered object (scan + ordered video) and its bundle, built once per test session.
-
-Shared by the tracking and detection tests; mapped with mutual-NN pair matching to keep the suite fast.
+"""One small rendered object (scan + ordered video) and its bundle, shared by the tracking, detection and
+service tests. Rendering and mapping take minutes on a small CPU, so the case is kept in pytest's cache
+folder (.pytest_cache/onepose-tracking), keyed by the code and settings that make it; mapped with mutual-NN pair matching to stay fast.
 """
 
 from __future__ import annotations
 
-import tempfile
+import hashlib
+import shutil
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-from onepose.bundle import Bundle
+import onepose
+from onepose.bundle import Bundle, load_bundle, save_bundle
 from onepose.features import FeatureConfig
 from onepose.mapping import MappingConfig, build_bundle
 from onepose.pair_matching import PairMatcherConfig
@@ -19,6 +21,9 @@ from onepose.sequence import PosedSequence
 from onepose.video import VideoConfig, read_video_events, render_video_case
 
 VIDEO = VideoConfig(frames=60, occlusion=(0.3, 0.45), cut_at=0.75)
+MAPPING = MappingConfig(features=FeatureConfig(max_keypoints=1024), pair_matcher=PairMatcherConfig("nn"))
+CACHE = Path(__file__).resolve().parents[1] / ".pytest_cache" / "onepose-tracking"  # gitignored
+SOURCES = ("video.py", "synthetic.py", "mapping.py", "triangulation.py", "features.py", "pair_matching.py")
 
 
 @dataclass
@@ -29,10 +34,21 @@ class TrackingCase:
     events: dict
 
 
+def case_key() -> str:
+    h = hashlib.sha256(repr((VIDEO, MAPPING)).encode())
+    for name in SOURCES:
+        h.update((Path(onepose.__file__).parent / name).read_bytes())
+    return h.hexdigest()[:16]
+
+
 @lru_cache(maxsize=1)
 def tracking_case() -> TrackingCase:
-    root = Path(tempfile.mkdtemp(prefix="onepose-tracking-"))
-    scan_dir, video_dir = render_video_case(root, "box", seed=1, config=VIDEO, n_scan=30)
-    mapping = MappingConfig(features=FeatureConfig(max_keypoints=1024), pair_matcher=PairMatcherConfig("nn"))
-    bundle = build_bundle(read_scan(scan_dir), mapping)
-    return TrackingCase(root, bundle, read_scan(video_dir), read_video_events(video_dir))
+    root = CACHE / f"case-{case_key()}"
+    bundle_path = root / "xfeat.safetensors"
+    if not bundle_path.is_file():
+        if not (root / "video" / "video.json").is_file():  # written last by render_video
+            shutil.rmtree(root, ignore_errors=True)
+            render_video_case(root, "box", seed=1, config=VIDEO, n_scan=30)
+        save_bundle(build_bundle(read_scan(root / "scan"), MAPPING), bundle_path)  # written last: marks the case complete
+    return TrackingCase(root, load_bundle(bundle_path), read_scan(root / "video"), read_video_events(root / "video"))
+

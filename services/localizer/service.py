@@ -253,17 +253,22 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         reader.join(timeout=1.0)
 
 
+def with_pose(out: pb.PoseResult, T_cam_obj) -> pb.PoseResult:
+    """OK with the pose, or NOT_FOUND without one."""
+    if T_cam_obj is None:
+        out.status = pb.POSE_STATUS_NOT_FOUND
+    else:
+        out.status = pb.POSE_STATUS_OK
+        out.pose.CopyFrom(matrix_to_pose(T_cam_obj))
+    return out
+
+
 def pose_result(object_id: str, version: int, result: LocalizationResult) -> pb.PoseResult:
     out = pb.PoseResult(
         object_id=object_id, object_version=version, num_matches=result.num_matches, num_inliers=result.num_inliers,
         reprojection_error=result.reprojection_error or 0.0, detail=result.status,
     )
-    if result.success:
-        out.status = pb.POSE_STATUS_OK
-        out.pose.CopyFrom(matrix_to_pose(result.T_cam_obj))
-    else:
-        out.status = pb.POSE_STATUS_NOT_FOUND
-    return out
+    return with_pose(out, result.T_cam_obj)
 
 
 TRACK_STATES = {"tracked": pb.TRACK_STATE_TRACKED, "estimated": pb.TRACK_STATE_ESTIMATED, "lost": pb.TRACK_STATE_LOST}
@@ -271,12 +276,7 @@ TRACK_STATES = {"tracked": pb.TRACK_STATE_TRACKED, "estimated": pb.TRACK_STATE_E
 
 def track_pose_result(object_id: str, version: int, track: TrackResult) -> pb.PoseResult:
     out = pb.PoseResult(object_id=object_id, object_version=version, num_inliers=track.num_inliers, detail=track.state, track_state=TRACK_STATES[track.state])
-    if track.success:
-        out.status = pb.POSE_STATUS_OK
-        out.pose.CopyFrom(matrix_to_pose(track.T_cam_obj))
-    else:
-        out.status = pb.POSE_STATUS_NOT_FOUND
-    return out
+    return with_pose(out, track.T_cam_obj)
 
 
 def add_stages(timings: dict[str, float], stages: dict[str, float]) -> None:
