@@ -56,7 +56,7 @@ def run_lmo(root: Path, obj: int, out: Path, bundles: Path, force: bool) -> None
     evaluate_track(map_seq, query, TrackEvalConfig(), out, dataset, bundles / f"obj_{obj:02d}" / "bundles" / "xfeat.safetensors")
 
 
-def summarize(out: Path) -> tuple[str, dict]:
+def summarize(out: Path, note: str = "") -> tuple[str, dict]:
     summary: dict = {"machine": machine_info(), "sequences": {}, "mean": {}}
     sections = []
     for group in ("synthetic", "lmo"):
@@ -89,10 +89,7 @@ def summarize(out: Path) -> tuple[str, dict]:
     )
     text = "\n\n".join([
         "# Tracking benchmark (`onepose eval --track`, no GT box)",
-        (
-            f"Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']} with {m['torch_threads']} threads. "
-            "The CPU was shared with another engineer's training job while these ran: every timing is inflated."
-        ),
+        f"Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']} with {m['torch_threads']} threads. {note}".strip(),
         budget,
         *sections,
     ])
@@ -110,6 +107,7 @@ def main() -> None:
     parser.add_argument("--root", type=Path, default=default_root())
     parser.add_argument("--lmo-bundles", type=Path, default=Path("bench/results/lmo"), help="bench/lmo.py output with bundles")
     parser.add_argument("--force", action="store_true")
+    parser.add_argument("--note", default="", help="conditions of the run for the summary, e.g. other load on the machine")
     args = parser.parse_args()
     t0 = time.perf_counter()
     if args.synthetic is not None:
@@ -119,7 +117,7 @@ def main() -> None:
     if args.lmo is not None:
         for obj in args.lmo or list_bop_objects(args.root, 2):
             run_lmo(args.root, obj, args.out / "lmo" / f"obj_{obj:02d}", args.lmo_bundles, args.force)
-    text, summary = summarize(args.out)
+    text, summary = summarize(args.out, args.note)
     (args.out / "summary.md").write_text(text + "\n")
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
     print(text)
