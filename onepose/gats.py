@@ -131,15 +131,30 @@ class GATs(nn.Module):
             if isinstance(module, (Propagation, Aggregation)):
                 nn.init.zeros_(module.mlp[-1].weight)
 
-    def forward(self, query: torch.Tensor, points: torch.Tensor, leaves: torch.Tensor, leaf_mask: torch.Tensor) -> torch.Tensor:
+    def encode_map(self, points: torch.Tensor, leaves: torch.Tensor, leaf_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The query-independent part: projected leaves and the 3D features after the first aggregation and
+        self-attention (computed once per bundle at inference)."""
+        x3d, leaves = self.input_3d(points), self.input_3d(leaves)
+        first = self.stages[0]
+        if "aggregation" in first:
+            x3d = first["aggregation"](x3d, leaves, leaf_mask)
+        return first["self"](x3d, x3d), leaves
+
+    def forward(
+        self, query: torch.Tensor, points: torch.Tensor, leaves: torch.Tensor, leaf_mask: torch.Tensor,
+        encoded_map: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
         """query (B, N, Din) keypoint descriptors; points (B, M, Din) mean track descriptors; leaves (B, M, L, Din)
-        with leaf_mask (B, M, L). Returns the (B, N, M) dual-softmax confidence matrix."""
-        x2d, x3d = self.input_2d(query), self.input_3d(points)
-        leaves = self.input_3d(leaves)
-        for stage in self.stages:
-            if "aggregation" in stage:
-                x3d = stage["aggregation"](x3d, leaves, leaf_mask)
-            x2d, x3d = stage["self"](x2d, x2d), stage["self"](x3d, x3d)
+        with leaf_mask (B, M, L); encoded_map: encode_map's output for these points, if already computed.
+        Returns the (B, N, M) dual-softmax confidence matrix."""
+        x3d, leaves = encoded_map if encoded_map is not None else self.encode_map(points, leaves, leaf_mask)
+        x2d = self.input_2d(query)
+        for k, stage in enumerate(self.stages):
+            if k > 0:  # the first stage's 3D side is in encode_map
+                if "aggregation" in stage:
+                    x3d = stage["aggregation"](x3d, leaves, leaf_mask)
+                x3d = stage["self"](x3d, x3d)
+            x2d = stage["self"](x2d, x2d)
             x2d, x3d = stage["cross"](x2d, x3d), stage["cross"](x3d, x2d)
         f2d = F.normalize(self.output_2d(x2d), dim=-1)
         f3d = F.normalize(self.output_3d(x3d), dim=-1)

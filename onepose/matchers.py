@@ -163,13 +163,16 @@ class GATsMatcher:
         self.threshold = self.model.config.match_threshold if match_threshold is None else match_threshold
         self.inputs = PerBundleCache(self.map_inputs)
 
-    def map_inputs(self, bundle: Bundle) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    @torch.no_grad()
+    def map_inputs(self, bundle: Bundle) -> tuple:
         leaves, mask = sample_leaves(bundle.track_offsets, bundle.track_descriptors, self.model.config.num_leaves)
-        return torch.from_numpy(bundle.point_descriptors)[None], torch.from_numpy(leaves)[None], torch.from_numpy(mask)[None]
+        inputs = torch.from_numpy(bundle.point_descriptors)[None], torch.from_numpy(leaves)[None], torch.from_numpy(mask)[None]
+        return inputs, self.model.encode_map(*inputs)
 
     @torch.no_grad()
     def confidence(self, query: Features, bundle: Bundle) -> torch.Tensor:
-        return self.model(torch.from_numpy(query.descriptors).float()[None], *self.inputs(bundle))[0]
+        inputs, encoded_map = self.inputs(bundle)
+        return self.model(torch.from_numpy(query.descriptors).float()[None], *inputs, encoded_map=encoded_map)[0]
 
     def __call__(self, query: Features, bundle: Bundle) -> Correspondences:
         if len(query) == 0 or len(bundle.points3d) == 0:

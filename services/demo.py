@@ -32,7 +32,11 @@ VIDEO = VideoConfig(frames=90)
 TRACK_STATES = {pb.TRACK_STATE_TRACKED: "tracked", pb.TRACK_STATE_ESTIMATED: "estimated", pb.TRACK_STATE_LOST: "lost"}
 
 
-def run(out_dir: Path, seed: int = 0, matcher: str = "avg-nn") -> dict:
+DEMO_MATCHERS = ("avg-nn", "gats")
+
+
+def run(out_dir: Path, seed: int = 0, matchers: tuple[str, ...] = DEMO_MATCHERS) -> dict:
+    """Returns the summary of each matcher's stream (the object is mapped once)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     token = secrets.token_hex(16)
     config = replace(ServiceConfig(), store="file://" + str((out_dir / "store").resolve()), queue="inprocess", auth_tokens=(token,), metrics_port=0)
@@ -53,12 +57,17 @@ def run(out_dir: Path, seed: int = 0, matcher: str = "avg-nn") -> dict:
                 raise SystemExit(f"mapping failed: {final.message}")
             info = client.get_object(OBJECT_ID)
             print(f"object {OBJECT_ID} v{info.version}: {info.stats.points} points from {info.stats.images} images, mapped in {info.stats.mapping_seconds:.1f} s")
-            results = stream_lockstep(client, query, matcher)
-        summary = report(query, results, out_dir, matcher)
+            summaries, rows = {}, []
+            for matcher in matchers:
+                summaries[matcher], row = report(query, stream_lockstep(client, query, matcher), out_dir / matcher, matcher)
+                rows.append(row)
+        print(viz.markdown_table(rows, list(rows[0])))
+        (out_dir / "results.json").write_text(json.dumps(summaries, indent=1))
+        print(f"\nresults: {out_dir / 'results.json'}  overlays: {out_dir}/<matcher>/overlays")
     finally:
         localizer.stop(grace_s=2)
         mapper.stop(grace_s=2)
-    return summary
+    return summaries
 
 
 def stream_lockstep(client: OnePoseClient, query, matcher: str) -> list[tuple[pb.StreamPosesResponse, float]]:
@@ -79,7 +88,8 @@ def stream_lockstep(client: OnePoseClient, query, matcher: str) -> list[tuple[pb
     return out
 
 
-def report(query, results, out_dir: Path, matcher: str) -> dict:
+def report(query, results, out_dir: Path, matcher: str) -> tuple[dict, dict]:
+    """Accuracy, tracking states and latency of one stream: (summary, table row); overlays go to out_dir."""
     index = {fid: i for i, fid in enumerate(query.frame_ids)}
     records, server_ms, client_ms = [], [], []
     state_ms: dict[str, list[float]] = {name: [] for name in TRACK_STATES.values()}
@@ -98,26 +108,23 @@ def report(query, results, out_dir: Path, matcher: str) -> dict:
     summary["latency_ms"] = {"server": metrics.percentiles(server_ms), "round_trip": metrics.percentiles(client_ms)}
     summary["track_states"] = {name: len(ms) for name, ms in state_ms.items()}
     summary["server_ms_by_state"] = {name: metrics.percentiles(ms) for name, ms in state_ms.items()}
-    rows = [{
+    row = {
         "method": f"{matcher} (StreamPoses, no boxes)", "frames": summary["frames"], "failures": summary["failures"],
         **summary["metrics"], **summary["track_states"],
         "server ms p50 tracked": summary["server_ms_by_state"]["tracked"]["p50"],
         "server ms p50 estimated": summary["server_ms_by_state"]["estimated"]["p50"],
         "round trip ms p50": summary["latency_ms"]["round_trip"]["p50"], "round trip ms p90": summary["latency_ms"]["round_trip"]["p90"],
-    }]
-    print(viz.markdown_table(rows, list(rows[0])))
-    (out_dir / "results.json").write_text(json.dumps(summary, indent=1))
-    print(f"\nresults: {out_dir / 'results.json'}  overlays: {out_dir / 'overlays'}")
-    return summary
+    }
+    return summary, row
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"))
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--matcher", default="avg-nn")
+    parser.add_argument("--matcher", action="append", help=f"repeatable; default: {' '.join(DEMO_MATCHERS)}")
     args = parser.parse_args()
-    run(args.out, args.seed, args.matcher)
+    run(args.out, args.seed, tuple(args.matcher or DEMO_MATCHERS))
 
 
 if __name__ == "__main__":

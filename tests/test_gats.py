@@ -57,6 +57,13 @@ def test_padded_leaves_do_not_change_the_output(aggregation):
         assert torch.allclose(model(q, p, lv, mask), model(q, p, garbage, mask), atol=1e-6)
 
 
+def test_precomputed_map_encoding_gives_the_same_output():
+    model = randomized(GATs(SMALL))
+    q, p, lv, mask = random_inputs()
+    with torch.no_grad():
+        assert torch.allclose(model(q, p, lv, mask), model(q, p, lv, mask, encoded_map=model.encode_map(p, lv, mask)), atol=1e-7)
+
+
 def test_real_leaves_change_the_output():
     model = randomized(GATs(SMALL))
     q, p, lv, mask = random_inputs()
