@@ -125,6 +125,7 @@ def main() -> None:
     parser.add_argument("--lmo-bundles", type=Path, help="folder with obj_XX/bundles/{xfeat,sift}.safetensors built with NN pair matching")
     parser.add_argument("--method", action="append", help=f"default: {' '.join(METHODS)}")
     parser.add_argument("--summary-only", action="store_true")
+    parser.add_argument("--note", default="", help="a line for the summary, e.g. the load the machine was under")
     args = parser.parse_args()
     methods = args.method or METHODS
     if not args.summary_only:
@@ -145,6 +146,7 @@ def main() -> None:
         "Command: `python bench/ablation.py --out bench/results/ablation --lmo-bundles bench/results/lmo-nn-mapping`\n\n"
         f"Machine: {summary['machine']}\n\nXFeat maps built with mutual-NN pair matching (as the GATs training data), "
         f"SIFT maps with NN + ratio; synthetic: {SYNTHETIC_QUERIES} query views per object in another scene; LM-O: map 0:200:4, query 2:200:4.\n\n"
+        + (f"{args.note}\n\n" if args.note else "")
     )
     (args.out / "summary.md").write_text(header + table + "\n")
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
