@@ -145,5 +145,4 @@ def load_extractor(config: FeatureConfig = FeatureConfig()) -> Extractor:
     """One shared instance per configuration: models are stateless at inference."""
     if config.name not in EXTRACTORS:
         raise ValueError(f"unknown feature type {config.name!r}; choose one of {sorted(EXTRACTORS)}")
-    torch.set_grad_enabled(False)
     return EXTRACTORS[config.name](config)
