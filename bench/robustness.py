@@ -94,6 +94,10 @@ def main() -> None:
     parser.add_argument("--objects", type=int, default=6)
     parser.add_argument("--queries", type=int, default=6, help="query views per object (evenly spaced)")
     parser.add_argument("--methods", nargs="*", default=["avg-nn", "gats"])
+    parser.add_argument("--search-methods", nargs="*", default=["avg-nn", "gats"], help="also run these with rotation search")
+    parser.add_argument("--rotations", type=float, nargs="*", default=ROTATIONS)
+    parser.add_argument("--scales", type=float, nargs="*", default=SCALES)
+    parser.add_argument("--occlusions", type=float, nargs="*", default=OCCLUSIONS)
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     objects = synthetic_objects(args.ablation / "data", args.objects)
@@ -107,16 +111,17 @@ def main() -> None:
             save_bundle(bundle, bundle_path)
         for m in args.methods:
             base.setdefault(m, {})[name] = Localizer(bundle, m)
+        for m in args.search_methods:
             searching.setdefault(f"{m} + rotation search", {})[name] = Localizer(bundle, m, LocalizeConfig(rotations=SEARCH))
         query = read_scan(folder / "query")
         for i in np.linspace(0, len(query) - 1, args.queries).round().astype(int):
             queries.append((name, query.load_image(i), query.K[i], query.T_cam_obj[i], query.box))
     results: dict[str, dict] = {"machine": machine_info(), "objects": [n for n, _ in objects], "frames_per_level": len(queries)}
     studies = {
-        "rotation_deg": (ROTATIONS, lambda q, v: (q[0], *rotate_view(q[1], q[2], q[3], v), q[4]), {**base, **searching}),
-        "scale": (SCALES, lambda q, v: (q[0], *scale_view(q[1], q[2], q[3], v), q[4]), base),
+        "rotation_deg": (args.rotations, lambda q, v: (q[0], *rotate_view(q[1], q[2], q[3], v), q[4]), {**base, **searching}),
+        "scale": (args.scales, lambda q, v: (q[0], *scale_view(q[1], q[2], q[3], v), q[4]), base),
         "occlusion_share": (
-            OCCLUSIONS,
+            args.occlusions,
             lambda q, v: (q[0], occlude_view(q[1], object_crop_box(q[2], q[3], q[4]), v, rng), q[2], q[3], q[4]),
             base,
         ),
@@ -139,7 +144,7 @@ def main() -> None:
     (args.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
     (args.out / "results.md").write_text(
         f"# Robustness on held-out synthetic objects ({len(queries)} query views per level, GT boxes)\n\n"
-        f"Command: `python bench/robustness.py --objects {args.objects} --queries {args.queries}`\n\nMachine: {results['machine']}\n\n" + "\n\n".join(lines) + "\n"
+        f"Command: `python {' '.join(sys.argv)}`\n\nMachine: {results['machine']}\n\n" + "\n\n".join(lines) + "\n"
     )
 
 
