@@ -29,6 +29,10 @@ class Correspondences:
     def __len__(self) -> int:
         return len(self.keypoint_ids)
 
+    @classmethod
+    def empty(cls) -> Correspondences:
+        return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))
+
 
 class Matcher2D3D(Protocol):
     def __call__(self, query: Features, bundle: Bundle) -> Correspondences: ...
@@ -124,7 +128,7 @@ class KMeansNNMatcher:
     def __call__(self, query: Features, bundle: Bundle) -> Correspondences:
         centres, owners = self.centres(bundle)
         if len(query) == 0 or len(centres) == 0:
-            return Correspondences(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))
+            return Correspondences.empty()
         sim = torch.from_numpy(query.descriptors).float() @ centres.T
         score, best_centre = sim.max(1)
         best_point = owners[best_centre]
@@ -176,7 +180,7 @@ class GATsMatcher:
 
     def __call__(self, query: Features, bundle: Bundle) -> Correspondences:
         if len(query) == 0 or len(bundle.points3d) == 0:
-            return Correspondences(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))
+            return Correspondences.empty()
         matches, scores = mutual_matches(self.confidence(query, bundle), self.threshold)
         return Correspondences(matches[:, 0], matches[:, 1], scores)
 
