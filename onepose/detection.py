@@ -1,31 +1,38 @@
-"""2D object detection with nothing but the bundle: 2D-3D matching in windows of the frame + coarse PnP.
+"""2D object detection with nothing but the bundle: 2D-3D matching + coarse PnP in windows of the frame.
 
-No per-object training: each window (the whole frame, then overlapping windows at finer scales, since
-small objects vanish when the whole frame is resized to the crop) is localized against the bundle's 3D
-points; the window whose pose has the most PnP inliers wins, and the box is its projected 3D box.
+No per-object training. The frame is described once, at the resolution where a window of the finest scale
+has the estimator's crop scale (small objects vanish when the whole frame is resized to one crop). The
+keypoints inside each window, the whole frame first, then overlapping finer windows (a small object's
+inliers drown among the whole frame's wrong matches), are matched to the bundle's 3D points and go through
+PnP; the pose with the most inliers wins and the box is its projected 3D box.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from . import geometry
 from .bundle import Bundle
-from .localize import LocalizationResult, LocalizeConfig, Localizer, full_frame_box
-from .pnp import PnPConfig
+from .features import FeatureConfig, load_extractor
+from .localize import LocalizationResult, Localizer, full_frame_box
+from .matchers import load_matcher
+from .pnp import PnPConfig, solve_pnp
 
 
 @dataclass(frozen=True)
 class DetectorConfig:
     window_scales: tuple[float, ...] = (1.0, 0.5)  # window side / the image's longer side, coarse to fine
     overlap: float = 0.5  # of neighbouring windows at one scale
+    max_resolution: int = 1280  # cap on the resized frame's longer side, pixels
+    keypoints_per_crop: int | None = None  # per crop_size^2 of resized frame; None: the bundle's extraction budget
     min_inliers: int = 12  # a coarse pose with fewer inliers is no detection
     confident_inliers: int = 40  # stop at the first scale that reaches this many
     max_box_scale: float = 1.5  # reject boxes larger than this times the image's longer side
-    # windows without the object give few inliers among many matches: a RANSAC that gives up sooner
+    # windows without the object give few inliers among many matches: a RANSAC that gives up sooner;
+    # the threshold is in resized-frame pixels, i.e. crop pixels for the finest windows
     pnp: PnPConfig = field(default_factory=lambda: PnPConfig(max_iterations=1000))
 
 
@@ -34,7 +41,7 @@ class Detection:
     box: np.ndarray | None  # [x0, y0, x1, y1] tight box of the projected 3D box; None when not found
     T_cam_obj: np.ndarray | None  # the coarse pose behind it
     num_inliers: int
-    windows: int  # windows localized
+    windows: int  # windows with enough matches for PnP
     timings_ms: dict[str, float]
 
     @property
@@ -70,33 +77,59 @@ class Detector:
     """Finds the object's 2D box in a frame with the estimator's features and matcher; holds no per-frame state."""
 
     def __init__(self, bundle: Bundle, method: str = "avg-nn", config: DetectorConfig = DetectorConfig(), crop_size: int = 512):
-        self.localizer = Localizer(bundle, method, LocalizeConfig(crop_size=crop_size, pnp=config.pnp))
+        self.bundle = bundle
         self.config = config
         self.corners = bundle.box.corners()
+        self.resolution = min(config.max_resolution, round(crop_size / min(config.window_scales)))
+        features = FeatureConfig(**bundle.meta["features"])
+        per_crop = config.keypoints_per_crop or features.max_keypoints
+        # the budget grows with the area so that every window keeps the estimator's keypoint density
+        budget = round(per_crop * (self.resolution / crop_size) ** 2)
+        self.extractor = load_extractor(replace(features, max_keypoints=budget))
+        self.matcher = load_matcher(method, bundle.feature_name)
 
     def __call__(self, image: np.ndarray, K: np.ndarray) -> Detection:
         t0 = time.perf_counter()
+        h, w = image.shape[:2]
+        s = self.resolution / max(h, w)
+        size = (max(1, round(w * s)), max(1, round(h * s)))
+        frame, K_frame, A = geometry.crop(image, K, np.array([-0.5, -0.5, w - 0.5, h - 0.5]), size)
+        features = self.extractor(frame)
+        t1 = time.perf_counter()
+        keypoints = (features.keypoints - A[:2, 2]) / np.diag(A)[:2]  # image pixels
         best: tuple[int, np.ndarray, np.ndarray] | None = None
-        count = 0
+        tried, matching_ms = 0, 0.0
         for scale in self.config.window_scales:
             for window in windows(image.shape, scale, self.config.overlap):
-                result: LocalizationResult = self.localizer(image, K, window)
-                count += 1
-                if not result.success or result.num_inliers < self.config.min_inliers:
+                inside = np.flatnonzero((keypoints >= window[:2]).all(1) & (keypoints <= window[2:]).all(1))
+                if len(inside) < self.config.min_inliers:
+                    continue
+                # matched per window: mutual matching among the whole frame's keypoints would let background
+                # clutter take a small object's 3D points
+                tm = time.perf_counter()
+                window_features = features.select(inside)
+                corr = self.matcher(window_features, self.bundle)
+                matching_ms += (time.perf_counter() - tm) * 1000
+                if len(corr) < self.config.min_inliers:
+                    continue
+                tried += 1
+                uv = window_features.keypoints[corr.keypoint_ids]
+                result = solve_pnp(uv, self.bundle.points3d[corr.point_ids], K_frame, size, self.config.pnp)
+                if result.T_cam_obj is None or result.num_inliers < self.config.min_inliers:
                     continue
                 box = geometry.box_from_projection(K, result.T_cam_obj, self.corners)
                 if not plausible_box(box, result.T_cam_obj, self.corners, image.shape, self.config.max_box_scale):
                     continue
                 if best is None or result.num_inliers > best[0]:
                     best = (result.num_inliers, box, result.T_cam_obj)
-                if best[0] >= self.config.confident_inliers:
-                    break
             if best is not None and best[0] >= self.config.confident_inliers:
                 break
-        timings = {"total": (time.perf_counter() - t0) * 1000}
+        t3 = time.perf_counter()
+        total = (t3 - t0) * 1000
+        timings = {"features": (t1 - t0) * 1000, "matching": matching_ms, "pnp": total - (t1 - t0) * 1000 - matching_ms, "total": total}
         if best is None:
-            return Detection(None, None, 0, count, timings)
-        return Detection(best[1], best[2], best[0], count, timings)
+            return Detection(None, None, 0, tried, timings)
+        return Detection(best[1], best[2], best[0], tried, timings)
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> float:

@@ -27,6 +27,9 @@ class Features:
     def __len__(self) -> int:
         return len(self.keypoints)
 
+    def select(self, index: np.ndarray) -> Features:
+        return Features(self.keypoints[index], self.descriptors[index], self.scores[index], self.image_size)
+
 
 @dataclass(frozen=True)
 class FeatureConfig:

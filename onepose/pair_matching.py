@@ -30,20 +30,25 @@ def mutual_nn(
     if len(d0) == 0 or len(d1) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
     sim = d0 @ d1.T
-    best01 = sim.argmax(1)
-    best10 = sim.argmax(0)
-    idx0 = torch.arange(len(d0))
-    keep = best10[best01] == idx0
-    scores = sim[idx0, best01]
+    # torch's CPU argmax is several times slower than numpy's row argmax and torch's column amax (measured
+    # on this project's 2-core CPU): mutual = a row's best score is also its column's maximum
+    sim_np = sim.numpy()
+    idx0 = np.arange(len(d0))
+    best01 = sim_np.argmax(1)
+    scores = sim_np[idx0, best01]
+    keep = scores >= torch.amax(sim, 0).numpy()[best01]
     if min_similarity is not None:
         keep &= scores > min_similarity
     if ratio is not None and sim.shape[1] > 1:
-        top2 = sim.topk(2, dim=1).values
+        top2 = sim.topk(2, dim=1).values.numpy()
         # cosine -> distance for the ratio test on unit vectors: d^2 = 2 - 2 cos
-        dist = torch.sqrt(torch.clamp(2 - 2 * top2, min=0))
+        dist = np.sqrt(np.clip(2 - 2 * top2, 0, None))
         keep &= dist[:, 0] < ratio * dist[:, 1]
-    matches = torch.stack([idx0[keep], best01[keep]], 1)
-    return matches.numpy(), scores[keep].numpy()
+    # exact ties let two rows share a column's maximum: keep the first, as an argmax would
+    rows = idx0[keep]
+    _, first = np.unique(best01[rows], return_index=True)
+    rows = rows[np.sort(first)]
+    return np.stack([rows, best01[rows]], 1).astype(np.int64), scores[rows].astype(np.float32)
 
 
 _LIGHTGLUE = {

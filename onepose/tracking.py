@@ -6,8 +6,9 @@ from PnP against their 3D points; this costs a few milliseconds instead of the e
 Every few frames the estimator runs in the tracked pose's box; its inliers, the tracked points and
 points triangulated between the last two keyframes inside the object's 3D box go into a sliding-window
 bundle adjustment (pycolmap; bundle points fixed, so the object frame cannot drift). Sanity checks
-(inliers, reprojection error, pose jump) send the tracker back to the estimator: first in the last
-pose's box (or the client's box), then the bundle-only detector over the whole frame.
+(inliers, reprojection error, pose jump) send the tracker back to the estimator: in the client's box when
+sent, else in the box of the constant-velocity prediction (for a few frames after the last pose), then in
+the box of the bundle-only detector. The same prediction seeds the optical flow.
 """
 
 from __future__ import annotations
@@ -50,6 +51,8 @@ class TrackerConfig:
     max_reprojection_px: float = 2.0
     max_jump_deg: float = 10.0  # per frame
     max_jump_diameters: float = 0.25  # per frame
+    # constant-velocity motion model: initial optical flow, and the box to re-estimate in after a failed frame
+    max_prediction_frames: int = 5  # frames without a pose after which only the detector re-initialises
     # online map and bundle adjustment
     new_corners: int = 150  # candidate corners per keyframe inside the projected 3D box
     min_parallax_deg: float = 2.0
@@ -125,7 +128,8 @@ class Tracker:
 
     def reset(self) -> None:
         """Forget the stream: the next frame starts from the estimator."""
-        self.T_cam_obj: np.ndarray | None = None
+        self.T_cam_obj: np.ndarray | None = None  # of the last frame with a pose
+        self.frames_without_pose = 0  # since that frame
         self.last_box: np.ndarray | None = None
         self._new_track()
 
@@ -135,6 +139,16 @@ class Tracker:
         self.keyframes: deque[Keyframe] = deque(maxlen=self.config.ba_window)
         self.online_xyz = np.zeros((0, 3))
         self.frames_since_keyframe = 0
+        self.velocity: np.ndarray | None = None  # T_t @ inv(T_t-1) of the last two frames with a pose
+
+    def predicted_pose(self) -> np.ndarray | None:
+        """Constant-velocity prediction for this frame (the last pose while the motion is unknown); None when
+        there is no pose or it is too old to say where the object is."""
+        if self.T_cam_obj is None or self.frames_without_pose > self.config.max_prediction_frames:
+            return None
+        if self.velocity is None:
+            return self.T_cam_obj
+        return np.linalg.matrix_power(self.velocity, self.frames_without_pose + 1) @ self.T_cam_obj
 
     def xyz(self, point_ids: np.ndarray) -> np.ndarray:
         P = len(self.bundle.points3d)
@@ -150,7 +164,8 @@ class Tracker:
         timings: dict[str, float] = {}
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
         state, num_inliers, detection = "lost", 0, None
-        if self.T_cam_obj is not None and self.prev_gray is not None and len(self.points):
+        last_pose = self.T_cam_obj
+        if self.T_cam_obj is not None and self.frames_without_pose == 0 and self.prev_gray is not None and len(self.points):
             T, num_inliers = self._track(gray, K, timings)
             if T is not None:
                 self.T_cam_obj, state = T, "tracked"
@@ -163,14 +178,25 @@ class Tracker:
                         state = "estimated"
                     else:  # keep tracking; retry at the next frame
                         self.frames_since_keyframe = self.config.keyframe_interval - 1
-        if state == "lost":
+        reinitialised = state == "lost"
+        if reinitialised:
             state, num_inliers, detection = self._reinitialise(image, gray, K, box2d, timings)
+        self._update_motion(last_pose, state, reinitialised)
         self.prev_gray = gray
         box = geometry.box_from_projection(K, self.T_cam_obj, self.corners) if state != "lost" else self.last_box
         timings["total"] = (time.perf_counter() - t0) * 1000
         return TrackResult(
             self.T_cam_obj if state != "lost" else None, state, box, num_inliers, timings, detection, len(self.online_xyz)
         )
+
+    def _update_motion(self, last_pose: np.ndarray | None, state: str, reinitialised: bool) -> None:
+        if state == "lost":
+            self.frames_without_pose += 1
+            return
+        # a velocity only from consecutive frames of one track: a re-initialisation may follow a cut
+        if not reinitialised and last_pose is not None:
+            self.velocity = self.T_cam_obj @ np.linalg.inv(last_pose)
+        self.frames_without_pose = 0
 
     # ------------------------------------------------------------------------------------------
     # tracking
@@ -179,7 +205,9 @@ class Tracker:
     def _track(self, gray: np.ndarray, K: np.ndarray, timings: dict) -> tuple[np.ndarray | None, int]:
         t0 = time.perf_counter()
         p0 = self.points.uv.reshape(-1, 1, 2)
-        p1, status, _ = cv2.calcOpticalFlowPyrLK(self.prev_gray, gray, p0, None, **self.flow_params)
+        guess = self._predicted_uv(K)
+        flow = {"nextPts": None} if guess is None else {"nextPts": guess.reshape(-1, 1, 2), "flags": cv2.OPTFLOW_USE_INITIAL_FLOW}
+        p1, status, _ = cv2.calcOpticalFlowPyrLK(self.prev_gray, gray, p0, **flow, **self.flow_params)
         back, status_back, _ = cv2.calcOpticalFlowPyrLK(gray, self.prev_gray, p1, None, **self.flow_params)
         p1, back = p1.reshape(-1, 2), back.reshape(-1, 2)
         h, w = gray.shape
@@ -200,6 +228,19 @@ class Tracker:
         keep[known[~result.inliers]] = False  # known outliers leave; candidates stay until triangulated
         self.points = points.select(keep)
         return result.T_cam_obj, result.num_inliers
+
+    def _predicted_uv(self, K: np.ndarray) -> np.ndarray | None:
+        """Where the constant-velocity pose puts the tracked points: known points projected, candidate corners
+        shifted by the known points' median motion."""
+        known = self.points.point_ids >= 0
+        if self.velocity is None or not known.any():
+            return None
+        uv, depth = geometry.project(K, self.predicted_pose(), self.xyz(self.points.point_ids[known]))
+        if depth.min() <= 0:
+            return None
+        guess = self.points.uv + np.median(uv - self.points.uv[known], axis=0)
+        guess[known] = uv
+        return guess.astype(np.float32)
 
     def _plausible_track(self, result, num_known: int) -> bool:
         c = self.config
@@ -229,21 +270,21 @@ class Tracker:
         return result
 
     def _reinitialise(self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, box2d: np.ndarray | None, timings: dict):
-        """A fresh track from the estimator: the client's box, else the last pose's box, else a detection."""
+        """A fresh track from the estimator: the client's box, else the predicted pose's box, else a detection."""
+        prediction = self.predicted_pose()
         self._new_track()
         estimate, detection = None, None
         if box2d is not None:
             estimate = self._estimate(image, K, np.asarray(box2d, float), timings)
         else:
-            if self.T_cam_obj is not None:
-                estimate = self._estimate(image, K, object_crop_box(K, self.T_cam_obj, self.bundle.box), timings)
+            if prediction is not None:
+                estimate = self._estimate(image, K, object_crop_box(K, prediction, self.bundle.box), timings)
             if estimate is None:
                 detection = self.detector(image, K)
                 timings["detect"] = detection.timings_ms["total"]
                 if detection.success:
                     estimate = self._estimate(image, K, geometry.square_box(detection.box), timings)
         if estimate is None:
-            self.T_cam_obj = None
             return "lost", 0, detection
         self.T_cam_obj = estimate.T_cam_obj
         return "estimated", self._add_keyframe(gray, K, estimate, timings), detection

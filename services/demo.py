@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import secrets
-import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -59,7 +58,9 @@ def run(out_dir: Path, seed: int = 0, matchers: tuple[str, ...] = DEMO_MATCHERS)
             print(f"object {OBJECT_ID} v{info.version}: {info.stats.points} points from {info.stats.images} images, mapped in {info.stats.mapping_seconds:.1f} s")
             summaries, rows = {}, []
             for matcher in matchers:
-                summaries[matcher], row = report(query, stream_lockstep(client, query, matcher), out_dir / matcher, matcher)
+                frames = sequence_frames(query, with_pose=False)
+                results = list(client.stream_poses_lockstep([OBJECT_ID], frames, matcher, pb.BOX_SOURCE_DETECT))
+                summaries[matcher], row = report(query, results, out_dir / matcher, matcher)
                 rows.append(row)
         print(viz.markdown_table(rows, list(rows[0])))
         (out_dir / "results.json").write_text(json.dumps(summaries, indent=1))
@@ -68,24 +69,6 @@ def run(out_dir: Path, seed: int = 0, matchers: tuple[str, ...] = DEMO_MATCHERS)
         localizer.stop(grace_s=2)
         mapper.stop(grace_s=2)
     return summaries
-
-
-def stream_lockstep(client: OnePoseClient, query, matcher: str) -> list[tuple[pb.StreamPosesResponse, float]]:
-    """Stream every test frame, sending the next one when the previous answer arrives (no frame is dropped)."""
-    turn = threading.Semaphore(1)
-    sent: dict[str, float] = {}
-
-    def frames():
-        for frame in sequence_frames(query, with_pose=False):
-            turn.acquire()
-            sent[frame.frame_id] = time.perf_counter()
-            yield frame
-
-    out = []
-    for response in client.stream_poses([OBJECT_ID], frames(), matcher=matcher, box_source=pb.BOX_SOURCE_DETECT):
-        out.append((response, (time.perf_counter() - sent[response.frame_id]) * 1000))
-        turn.release()
-    return out
 
 
 def report(query, results, out_dir: Path, matcher: str) -> tuple[dict, dict]:

@@ -1,5 +1,6 @@
 """Bundle-only detector: window tiling, IoU, and box accuracy on rendered frames."""
 
+import cv2
 import numpy as np
 import pytest
 from tracking_case import tracking_case
@@ -48,3 +49,22 @@ def test_detector_reports_no_box_without_the_object():
     noise = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
     detection = Detector(case.bundle)(noise, case.video.K[0])
     assert not detection.success and detection.box is None and detection.windows == 7
+
+
+@pytest.mark.slow
+def test_detector_finds_the_object_off_centre_in_a_larger_cluttered_frame():
+    """The frame pasted into a corner of a 4x larger canvas of clutter: the object covers ~5 % of it."""
+    case = tracking_case()
+    video = case.video
+    rng = np.random.default_rng(1)
+    canvas = cv2.resize(rng.integers(0, 255, (60, 80, 3), dtype=np.uint8), (1280, 960), interpolation=cv2.INTER_NEAREST)
+    ious = []
+    for i in [i for i in range(0, len(video), 6) if case.events["occluded_share"][i] == 0][:3]:
+        x, y = 600, 440
+        canvas[y : y + 480, x : x + 640] = video.load_image(i)
+        K = video.K[i].copy()
+        K[:2, 2] += [x, y]
+        detection = Detector(case.bundle)(canvas, K)
+        gt = geometry.box_from_projection(K, video.T_cam_obj[i], video.box.corners())
+        ious.append(box_iou(detection.box, gt) if detection.success else 0.0)
+    assert min(ious) > 0.5, ious

@@ -63,6 +63,21 @@ def test_mutual_nn_threshold_and_ratio():
     assert {tuple(m) for m in mutual_nn(d0, d1, ratio=0.6)[0]} == {(0, 0)}
 
 
+def test_mutual_nn_equals_brute_force_and_breaks_ties():
+    rng = np.random.default_rng(0)
+    d0, d1 = rng.normal(size=(300, 16)).astype(np.float32), rng.normal(size=(200, 16)).astype(np.float32)
+    d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
+    d1 /= np.linalg.norm(d1, axis=1, keepdims=True)
+    sim = d0 @ d1.T
+    expected = {(i, int(j)) for i, j in enumerate(sim.argmax(1)) if sim[:, j].argmax() == i}
+    matches, scores = mutual_nn(d0, d1)
+    assert {tuple(m) for m in matches} == expected and len(expected) > 20
+    np.testing.assert_allclose(scores, sim[matches[:, 0], matches[:, 1]], rtol=1e-5)
+    # a duplicated query descriptor ties for its column: one match, the first row, as an argmax gives
+    twice = np.concatenate([np.eye(3, dtype=np.float32), np.eye(3, dtype=np.float32)[:1]])
+    assert {tuple(m) for m in mutual_nn(twice, np.eye(3, dtype=np.float32))[0]} == {(0, 0), (1, 1), (2, 2)}
+
+
 def test_unknown_feature_rejected():
     with pytest.raises(ValueError, match="unknown feature type"):
         load_extractor(FeatureConfig("superpoint"))

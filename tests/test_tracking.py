@@ -102,6 +102,38 @@ def test_trackers_share_no_state_and_reset_restarts():
     assert a(video.load_image(2), video.K[2]).state == "estimated"
 
 
+def test_constant_velocity_prediction():
+    case = tracking_case()
+    tracker = Tracker(case.bundle, config=TrackerConfig(max_prediction_frames=2))
+    assert tracker.predicted_pose() is None
+    T = np.eye(4)
+    T[:3, 3] = [0, 0, 0.5]
+    tracker.T_cam_obj = T
+    assert tracker.predicted_pose() is T  # motion unknown: the last pose
+    step = _rotation(2.0)
+    step[:3, 3] = [0.01, 0, 0]
+    tracker.velocity = step
+    np.testing.assert_allclose(tracker.predicted_pose(), step @ T)
+    tracker.frames_without_pose = 2  # two frames lost since T: the object moved on for three steps
+    np.testing.assert_allclose(tracker.predicted_pose(), step @ step @ step @ T)
+    tracker.frames_without_pose = 3
+    assert tracker.predicted_pose() is None  # too old: the detector takes over
+
+
+def test_lost_frame_recovers_in_the_predicted_box_without_the_detector():
+    case = tracking_case()
+    video = case.video
+    tracker = Tracker(case.bundle)
+    first = [tracker(video.load_image(i), video.K[i]) for i in range(3)]
+    assert [r.state for r in first] == ["estimated", "tracked", "tracked"]
+    np.testing.assert_allclose(tracker.velocity, video.T_cam_obj[2] @ np.linalg.inv(video.T_cam_obj[1]), atol=0.02)
+    blank = tracker(np.zeros_like(video.load_image(3)), video.K[3])
+    assert blank.state == "lost" and blank.T_cam_obj is None
+    back = tracker(video.load_image(4), video.K[4])
+    assert back.state == "estimated" and back.detection is None
+    assert pose_change(back.T_cam_obj, video.T_cam_obj[4])[0] < 5.0
+
+
 def test_client_box_is_used_for_estimation():
     case = tracking_case()
     video = case.video

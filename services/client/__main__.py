@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import sys
+from collections import Counter
 from pathlib import Path
 
 import cv2
@@ -17,10 +18,17 @@ from onepose.readers import read_bop_scene
 from onepose.sequence import Box3D, DataError, check_intrinsics
 
 from ..common.api import pb
-from .client import OnePoseClient, make_frame, pose_matrix, read_sequence_dir, sequence_frames
+from .client import (
+    OnePoseClient,
+    make_frame,
+    pose_matrix,
+    read_sequence_dir,
+    sequence_frames,
+)
 from .loadtest import loadtest
 
-BOX_SOURCES = {"auto": pb.BOX_SOURCE_UNSPECIFIED, "frame": pb.BOX_SOURCE_FRAME, "full": pb.BOX_SOURCE_FULL}
+# auto: the frame's box when sent, else the tracked pose's box, else the server's detector; detect: never a frame box
+BOX_SOURCES = {"auto": pb.BOX_SOURCE_UNSPECIFIED, "frame": pb.BOX_SOURCE_FRAME, "full": pb.BOX_SOURCE_FULL, "detect": pb.BOX_SOURCE_DETECT}
 
 
 def load_sequence(args: argparse.Namespace):
@@ -74,13 +82,17 @@ def cmd_stream(client: OnePoseClient, args) -> None:
     box = Box3D(np.array(info.box.min), np.array(info.box.max))
     args.out.mkdir(parents=True, exist_ok=True)
     poses, writer = [], None
-    for response in client.stream_poses([args.object_id], frames, matcher=args.matcher, box_source=BOX_SOURCES[args.box]):
+    if args.lockstep:
+        responses = (response for response, _ in client.stream_poses_lockstep([args.object_id], frames, args.matcher, BOX_SOURCES[args.box]))
+    else:
+        responses = client.stream_poses([args.object_id], frames, matcher=args.matcher, box_source=BOX_SOURCES[args.box])
+    for response in responses:
         entry = {"frame_id": response.frame_id, "status": pb.PoseStatus.Name(response.status)}
         if response.status != pb.POSE_STATUS_SKIPPED:
             r = response.results[0]
             T = pose_matrix(r.pose) if r.status == pb.POSE_STATUS_OK else None
-            entry.update(pose_status=pb.PoseStatus.Name(r.status), inliers=r.num_inliers, total_ms=response.timings.total_ms,
-                         T_cam_obj=None if T is None else T.tolist())
+            entry.update(pose_status=pb.PoseStatus.Name(r.status), track_state=pb.TrackState.Name(r.track_state), inliers=r.num_inliers,
+                         total_ms=response.timings.total_ms, T_cam_obj=None if T is None else T.tolist())
             image, K = views[response.frame_id]
             drawn = viz.overlay(image, K, None, T, box, response.frame_id)
             if writer is None:
@@ -91,7 +103,9 @@ def cmd_stream(client: OnePoseClient, args) -> None:
         writer.release()
     (args.out / "poses.json").write_text(json.dumps(poses, indent=1))
     found = sum(1 for p in poses if p.get("pose_status") == "POSE_STATUS_OK")
-    print(f"{len(poses)} responses, {found} poses; wrote {args.out / 'poses.json'} and {args.out / 'overlay.mp4'}")
+    states = Counter(p["track_state"].removeprefix("TRACK_STATE_").lower() for p in poses if "track_state" in p)
+    print(f"{len(poses)} responses, {found} poses ({', '.join(f'{n} {s}' for s, n in sorted(states.items()))}); "
+          f"wrote {args.out / 'poses.json'} and {args.out / 'overlay.mp4'}")
 
 
 def cmd_loadtest(client: OnePoseClient, args) -> None:
@@ -142,6 +156,7 @@ def main(argv: list[str] | None = None) -> None:
             p.add_argument("--video", type=Path)
             p.add_argument("--intrinsics", help="fx,fy,cx,cy of the video")
             p.add_argument("--video-fps", type=float, default=10.0)
+            p.add_argument("--lockstep", action="store_true", help="send each frame after the previous answer: no frame is dropped")
             p.add_argument("--out", type=Path, default=Path("outputs/stream"))
         else:
             p.add_argument("--streams", type=int, default=2)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -166,6 +167,24 @@ class OnePoseClient:
                 yield pb.StreamPosesRequest(frame=frame)
 
         return self.localizer.StreamPoses(requests(), metadata=self.metadata)
+
+    def stream_poses_lockstep(
+        self, object_ids: list[str], frames: Iterable[pb.Frame], matcher: str = "avg-nn", box_source: int = pb.BOX_SOURCE_UNSPECIFIED
+    ) -> Iterator[tuple[pb.StreamPosesResponse, float]]:
+        """(response, round trip ms) for every frame: the next frame goes when the previous answer arrived, so
+        none is dropped (a recorded video processed offline; a live camera uses `stream_poses`)."""
+        turn = threading.Semaphore(1)
+        sent: dict[str, float] = {}
+
+        def paced() -> Iterator[pb.Frame]:
+            for frame in frames:
+                turn.acquire()
+                sent[frame.frame_id] = time.perf_counter()
+                yield frame
+
+        for response in self.stream_poses(object_ids, paced(), matcher, box_source):
+            yield response, (time.perf_counter() - sent[response.frame_id]) * 1000
+            turn.release()
 
 
 def pose_matrix(pose: pb.Pose) -> np.ndarray:

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import sys
 import threading
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
-from test_services import Services, base_config, pose_error_cm, publish_object
+from test_services import TOKEN, Services, base_config, pose_error_cm, publish_object
 
 from onepose.bundle import bundle_to_bytes
 from services.client.client import sequence_frames
@@ -77,3 +79,16 @@ def test_stream_without_tracking_and_client_boxes(tracking_services):
     answers = stream(services, [wrong, frames[1]], pb.BOX_SOURCE_FRAME)
     assert answers[0].results[0].track_state == pb.TRACK_STATE_LOST and answers[0].results[0].status == pb.POSE_STATUS_NOT_FOUND
     assert answers[1].results[0].track_state == pb.TRACK_STATE_ESTIMATED
+
+
+def test_client_cli_streams_a_video_without_boxes(tracking_services, tmp_path, capsys):
+    from services.client.__main__ import main
+
+    services, case = tracking_services
+    address = ["--mapper", f"127.0.0.1:{services.mapper.port}", "--localizer", f"127.0.0.1:{services.localizer.port}", "--token", TOKEN]
+    main([*address, "stream", str(case.root / "video"), "--object-id", "obj-t", "--box", "detect", "--lockstep", "--out", str(tmp_path)])
+    poses = json.loads((tmp_path / "poses.json").read_text())
+    states = Counter(p["track_state"] for p in poses if "track_state" in p)
+    assert states["TRACK_STATE_TRACKED"] >= len(case.video) / 2, states
+    printed = capsys.readouterr().out
+    assert f"{states['TRACK_STATE_TRACKED']} tracked" in printed and f"{states['TRACK_STATE_ESTIMATED']} estimated" in printed
