@@ -1,10 +1,11 @@
 """2D object detection with nothing but the bundle: 2D-3D matching + coarse PnP in windows of the frame.
 
-No per-object training. The frame is described once, at the resolution where a window of the finest scale
-has the estimator's crop scale (small objects vanish when the whole frame is resized to one crop). The
-keypoints inside each window, the whole frame first, then overlapping finer windows (a small object's
-inliers drown among the whole frame's wrong matches), are matched to the bundle's 3D points and go through
-PnP; the pose with the most inliers wins and the box is its projected 3D box.
+No per-object training. Windows of one scale tile the frame (the whole frame first, then overlapping finer
+windows: a small object vanishes when the whole frame is resized to one crop, and its inliers drown among
+the whole frame's wrong matches). For each scale the frame is described once, at the resolution where a
+window has the estimator's crop scale; the keypoints inside each window are matched to the bundle's 3D
+points and go through PnP. The pose with the most inliers wins, scanning stops at the first scale with a
+confident pose, and the box is the pose's projected 3D box.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 
 from . import geometry
 from .bundle import Bundle
-from .features import FeatureConfig, load_extractor
+from .features import FeatureConfig, Features, load_extractor
 from .localize import LocalizationResult, Localizer, full_frame_box
 from .matchers import load_matcher
 from .pnp import PnPConfig, solve_pnp
@@ -24,15 +25,18 @@ from .pnp import PnPConfig, solve_pnp
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    window_scales: tuple[float, ...] = (1.0, 0.5)  # window side / the image's longer side, coarse to fine
+    # window side / the image's longer side, coarse to fine. On LM-O (objects 30-140 px in 640 x 480 frames)
+    # adding 0.25 raised detection success on 4 objects from 0.46 / 0.08 / 0 / 0 to 0.85 / 0.42 / 0.25 / 0.23
+    # at 5x the cost (1.5 s against 0.3 s a frame on 2 CPU cores), paid only when coarser scales find nothing
+    window_scales: tuple[float, ...] = (1.0, 0.5, 0.25)
     overlap: float = 0.5  # of neighbouring windows at one scale
-    max_resolution: int = 1280  # cap on the resized frame's longer side, pixels
+    max_resolution: int = 2048  # cap on the resized frame's longer side, pixels
     keypoints_per_crop: int | None = None  # per crop_size^2 of resized frame; None: the bundle's extraction budget
     min_inliers: int = 12  # a coarse pose with fewer inliers is no detection
     confident_inliers: int = 40  # stop at the first scale that reaches this many
     max_box_scale: float = 1.5  # reject boxes larger than this times the image's longer side
     # windows without the object give few inliers among many matches: a RANSAC that gives up sooner;
-    # the threshold is in resized-frame pixels, i.e. crop pixels for the finest windows
+    # the threshold is in resized-frame pixels, i.e. crop pixels
     pnp: PnPConfig = field(default_factory=lambda: PnPConfig(max_iterations=1000))
 
 
@@ -80,26 +84,38 @@ class Detector:
         self.bundle = bundle
         self.config = config
         self.corners = bundle.box.corners()
-        self.resolution = min(config.max_resolution, round(crop_size / min(config.window_scales)))
+        self.resolutions = {scale: min(config.max_resolution, round(crop_size / scale)) for scale in config.window_scales}
         features = FeatureConfig(**bundle.meta["features"])
         per_crop = config.keypoints_per_crop or features.max_keypoints
         # the budget grows with the area so that every window keeps the estimator's keypoint density
-        budget = round(per_crop * (self.resolution / crop_size) ** 2)
-        self.extractor = load_extractor(replace(features, max_keypoints=budget))
+        self.extractors = {
+            r: load_extractor(replace(features, max_keypoints=round(per_crop * (r / crop_size) ** 2))) for r in set(self.resolutions.values())
+        }
         self.matcher = load_matcher(method, bundle.feature_name)
+
+    def describe(self, image: np.ndarray, K: np.ndarray, resolution: int) -> tuple[Features, np.ndarray, np.ndarray, tuple[int, int]]:
+        """Features of the frame resized to `resolution` (longer side): (features, their keypoints in image
+        pixels, K of the resized frame, its size)."""
+        h, w = image.shape[:2]
+        s = resolution / max(h, w)
+        size = (max(1, round(w * s)), max(1, round(h * s)))
+        frame, K_frame, A = geometry.crop(image, K, np.array([-0.5, -0.5, w - 0.5, h - 0.5]), size)
+        features = self.extractors[resolution](frame)
+        return features, (features.keypoints - A[:2, 2]) / np.diag(A)[:2], K_frame, size
 
     def __call__(self, image: np.ndarray, K: np.ndarray) -> Detection:
         t0 = time.perf_counter()
-        h, w = image.shape[:2]
-        s = self.resolution / max(h, w)
-        size = (max(1, round(w * s)), max(1, round(h * s)))
-        frame, K_frame, A = geometry.crop(image, K, np.array([-0.5, -0.5, w - 0.5, h - 0.5]), size)
-        features = self.extractor(frame)
-        t1 = time.perf_counter()
-        keypoints = (features.keypoints - A[:2, 2]) / np.diag(A)[:2]  # image pixels
+        described: dict[int, tuple] = {}
+        features_ms = 0.0
         best: tuple[int, np.ndarray, np.ndarray] | None = None
         tried, matching_ms = 0, 0.0
         for scale in self.config.window_scales:
+            resolution = self.resolutions[scale]
+            if resolution not in described:
+                tf = time.perf_counter()
+                described[resolution] = self.describe(image, K, resolution)
+                features_ms += (time.perf_counter() - tf) * 1000
+            features, keypoints, K_frame, size = described[resolution]
             for window in windows(image.shape, scale, self.config.overlap):
                 inside = np.flatnonzero((keypoints >= window[:2]).all(1) & (keypoints <= window[2:]).all(1))
                 if len(inside) < self.config.min_inliers:
@@ -124,9 +140,8 @@ class Detector:
                     best = (result.num_inliers, box, result.T_cam_obj)
             if best is not None and best[0] >= self.config.confident_inliers:
                 break
-        t3 = time.perf_counter()
-        total = (t3 - t0) * 1000
-        timings = {"features": (t1 - t0) * 1000, "matching": matching_ms, "pnp": total - (t1 - t0) * 1000 - matching_ms, "total": total}
+        total = (time.perf_counter() - t0) * 1000
+        timings = {"features": features_ms, "matching": matching_ms, "pnp": total - features_ms - matching_ms, "total": total}
         if best is None:
             return Detection(None, None, 0, tried, timings)
         return Detection(best[1], best[2], best[0], tried, timings)

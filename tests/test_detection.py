@@ -6,7 +6,7 @@ import pytest
 from tracking_case import tracking_case
 
 from onepose import geometry
-from onepose.detection import Detector, box_iou, windows
+from onepose.detection import Detector, DetectorConfig, box_iou, windows
 
 
 def test_windows_tile_the_image():
@@ -48,7 +48,8 @@ def test_detector_reports_no_box_without_the_object():
     rng = np.random.default_rng(0)
     noise = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
     detection = Detector(case.bundle)(noise, case.video.K[0])
-    assert not detection.success and detection.box is None and detection.windows == 7
+    every_window = sum(len(windows(noise.shape, scale, 0.5)) for scale in DetectorConfig().window_scales)
+    assert not detection.success and detection.box is None and detection.windows == every_window == 42
 
 
 @pytest.mark.slow
