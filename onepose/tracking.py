@@ -142,12 +142,11 @@ class Tracker:
         self.velocity: np.ndarray | None = None  # T_t @ inv(T_t-1) of the last two frames with a pose
 
     def predicted_pose(self) -> np.ndarray | None:
-        """Constant-velocity prediction for this frame (the last pose while the motion is unknown); None when
-        there is no pose or it is too old to say where the object is."""
-        if self.T_cam_obj is None or self.frames_without_pose > self.config.max_prediction_frames:
+        """Constant-velocity prediction for this frame; None without a motion (no two consecutive poses in this
+        track: after an unfollowable jump, e.g. LM-O's ~27 deg between frames, the last pose's box finds the
+        object less often than the detector) or when the last pose is too old to say where the object is."""
+        if self.T_cam_obj is None or self.velocity is None or self.frames_without_pose > self.config.max_prediction_frames:
             return None
-        if self.velocity is None:
-            return self.T_cam_obj
         return np.linalg.matrix_power(self.velocity, self.frames_without_pose + 1) @ self.T_cam_obj
 
     def xyz(self, point_ids: np.ndarray) -> np.ndarray:

@@ -109,7 +109,7 @@ def test_constant_velocity_prediction():
     T = np.eye(4)
     T[:3, 3] = [0, 0, 0.5]
     tracker.T_cam_obj = T
-    assert tracker.predicted_pose() is T  # motion unknown: the last pose
+    assert tracker.predicted_pose() is None  # motion unknown: no prediction, the detector re-initialises
     step = _rotation(2.0)
     step[:3, 3] = [0.01, 0, 0]
     tracker.velocity = step
