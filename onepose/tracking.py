@@ -130,6 +130,7 @@ class Tracker:
         """Forget the stream: the next frame starts from the estimator."""
         self.T_cam_obj: np.ndarray | None = None  # of the last frame with a pose
         self.frames_without_pose = 0  # since that frame
+        self.velocity: np.ndarray | None = None  # T_t @ inv(T_t-1) of the last two consecutive frames of the track
         self.last_box: np.ndarray | None = None
         self._new_track()
 
@@ -139,7 +140,6 @@ class Tracker:
         self.keyframes: deque[Keyframe] = deque(maxlen=self.config.ba_window)
         self.online_xyz = np.zeros((0, 3))
         self.frames_since_keyframe = 0
-        self.velocity: np.ndarray | None = None  # T_t @ inv(T_t-1) of the last two frames with a pose
 
     def predicted_pose(self) -> np.ndarray | None:
         """Constant-velocity prediction for this frame; None without a motion (no two consecutive poses in this
@@ -189,12 +189,11 @@ class Tracker:
         )
 
     def _update_motion(self, last_pose: np.ndarray | None, state: str, reinitialised: bool) -> None:
-        if state == "lost":
+        if state == "lost":  # the motion survives lost frames: the prediction extrapolates over them
             self.frames_without_pose += 1
             return
         # a velocity only from consecutive frames of one track: a re-initialisation may follow a cut
-        if not reinitialised and last_pose is not None:
-            self.velocity = self.T_cam_obj @ np.linalg.inv(last_pose)
+        self.velocity = None if reinitialised or last_pose is None else self.T_cam_obj @ np.linalg.inv(last_pose)
         self.frames_without_pose = 0
 
     # ------------------------------------------------------------------------------------------
