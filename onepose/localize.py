@@ -19,7 +19,7 @@ class LocalizeConfig:
     crop_size: int = 512
     pnp: PnPConfig = field(default_factory=PnPConfig)
     min_matches: int = 6
-    # Test-time rotation search: quarter turns of the crop to try, keeping the one with the most 2D-3D matches.
+    # Test-time rotation search: quarter turns of the crop to try, keeping the one whose pose has the most inliers.
     # XFeat descriptors are not rotation invariant; (0, 1, 2, 3) covers objects turned in the image at 4x the
     # feature and matching cost.
     rotations: tuple[int, ...] = (0,)
@@ -70,44 +70,40 @@ class Localizer:
 
     def __call__(self, image: np.ndarray, K: np.ndarray, box2d: np.ndarray | None = None) -> LocalizationResult:
         """box2d: [x0, y0, x1, y1] of the object in `image`; None localizes in the full frame."""
-        timings: dict[str, float] = {}
-        t0 = tick = time.perf_counter()
-
-        def lap(name: str) -> None:
-            nonlocal tick
-            now = time.perf_counter()
-            timings[name] = (now - tick) * 1000
-            tick = now
-
+        t0 = time.perf_counter()
         size = self.config.crop_size
         box = full_frame_box(image.shape) if box2d is None else geometry.square_box(np.asarray(box2d, float))
         crop, K_crop, A = geometry.crop(image, K, box, (size, size))
-        lap("crop")
-        features, corr = self.match_best_rotation(crop, timings)
-        tick = time.perf_counter()
-        status, T, inliers, error = "too_few_matches", None, np.zeros(len(corr), bool), None
-        if len(corr) >= self.config.min_matches:
-            result = solve_pnp(features.keypoints[corr.keypoint_ids], self.bundle.points3d[corr.point_ids], K_crop, (size, size), self.config.pnp)
-            T, inliers, error = result.T_cam_obj, result.inliers, result.reprojection_error
-            status = "ok" if T is not None else "pnp_failed"
-        lap("pnp")
+        timings = {"crop": (time.perf_counter() - t0) * 1000, "features": 0.0, "matching": 0.0, "pnp": 0.0}
+        best: tuple | None = None
+        for turns in self.config.rotations:
+            features, corr = self.match(crop, turns, timings)
+            tick = time.perf_counter()
+            status, T, inliers, error = "too_few_matches", None, np.zeros(len(corr), bool), None
+            if len(corr) >= self.config.min_matches:
+                result = solve_pnp(features.keypoints[corr.keypoint_ids], self.bundle.points3d[corr.point_ids], K_crop, (size, size), self.config.pnp)
+                T, inliers, error = result.T_cam_obj, result.inliers, result.reprojection_error
+                status = "ok" if T is not None else "pnp_failed"
+            timings["pnp"] += (time.perf_counter() - tick) * 1000
+            # the turn whose pose explains the most matches: the match count alone favours wrong turns
+            # for matchers that always return many (mostly wrong) mutual neighbours, such as Avg + NN
+            rank = (T is not None, int(inliers.sum()), len(corr))
+            if best is None or rank > best[0]:
+                best = (rank, features, corr, status, T, inliers, error)
+        _, features, corr, status, T, inliers, error = best  # type: ignore[misc]  # rotations is non-empty (checked in __init__)
         # crop pixels -> image pixels (the crop is an axis-aligned scale + shift), e.g. for optical flow
         keypoints_image = (features.keypoints[corr.keypoint_ids] - A[:2, 2]) / np.diag(A)[:2]
         timings["total"] = (time.perf_counter() - t0) * 1000
         return LocalizationResult(T, status, len(features), len(corr), int(inliers.sum()), error, box, timings, corr, keypoints_image, inliers)
 
-    def match_best_rotation(self, crop: np.ndarray, timings: dict[str, float]) -> tuple[Features, Correspondences]:
-        timings["features"] = timings["matching"] = 0.0
-        best: tuple[Features, Correspondences] | None = None
-        for turns in self.config.rotations:
-            t0 = time.perf_counter()
-            features = self.extractor(np.ascontiguousarray(np.rot90(crop, turns)) if turns % 4 else crop)
-            if turns % 4:
-                features = replace(features, keypoints=unrotate_keypoints(features.keypoints, turns, crop.shape[0]).astype(np.float32))
-            t1 = time.perf_counter()
-            corr = self.matcher(features, self.bundle)
-            timings["features"] += (t1 - t0) * 1000
-            timings["matching"] += (time.perf_counter() - t1) * 1000
-            if best is None or len(corr) > len(best[1]):
-                best = (features, corr)
-        return best  # type: ignore[return-value]  # rotations is non-empty (checked in __init__)
+    def match(self, crop: np.ndarray, turns: int, timings: dict[str, float]) -> tuple[Features, Correspondences]:
+        """Features of the crop turned by `turns` quarter turns (keypoints in unturned crop pixels), matched."""
+        t0 = time.perf_counter()
+        features = self.extractor(np.ascontiguousarray(np.rot90(crop, turns)) if turns % 4 else crop)
+        if turns % 4:
+            features = replace(features, keypoints=unrotate_keypoints(features.keypoints, turns, crop.shape[0]).astype(np.float32))
+        t1 = time.perf_counter()
+        corr = self.matcher(features, self.bundle)
+        timings["features"] += (t1 - t0) * 1000
+        timings["matching"] += (time.perf_counter() - t1) * 1000
+        return features, corr
