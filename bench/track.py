@@ -1,7 +1,7 @@
 """Tracking benchmark (`onepose eval --track` on many sequences): synthetic hand-held videos and LM-O scene 2.
 
     python bench/track.py --out bench/results/track [--synthetic box cylinder composite] [--lmo [5 8 ...]]
-        [--frames 200] [--lmo-bundles bench/results/lmo]
+        [--frames 200] [--lmo-bundles bench/results/lmo] [--method gats] [--no-baseline]
 
 Synthetic: each object gets a rendered scan (mapping) and a separate ordered video (hand-held motion,
 motion blur, an occluder, a cut), rendered under outputs/bench-track/. LM-O: map frames 0:200:4, query
@@ -34,7 +34,7 @@ from lmo import NAMES, default_root
 BUDGET_MS = 1000 / 30
 
 
-def run_synthetic(kind: str, seed: int, frames: int, out: Path, data: Path, mapping: MappingConfig, force: bool) -> None:
+def run_synthetic(kind: str, seed: int, frames: int, out: Path, data: Path, config: TrackEvalConfig, force: bool) -> None:
     if (out / "results.json").is_file() and not force:
         return
     scan_dir, video_dir = data / "scan", data / "video"
@@ -43,17 +43,16 @@ def run_synthetic(kind: str, seed: int, frames: int, out: Path, data: Path, mapp
     events = read_video_events(video_dir)
     breaks = set() if events["cut"] is None else {events["cut"]}
     dataset = {"format": "scan", "kind": kind, "seed": seed, "video": {k: events[k] for k in ("cut", "occlusion", "config")}}
-    config = TrackEvalConfig(mapping=mapping)
     evaluate_track(read_scan(scan_dir), read_scan(video_dir), config, out, dataset, data / "xfeat.safetensors", breaks)
 
 
-def run_lmo(root: Path, obj: int, out: Path, bundles: Path, force: bool) -> None:
+def run_lmo(root: Path, obj: int, out: Path, bundles: Path, config: TrackEvalConfig, force: bool) -> None:
     if (out / "results.json").is_file() and not force:
         return
     map_seq = read_bop_scene(root, 2, obj, slice(0, 200, 4))
     query = read_bop_scene(root, 2, obj, slice(2, 200, 4))
     dataset = {"format": "bop", "scene": 2, "object": obj, "map_frames": "0:200:4", "query_frames": "2:200:4"}
-    evaluate_track(map_seq, query, TrackEvalConfig(), out, dataset, bundles / f"obj_{obj:02d}" / "bundles" / "xfeat.safetensors")
+    evaluate_track(map_seq, query, config, out, dataset, bundles / f"obj_{obj:02d}" / "bundles" / "xfeat.safetensors")
 
 
 def summarize(out: Path, note: str = "") -> tuple[str, dict]:
@@ -106,6 +105,8 @@ def main() -> None:
     parser.add_argument("--lmo", nargs="*", type=int, default=None, help="LM-O object ids (default: every object of scene 2)")
     parser.add_argument("--root", type=Path, default=default_root())
     parser.add_argument("--lmo-bundles", type=Path, default=Path("bench/results/lmo"), help="bench/lmo.py output with bundles")
+    parser.add_argument("--method", default="avg-nn", help="2D-3D matcher of the estimator and the detector")
+    parser.add_argument("--no-baseline", action="store_true", help="skip the per-frame (detector + estimator) runs")
     parser.add_argument("--force", action="store_true")
     parser.add_argument("--note", default="", help="conditions of the run for the summary, e.g. other load on the machine")
     args = parser.parse_args()
@@ -113,10 +114,11 @@ def main() -> None:
     if args.synthetic is not None:
         for seed, kind in enumerate(args.synthetic or ["box", "cylinder", "composite"]):
             mapping = MappingConfig(pair_matcher=None if args.pair_matcher == "default" else PairMatcherConfig(args.pair_matcher))
-            run_synthetic(kind, seed, args.frames, args.out / "synthetic" / kind, args.data / kind, mapping, args.force)
+            config = TrackEvalConfig(method=args.method, mapping=mapping, baseline=not args.no_baseline)
+            run_synthetic(kind, seed, args.frames, args.out / "synthetic" / kind, args.data / kind, config, args.force)
     if args.lmo is not None:
         for obj in args.lmo or list_bop_objects(args.root, 2):
-            run_lmo(args.root, obj, args.out / "lmo" / f"obj_{obj:02d}", args.lmo_bundles, args.force)
+            run_lmo(args.root, obj, args.out / "lmo" / f"obj_{obj:02d}", args.lmo_bundles, TrackEvalConfig(method=args.method, baseline=not args.no_baseline), args.force)
     text, summary = summarize(args.out, args.note)
     (args.out / "summary.md").write_text(text + "\n")
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
