@@ -173,17 +173,23 @@ class OnePoseClient:
     ) -> Iterator[tuple[pb.StreamPosesResponse, float]]:
         """(response, round trip ms) for every frame: the next frame goes when the previous answer arrived, so
         none is dropped (a recorded video processed offline; a live camera uses `stream_poses`)."""
-        turn = threading.Semaphore(1)
+        turn, ended = threading.Semaphore(1), threading.Event()
         sent: dict[str, float] = {}
 
         def paced() -> Iterator[pb.Frame]:
             for frame in frames:
                 turn.acquire()
+                if ended.is_set():
+                    return
                 sent[frame.frame_id] = time.perf_counter()
                 yield frame
 
-        for response in self.stream_poses(object_ids, paced(), matcher, box_source):
-            yield response, (time.perf_counter() - sent[response.frame_id]) * 1000
+        try:
+            for response in self.stream_poses(object_ids, paced(), matcher, box_source):
+                yield response, (time.perf_counter() - sent[response.frame_id]) * 1000
+                turn.release()
+        finally:  # an error or an early stop: wake the request thread, which would otherwise wait forever
+            ended.set()
             turn.release()
 
 

@@ -217,6 +217,21 @@ def test_bad_stream_requests(ready, scans):
     assert [r.status for r in client.stream_poses(["obj-a"], iter([frame]))] == [pb.POSE_STATUS_OK]
 
 
+def test_lockstep_stream_stopped_early_releases_its_request_thread(ready, scans):
+    frames, senders = query_frames(scans), []
+    assert len(frames) > 2
+
+    def recorded():
+        senders.append(threading.current_thread())  # grpc's request thread runs this generator
+        yield from frames
+
+    stream = ready.client.stream_poses_lockstep(["obj-a"], recorded())
+    response, _ = next(stream)
+    assert response.results[0].status == pb.POSE_STATUS_OK
+    stream.close()  # the caller stops reading after one answer
+    senders[0].join(timeout=10)
+    assert not senders[0].is_alive(), "the request thread still waits for a turn"
+
 def upload(client: OnePoseClient, header: pb.ScanHeader, frames):
     def requests():
         yield pb.UploadScanRequest(header=header)
