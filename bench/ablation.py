@@ -4,7 +4,7 @@
 
 Every method localizes the same query frames with GT boxes against the same map per object (XFeat maps built
 with mutual-NN pair matching, as the GATs training data; SIFT maps with NN + ratio). Synthetic test objects
-are rendered from the "test" seed range of onepose.gats_data into OUT/data (skipped when present); LM-O maps
+are rendered from the "test" seed range of onepose.training.data into OUT/data (skipped when present); LM-O maps
 frames 0:200:4 and queries 2:200:4. Per object runs go to OUT/{synthetic,lmo}/..., the tables to
 OUT/summary.md and OUT/summary.json.
 """
@@ -22,13 +22,19 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 from lmo import NAMES, default_root  # noqa: E402
 
-from onepose.bundle import load_bundle  # noqa: E402
-from onepose.evaluate import EvalConfig, evaluate, machine_info, parse_method, results_table  # noqa: E402
-from onepose.gats_data import TrainingDataConfig, object_seed, render_object_scans  # noqa: E402
-from onepose.mapping import MappingConfig  # noqa: E402
-from onepose.pair_matching import PairMatcherConfig  # noqa: E402
-from onepose.readers import list_bop_objects, read_bop_scene, read_scan  # noqa: E402
-from onepose.viz import markdown_table  # noqa: E402
+from onepose.core.bundle import load_bundle
+from onepose.evaluation.evaluate import (
+    EvalConfig,
+    evaluate,
+    machine_info,
+    parse_method,
+    results_table,
+)
+from onepose.evaluation.viz import markdown_table
+from onepose.features.matching import PairMatcherConfig
+from onepose.mapping.build import MappingConfig
+from onepose.readers import list_bop_objects, read_bop_scene, read_scan
+from onepose.training.data import TrainingDataConfig, object_seed, render_object_scans
 
 METHODS = ["gats", "avg-attn", "avg-nn", "kmeans-nn", "sift:avg-nn", "2d2d-interval", "2d2d-retrieval"]
 LABELS = {

@@ -11,16 +11,15 @@ import json
 import sys
 from pathlib import Path
 
-
 sys.path.insert(0, str(Path(__file__).parent))
 from lmo import default_root  # noqa: E402
 
-from onepose import metrics  # noqa: E402
-from onepose.bundle import load_bundle  # noqa: E402
-from onepose.evaluate import machine_info, query_box  # noqa: E402
-from onepose.localize import Localizer  # noqa: E402
-from onepose.readers import read_bop_scene  # noqa: E402
-from onepose.viz import markdown_table  # noqa: E402
+from onepose.core.bundle import load_bundle
+from onepose.evaluation import metrics
+from onepose.evaluation.evaluate import machine_info, query_box
+from onepose.evaluation.viz import markdown_table
+from onepose.localization.localizer import Localizer
+from onepose.readers import read_bop_scene
 
 STAGES = ("features", "matching", "pnp", "total")
 

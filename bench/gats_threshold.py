@@ -16,12 +16,12 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from lmo import NAMES, default_root  # noqa: E402
 
-from onepose.bundle import load_bundle  # noqa: E402
-from onepose.evaluate import EvalConfig, evaluate, machine_info  # noqa: E402
-from onepose.gats import WEIGHTS_DIR  # noqa: E402
-from onepose.matchers import GATsMatcher, register_matcher  # noqa: E402
-from onepose.readers import read_bop_scene  # noqa: E402
-from onepose.viz import markdown_table  # noqa: E402
+from onepose.core.bundle import load_bundle
+from onepose.evaluation.evaluate import EvalConfig, evaluate, machine_info
+from onepose.evaluation.viz import markdown_table
+from onepose.localization.matchers import GATsMatcher, register_matcher
+from onepose.models.gats import WEIGHTS_DIR
+from onepose.readers import read_bop_scene
 
 THRESHOLDS = [0.005, 0.02, 0.05, 0.1, 0.2]
 

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from onepose.evaluate import EvalConfig, evaluate, machine_info
-from onepose.mapping import MappingConfig
-from onepose.pair_matching import PairMatcherConfig
+from onepose.evaluation.evaluate import EvalConfig, evaluate, machine_info
+from onepose.evaluation.viz import markdown_table
+from onepose.features.matching import PairMatcherConfig
+from onepose.mapping.build import MappingConfig
 from onepose.readers import list_bop_objects, read_bop_scene
-from onepose.viz import markdown_table
 
 DEFAULT_METHODS = ["avg-nn", "2d2d-interval", "2d2d-retrieval", "sift:avg-nn"]
 # slower extras, run with --method: "sift:2d2d-retrieval", "aliked-n16:2d2d-retrieval" (ALIKED + LightGlue, ~1 s per query)

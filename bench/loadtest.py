@@ -21,12 +21,12 @@ from pathlib import Path
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from onepose.bundle import bundle_to_bytes
-from onepose.evaluate import machine_info
-from onepose.mapping import MappingConfig, build_bundle
+from onepose.core.bundle import bundle_to_bytes
+from onepose.evaluation.evaluate import machine_info
+from onepose.evaluation.viz import markdown_table
+from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_scan
-from onepose.synthetic import render_demo
-from onepose.viz import markdown_table
+from onepose.synthetic.render import render_demo
 from services.client.client import OnePoseClient, sequence_frames
 from services.client.loadtest import loadtest
 from services.common import catalog

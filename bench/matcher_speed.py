@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from onepose.bundle import Bundle
-from onepose.evaluate import machine_info
-from onepose.features import Features
-from onepose.matchers import load_matcher
-from onepose.viz import markdown_table
+from onepose.core.bundle import Bundle
+from onepose.evaluation.evaluate import machine_info
+from onepose.evaluation.viz import markdown_table
+from onepose.features.extractors import Features
+from onepose.localization.matchers import load_matcher
 
 POINTS = [500, 1000, 2000, 3000, 4000, 5000]
 MATCHERS = ["gats", "avg-attn", "avg-nn", "kmeans-nn"]

@@ -24,13 +24,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 from ablation import MAPPING, synthetic_objects  # noqa: E402
 
-from onepose import metrics, viz  # noqa: E402
-from onepose.bundle import load_bundle, save_bundle  # noqa: E402
-from onepose.evaluate import machine_info  # noqa: E402
-from onepose.localize import LocalizeConfig, Localizer  # noqa: E402
-from onepose.mapping import build_bundle, object_crop_box  # noqa: E402
-from onepose.readers import read_scan  # noqa: E402
-from onepose.synthetic import make_texture  # noqa: E402
+from onepose.core.bundle import load_bundle, save_bundle
+from onepose.core.geometry import object_crop_box
+from onepose.evaluation import metrics, viz
+from onepose.evaluation.evaluate import machine_info
+from onepose.localization.localizer import LocalizeConfig, Localizer
+from onepose.mapping.build import build_bundle
+from onepose.readers import read_scan
+from onepose.synthetic.textures import make_texture
 
 ROTATIONS = [0, 30, 60, 90, 120, 150, 180]
 SCALES = [1.0, 0.7, 0.5, 0.35, 0.25]

@@ -20,13 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from onepose.evaluate import machine_info
-from onepose.mapping import MappingConfig
-from onepose.pair_matching import PairMatcherConfig
+from onepose.evaluation.evaluate import machine_info
+from onepose.evaluation.track import TrackEvalConfig, evaluate_track, track_rows
+from onepose.evaluation.viz import markdown_table
+from onepose.features.matching import PairMatcherConfig
+from onepose.mapping.build import MappingConfig
 from onepose.readers import list_bop_objects, read_bop_scene, read_scan
-from onepose.track_eval import TrackEvalConfig, evaluate_track, track_rows
-from onepose.video import VideoConfig, read_video_events, render_video_case
-from onepose.viz import markdown_table
+from onepose.synthetic.video import VideoConfig, read_video_events, render_video_case
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from lmo import NAMES, default_root

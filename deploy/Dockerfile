@@ -27,7 +27,7 @@ RUN --mount=type=cache,target=/root/.cache/pip \
     pip install --upgrade pip \
  && pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
 
-# 2. the library with the services extra (no test/dev extras). Only onepose/ is in the context here, so
+# 2. the runtime library with the services extra (no synthetic/train/eval/test extras). Only onepose/ is in the context here, so
 #    this layer (all dependencies) is rebuilt when the library changes, not when services/ does; the
 #    services package runs from /app/services (PYTHONPATH) with its generated code.
 WORKDIR /src
@@ -56,10 +56,10 @@ RUN python -m grpc_tools.protoc -Iservices/_proto=protos \
 # ---------------------------------------------------------------------------------------------
 FROM ${PYTHON_IMAGE} AS runtime
 
-# libglib2.0-0: OpenCV headless. libgl1/libegl1: only the synthetic renderer (pyrender) uses them,
-# harmless here. libgomp1: OpenMP for CPU kernels. tini: PID 1 that forwards SIGTERM for graceful drain.
+# libglib2.0-0: OpenCV headless. libgomp1: OpenMP for CPU kernels. tini: PID 1 that forwards SIGTERM for
+# graceful drain. No GL libraries: the renderer (onepose.synthetic, the [synthetic] extra) is not installed.
 RUN apt-get update \
- && apt-get install -y --no-install-recommends libglib2.0-0 libgl1 libegl1 libgomp1 tini \
+ && apt-get install -y --no-install-recommends libglib2.0-0 libgomp1 tini \
  && rm -rf /var/lib/apt/lists/*
 
 RUN groupadd --system --gid 10001 onepose \
@@ -76,7 +76,6 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     HOME=/tmp \
-    MPLCONFIGDIR=/tmp/matplotlib \
     XDG_CACHE_HOME=/tmp/.cache \
     TQDM_DISABLE=1 \
     ONEPOSE_STORE=file:///data/store \

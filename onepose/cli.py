@@ -9,14 +9,19 @@ from pathlib import Path
 
 import numpy as np
 
-from .bundle import BundleError, load_bundle, save_bundle
-from .features import FeatureConfig
-from .localize import LocalizeConfig, Localizer
-from .mapping import MappingConfig, build_bundle
-from .pair_matching import PairMatcherConfig
-from .pnp import PnPConfig
-from .readers import parse_slice, read_bop_scene, read_onepose_sequence, read_scan
-from .sequence import DataError, PosedSequence, check_intrinsics, read_image
+from onepose.core.bundle import BundleError, load_bundle, save_bundle
+from onepose.core.sequence import DataError, PosedSequence, check_intrinsics, read_image
+from onepose.features.extractors import FeatureConfig
+from onepose.features.matching import PairMatcherConfig
+from onepose.localization.localizer import LocalizeConfig, Localizer
+from onepose.localization.pnp import PnPConfig
+from onepose.mapping.build import MappingConfig, build_bundle
+from onepose.readers import (
+    parse_slice,
+    read_bop_scene,
+    read_onepose_sequence,
+    read_scan,
+)
 
 
 def add_data_args(p: argparse.ArgumentParser, query: bool) -> None:
@@ -92,7 +97,7 @@ def cmd_localize(args: argparse.Namespace) -> None:
         "timings_ms": result.timings_ms,
     }
     if args.overlay:
-        from .viz import save_overlay
+        from onepose.evaluation.viz import save_overlay
 
         save_overlay(args.overlay, image, K, None, result.T_cam_obj, bundle.box, f"{args.method}: {result.status}")
     print(json.dumps(out, indent=1))
@@ -102,7 +107,7 @@ def cmd_localize(args: argparse.Namespace) -> None:
 
 def query_breaks(args: argparse.Namespace, query_len: int) -> set[int]:
     """Query positions that start a new shot: the cut recorded in a synthetic video's video.json."""
-    from .video import read_video_events
+    from onepose.synthetic.video import read_video_events
 
     events = read_video_events(args.query_seq) if args.format == "scan" and args.query_seq else None
     if not events or events.get("cut") is None:
@@ -115,8 +120,8 @@ def query_breaks(args: argparse.Namespace, query_len: int) -> set[int]:
 
 
 def cmd_eval_track(args: argparse.Namespace) -> None:
-    from .track_eval import TrackEvalConfig, evaluate_track, track_table
-    from .tracking import TrackerConfig
+    from onepose.evaluation.track import TrackEvalConfig, evaluate_track, track_table
+    from onepose.tracking.tracker import TrackerConfig
 
     if args.box is not None:
         raise SystemExit("onepose eval --track uses no GT or given box: drop --box")
@@ -136,7 +141,7 @@ def cmd_eval_track(args: argparse.Namespace) -> None:
 
 
 def cmd_eval(args: argparse.Namespace) -> None:
-    from .evaluate import EvalConfig, evaluate, results_table
+    from onepose.evaluation.evaluate import EvalConfig, evaluate, results_table
 
     if args.track:
         return cmd_eval_track(args)
@@ -154,14 +159,14 @@ def cmd_eval(args: argparse.Namespace) -> None:
 
 
 def cmd_render_demo(args: argparse.Namespace) -> None:
-    from .synthetic import render_demo
+    from onepose.synthetic.render import render_demo
 
     scan, query = render_demo(args.out, seed=args.seed)
     print(f"scan: {scan}\nquery: {query}")
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
-    from .demo import run_demo
+    from onepose.evaluation.demo import run_demo
 
     run_demo(args.out, seed=args.seed, methods=args.method or None)
 

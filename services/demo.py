@@ -16,9 +16,9 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from onepose import metrics, viz
+from onepose.evaluation import metrics, viz
 from onepose.readers import read_scan
-from onepose.video import VideoConfig, render_video_case
+from onepose.synthetic.video import VideoConfig, render_video_case
 
 from .client.client import OnePoseClient, pose_matrix, sequence_frames
 from .common.api import pb

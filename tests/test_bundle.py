@@ -1,7 +1,15 @@
 import numpy as np
 import pytest
 
-from onepose.bundle import BUNDLE_VERSION, Bundle, BundleError, bundle_from_bytes, bundle_to_bytes, load_bundle, save_bundle
+from onepose.core.bundle import (
+    BUNDLE_VERSION,
+    Bundle,
+    BundleError,
+    bundle_from_bytes,
+    bundle_to_bytes,
+    load_bundle,
+    save_bundle,
+)
 
 
 def make_bundle(seed: int = 0) -> Bundle:
@@ -57,7 +65,7 @@ def test_truncated_bundle_is_rejected(cut):
 
 
 def test_wrong_version_and_format_are_rejected(monkeypatch):
-    import onepose.bundle as module
+    import onepose.core.bundle as module
 
     monkeypatch.setattr(module, "BUNDLE_VERSION", BUNDLE_VERSION + 1)
     data = bundle_to_bytes(make_bundle())

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from tracking_case import tracking_case
 
-from onepose import geometry
-from onepose.detection import Detector, DetectorConfig, box_iou, windows
+from onepose.core import geometry
+from onepose.localization.detection import Detector, DetectorConfig, box_iou, windows
 
 
 def test_windows_tile_the_image():

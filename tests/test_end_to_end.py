@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from onepose.bundle import load_bundle
 from onepose.cli import main
-from onepose.evaluate import EvalConfig, evaluate
+from onepose.core.bundle import load_bundle
+from onepose.evaluation.evaluate import EvalConfig, evaluate
 from onepose.readers import read_scan
-from onepose.synthetic import render_demo
+from onepose.synthetic.render import render_demo
 
 pytestmark = pytest.mark.slow
 

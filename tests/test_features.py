@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from onepose.features import FeatureConfig, load_extractor
-from onepose.pair_matching import PairMatcher, PairMatcherConfig, mutual_nn
+from onepose.features.extractors import FeatureConfig, load_extractor
+from onepose.features.matching import PairMatcher, PairMatcherConfig, mutual_nn
 
 
 def textured_image(seed: int = 0, size: int = 256) -> np.ndarray:

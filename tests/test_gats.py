@@ -6,17 +6,26 @@ import numpy as np
 import pytest
 import torch
 
-from onepose import geometry
-from onepose.bundle import load_bundle, save_bundle
-from onepose.features import Features
-from onepose.gats import WEIGHTS_DIR, GATs, GATsConfig, dual_softmax, load_model, mutual_matches, sample_leaves, save_model
-from onepose.gats_data import assign_ground_truth, visible_points
-from onepose.mapping import MappingConfig, build_bundle
-from onepose.matchers import KMeansNNMatcher, load_matcher
-from onepose.pair_matching import PairMatcherConfig
+from onepose.core import geometry
+from onepose.core.bundle import load_bundle, save_bundle
+from onepose.features.extractors import Features
+from onepose.features.matching import PairMatcherConfig
+from onepose.localization.matchers import KMeansNNMatcher, load_matcher
+from onepose.mapping.build import MappingConfig, build_bundle
+from onepose.models.gats import (
+    WEIGHTS_DIR,
+    GATs,
+    GATsConfig,
+    dual_softmax,
+    load_model,
+    mutual_matches,
+    sample_leaves,
+    save_model,
+)
 from onepose.readers import read_scan
-from onepose.synthetic import render_demo
-from onepose.train_gats import Sample, focal_loss, to_tensors
+from onepose.synthetic.render import render_demo
+from onepose.training.data import assign_ground_truth, visible_points
+from onepose.training.train import Sample, focal_loss, to_tensors
 
 SMALL = GATsConfig(model_dim=32, num_heads=2, num_stages=2, num_leaves=4)
 

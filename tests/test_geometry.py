@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from onepose import geometry
-from onepose.pairs import pairs_from_poses
-from onepose.pnp import PnPConfig, solve_pnp
-from onepose.triangulation import (
+from onepose.core import geometry
+from onepose.localization.pnp import PnPConfig, solve_pnp
+from onepose.mapping.pairs import pairs_from_poses
+from onepose.mapping.triangulation import (
     TriangulationConfig,
     build_tracks,
     epipolar_distance,

@@ -1,9 +1,8 @@
 import numpy as np
-
-from onepose.features import Features
-from onepose.matchers import AvgNNMatcher, TwoDTwoDMatcher
-
 from test_bundle import make_bundle
+
+from onepose.features.extractors import Features
+from onepose.localization.matchers import AvgNNMatcher, TwoDTwoDMatcher
 
 
 class FixedPairs:

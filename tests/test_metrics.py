@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from onepose.metrics import (
+from onepose.core.sequence import DataError
+from onepose.evaluation.metrics import (
     accuracy_curve,
     add_error,
     adds_error,
@@ -11,7 +12,6 @@ from onepose.metrics import (
     pose_errors,
     summarize,
 )
-from onepose.sequence import DataError
 
 
 def rot(axis: str, deg: float) -> np.ndarray:

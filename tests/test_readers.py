@@ -6,10 +6,15 @@ import cv2
 import numpy as np
 import pytest
 
-from onepose.geometry import project
-from onepose.metrics import load_model_points
-from onepose.readers import list_bop_objects, parse_slice, read_bop_scene, read_onepose_sequence
-from onepose.sequence import Box3D, DataError
+from onepose.core.geometry import project
+from onepose.core.sequence import Box3D, DataError
+from onepose.evaluation.metrics import load_model_points
+from onepose.readers import (
+    list_bop_objects,
+    parse_slice,
+    read_bop_scene,
+    read_onepose_sequence,
+)
 
 
 def rot_z(deg: float) -> np.ndarray:

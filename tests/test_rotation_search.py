@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from tracking_case import tracking_case
 
-from onepose import metrics
-from onepose.localize import LocalizeConfig, Localizer, unrotate_keypoints
+from onepose.evaluation import metrics
+from onepose.localization.localizer import LocalizeConfig, Localizer, unrotate_keypoints
 
 
 @pytest.mark.parametrize("turns", [0, 1, 2, 3, 5])

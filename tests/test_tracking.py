@@ -6,13 +6,15 @@ import numpy as np
 import pytest
 from tracking_case import tracking_case
 
-from onepose import metrics
-from onepose.bundle import save_bundle
 from onepose.cli import main
+from onepose.core.bundle import save_bundle
+from onepose.evaluation import metrics
+from onepose.evaluation.track import jitter
 from onepose.readers import read_scan
-from onepose.synthetic import camera_matrix, make_object, orbit_poses, render_sequence
-from onepose.track_eval import jitter
-from onepose.tracking import Tracker, TrackerConfig, pose_change
+from onepose.synthetic.cameras import camera_matrix, orbit_poses
+from onepose.synthetic.meshes import make_object
+from onepose.synthetic.render import render_sequence
+from onepose.tracking.tracker import Tracker, TrackerConfig, pose_change
 
 pytestmark = pytest.mark.slow
 

@@ -3,9 +3,8 @@
 import numpy as np
 import pytest
 
-from onepose.synthetic import make_object
-from onepose.tracking import pose_change
-from onepose.video import (
+from onepose.synthetic.meshes import make_object
+from onepose.synthetic.video import (
     VideoConfig,
     handheld_poses,
     motion_blur,
@@ -13,6 +12,7 @@ from onepose.video import (
     read_video_events,
     render_video,
 )
+from onepose.tracking.tracker import pose_change
 
 
 def test_handheld_motion_is_a_few_degrees_per_frame_with_one_cut():

@@ -1,8 +1,14 @@
 import cv2
 import numpy as np
 
-from onepose.sequence import Box3D
-from onepose.viz import draw_box, markdown_table, overlay, plot_accuracy, save_overlay
+from onepose.core.sequence import Box3D
+from onepose.evaluation.viz import (
+    draw_box,
+    markdown_table,
+    overlay,
+    plot_accuracy,
+    save_overlay,
+)
 
 K = np.array([[200.0, 0, 100], [0, 200.0, 100], [0, 0, 1]])
 BOX = Box3D(np.full(3, -0.1), np.full(3, 0.1))

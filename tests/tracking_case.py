@@ -12,18 +12,18 @@ from functools import lru_cache
 from pathlib import Path
 
 import onepose
-from onepose.bundle import Bundle, load_bundle, save_bundle
-from onepose.features import FeatureConfig
-from onepose.mapping import MappingConfig, build_bundle
-from onepose.pair_matching import PairMatcherConfig
+from onepose.core.bundle import Bundle, load_bundle, save_bundle
+from onepose.core.sequence import PosedSequence
+from onepose.features.extractors import FeatureConfig
+from onepose.features.matching import PairMatcherConfig
+from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_scan
-from onepose.sequence import PosedSequence
-from onepose.video import VideoConfig, read_video_events, render_video_case
+from onepose.synthetic.video import VideoConfig, read_video_events, render_video_case
 
 VIDEO = VideoConfig(frames=60, occlusion=(0.3, 0.45), cut_at=0.75)
 MAPPING = MappingConfig(features=FeatureConfig(max_keypoints=1024), pair_matcher=PairMatcherConfig("nn"))
 CACHE = Path(__file__).resolve().parents[1] / ".pytest_cache" / "onepose-tracking"  # gitignored
-SOURCES = ("video.py", "synthetic.py", "mapping.py", "triangulation.py", "features.py", "pair_matching.py")
+SOURCES = ("synthetic", "mapping", "features")  # packages whose code changes the cached case
 
 
 @dataclass
@@ -36,8 +36,9 @@ class TrackingCase:
 
 def case_key() -> str:
     h = hashlib.sha256(repr((VIDEO, MAPPING)).encode())
-    for name in SOURCES:
-        h.update((Path(onepose.__file__).parent / name).read_bytes())
+    for package in SOURCES:
+        for path in sorted((Path(onepose.__file__).parent / package).glob("*.py")):
+            h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
 

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from .bop import list_bop_objects, read_bop_scene
-from .onepose_layout import read_onepose_sequence
-from .scan import read_scan
+from onepose.readers.bop import list_bop_objects, read_bop_scene
+from onepose.readers.onepose_layout import read_onepose_sequence
+from onepose.readers.scan import read_scan
 
 __all__ = ["list_bop_objects", "parse_slice", "read_bop_scene", "read_onepose_sequence", "read_scan"]
 

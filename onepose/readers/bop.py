@@ -20,7 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..sequence import Box3D, DataError, PosedSequence, check_intrinsics, check_pose
+from onepose.core.sequence import (
+    Box3D,
+    DataError,
+    PosedSequence,
+    check_intrinsics,
+    check_pose,
+)
 
 MM = 0.001
 IMAGE_SUFFIXES = (".png", ".jpg")

@@ -16,7 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..sequence import Box3D, DataError, PosedSequence, check_intrinsics, check_pose
+from onepose.core.sequence import (
+    Box3D,
+    DataError,
+    PosedSequence,
+    check_intrinsics,
+    check_pose,
+)
 
 FRAME_FOLDERS = {"color": ".png", "intrin_ba": ".txt", "poses_ba": ".txt"}
 

@@ -1,6 +1,13 @@
 """Python client of the OnePose services: `OnePoseClient` plus helpers to build frames from images or sequences."""
 
-from .client import OnePoseClient, encode_image, make_frame, pose_matrix, read_sequence_dir, sequence_frames
+from .client import (
+    OnePoseClient,
+    encode_image,
+    make_frame,
+    pose_matrix,
+    read_sequence_dir,
+    sequence_frames,
+)
 from .loadtest import loadtest
 
 __all__ = ["OnePoseClient", "encode_image", "loadtest", "make_frame", "pose_matrix", "read_sequence_dir", "sequence_frames"]

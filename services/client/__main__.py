@@ -13,9 +13,9 @@ import cv2
 import grpc
 import numpy as np
 
-from onepose import viz
+from onepose.core.sequence import Box3D, DataError, check_intrinsics
+from onepose.evaluation import viz
 from onepose.readers import read_bop_scene
-from onepose.sequence import Box3D, DataError, check_intrinsics
 
 from ..common.api import pb
 from .client import (

@@ -12,8 +12,8 @@ import grpc
 import numpy as np
 from tqdm import tqdm
 
+from onepose.core.sequence import Box3D, DataError, PosedSequence
 from onepose.readers import read_onepose_sequence, read_scan
-from onepose.sequence import Box3D, DataError, PosedSequence
 
 from ..common.api import box3d_to_proto, matrix_to_pose, pb, pb_grpc
 

@@ -10,7 +10,13 @@ try:
 except ImportError as e:  # pragma: no cover - a checkout that skipped the build step
     raise ImportError("generated gRPC code is missing: run `make protos` (part of `make install`)") from e
 
-from onepose.sequence import Box3D, DataError, check_intrinsics, check_pose, decode_image
+from onepose.core.sequence import (
+    Box3D,
+    DataError,
+    check_intrinsics,
+    check_pose,
+    decode_image,
+)
 
 __all__ = ["pb", "pb_grpc", "frame_image", "frame_intrinsics", "frame_box", "pose_to_matrix", "matrix_to_pose", "box3d_from_proto", "box3d_to_proto"]
 

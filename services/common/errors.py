@@ -9,8 +9,8 @@ from collections.abc import Callable
 
 import grpc
 
-from onepose.bundle import BundleError
-from onepose.sequence import DataError
+from onepose.core.bundle import BundleError
+from onepose.core.sequence import DataError
 
 from .jobs import JobNotFound
 from .storage import KeyNotFound, StoreUnavailable

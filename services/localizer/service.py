@@ -16,13 +16,13 @@ from dataclasses import dataclass
 
 import grpc
 
-from onepose.bundle import Bundle, bundle_from_bytes
-from onepose.detection import Detector, localize_without_box
-from onepose.features import FeatureConfig, load_extractor
-from onepose.localize import LocalizationResult, Localizer, full_frame_box
-from onepose.matchers import MATCHERS
-from onepose.sequence import DataError
-from onepose.tracking import Tracker, TrackResult
+from onepose.core.bundle import Bundle, bundle_from_bytes
+from onepose.core.sequence import DataError
+from onepose.features.extractors import FeatureConfig, load_extractor
+from onepose.localization.detection import Detector, localize_without_box
+from onepose.localization.localizer import LocalizationResult, Localizer, full_frame_box
+from onepose.localization.matchers import MATCHERS
+from onepose.tracking.tracker import Tracker, TrackResult
 
 from ..common import catalog
 from ..common.api import (

@@ -7,10 +7,10 @@ import shutil
 import time
 from collections.abc import Callable
 
-from onepose.bundle import bundle_to_bytes
-from onepose.features import FeatureConfig
-from onepose.mapping import MappingConfig, build_bundle
-from onepose.pair_matching import PairMatcherConfig
+from onepose.core.bundle import bundle_to_bytes
+from onepose.features.extractors import FeatureConfig
+from onepose.features.matching import PairMatcherConfig
+from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_scan
 
 from ..common import catalog

@@ -12,12 +12,20 @@ from collections.abc import Iterator
 import grpc
 import numpy as np
 
-from onepose.features import EXTRACTORS
+from onepose.core.sequence import DataError
+from onepose.features.extractors import EXTRACTORS
 from onepose.readers.scan import scan_manifest
-from onepose.sequence import DataError
 
 from ..common import catalog
-from ..common.api import box3d_from_proto, frame_box, frame_image, frame_intrinsics, pb, pb_grpc, pose_to_matrix
+from ..common.api import (
+    box3d_from_proto,
+    frame_box,
+    frame_image,
+    frame_intrinsics,
+    pb,
+    pb_grpc,
+    pose_to_matrix,
+)
 from ..common.config import ServiceConfig
 from ..common.errors import AlreadyExists, LimitExceeded, grpc_errors
 from ..common.jobs import JobQueue

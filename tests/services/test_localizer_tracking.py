@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from test_services import TOKEN, Services, base_config, pose_error_cm, publish_object
 
-from onepose.bundle import bundle_to_bytes
+from onepose.core.bundle import bundle_to_bytes
 from services.client.client import sequence_frames
 from services.common.api import pb
 

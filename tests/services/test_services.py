@@ -17,19 +17,23 @@ import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from onepose.bundle import bundle_to_bytes
-from onepose.mapping import MappingConfig, build_bundle
-from onepose.pair_matching import PairMatcherConfig
+from onepose.core.bundle import bundle_to_bytes
+from onepose.features.matching import PairMatcherConfig
+from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_scan
-from onepose.synthetic import render_demo
-from services.client.client import OnePoseClient, make_frame, pose_matrix, sequence_frames
+from onepose.synthetic.render import render_demo
+from services.client.client import (
+    OnePoseClient,
+    make_frame,
+    pose_matrix,
+    sequence_frames,
+)
 from services.common import catalog
 from services.common.api import pb
 from services.common.config import ServiceConfig
 from services.common.storage import LocalStore, S3Store
 from services.localizer.server import create_server as create_localizer
 from services.mapper.server import create_server as create_mapper
-
 
 TOKEN = "test-token"
 

@@ -21,12 +21,12 @@ import cv2
 import numpy as np
 import pycolmap
 
-from . import geometry
-from .bundle import Bundle
-from .detection import Detection, Detector, DetectorConfig
-from .localize import LocalizationResult, LocalizeConfig, Localizer
-from .mapping import object_crop_box
-from .pnp import PnPConfig, solve_pnp
+from onepose.core import geometry
+from onepose.core.bundle import Bundle
+from onepose.core.geometry import object_crop_box
+from onepose.localization.detection import Detection, Detector, DetectorConfig
+from onepose.localization.localizer import LocalizationResult, LocalizeConfig, Localizer
+from onepose.localization.pnp import PnPConfig, solve_pnp
 
 STATES = ("tracked", "estimated", "lost")
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from .evaluate import EvalConfig, evaluate, results_table
-from .readers import read_scan
-from .synthetic import render_demo
+from onepose.evaluation.evaluate import EvalConfig, evaluate, results_table
+from onepose.readers import read_scan
+from onepose.synthetic.render import render_demo
 
 DEMO_METHODS = ["avg-nn", "gats", "2d2d-retrieval"]
 

@@ -15,18 +15,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import geometry
-from .readers import read_scan
-from .sequence import PosedSequence
-from .synthetic import (
-    SyntheticObject,
-    camera_matrix,
-    look_at,
-    make_object,
-    make_texture,
-    orbit_poses,
-    render_sequence,
-)
+from onepose.core import geometry
+from onepose.core.sequence import PosedSequence
+from onepose.readers import read_scan
+from onepose.synthetic.cameras import camera_matrix, look_at, orbit_poses
+from onepose.synthetic.meshes import SyntheticObject, make_object
+from onepose.synthetic.render import render_sequence
+from onepose.synthetic.textures import make_texture
 
 
 @dataclass(frozen=True)

@@ -12,8 +12,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from .geometry import rotation_angle_deg, transform
-from .sequence import DataError
+from onepose.core.geometry import rotation_angle_deg, transform
+from onepose.core.sequence import DataError
 
 
 def has_pose(T: np.ndarray | None) -> bool:

@@ -9,14 +9,25 @@ import numpy as np
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from . import geometry
-from .bundle import Bundle
-from .features import FeatureConfig, Features, load_extractor
-from .pair_matching import PairMatcher, PairMatcherConfig, default_pair_matcher
-from .pairs import pairs_from_poses
-from .retrieval import vlad, vlad_codebook
-from .sequence import Box3D, PosedSequence
-from .triangulation import TriangulationConfig, build_tracks, epipolar_distance, fundamental_from_poses, triangulate_tracks
+from onepose.core import geometry
+from onepose.core.bundle import Bundle
+from onepose.core.geometry import object_crop_box
+from onepose.core.sequence import Box3D, PosedSequence
+from onepose.features.extractors import FeatureConfig, Features, load_extractor
+from onepose.features.matching import (
+    PairMatcher,
+    PairMatcherConfig,
+    default_pair_matcher,
+)
+from onepose.features.retrieval import vlad, vlad_codebook
+from onepose.mapping.pairs import pairs_from_poses
+from onepose.mapping.triangulation import (
+    TriangulationConfig,
+    build_tracks,
+    epipolar_distance,
+    fundamental_from_poses,
+    triangulate_tracks,
+)
 
 
 @dataclass(frozen=True)
@@ -54,11 +65,6 @@ class MappingImage:
     T_cam_obj: np.ndarray
     scale: float  # crop pixels per original pixel
     features: Features
-
-
-def object_crop_box(K: np.ndarray, T_cam_obj: np.ndarray, box: Box3D) -> np.ndarray:
-    """Square 2D box around the projected 3D box: the crop used for mapping and for GT-box queries."""
-    return geometry.square_box(geometry.box_from_projection(K, T_cam_obj, box.corners()))
 
 
 def extract_mapping_images(seq: PosedSequence, config: MappingConfig, progress: Progress | None = None) -> list[MappingImage]:

@@ -16,11 +16,19 @@ import numpy as np
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from . import geometry
-from .features import load_extractor
-from .mapping import MappingConfig, build_bundle, object_crop_box
-from .pair_matching import PairMatcherConfig
-from .synthetic import PROCEDURAL_KINDS, BackgroundConfig, SensorConfig, camera_matrix, make_object, orbit_poses, render_depth, render_sequence
+from onepose.core import geometry
+from onepose.core.geometry import object_crop_box
+from onepose.features.extractors import load_extractor
+from onepose.features.matching import PairMatcherConfig
+from onepose.mapping.build import MappingConfig, build_bundle
+from onepose.synthetic.cameras import camera_matrix, orbit_poses
+from onepose.synthetic.meshes import PROCEDURAL_KINDS, make_object
+from onepose.synthetic.render import (
+    BackgroundConfig,
+    SensorConfig,
+    render_depth,
+    render_sequence,
+)
 
 # disjoint seed ranges: training, validation (model selection), held-out test objects
 SPLIT_SEEDS = {"train": 100_000, "val": 200_000, "test": 300_000}

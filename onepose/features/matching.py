@@ -8,7 +8,7 @@ from functools import lru_cache
 import numpy as np
 import torch
 
-from .features import Features, package_file
+from onepose.features.extractors import Features, package_file
 
 
 @dataclass(frozen=True)

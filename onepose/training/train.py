@@ -1,6 +1,6 @@
-"""Train the GATs matcher on the synthetic data of `onepose.gats_data` (CPU or GPU, reproducible from a seed).
+"""Train the GATs matcher on the synthetic data of `onepose.training.data` (CPU or GPU, reproducible from a seed).
 
-    python -m onepose.train_gats --data DATA --out runs/gats
+    python -m onepose.training.train --data DATA --out runs/gats
 
 Writes out/log.jsonl (loss, validation precision/recall), out/checkpoint.pt (resumable; tensors only, loaded
 with weights_only=True) and out/best.safetensors (best validation F1) that `onepose/weights/` ships.
@@ -18,8 +18,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .gats import GATs, GATsConfig, mutual_matches, sample_leaves, save_model
-from .pair_matching import mutual_nn
+from onepose.features.matching import mutual_nn
+from onepose.models.gats import (
+    GATs,
+    GATsConfig,
+    mutual_matches,
+    sample_leaves,
+    save_model,
+)
 
 
 @dataclass(frozen=True)
@@ -54,7 +60,7 @@ class TrainingObjects:
     def __init__(self, folder: Path):
         paths = sorted(Path(folder).glob("[0-9]*[0-9].npz"))
         if not paths:
-            raise FileNotFoundError(f"{folder}: no training objects (*.npz); generate them with python -m onepose.gats_data")
+            raise FileNotFoundError(f"{folder}: no training objects (*.npz); generate them with python -m onepose.training.data")
         self.objects = []
         for path in paths:
             with np.load(path, allow_pickle=False) as f:
@@ -207,7 +213,7 @@ def train(train_dir: Path, val_dir: Path, out_dir: Path, config: TrainConfig, de
 
 def main() -> None:
     p = argparse.ArgumentParser(description="Train the GATs 2D-3D matcher on synthetic objects")
-    p.add_argument("--data", type=Path, required=True, help="folder with train/ and val/ from python -m onepose.gats_data")
+    p.add_argument("--data", type=Path, required=True, help="folder with train/ and val/ from python -m onepose.training.data")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--steps", type=int, default=TrainConfig.steps)
     p.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)

@@ -11,7 +11,7 @@ import numpy as np
 from safetensors import SafetensorError
 from safetensors.numpy import load, save
 
-from .sequence import Box3D
+from onepose.core.sequence import Box3D
 
 BUNDLE_FORMAT = "onepose-bundle"
 BUNDLE_VERSION = 1

@@ -16,14 +16,15 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from . import geometry, metrics, viz
-from .bundle import Bundle, load_bundle, save_bundle
-from .detection import Detector, box_iou, localize_without_box
-from .evaluate import machine_info, mapping_for, parse_method
-from .localize import Localizer
-from .mapping import MappingConfig, build_bundle
-from .sequence import PosedSequence
-from .tracking import STATES, Tracker, TrackerConfig
+from onepose.core import geometry
+from onepose.core.bundle import Bundle, load_bundle, save_bundle
+from onepose.core.sequence import PosedSequence
+from onepose.evaluation import metrics, viz
+from onepose.evaluation.evaluate import machine_info, mapping_for, parse_method
+from onepose.localization.detection import Detector, box_iou, localize_without_box
+from onepose.localization.localizer import Localizer
+from onepose.mapping.build import MappingConfig, build_bundle
+from onepose.tracking.tracker import STATES, Tracker, TrackerConfig
 
 BASELINE = "per-frame"  # detector box + estimator on every frame, no tracking
 

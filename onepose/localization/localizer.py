@@ -7,11 +7,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from . import geometry
-from .bundle import Bundle
-from .features import FeatureConfig, Features, load_extractor
-from .matchers import Correspondences, load_matcher
-from .pnp import PnPConfig, solve_pnp
+from onepose.core import geometry
+from onepose.core.bundle import Bundle
+from onepose.features.extractors import FeatureConfig, Features, load_extractor
+from onepose.localization.matchers import Correspondences, load_matcher
+from onepose.localization.pnp import PnPConfig, solve_pnp
 
 
 @dataclass(frozen=True)

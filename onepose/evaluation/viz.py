@@ -10,12 +10,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
-from .geometry import project
-from .metrics import cmdeg_success, pose_errors
-from .sequence import Box3D
+from onepose.core.geometry import project
+from onepose.core.sequence import Box3D
+from onepose.evaluation.metrics import cmdeg_success, pose_errors
 
 GREEN, BLUE, RED, WHITE, BLACK = (0, 200, 0), (30, 90, 255), (230, 30, 30), (255, 255, 255), (0, 0, 0)
 # The 12 edges of Box3D.corners(): the y- face, the y+ face, then the four edges joining them.
@@ -94,6 +92,9 @@ def plot_accuracy(
     """PNG of accuracy against threshold, one line per method (curves from metrics.accuracy_curve)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # the eval extra; overlays and tables need only cv2
+    from matplotlib.figure import Figure
+
     figure = Figure(figsize=(5, 3.5), dpi=120)
     FigureCanvasAgg(figure)
     ax = figure.add_subplot()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import camera_center
+from onepose.core.geometry import camera_center
 
 
 def pairs_from_poses(

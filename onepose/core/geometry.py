@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import cv2
 import numpy as np
+
+if TYPE_CHECKING:
+    from onepose.core.sequence import Box3D
 
 
 def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -69,3 +74,8 @@ def crop(image: np.ndarray, K: np.ndarray, box2d: np.ndarray, size: tuple[int, i
     A = crop_affine(box2d, size)
     out = cv2.warpAffine(image, A[:2], size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     return out, A @ K, A
+
+
+def object_crop_box(K: np.ndarray, T_cam_obj: np.ndarray, box: Box3D) -> np.ndarray:
+    """Square 2D box around the projected 3D box: the crop used for mapping and for GT-box queries."""
+    return square_box(box_from_projection(K, T_cam_obj, box.corners()))

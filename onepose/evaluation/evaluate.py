@@ -13,11 +13,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import geometry, metrics, viz
-from .bundle import Bundle, save_bundle
-from .localize import LocalizationResult, LocalizeConfig, Localizer
-from .mapping import MappingConfig, build_bundle, object_crop_box
-from .sequence import PosedSequence
+from onepose.core import geometry
+from onepose.core.bundle import Bundle, save_bundle
+from onepose.core.geometry import object_crop_box
+from onepose.core.sequence import PosedSequence
+from onepose.evaluation import metrics, viz
+from onepose.localization.localizer import LocalizationResult, LocalizeConfig, Localizer
+from onepose.mapping.build import MappingConfig, build_bundle
 
 BOX_MODES = ("gt", "full", "given")
 CURVE_THRESHOLDS = np.arange(1, 11)

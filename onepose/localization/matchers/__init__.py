@@ -1,0 +1,53 @@
+"""2D-3D matchers: query keypoints -> bundle points, one module per matcher, registered by name here.
+
+New matchers plug in with `register_matcher(name, factory)`; a factory takes the feature name.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from onepose.localization.matchers.avg_nn import AvgNNMatcher
+from onepose.localization.matchers.base import (
+    Correspondences,
+    Matcher2D3D,
+    PerBundleCache,
+)
+from onepose.localization.matchers.gats import GATsMatcher, shipped_gats
+from onepose.localization.matchers.kmeans_nn import KMeansNNMatcher, spherical_kmeans
+from onepose.localization.matchers.two_d_two_d import TwoDTwoDMatcher
+
+__all__ = [
+    "MATCHERS",
+    "AvgNNMatcher",
+    "Correspondences",
+    "GATsMatcher",
+    "KMeansNNMatcher",
+    "Matcher2D3D",
+    "MatcherFactory",
+    "PerBundleCache",
+    "TwoDTwoDMatcher",
+    "load_matcher",
+    "register_matcher",
+    "spherical_kmeans",
+]
+
+MatcherFactory = Callable[[str], Matcher2D3D]  # feature name -> matcher
+MATCHERS: dict[str, MatcherFactory] = {
+    "avg-nn": lambda feature: AvgNNMatcher(),
+    "kmeans-nn": lambda feature: KMeansNNMatcher(),
+    "gats": shipped_gats("gats"),
+    "avg-attn": shipped_gats("avg-attn"),  # the ablation: same attention layers on mean descriptors, no aggregation
+    "2d2d-interval": lambda feature: TwoDTwoDMatcher(feature, "interval"),
+    "2d2d-retrieval": lambda feature: TwoDTwoDMatcher(feature, "retrieval"),
+}
+
+
+def register_matcher(name: str, factory: MatcherFactory) -> None:
+    MATCHERS[name] = factory
+
+
+def load_matcher(name: str, feature_name: str) -> Matcher2D3D:
+    if name not in MATCHERS:
+        raise ValueError(f"unknown matcher {name!r}; available: {sorted(MATCHERS)}")
+    return MATCHERS[name](feature_name)

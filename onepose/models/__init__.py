@@ -1,0 +1,1 @@
+"""Learned models, one readable file each; their trained weights ship in onepose/weights."""

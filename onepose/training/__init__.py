@@ -1,0 +1,1 @@
+"""GATs training (tools): data from synthetic objects mapped by the pipeline, and the training loop."""
