@@ -77,7 +77,14 @@ def run(out: Path, map_seq, query, methods: list[str], dataset: dict, bundle_dir
                 bundles[feature] = load_bundle(folder / f"{feature}.safetensors")
                 break
     t0 = time.perf_counter()
-    results = evaluate(map_seq, query, EvalConfig(methods=missing, box="gt", mapping=MAPPING, num_overlays=4), out, dataset, bundles)
+    results = evaluate(
+        map_seq,
+        query,
+        EvalConfig(methods=missing, box="gt", mapping=MAPPING, num_overlays=4),
+        out,
+        dataset,
+        bundles,
+    )
     results["methods"] = {**done, **results["methods"]}
     results["mapping"] = {**previous["mapping"], **results["mapping"]}
     path.write_text(json.dumps(results, indent=1, default=float))
@@ -94,9 +101,16 @@ def rows_of(folder: Path, methods: list[str], label) -> tuple[list[dict], dict[s
                 continue
             r, t = res["methods"][m]["metrics"], res["methods"][m]["timing_ms"]
             row = {
-                "object": label(path.parent.name), "method": m, "1cm1deg": r["1cm1deg"], "3cm3deg": r["3cm3deg"], "5cm5deg": r["5cm5deg"],
-                "ADD-0.1d": r["add_0.1d"], "match precision": res["methods"][m]["match_precision"],
-                "correct matches": res["methods"][m]["median_correct_matches"], "ms matching": t["matching_p50"], "ms total": t["total_p50"],
+                "object": label(path.parent.name),
+                "method": m,
+                "1cm1deg": r["1cm1deg"],
+                "3cm3deg": r["3cm3deg"],
+                "5cm5deg": r["5cm5deg"],
+                "ADD-0.1d": r["add_0.1d"],
+                "match precision": res["methods"][m]["match_precision"],
+                "correct matches": res["methods"][m]["median_correct_matches"],
+                "ms matching": t["matching_p50"],
+                "ms total": t["total_p50"],
                 "points": res["mapping"][parse_method(m)[0]]["points"],
             }
             rows.append(row)
@@ -105,47 +119,97 @@ def rows_of(folder: Path, methods: list[str], label) -> tuple[list[dict], dict[s
 
 
 def summarize(out: Path, methods: list[str]) -> tuple[str, dict]:
-    columns = ["1cm1deg", "3cm3deg", "5cm5deg", "ADD-0.1d", "match precision", "correct matches", "ms matching", "ms total"]
+    columns = [
+        "1cm1deg",
+        "3cm3deg",
+        "5cm5deg",
+        "ADD-0.1d",
+        "match precision",
+        "correct matches",
+        "ms matching",
+        "ms total",
+    ]
     text, summary = [], {"machine": machine_info(), "mean": {}}
-    for split, label in (("synthetic", str), ("lmo", lambda name: f"{int(name[4:])} {NAMES.get(int(name[4:]), '')}")):
+    for split, label in (
+        ("synthetic", str),
+        ("lmo", lambda name: f"{int(name[4:])} {NAMES.get(int(name[4:]), '')}"),
+    ):
         rows, per_method = rows_of(out / split, methods, label)
         if not rows:
             continue
         means = []
         for m, mrows in per_method.items():
             if mrows:
-                mean = {c: float(np.mean([r[c] for r in mrows if r[c] is not None] or [np.nan])) for c in columns}
+                mean = {
+                    c: float(np.mean([r[c] for r in mrows if r[c] is not None] or [np.nan])) for c in columns
+                }
                 summary["mean"].setdefault(split, {})[m] = {**mean, "objects": len(mrows)}
                 means.append({"method": f"{LABELS.get(m, m)} (`{m}`)", "objects": len(mrows), **mean})
-        text.append(f"## {split}: mean over objects\n\n" + markdown_table(means, ["method", "objects", *columns]))
-        text.append(f"<details><summary>{split}: per object</summary>\n\n" + markdown_table(rows, ["object", "method", *columns, "points"]) + "\n</details>")
+        text.append(
+            f"## {split}: mean over objects\n\n" + markdown_table(means, ["method", "objects", *columns])
+        )
+        text.append(
+            f"<details><summary>{split}: per object</summary>\n\n"
+            + markdown_table(rows, ["object", "method", *columns, "points"])
+            + "\n</details>"
+        )
     return "\n\n".join(text), summary
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", type=Path, default=Path("bench/results/ablation"))
     parser.add_argument("--synthetic", type=int, default=8, help="held-out synthetic objects")
     parser.add_argument("--lmo-root", type=Path, default=default_root())
-    parser.add_argument("--lmo-objects", type=int, nargs="*", help="default: all of scene 2; pass none to skip: --lmo-objects")
-    parser.add_argument("--lmo-bundles", type=Path, help="folder with obj_XX/bundles/{xfeat,sift}.safetensors built with NN pair matching")
+    parser.add_argument(
+        "--lmo-objects", type=int, nargs="*", help="default: all of scene 2; pass none to skip: --lmo-objects"
+    )
+    parser.add_argument(
+        "--lmo-bundles",
+        type=Path,
+        help="folder with obj_XX/bundles/{xfeat,sift}.safetensors built with NN pair matching",
+    )
     parser.add_argument("--method", action="append", help=f"default: {' '.join(METHODS)}")
     parser.add_argument("--summary-only", action="store_true")
-    parser.add_argument("--note", default="", help="a line for the summary, e.g. the load the machine was under")
+    parser.add_argument(
+        "--note", default="", help="a line for the summary, e.g. the load the machine was under"
+    )
     args = parser.parse_args()
     methods = args.method or METHODS
     if not args.summary_only:
         for name, folder in synthetic_objects(args.out / "data", args.synthetic):
-            run(args.out / "synthetic" / name, read_scan(folder / "scan"), read_scan(folder / "query"), methods, {"format": "scan", "object": name}, None)
+            run(
+                args.out / "synthetic" / name,
+                read_scan(folder / "scan"),
+                read_scan(folder / "query"),
+                methods,
+                {"format": "scan", "object": name},
+                None,
+            )
         lmo_ok = (args.lmo_root / "test" / "000002").is_dir()
         if not lmo_ok:
-            print(f"LM-O scene 2 not found under {args.lmo_root}: LM-O rows skipped (set ONEPOSE_SHARED_DATA)")
-        objects = (list_bop_objects(args.lmo_root, 2) if args.lmo_objects is None else args.lmo_objects) if lmo_ok else []
+            print(
+                f"LM-O scene 2 not found under {args.lmo_root}: LM-O rows skipped (set ONEPOSE_SHARED_DATA)"
+            )
+        objects = (
+            (list_bop_objects(args.lmo_root, 2) if args.lmo_objects is None else args.lmo_objects)
+            if lmo_ok
+            else []
+        )
         for obj in objects:
             map_seq = read_bop_scene(args.lmo_root, 2, obj, slice(0, 200, 4))
             query = read_bop_scene(args.lmo_root, 2, obj, slice(2, 200, 4))
             bundle_dir = args.lmo_bundles / f"obj_{obj:02d}" / "bundles" if args.lmo_bundles else None
-            run(args.out / "lmo" / f"obj_{obj:02d}", map_seq, query, methods, {"format": "bop", "scene": 2, "object": obj}, bundle_dir)
+            run(
+                args.out / "lmo" / f"obj_{obj:02d}",
+                map_seq,
+                query,
+                methods,
+                {"format": "bop", "scene": 2, "object": obj},
+                bundle_dir,
+            )
     table, summary = summarize(args.out, methods)
     header = (
         "# Matcher ablation: held-out synthetic objects and LM-O scene 2 (GT boxes)\n\n"

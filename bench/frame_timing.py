@@ -25,7 +25,9 @@ STAGES = ("features", "matching", "pnp", "total")
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--root", type=Path, default=default_root())
     parser.add_argument("--object", type=int, default=5)
     parser.add_argument("--bundle", type=Path, required=True)
@@ -43,11 +45,16 @@ def main() -> None:
         image = query.load_image(i)
         for m, localize in localizers.items():
             timings[m].append(localize(image, query.K[i], query_box(query, i, "gt")).timings_ms)
-    rows = [{"method": m, **{f"ms {s} p50": metrics.percentiles([t[s] for t in ts])["p50"] for s in STAGES}} for m, ts in timings.items()]
+    rows = [
+        {"method": m, **{f"ms {s} p50": metrics.percentiles([t[s] for t in ts])["p50"] for s in STAGES}}
+        for m, ts in timings.items()
+    ]
     args.out.mkdir(parents=True, exist_ok=True)
     info = machine_info()
     table = markdown_table(rows, list(rows[0]))
-    (args.out / f"obj_{args.object:02d}.json").write_text(json.dumps({"machine": info, "object": args.object, "frames": len(query), "rows": rows}, indent=1))
+    (args.out / f"obj_{args.object:02d}.json").write_text(
+        json.dumps({"machine": info, "object": args.object, "frames": len(query), "rows": rows}, indent=1)
+    )
     (args.out / f"obj_{args.object:02d}.md").write_text(
         f"# Per-frame time, LM-O object {args.object}, {len(query)} frames, methods interleaved per frame\n\n"
         f"Command: `python bench/frame_timing.py --object {args.object} --bundle {args.bundle}`\n\nMachine: {info}\n\n{table}\n"

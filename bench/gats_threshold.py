@@ -27,7 +27,9 @@ THRESHOLDS = [0.005, 0.02, 0.05, 0.1, 0.2]
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--root", type=Path, default=default_root())
     parser.add_argument("--objects", type=int, nargs="+", default=[5, 8, 9])
     parser.add_argument("--bundles", type=Path, default=Path("bench/results/lmo-nn-mapping"))
@@ -35,18 +37,36 @@ def main() -> None:
     args = parser.parse_args()
     methods = []
     for t in THRESHOLDS:
-        register_matcher(f"gats@{t}", lambda feature, t=t: GATsMatcher(WEIGHTS_DIR / "gats_xfeat.safetensors", t))
+        register_matcher(
+            f"gats@{t}", lambda feature, t=t: GATsMatcher(WEIGHTS_DIR / "gats_xfeat.safetensors", t)
+        )
         methods.append(f"gats@{t}")
     rows = []
     for obj in args.objects:
         map_seq = read_bop_scene(args.root, 2, obj, slice(0, 200, 4))
         query = read_bop_scene(args.root, 2, obj, slice(2, 200, 4))
         bundle = load_bundle(args.bundles / f"obj_{obj:02d}" / "bundles" / "xfeat.safetensors")
-        results = evaluate(map_seq, query, EvalConfig(methods=methods, box="gt", num_overlays=0), args.out / f"obj_{obj:02d}", {"format": "bop", "scene": 2, "object": obj}, {"xfeat": bundle})
+        results = evaluate(
+            map_seq,
+            query,
+            EvalConfig(methods=methods, box="gt", num_overlays=0),
+            args.out / f"obj_{obj:02d}",
+            {"format": "bop", "scene": 2, "object": obj},
+            {"xfeat": bundle},
+        )
         for m, r in results["methods"].items():
-            rows.append({"object": f"{obj} {NAMES.get(obj, '')}", "threshold": float(m.split("@")[1]), **{k: r["metrics"][k] for k in ("3cm3deg", "5cm5deg", "add_0.1d")},
-                         "match precision": r["match_precision"], "correct matches": r["median_correct_matches"]})
-    table = markdown_table(rows, ["object", "threshold", "3cm3deg", "5cm5deg", "add_0.1d", "match precision", "correct matches"])
+            rows.append(
+                {
+                    "object": f"{obj} {NAMES.get(obj, '')}",
+                    "threshold": float(m.split("@")[1]),
+                    **{k: r["metrics"][k] for k in ("3cm3deg", "5cm5deg", "add_0.1d")},
+                    "match precision": r["match_precision"],
+                    "correct matches": r["median_correct_matches"],
+                }
+            )
+    table = markdown_table(
+        rows, ["object", "threshold", "3cm3deg", "5cm5deg", "add_0.1d", "match precision", "correct matches"]
+    )
     (args.out / "summary.md").write_text(
         "# Diagnostic: GATs on LM-O against the confidence threshold (NOT used to select the shipped 0.1)\n\n"
         f"Command: `python bench/gats_threshold.py --objects {' '.join(map(str, args.objects))}`\n\nMachine: {machine_info()}\n\n{table}\n"

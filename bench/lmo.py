@@ -36,7 +36,19 @@ def default_root() -> Path:
 
 def summarize(out: Path, objects: list[int], methods: list[str]) -> tuple[str, dict]:
     rows, summary = [], {"objects": {}, "mean": {}, "machine": machine_info()}
-    columns = ["object", "method", "1cm1deg", "3cm3deg", "5cm5deg", "ADD-0.1d", "ms total", "ms features", "ms matching", "ms pnp", "points"]
+    columns = [
+        "object",
+        "method",
+        "1cm1deg",
+        "3cm3deg",
+        "5cm5deg",
+        "ADD-0.1d",
+        "ms total",
+        "ms features",
+        "ms matching",
+        "ms pnp",
+        "points",
+    ]
     per_method: dict[str, list[dict]] = {m: [] for m in methods}
     for obj in objects:
         path = out / f"obj_{obj:02d}" / "results.json"
@@ -50,10 +62,17 @@ def summarize(out: Path, objects: list[int], methods: list[str]) -> tuple[str, d
             r = res["methods"][m]
             feature = m.rpartition(":")[0] or "xfeat"
             row = {
-                "object": f"{obj} {NAMES.get(obj, '')}", "method": m,
-                "1cm1deg": r["metrics"]["1cm1deg"], "3cm3deg": r["metrics"]["3cm3deg"], "5cm5deg": r["metrics"]["5cm5deg"],
-                "ADD-0.1d": r["metrics"]["add_0.1d"], "ms total": r["timing_ms"]["total_p50"], "ms features": r["timing_ms"]["features_p50"],
-                "ms matching": r["timing_ms"]["matching_p50"], "ms pnp": r["timing_ms"]["pnp_p50"], "points": res["mapping"][feature]["points"],
+                "object": f"{obj} {NAMES.get(obj, '')}",
+                "method": m,
+                "1cm1deg": r["metrics"]["1cm1deg"],
+                "3cm3deg": r["metrics"]["3cm3deg"],
+                "5cm5deg": r["metrics"]["5cm5deg"],
+                "ADD-0.1d": r["metrics"]["add_0.1d"],
+                "ms total": r["timing_ms"]["total_p50"],
+                "ms features": r["timing_ms"]["features_p50"],
+                "ms matching": r["timing_ms"]["matching_p50"],
+                "ms pnp": r["timing_ms"]["pnp_p50"],
+                "points": res["mapping"][feature]["points"],
             }
             rows.append(row)
             per_method[m].append(row)
@@ -66,13 +85,19 @@ def summarize(out: Path, objects: list[int], methods: list[str]) -> tuple[str, d
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--root", type=Path, default=default_root())
     parser.add_argument("--out", type=Path, default=Path("bench/results/lmo"))
     parser.add_argument("--objects", type=int, nargs="*")
     parser.add_argument("--method", action="append")
     parser.add_argument("--force", action="store_true")
-    parser.add_argument("--pair-matcher", choices=["lighterglue", "nn"], help="XFeat mapping pair matcher (default: LighterGlue)")
+    parser.add_argument(
+        "--pair-matcher",
+        choices=["lighterglue", "nn"],
+        help="XFeat mapping pair matcher (default: LighterGlue)",
+    )
     args = parser.parse_args()
     if not (args.root / "test" / "000002").is_dir():
         sys.exit(f"LM-O scene 2 not found under {args.root}: set ONEPOSE_SHARED_DATA or pass --root")
@@ -86,14 +111,24 @@ def main() -> None:
         t0 = time.perf_counter()
         map_seq = read_bop_scene(args.root, 2, obj, slice(0, 200, 4))
         query = read_bop_scene(args.root, 2, obj, slice(2, 200, 4))
-        mapping = MappingConfig(pair_matcher=PairMatcherConfig(args.pair_matcher) if args.pair_matcher else None)
-        evaluate(map_seq, query, EvalConfig(methods=methods, box="gt", mapping=mapping), out, {"format": "bop", "scene": 2, "object": obj})
+        mapping = MappingConfig(
+            pair_matcher=PairMatcherConfig(args.pair_matcher) if args.pair_matcher else None
+        )
+        evaluate(
+            map_seq,
+            query,
+            EvalConfig(methods=methods, box="gt", mapping=mapping),
+            out,
+            {"format": "bop", "scene": 2, "object": obj},
+        )
         print(f"object {obj}: {time.perf_counter() - t0:.0f} s", flush=True)
     table, summary = summarize(args.out, objects, methods)
     matcher = args.pair_matcher or "lighterglue"
     (args.out / "summary.md").write_text(
         f"# LM-O scene 2, GT boxes, map 0:200:4, query 2:200:4, XFeat mapping pairs matched with {matcher}\n\n"
-        f"Command: `python bench/lmo.py --out {args.out}" + (f" --pair-matcher {args.pair_matcher}" if args.pair_matcher else "") + "`\n\n"
+        f"Command: `python bench/lmo.py --out {args.out}"
+        + (f" --pair-matcher {args.pair_matcher}" if args.pair_matcher else "")
+        + "`\n\n"
         f"machine: {summary['machine']}\n\n{table}\n"
     )
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))

@@ -42,7 +42,10 @@ def wait_serving(address: str, timeout_s: float = 120) -> None:
         stub = health_pb2_grpc.HealthStub(channel)
         while time.time() < deadline:
             try:
-                if stub.Check(health_pb2.HealthCheckRequest(), timeout=2).status == health_pb2.HealthCheckResponse.SERVING:
+                if (
+                    stub.Check(health_pb2.HealthCheckRequest(), timeout=2).status
+                    == health_pb2.HealthCheckResponse.SERVING
+                ):
                     return
             except grpc.RpcError:
                 pass
@@ -51,9 +54,13 @@ def wait_serving(address: str, timeout_s: float = 120) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", type=Path, default=Path("bench/results/loadtest"))
-    parser.add_argument("--configs", nargs="*", default=["1x2", "1x5", "1x10", "2x5", "4x5"], help="STREAMSxFPS")
+    parser.add_argument(
+        "--configs", nargs="*", default=["1x2", "1x5", "1x10", "2x5", "4x5"], help="STREAMSxFPS"
+    )
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--port", type=int, default=50952)
     args = parser.parse_args()
@@ -62,29 +69,63 @@ def main() -> None:
     scan_dir, query_dir = render_demo(work / "data", seed=0)
     scan, query = read_scan(scan_dir), read_scan(query_dir)
     store = LocalStore(work / "store")
-    record = catalog.ObjectRecord(object_id="demo-object", name="demo", feature="xfeat", box_min=scan.box.min.tolist(), box_max=scan.box.max.tolist(), pending_version=1)
+    record = catalog.ObjectRecord(
+        object_id="demo-object",
+        name="demo",
+        feature="xfeat",
+        box_min=scan.box.min.tolist(),
+        box_max=scan.box.max.tolist(),
+        pending_version=1,
+    )
     catalog.write_record(store, record)
     catalog.publish(store, "demo-object", 1, bundle_to_bytes(build_bundle(scan, MappingConfig())), {})
 
     address = f"127.0.0.1:{args.port}"
-    env = {**os.environ, "ONEPOSE_STORE": f"file://{work / 'store'}", "ONEPOSE_LOCALIZER_ADDR": address, "ONEPOSE_AUTH_TOKENS": "bench", "ONEPOSE_LOG_LEVEL": "WARNING"}
+    env = {
+        **os.environ,
+        "ONEPOSE_STORE": f"file://{work / 'store'}",
+        "ONEPOSE_LOCALIZER_ADDR": address,
+        "ONEPOSE_AUTH_TOKENS": "bench",
+        "ONEPOSE_LOG_LEVEL": "WARNING",
+    }
     server = subprocess.Popen([sys.executable, "-m", "services.localizer"], cwd=REPO, env=env)
     rows, results = [], []
     try:
         wait_serving(address)
         frames = list(sequence_frames(query, with_pose=False))
         with OnePoseClient(None, address, token="bench") as client:
-            loadtest(client, "demo-object", frames, 1, 2, 3, box_source=pb.BOX_SOURCE_FRAME)  # warm-up: cache load, allocator
+            loadtest(
+                client, "demo-object", frames, 1, 2, 3, box_source=pb.BOX_SOURCE_FRAME
+            )  # warm-up: cache load, allocator
             for spec in args.configs:
                 streams, fps = (float(v) for v in spec.split("x"))
-                r = loadtest(client, "demo-object", frames, int(streams), fps, args.duration, box_source=pb.BOX_SOURCE_FRAME)
+                r = loadtest(
+                    client,
+                    "demo-object",
+                    frames,
+                    int(streams),
+                    fps,
+                    args.duration,
+                    box_source=pb.BOX_SOURCE_FRAME,
+                )
                 results.append(r)
                 s = r["server_stage_ms_p50"]
-                rows.append({
-                    "streams x fps": spec, "held fps/stream": r["achieved_fps_per_stream"], "p50 ms": r["latency_ms"]["p50"],
-                    "p95 ms": r["latency_ms"]["p95"], "p99 ms": r["latency_ms"]["p99"], "skipped": r["skipped"], "errors": sum(r["errors"].values()),
-                    "decode": s["decode"], "features": s["features"], "matching": s["matching"], "pnp": s["pnp"], "transport+queue": r["transport_ms_p50"],
-                })
+                rows.append(
+                    {
+                        "streams x fps": spec,
+                        "held fps/stream": r["achieved_fps_per_stream"],
+                        "p50 ms": r["latency_ms"]["p50"],
+                        "p95 ms": r["latency_ms"]["p95"],
+                        "p99 ms": r["latency_ms"]["p99"],
+                        "skipped": r["skipped"],
+                        "errors": sum(r["errors"].values()),
+                        "decode": s["decode"],
+                        "features": s["features"],
+                        "matching": s["matching"],
+                        "pnp": s["pnp"],
+                        "transport+queue": r["transport_ms_p50"],
+                    }
+                )
                 print(markdown_table(rows[-1:], list(rows[-1])), flush=True)
     finally:
         server.terminate()
@@ -92,7 +133,9 @@ def main() -> None:
     table = markdown_table(rows, list(rows[0]))
     args.out.mkdir(parents=True, exist_ok=True)
     machine = machine_info()
-    (args.out / "results.json").write_text(json.dumps({"machine": machine, "duration_s": args.duration, "runs": results}, indent=1))
+    (args.out / "results.json").write_text(
+        json.dumps({"machine": machine, "duration_s": args.duration, "runs": results}, indent=1)
+    )
     (args.out / "results.md").write_text(
         f"# Localizer load test (loopback, avg-nn, 640x480 PNG frames with the renderer's 2D boxes)\n\nmachine: {machine}\n\n"
         f"Stage columns are server p50 ms per frame; transport+queue = client p50 round trip - server p50 total.\n\n{table}\n"

@@ -40,16 +40,30 @@ def random_bundle(num_points: int, rng: np.random.Generator, dim: int = 64) -> B
     mean /= np.linalg.norm(mean, axis=1, keepdims=True)
     none = np.zeros(0, np.int32)
     return Bundle(
-        points3d=rng.standard_normal((num_points, 3)).astype(np.float32), point_descriptors=mean, track_offsets=offsets,
-        track_images=np.zeros(len(track), np.int32), track_keypoints=np.zeros(len(track), np.int32), track_descriptors=track,
-        image_offsets=np.zeros(1, np.int64), keypoints=np.zeros((0, 2), np.float32), descriptors=np.zeros((0, dim), np.float16),
-        keypoint_point3d=none, image_K=np.zeros((0, 3, 3)), image_T_cam_obj=np.zeros((0, 4, 4)), image_global=np.zeros((0, 1), np.float32),
-        vlad_codebook=np.zeros((1, dim), np.float32), box_min=-np.ones(3), box_max=np.ones(3), meta={"features": {"name": "xfeat"}},
+        points3d=rng.standard_normal((num_points, 3)).astype(np.float32),
+        point_descriptors=mean,
+        track_offsets=offsets,
+        track_images=np.zeros(len(track), np.int32),
+        track_keypoints=np.zeros(len(track), np.int32),
+        track_descriptors=track,
+        image_offsets=np.zeros(1, np.int64),
+        keypoints=np.zeros((0, 2), np.float32),
+        descriptors=np.zeros((0, dim), np.float16),
+        keypoint_point3d=none,
+        image_K=np.zeros((0, 3, 3)),
+        image_T_cam_obj=np.zeros((0, 4, 4)),
+        image_global=np.zeros((0, 1), np.float32),
+        vlad_codebook=np.zeros((1, dim), np.float32),
+        box_min=-np.ones(3),
+        box_max=np.ones(3),
+        meta={"features": {"name": "xfeat"}},
     )
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", type=Path, default=Path("bench/results/matcher_speed"))
     parser.add_argument("--keypoints", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=10)
@@ -58,7 +72,12 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
-    query = Features(rng.uniform(0, 512, (args.keypoints, 2)).astype(np.float32), unit(rng, args.keypoints, 64), np.ones(args.keypoints, np.float32), (512, 512))
+    query = Features(
+        rng.uniform(0, 512, (args.keypoints, 2)).astype(np.float32),
+        unit(rng, args.keypoints, 64),
+        np.ones(args.keypoints, np.float32),
+        (512, 512),
+    )
     names = args.matcher or MATCHERS
     matchers = {name: load_matcher(name, "xfeat") for name in names}
     rows = []
@@ -78,7 +97,9 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     info = {**machine_info(), "torch_threads": torch.get_num_threads()}
     table = markdown_table(rows, list(rows[0]))
-    (args.out / "results.json").write_text(json.dumps({"machine": info, "keypoints": args.keypoints, "rows": rows}, indent=1))
+    (args.out / "results.json").write_text(
+        json.dumps({"machine": info, "keypoints": args.keypoints, "rows": rows}, indent=1)
+    )
     (args.out / "results.md").write_text(
         f"# 2D-3D matching time per query, {args.keypoints} query keypoints (median of {args.repeats})\n\n"
         f"Command: `python bench/matcher_speed.py --threads {args.threads}`\n\nMachine: {info}\n\n{table}\n"

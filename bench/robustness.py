@@ -39,7 +39,9 @@ OCCLUSIONS = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6]
 SEARCH = (0, 1, 2, 3)
 
 
-def rotate_view(image: np.ndarray, K: np.ndarray, T: np.ndarray, degrees: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def rotate_view(
+    image: np.ndarray, K: np.ndarray, T: np.ndarray, degrees: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Image turned counter-clockwise about the principal point = camera rolled about its axis (fx == fy)."""
     M = cv2.getRotationMatrix2D((float(K[0, 2]), float(K[1, 2])), degrees, 1.0)
     c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
@@ -48,7 +50,9 @@ def rotate_view(image: np.ndarray, K: np.ndarray, T: np.ndarray, degrees: float)
     return cv2.warpAffine(image, M, (image.shape[1], image.shape[0])), K, roll @ T
 
 
-def scale_view(image: np.ndarray, K: np.ndarray, T: np.ndarray, factor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def scale_view(
+    image: np.ndarray, K: np.ndarray, T: np.ndarray, factor: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     h, w = image.shape[:2]
     size = (max(1, round(w * factor)), max(1, round(h * factor)))
     sx, sy = size[0] / w, size[1] / h
@@ -89,13 +93,17 @@ def curve(localizers: dict[str, dict[str, Localizer]], views: list) -> dict[str,
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", type=Path, default=Path("bench/results/robustness"))
     parser.add_argument("--ablation", type=Path, default=Path("bench/results/ablation"))
     parser.add_argument("--objects", type=int, default=6)
     parser.add_argument("--queries", type=int, default=6, help="query views per object (evenly spaced)")
     parser.add_argument("--methods", nargs="*", default=["avg-nn", "gats"])
-    parser.add_argument("--search-methods", nargs="*", default=["avg-nn", "gats"], help="also run these with rotation search")
+    parser.add_argument(
+        "--search-methods", nargs="*", default=["avg-nn", "gats"], help="also run these with rotation search"
+    )
     parser.add_argument("--rotations", type=float, nargs="*", default=ROTATIONS)
     parser.add_argument("--scales", type=float, nargs="*", default=SCALES)
     parser.add_argument("--occlusions", type=float, nargs="*", default=OCCLUSIONS)
@@ -113,17 +121,33 @@ def main() -> None:
         for m in args.methods:
             base.setdefault(m, {})[name] = Localizer(bundle, m)
         for m in args.search_methods:
-            searching.setdefault(f"{m} + rotation search", {})[name] = Localizer(bundle, m, LocalizeConfig(rotations=SEARCH))
+            searching.setdefault(f"{m} + rotation search", {})[name] = Localizer(
+                bundle, m, LocalizeConfig(rotations=SEARCH)
+            )
         query = read_scan(folder / "query")
         for i in np.linspace(0, len(query) - 1, args.queries).round().astype(int):
             queries.append((name, query.load_image(i), query.K[i], query.T_cam_obj[i], query.box))
-    results: dict[str, dict] = {"machine": machine_info(), "objects": [n for n, _ in objects], "frames_per_level": len(queries)}
+    results: dict[str, dict] = {
+        "machine": machine_info(),
+        "objects": [n for n, _ in objects],
+        "frames_per_level": len(queries),
+    }
     studies = {
-        "rotation_deg": (args.rotations, lambda q, v: (q[0], *rotate_view(q[1], q[2], q[3], v), q[4]), {**base, **searching}),
+        "rotation_deg": (
+            args.rotations,
+            lambda q, v: (q[0], *rotate_view(q[1], q[2], q[3], v), q[4]),
+            {**base, **searching},
+        ),
         "scale": (args.scales, lambda q, v: (q[0], *scale_view(q[1], q[2], q[3], v), q[4]), base),
         "occlusion_share": (
             args.occlusions,
-            lambda q, v: (q[0], occlude_view(q[1], object_crop_box(q[2], q[3], q[4]), v, rng), q[2], q[3], q[4]),
+            lambda q, v: (
+                q[0],
+                occlude_view(q[1], object_crop_box(q[2], q[3], q[4]), v, rng),
+                q[2],
+                q[3],
+                q[4],
+            ),
             base,
         ),
     }
@@ -140,12 +164,19 @@ def main() -> None:
                 curves[m][1].append(s["5cm5deg"])
             print(study, level, {m: round(s["5cm5deg"], 3) for m, s in scores.items()}, flush=True)
         results[study] = rows
-        viz.plot_accuracy({m: (np.array(x), np.array(y)) for m, (x, y) in curves.items()}, args.out / f"{study}.png", title=f"5cm5deg against {study}", xlabel=study)
+        viz.plot_accuracy(
+            {m: (np.array(x), np.array(y)) for m, (x, y) in curves.items()},
+            args.out / f"{study}.png",
+            title=f"5cm5deg against {study}",
+            xlabel=study,
+        )
         lines.append(f"## {study}\n\n![{study}]({study}.png)\n\n" + viz.markdown_table(rows, list(rows[0])))
     (args.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
     (args.out / "results.md").write_text(
         f"# Robustness on held-out synthetic objects ({len(queries)} query views per level, GT boxes)\n\n"
-        f"Command: `python {' '.join(sys.argv)}`\n\nMachine: {results['machine']}\n\n" + "\n\n".join(lines) + "\n"
+        f"Command: `python {' '.join(sys.argv)}`\n\nMachine: {results['machine']}\n\n"
+        + "\n\n".join(lines)
+        + "\n"
     )
 
 

@@ -34,7 +34,9 @@ from lmo import NAMES, default_root
 BUDGET_MS = 1000 / 30
 
 
-def run_synthetic(kind: str, seed: int, frames: int, out: Path, data: Path, config: TrackEvalConfig, force: bool) -> None:
+def run_synthetic(
+    kind: str, seed: int, frames: int, out: Path, data: Path, config: TrackEvalConfig, force: bool
+) -> None:
     if (out / "results.json").is_file() and not force:
         return
     scan_dir, video_dir = data / "scan", data / "video"
@@ -42,8 +44,15 @@ def run_synthetic(kind: str, seed: int, frames: int, out: Path, data: Path, conf
         render_video_case(data, kind, seed, VideoConfig(frames=frames))
     events = read_video_events(video_dir)
     breaks = set() if events["cut"] is None else {events["cut"]}
-    dataset = {"format": "scan", "kind": kind, "seed": seed, "video": {k: events[k] for k in ("cut", "occlusion", "config")}}
-    evaluate_track(read_scan(scan_dir), read_scan(video_dir), config, out, dataset, data / "xfeat.safetensors", breaks)
+    dataset = {
+        "format": "scan",
+        "kind": kind,
+        "seed": seed,
+        "video": {k: events[k] for k in ("cut", "occlusion", "config")},
+    }
+    evaluate_track(
+        read_scan(scan_dir), read_scan(video_dir), config, out, dataset, data / "xfeat.safetensors", breaks
+    )
 
 
 def run_lmo(root: Path, obj: int, out: Path, bundles: Path, config: TrackEvalConfig, force: bool) -> None:
@@ -52,7 +61,9 @@ def run_lmo(root: Path, obj: int, out: Path, bundles: Path, config: TrackEvalCon
     map_seq = read_bop_scene(root, 2, obj, slice(0, 200, 4))
     query = read_bop_scene(root, 2, obj, slice(2, 200, 4))
     dataset = {"format": "bop", "scene": 2, "object": obj, "map_frames": "0:200:4", "query_frames": "2:200:4"}
-    evaluate_track(map_seq, query, config, out, dataset, bundles / f"obj_{obj:02d}" / "bundles" / "xfeat.safetensors")
+    evaluate_track(
+        map_seq, query, config, out, dataset, bundles / f"obj_{obj:02d}" / "bundles" / "xfeat.safetensors"
+    )
 
 
 def summarize(out: Path, note: str = "") -> tuple[str, dict]:
@@ -84,41 +95,71 @@ def summarize(out: Path, note: str = "") -> tuple[str, dict]:
     budget = (
         f"Tracked-frame latency p50 (median over sequences with tracked frames): {np.median(all_p50):.1f} ms "
         f"against the {BUDGET_MS:.1f} ms budget of a 30 fps stream ({'within' if np.median(all_p50) < BUDGET_MS else 'OVER'} budget)."
-        if all_p50 else "No tracked frames."
+        if all_p50
+        else "No tracked frames."
     )
-    text = "\n\n".join([
-        "# Tracking benchmark (`onepose eval --track`, no GT box)",
-        f"Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']} with {m['torch_threads']} threads. {note}".strip(),
-        budget,
-        *sections,
-    ])
+    text = "\n\n".join(
+        [
+            "# Tracking benchmark (`onepose eval --track`, no GT box)",
+            f"Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']} with {m['torch_threads']} threads. {note}".strip(),
+            budget,
+            *sections,
+        ]
+    )
     return text, summary
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", type=Path, default=Path("bench/results/track"))
-    parser.add_argument("--data", type=Path, default=Path("outputs/bench-track"), help="rendered synthetic sequences")
-    parser.add_argument("--synthetic", nargs="*", default=None, help="object kinds (default: box cylinder composite)")
+    parser.add_argument(
+        "--data", type=Path, default=Path("outputs/bench-track"), help="rendered synthetic sequences"
+    )
+    parser.add_argument(
+        "--synthetic", nargs="*", default=None, help="object kinds (default: box cylinder composite)"
+    )
     parser.add_argument("--frames", type=int, default=200)
-    parser.add_argument("--pair-matcher", default="nn", help="synthetic mapping pair matcher (nn | lighterglue | default)")
-    parser.add_argument("--lmo", nargs="*", type=int, default=None, help="LM-O object ids (default: every object of scene 2)")
+    parser.add_argument(
+        "--pair-matcher", default="nn", help="synthetic mapping pair matcher (nn | lighterglue | default)"
+    )
+    parser.add_argument(
+        "--lmo", nargs="*", type=int, default=None, help="LM-O object ids (default: every object of scene 2)"
+    )
     parser.add_argument("--root", type=Path, default=default_root())
-    parser.add_argument("--lmo-bundles", type=Path, default=Path("bench/results/lmo"), help="bench/lmo.py output with bundles")
+    parser.add_argument(
+        "--lmo-bundles", type=Path, default=Path("bench/results/lmo"), help="bench/lmo.py output with bundles"
+    )
     parser.add_argument("--method", default="avg-nn", help="2D-3D matcher of the estimator and the detector")
-    parser.add_argument("--no-baseline", action="store_true", help="skip the per-frame (detector + estimator) runs")
+    parser.add_argument(
+        "--no-baseline", action="store_true", help="skip the per-frame (detector + estimator) runs"
+    )
     parser.add_argument("--force", action="store_true")
-    parser.add_argument("--note", default="", help="conditions of the run for the summary, e.g. other load on the machine")
+    parser.add_argument(
+        "--note", default="", help="conditions of the run for the summary, e.g. other load on the machine"
+    )
     args = parser.parse_args()
     t0 = time.perf_counter()
     if args.synthetic is not None:
         for seed, kind in enumerate(args.synthetic or ["box", "cylinder", "composite"]):
-            mapping = MappingConfig(pair_matcher=None if args.pair_matcher == "default" else PairMatcherConfig(args.pair_matcher))
+            mapping = MappingConfig(
+                pair_matcher=None if args.pair_matcher == "default" else PairMatcherConfig(args.pair_matcher)
+            )
             config = TrackEvalConfig(method=args.method, mapping=mapping, baseline=not args.no_baseline)
-            run_synthetic(kind, seed, args.frames, args.out / "synthetic" / kind, args.data / kind, config, args.force)
+            run_synthetic(
+                kind, seed, args.frames, args.out / "synthetic" / kind, args.data / kind, config, args.force
+            )
     if args.lmo is not None:
         for obj in args.lmo or list_bop_objects(args.root, 2):
-            run_lmo(args.root, obj, args.out / "lmo" / f"obj_{obj:02d}", args.lmo_bundles, TrackEvalConfig(method=args.method, baseline=not args.no_baseline), args.force)
+            run_lmo(
+                args.root,
+                obj,
+                args.out / "lmo" / f"obj_{obj:02d}",
+                args.lmo_bundles,
+                TrackEvalConfig(method=args.method, baseline=not args.no_baseline),
+                args.force,
+            )
     text, summary = summarize(args.out, args.note)
     (args.out / "summary.md").write_text(text + "\n")
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))

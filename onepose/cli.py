@@ -34,7 +34,9 @@ def add_data_args(p: argparse.ArgumentParser, query: bool) -> None:
     p.add_argument("--map-frames", type=parse_slice, default=None, help="frame positions START:STOP:STEP")
     if query:
         p.add_argument("--query-seq", type=Path, help="onepose/scan: query sequence directory")
-        p.add_argument("--query-frames", type=parse_slice, default=None, help="frame positions START:STOP:STEP")
+        p.add_argument(
+            "--query-frames", type=parse_slice, default=None, help="frame positions START:STOP:STEP"
+        )
 
 
 def read_data(args: argparse.Namespace, which: str) -> PosedSequence:
@@ -61,16 +63,28 @@ def mapping_config(args: argparse.Namespace) -> MappingConfig:
 def add_mapping_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--features", default="xfeat", help="xfeat | sift | aliked-n16 (mapping features)")
     p.add_argument("--max-keypoints", type=int, default=2048)
-    p.add_argument("--pair-matcher", choices=["lighterglue", "lightglue", "nn"], default=None, help="default: the feature's own")
+    p.add_argument(
+        "--pair-matcher",
+        choices=["lighterglue", "lightglue", "nn"],
+        default=None,
+        help="default: the feature's own",
+    )
 
 
 def localize_config(args: argparse.Namespace) -> LocalizeConfig:
-    return LocalizeConfig(pnp=PnPConfig(threshold_px=args.pnp_threshold), rotations=(0, 1, 2, 3) if args.rotation_search else (0,))
+    return LocalizeConfig(
+        pnp=PnPConfig(threshold_px=args.pnp_threshold),
+        rotations=(0, 1, 2, 3) if args.rotation_search else (0,),
+    )
 
 
 def add_localize_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pnp-threshold", type=float, default=8.0, help="RANSAC threshold in crop pixels")
-    p.add_argument("--rotation-search", action="store_true", help="try the crop in 4 quarter turns (objects rotated in the image), 4x the cost")
+    p.add_argument(
+        "--rotation-search",
+        action="store_true",
+        help="try the crop in 4 quarter turns (objects rotated in the image), 4x the cost",
+    )
 
 
 def cmd_map(args: argparse.Namespace) -> None:
@@ -99,7 +113,9 @@ def cmd_localize(args: argparse.Namespace) -> None:
     if args.overlay:
         from onepose.evaluation.viz import save_overlay
 
-        save_overlay(args.overlay, image, K, None, result.T_cam_obj, bundle.box, f"{args.method}: {result.status}")
+        save_overlay(
+            args.overlay, image, K, None, result.T_cam_obj, bundle.box, f"{args.method}: {result.status}"
+        )
     print(json.dumps(out, indent=1))
     if not result.success:
         sys.exit(3)
@@ -116,7 +132,9 @@ def query_breaks(args: argparse.Namespace, query_len: int) -> set[int]:
     if args.query_frames is not None:
         positions = positions[args.query_frames]
     cut = events["cut"]
-    return {k for k, pos in enumerate(positions[:query_len]) if pos >= cut and (k == 0 or positions[k - 1] < cut)}
+    return {
+        k for k, pos in enumerate(positions[:query_len]) if pos >= cut and (k == 0 or positions[k - 1] < cut)
+    }
 
 
 def cmd_eval_track(args: argparse.Namespace) -> None:
@@ -135,7 +153,9 @@ def cmd_eval_track(args: argparse.Namespace) -> None:
         baseline=not args.no_baseline,
     )
     dataset = {"format": args.format, "scene": args.scene, "object": args.object}
-    results = evaluate_track(map_seq, query, config, args.out, dataset, args.bundle, query_breaks(args, len(query)))
+    results = evaluate_track(
+        map_seq, query, config, args.out, dataset, args.bundle, query_breaks(args, len(query))
+    )
     print(track_table(results))
     print(f"\nwrote {args.out / 'results.json'}")
 
@@ -172,7 +192,9 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="onepose", description="One-shot object pose estimation without CAD models")
+    parser = argparse.ArgumentParser(
+        prog="onepose", description="One-shot object pose estimation without CAD models"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("map", help="build a bundle from a posed scan")
@@ -194,13 +216,27 @@ def main(argv: list[str] | None = None) -> None:
     p = sub.add_parser("eval", help="map one sequence, localize another, report cm-deg / ADD and timings")
     add_data_args(p, query=True)
     add_mapping_args(p)
-    p.add_argument("--box", choices=["gt", "full", "given"], default=None, help="default gt; not with --track")
-    p.add_argument("--method", action="append", help="[feature:]matcher, repeatable (avg-nn, gats, avg-attn, kmeans-nn, 2d2d-interval, 2d2d-retrieval, sift:avg-nn, ...)")
+    p.add_argument(
+        "--box", choices=["gt", "full", "given"], default=None, help="default gt; not with --track"
+    )
+    p.add_argument(
+        "--method",
+        action="append",
+        help="[feature:]matcher, repeatable (avg-nn, gats, avg-attn, kmeans-nn, 2d2d-interval, 2d2d-retrieval, sift:avg-nn, ...)",
+    )
     add_localize_args(p)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--track", action="store_true", help="query frames in order through the Tracker, no GT box; vs per-frame detection")
-    p.add_argument("--bundle", type=Path, help="--track: reuse this bundle when it exists, else map and save it there")
-    p.add_argument("--no-baseline", action="store_true", help="--track: skip the per-frame (detector + estimator) run")
+    p.add_argument(
+        "--track",
+        action="store_true",
+        help="query frames in order through the Tracker, no GT box; vs per-frame detection",
+    )
+    p.add_argument(
+        "--bundle", type=Path, help="--track: reuse this bundle when it exists, else map and save it there"
+    )
+    p.add_argument(
+        "--no-baseline", action="store_true", help="--track: skip the per-frame (detector + estimator) run"
+    )
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("render-demo", help="render the demo's synthetic scan and query sequence")

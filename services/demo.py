@@ -28,7 +28,11 @@ from .mapper.server import create_server as create_mapper
 
 OBJECT_ID = "demo-object"
 VIDEO = VideoConfig(frames=90)
-TRACK_STATES = {pb.TRACK_STATE_TRACKED: "tracked", pb.TRACK_STATE_ESTIMATED: "estimated", pb.TRACK_STATE_LOST: "lost"}
+TRACK_STATES = {
+    pb.TRACK_STATE_TRACKED: "tracked",
+    pb.TRACK_STATE_ESTIMATED: "estimated",
+    pb.TRACK_STATE_LOST: "lost",
+}
 
 
 DEMO_MATCHERS = ("avg-nn", "gats")
@@ -38,28 +42,42 @@ def run(out_dir: Path, seed: int = 0, matchers: tuple[str, ...] = DEMO_MATCHERS)
     """Returns the summary of each matcher's stream (the object is mapped once)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     token = secrets.token_hex(16)
-    config = replace(ServiceConfig(), store="file://" + str((out_dir / "store").resolve()), queue="inprocess", auth_tokens=(token,), metrics_port=0)
+    config = replace(
+        ServiceConfig(),
+        store="file://" + str((out_dir / "store").resolve()),
+        queue="inprocess",
+        auth_tokens=(token,),
+        metrics_port=0,
+    )
     mapper, _ = create_mapper(config, "127.0.0.1:0")
     localizer, _ = create_localizer(config, "127.0.0.1:0")
     mapper.start()
     localizer.start()
-    print(f"mapper on 127.0.0.1:{mapper.port}, localizer on 127.0.0.1:{localizer.port} (store {config.store}, in-process queue)")
+    print(
+        f"mapper on 127.0.0.1:{mapper.port}, localizer on 127.0.0.1:{localizer.port} (store {config.store}, in-process queue)"
+    )
     try:
         t0 = time.perf_counter()
         scan_dir, query_dir = render_video_case(out_dir / "data", "box", seed, VIDEO)
         scan, query = read_scan(scan_dir), read_scan(query_dir)
-        print(f"rendered {len(scan)} scan frames and {len(query)} test frames of '{scan.name}' in {time.perf_counter() - t0:.1f} s")
+        print(
+            f"rendered {len(scan)} scan frames and {len(query)} test frames of '{scan.name}' in {time.perf_counter() - t0:.1f} s"
+        )
         with OnePoseClient(f"127.0.0.1:{mapper.port}", f"127.0.0.1:{localizer.port}", token=token) as client:
             upload = client.register_scan(scan, OBJECT_ID, replace=True)
             final = client.wait_for_job(upload.job_id)
             if final.state != pb.JOB_STATE_SUCCEEDED:
                 raise SystemExit(f"mapping failed: {final.message}")
             info = client.get_object(OBJECT_ID)
-            print(f"object {OBJECT_ID} v{info.version}: {info.stats.points} points from {info.stats.images} images, mapped in {info.stats.mapping_seconds:.1f} s")
+            print(
+                f"object {OBJECT_ID} v{info.version}: {info.stats.points} points from {info.stats.images} images, mapped in {info.stats.mapping_seconds:.1f} s"
+            )
             summaries, rows = {}, []
             for matcher in matchers:
                 frames = sequence_frames(query, with_pose=False)
-                results = list(client.stream_poses_lockstep([OBJECT_ID], frames, matcher, pb.BOX_SOURCE_DETECT))
+                results = list(
+                    client.stream_poses_lockstep([OBJECT_ID], frames, matcher, pb.BOX_SOURCE_DETECT)
+                )
                 summaries[matcher], row = report(query, results, out_dir / matcher, matcher)
                 rows.append(row)
         print(viz.markdown_table(rows, list(rows[0])))
@@ -83,26 +101,45 @@ def report(query, results, out_dir: Path, matcher: str) -> tuple[dict, dict]:
         records.append((T, query.T_cam_obj[i]))
         server_ms.append(response.timings.total_ms)
         client_ms.append(round_trip)
-        state_ms.setdefault(TRACK_STATES.get(r.track_state, "untracked"), []).append(response.timings.total_ms)
+        state_ms.setdefault(TRACK_STATES.get(r.track_state, "untracked"), []).append(
+            response.timings.total_ms
+        )
         if i % max(1, len(query) // 6) == 0:
-            viz.save_overlay(out_dir / "overlays" / f"{response.frame_id}.jpg", query.load_image(i), query.K[i], query.T_cam_obj[i], T, query.box, f"{matcher} via StreamPoses")
+            viz.save_overlay(
+                out_dir / "overlays" / f"{response.frame_id}.jpg",
+                query.load_image(i),
+                query.K[i],
+                query.T_cam_obj[i],
+                T,
+                query.box,
+                f"{matcher} via StreamPoses",
+            )
     points = metrics.load_model_points(query.mesh_path, query.mesh_scale) if query.mesh_path else None
     summary = metrics.summarize(records, query.diameter, points=points)
-    summary["latency_ms"] = {"server": metrics.percentiles(server_ms), "round_trip": metrics.percentiles(client_ms)}
+    summary["latency_ms"] = {
+        "server": metrics.percentiles(server_ms),
+        "round_trip": metrics.percentiles(client_ms),
+    }
     summary["track_states"] = {name: len(ms) for name, ms in state_ms.items()}
     summary["server_ms_by_state"] = {name: metrics.percentiles(ms) for name, ms in state_ms.items()}
     row = {
-        "method": f"{matcher} (StreamPoses, no boxes)", "frames": summary["frames"], "failures": summary["failures"],
-        **summary["metrics"], **summary["track_states"],
+        "method": f"{matcher} (StreamPoses, no boxes)",
+        "frames": summary["frames"],
+        "failures": summary["failures"],
+        **summary["metrics"],
+        **summary["track_states"],
         "server ms p50 tracked": summary["server_ms_by_state"]["tracked"]["p50"],
         "server ms p50 estimated": summary["server_ms_by_state"]["estimated"]["p50"],
-        "round trip ms p50": summary["latency_ms"]["round_trip"]["p50"], "round trip ms p90": summary["latency_ms"]["round_trip"]["p90"],
+        "round trip ms p50": summary["latency_ms"]["round_trip"]["p50"],
+        "round trip ms p90": summary["latency_ms"]["round_trip"]["p90"],
     }
     return summary, row
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--matcher", action="append", help=f"repeatable; default: {' '.join(DEMO_MATCHERS)}")
@@ -112,4 +149,3 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
-

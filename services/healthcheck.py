@@ -11,7 +11,9 @@ def main() -> None:
     service = sys.argv[2] if len(sys.argv) > 2 else ""
     try:
         with grpc.insecure_channel(target) as channel:
-            reply = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=service), timeout=3)
+            reply = health_pb2_grpc.HealthStub(channel).Check(
+                health_pb2.HealthCheckRequest(service=service), timeout=3
+            )
     except grpc.RpcError as e:
         sys.exit(f"{target}: {e.code().name}")
     sys.exit(0 if reply.status == health_pb2.HealthCheckResponse.SERVING else 1)

@@ -35,7 +35,11 @@ def make_bundle(seed: int = 0) -> Bundle:
         vlad_codebook=rng.normal(size=(4, D)).astype(np.float32),
         box_min=-np.ones(3),
         box_max=np.ones(3),
-        meta={"name": "test", "features": {"name": "xfeat", "max_keypoints": 2048, "detection_threshold": None}, "crop_size": 512},
+        meta={
+            "name": "test",
+            "features": {"name": "xfeat", "max_keypoints": 2048, "detection_threshold": None},
+            "crop_size": 512,
+        },
     )
 
 
@@ -43,7 +47,14 @@ def test_round_trip(tmp_path):
     bundle = make_bundle()
     path = save_bundle(bundle, tmp_path / "b.safetensors")
     loaded = load_bundle(path)
-    for name in ("points3d", "track_offsets", "descriptors", "keypoint_point3d", "image_T_cam_obj", "box_max"):
+    for name in (
+        "points3d",
+        "track_offsets",
+        "descriptors",
+        "keypoint_point3d",
+        "image_T_cam_obj",
+        "box_max",
+    ):
         np.testing.assert_array_equal(getattr(loaded, name), getattr(bundle, name))
         assert getattr(loaded, name).dtype == getattr(bundle, name).dtype
     assert loaded.meta == bundle.meta

@@ -58,7 +58,9 @@ def test_detector_finds_the_object_off_centre_in_a_larger_cluttered_frame():
     case = tracking_case()
     video = case.video
     rng = np.random.default_rng(1)
-    canvas = cv2.resize(rng.integers(0, 255, (60, 80, 3), dtype=np.uint8), (1280, 960), interpolation=cv2.INTER_NEAREST)
+    canvas = cv2.resize(
+        rng.integers(0, 255, (60, 80, 3), dtype=np.uint8), (1280, 960), interpolation=cv2.INTER_NEAREST
+    )
     ious = []
     for i in [i for i in range(0, len(video), 6) if case.events["occluded_share"][i] == 0][:3]:
         x, y = 600, 440

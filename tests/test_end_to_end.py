@@ -39,12 +39,38 @@ def test_map_and_localize_rendered_object(demo_data, tmp_path):
 
 def test_cli_map_then_localize(demo_data, tmp_path, capsys):
     bundle_path = tmp_path / "object.safetensors"
-    main(["map", "--format", "scan", "--map-seq", str(demo_data[0]), "--map-frames", "::2", "--pair-matcher", "nn", "--out", str(bundle_path)])
+    main(
+        [
+            "map",
+            "--format",
+            "scan",
+            "--map-seq",
+            str(demo_data[0]),
+            "--map-frames",
+            "::2",
+            "--pair-matcher",
+            "nn",
+            "--out",
+            str(bundle_path),
+        ]
+    )
     assert json.loads(capsys.readouterr().out)["points"] > 100
     query = read_scan(demo_data[1])
     K = query.K[0]
     box = ",".join(str(v) for v in query.boxes2d[0])
-    main(["localize", "--bundle", str(bundle_path), "--image", str(query.image_paths[0]), "--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}", "--box", box])
+    main(
+        [
+            "localize",
+            "--bundle",
+            str(bundle_path),
+            "--image",
+            str(query.image_paths[0]),
+            "--intrinsics",
+            f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}",
+            "--box",
+            box,
+        ]
+    )
     out = json.loads(capsys.readouterr().out)
     assert out["status"] == "ok"
     T = np.array(out["T_cam_obj"])
@@ -54,7 +80,17 @@ def test_cli_map_then_localize(demo_data, tmp_path, capsys):
 def test_cli_reports_bad_input(tmp_path, capsys):
     (tmp_path / "broken.safetensors").write_bytes(b"\x00" * 64)
     with pytest.raises(SystemExit) as e:
-        main(["localize", "--bundle", str(tmp_path / "broken.safetensors"), "--image", "x.png", "--intrinsics", "1,1,0,0"])
+        main(
+            [
+                "localize",
+                "--bundle",
+                str(tmp_path / "broken.safetensors"),
+                "--image",
+                "x.png",
+                "--intrinsics",
+                "1,1,0,0",
+            ]
+        )
     assert e.value.code == 2
     assert "broken.safetensors" in capsys.readouterr().err
 
@@ -78,8 +114,27 @@ def test_cli_eval_onepose_layout(demo_data, tmp_path, capsys):
     map_dir = write_onepose_layout(scan, tmp_path / "object" / "seq-1")
     query_dir = write_onepose_layout(query, tmp_path / "object" / "seq-2")
     out = tmp_path / "eval"
-    main(["eval", "--format", "onepose", "--map-seq", str(map_dir), "--query-seq", str(query_dir), "--map-frames", "::2",
-          "--query-frames", "0:6", "--pair-matcher", "nn", "--method", "avg-nn", "--out", str(out)])
+    main(
+        [
+            "eval",
+            "--format",
+            "onepose",
+            "--map-seq",
+            str(map_dir),
+            "--query-seq",
+            str(query_dir),
+            "--map-frames",
+            "::2",
+            "--query-frames",
+            "0:6",
+            "--pair-matcher",
+            "nn",
+            "--method",
+            "avg-nn",
+            "--out",
+            str(out),
+        ]
+    )
     results = json.loads((out / "results.json").read_text())
     r = results["methods"]["avg-nn"]
     assert r["frames"] == 6 and results["dataset"]["map_frames"] == 18

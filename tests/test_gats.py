@@ -70,7 +70,9 @@ def test_precomputed_map_encoding_gives_the_same_output():
     model = randomized(GATs(SMALL))
     q, p, lv, mask = random_inputs()
     with torch.no_grad():
-        assert torch.allclose(model(q, p, lv, mask), model(q, p, lv, mask, encoded_map=model.encode_map(p, lv, mask)), atol=1e-7)
+        assert torch.allclose(
+            model(q, p, lv, mask), model(q, p, lv, mask, encoded_map=model.encode_map(p, lv, mask)), atol=1e-7
+        )
 
 
 def test_real_leaves_change_the_output():
@@ -109,7 +111,9 @@ def test_sample_leaves_pads_and_masks():
     assert np.all(leaves[0, 2:] == 0)
     assert leaves[0, :2].tolist() == desc[:2].tolist()
     # deterministic members are spread over the whole track; random ones are distinct members of it
-    assert {tuple(r) for r in leaves[2]} <= {tuple(r) for r in desc[7:19]} and leaves[2, 0, 0] != leaves[2, 3, 0]
+    assert {tuple(r) for r in leaves[2]} <= {tuple(r) for r in desc[7:19]} and leaves[2, 0, 0] != leaves[
+        2, 3, 0
+    ]
     rand, rmask = sample_leaves(offsets, desc, 4, np.random.default_rng(0))
     assert (rmask == mask).all()
     members = {tuple(r) for r in rand[1]}
@@ -167,7 +171,9 @@ def test_a_tiny_training_run_lowers_the_loss():
     fixed = [sample() for _ in range(4)]
 
     def loss_of(s: Sample) -> torch.Tensor:
-        return focal_loss(model(*to_tensors(s, torch.device("cpu")))[0], torch.from_numpy(s.assignment), 0.5, 2.0)
+        return focal_loss(
+            model(*to_tensors(s, torch.device("cpu")))[0], torch.from_numpy(s.assignment), 0.5, 2.0
+        )
 
     with torch.no_grad():
         before = float(sum(loss_of(s) for s in fixed))

@@ -105,7 +105,9 @@ def test_triangulation_recovers_known_points():
     matches = {(i, i + 1): np.stack([np.arange(40), np.arange(40)], 1) for i in range(5)}
     tracks = build_tracks([40] * 6, matches)
     assert len(tracks) == 40 and all(len(t) == 6 for t in tracks)
-    tri = triangulate_tracks(tracks, keypoints, np.stack([K] * 6), poses, [(640, 480)] * 6, TriangulationConfig())
+    tri = triangulate_tracks(
+        tracks, keypoints, np.stack([K] * 6), poses, [(640, 480)] * 6, TriangulationConfig()
+    )
     assert len(tri.xyz) == 40
     order = [int(t[0, 1]) for t in tri.tracks]
     assert np.abs(tri.xyz - points[order]).max() < 0.001  # < 1 mm at 0.6 m

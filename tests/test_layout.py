@@ -27,7 +27,9 @@ def modules_after_import(*modules: str) -> list[str]:
     code = "import importlib, json, sys\n"
     code += "".join(f"importlib.import_module({m!r})\n" for m in modules)
     code += "print(json.dumps(sorted(sys.modules)))"
-    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True, timeout=120
+    )
     return json.loads(out.stdout)
 
 
@@ -36,7 +38,10 @@ def is_under(name: str, roots: tuple[str, ...]) -> bool:
 
 
 # what `python -m services.mapper | services.mapper.worker | services.localizer` import (their __main__ serves)
-@pytest.mark.parametrize("entry", ["services.mapper.server", "services.mapper.jobs", "services.mapper.worker", "services.localizer.server"])
+@pytest.mark.parametrize(
+    "entry",
+    ["services.mapper.server", "services.mapper.jobs", "services.mapper.worker", "services.localizer.server"],
+)
 def test_service_entry_points_import_no_tool(entry):
     pytest.importorskip("grpc")
     loaded = modules_after_import(entry)
@@ -66,7 +71,9 @@ def test_importing_the_renderer_changes_no_environment_variable():
     # cv2 sets LD_LIBRARY_PATH when first imported: take the snapshot after it
     code = "import os, cv2; before = dict(os.environ); import onepose.synthetic.render; print(dict(os.environ) == before)"
     env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}  # unset, as on a fresh machine
-    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, check=True
+    )
     assert out.stdout.strip() == "True"
 
 

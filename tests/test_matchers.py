@@ -26,16 +26,25 @@ def test_2d2d_lifts_matches_and_keeps_the_most_confident_point():
     bundle.keypoint_point3d[2 * per_image + 1] = 9
     matcher = TwoDTwoDMatcher("sift", "interval", num_references=2)  # references 0 and 2
     matcher.pair_matcher = FixedPairs([[5, 1], [6, 2]], [[0.4, 0.9], [0.8, 0.9]])
-    query = Features(np.zeros((10, 2), np.float32), np.zeros((10, 64), np.float32), np.ones(10, np.float32), (512, 512))
+    query = Features(
+        np.zeros((10, 2), np.float32), np.zeros((10, 64), np.float32), np.ones(10, np.float32), (512, 512)
+    )
     corr = matcher(query, bundle)
     assert list(matcher.select_references(query, bundle)) == [0, 2]
-    assert corr.keypoint_ids.tolist() == [5] and corr.point_ids.tolist() == [9]  # 0.8 in ref 2 beats 0.4 in ref 0
+    assert corr.keypoint_ids.tolist() == [5] and corr.point_ids.tolist() == [
+        9
+    ]  # 0.8 in ref 2 beats 0.4 in ref 0
     np.testing.assert_allclose(corr.scores, [0.8])
 
 
 def test_avg_nn_matches_mean_descriptors():
     bundle = make_bundle()
     bundle.point_descriptors /= np.linalg.norm(bundle.point_descriptors, axis=1, keepdims=True)
-    query = Features(np.zeros((3, 2), np.float32), bundle.point_descriptors[[4, 11, 20]].copy(), np.ones(3, np.float32), (512, 512))
+    query = Features(
+        np.zeros((3, 2), np.float32),
+        bundle.point_descriptors[[4, 11, 20]].copy(),
+        np.ones(3, np.float32),
+        (512, 512),
+    )
     corr = AvgNNMatcher()(query, bundle)
     assert corr.keypoint_ids.tolist() == [0, 1, 2] and corr.point_ids.tolist() == [4, 11, 20]

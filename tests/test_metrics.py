@@ -67,7 +67,9 @@ def test_cmdeg_threshold_is_strict():
     assert not cmdeg_success(5.0, 1.0, 5)
     assert not cmdeg_success(1.0, 5.0, 5)
     assert not cmdeg_success(None, None, 5) and not cmdeg_success(np.nan, 0.0, 5)
-    np.testing.assert_array_equal(cmdeg_success([1, 2, None, 0.5], [1, 0.5, None, np.nan], 2), [True, False, False, False])
+    np.testing.assert_array_equal(
+        cmdeg_success([1, 2, None, 0.5], [1, 0.5, None, np.nan], 2), [True, False, False, False]
+    )
 
 
 def test_add_of_translation_offset_is_the_offset():
@@ -149,4 +151,6 @@ def test_load_model_points_errors_name_the_file(tmp_path):
 def test_load_bop_model(lmo_root):
     points = load_model_points(lmo_root / "models" / "obj_000005.ply", 0.001, max_points=2000)
     assert points.shape == (2000, 3)
-    np.testing.assert_allclose(points.max(0) - points.min(0), [0.1008, 0.1818, 0.1937], atol=0.005)  # models_info sizes
+    np.testing.assert_allclose(
+        points.max(0) - points.min(0), [0.1008, 0.1818, 0.1937], atol=0.005
+    )  # models_info sizes

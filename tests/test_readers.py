@@ -46,7 +46,10 @@ def make_onepose(tmp_path: Path) -> Path:
     obj = tmp_path / "0408-box"
     seq = obj / "box-1"
     obj.mkdir()
-    np.savetxt(obj / "box3d_corners.txt", Box3D(np.array([-0.05, -0.04, -0.03]), np.array([0.05, 0.04, 0.03])).corners())
+    np.savetxt(
+        obj / "box3d_corners.txt",
+        Box3D(np.array([-0.05, -0.04, -0.03]), np.array([0.05, 0.04, 0.03])).corners(),
+    )
     for i in ONEPOSE_IDS:
         write_png(seq / "color" / f"{i}.png")
         (seq / "intrin_ba").mkdir(exist_ok=True)
@@ -86,9 +89,21 @@ ONEPOSE_ERRORS = {
     "unparsable box": (lambda s: _garble(s.parent / "box3d_corners.txt"), "box3d_corners.txt", "parse"),
     "unparsable pose": (lambda s: _garble(s / "poses_ba/2.txt"), "poses_ba/2.txt", "parse"),
     "wrong-size pose": (lambda s: np.savetxt(s / "poses_ba/2.txt", np.eye(3)), "poses_ba/2.txt", "4x4"),
-    "NaN pose": (lambda s: np.savetxt(s / "poses_ba/2.txt", np.full((4, 4), np.nan)), "poses_ba/2.txt", "NaN"),
-    "non-rigid pose": (lambda s: np.savetxt(s / "poses_ba/2.txt", np.diag([2.0, 1, 1, 1])), "poses_ba/2.txt", "non-rigid"),
-    "zero focal": (lambda s: np.savetxt(s / "intrin_ba/10.txt", np.diag([0.0, 500, 1])), "intrin_ba/10.txt", "focal"),
+    "NaN pose": (
+        lambda s: np.savetxt(s / "poses_ba/2.txt", np.full((4, 4), np.nan)),
+        "poses_ba/2.txt",
+        "NaN",
+    ),
+    "non-rigid pose": (
+        lambda s: np.savetxt(s / "poses_ba/2.txt", np.diag([2.0, 1, 1, 1])),
+        "poses_ba/2.txt",
+        "non-rigid",
+    ),
+    "zero focal": (
+        lambda s: np.savetxt(s / "intrin_ba/10.txt", np.diag([0.0, 500, 1])),
+        "intrin_ba/10.txt",
+        "focal",
+    ),
     "missing pose": (lambda s: (s / "poses_ba/10.txt").unlink(), "poses_ba/10.txt", "mismatch"),
     "missing image": (lambda s: (s / "color/0.png").unlink(), "color/0.png", "mismatch"),
     "missing folder": (lambda s: shutil.rmtree(s / "intrin_ba"), "intrin_ba", "directory is missing"),
@@ -116,23 +131,57 @@ def test_onepose_extra_files_are_ignored(tmp_path):
 
 BOP_IMAGE_IDS = [0, 5, 7, 12, 20]  # non-contiguous, so positions and ids differ
 BOP_K = [500.0, 0.0, 320.0, 0.0, 510.0, 240.0, 0.0, 0.0, 1.0]  # row-major: cx at index 2, cy at 5
-BOP_R = rot_z(30) @ np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # not symmetric: a transposed read is caught
+BOP_R = rot_z(30) @ np.array(
+    [[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]
+)  # not symmetric: a transposed read is caught
 MODELS_INFO = {
-    "1": {"diameter": 120.0, "min_x": -50.0, "min_y": -40.0, "min_z": -30.0, "size_x": 100.0, "size_y": 80.0,
-          "size_z": 60.0, "symmetries_discrete": [np.eye(4).ravel().tolist()]},
-    "2": {"diameter": 90.0, "min_x": -20.0, "min_y": -20.0, "min_z": -20.0, "size_x": 40.0, "size_y": 40.0, "size_z": 40.0},
-    "3": {"diameter": 90.0, "min_x": -20.0, "min_y": -20.0, "min_z": -20.0, "size_x": 40.0, "size_y": 40.0, "size_z": 40.0},
+    "1": {
+        "diameter": 120.0,
+        "min_x": -50.0,
+        "min_y": -40.0,
+        "min_z": -30.0,
+        "size_x": 100.0,
+        "size_y": 80.0,
+        "size_z": 60.0,
+        "symmetries_discrete": [np.eye(4).ravel().tolist()],
+    },
+    "2": {
+        "diameter": 90.0,
+        "min_x": -20.0,
+        "min_y": -20.0,
+        "min_z": -20.0,
+        "size_x": 40.0,
+        "size_y": 40.0,
+        "size_z": 40.0,
+    },
+    "3": {
+        "diameter": 90.0,
+        "min_x": -20.0,
+        "min_y": -20.0,
+        "min_z": -20.0,
+        "size_x": 40.0,
+        "size_y": 40.0,
+        "size_z": 40.0,
+    },
 }
 TINY_PLY = "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n"
 
 
 def annotation(obj_id: int, image_id: int) -> dict:
-    return {"obj_id": obj_id, "cam_R_m2c": BOP_R.ravel().tolist(), "cam_t_m2c": [10.0 * image_id, -20.0, 800.0]}
+    return {
+        "obj_id": obj_id,
+        "cam_R_m2c": BOP_R.ravel().tolist(),
+        "cam_t_m2c": [10.0 * image_id, -20.0, 800.0],
+    }
 
 
 def gt_info(image_id: int, visib: float) -> dict:
     box = [100 + image_id, 50, 40, 30] if visib > 0 else [-1, -1, -1, -1]
-    return {"bbox_obj": box, "bbox_visib": [110 + image_id, 55, 20, 10] if visib > 0 else box, "visib_fract": visib}
+    return {
+        "bbox_obj": box,
+        "bbox_visib": [110 + image_id, 55, 20, 10] if visib > 0 else box,
+        "visib_fract": visib,
+    }
 
 
 def make_bop(tmp_path: Path) -> Path:
@@ -222,21 +271,45 @@ BOP_ERRORS = {
     "missing image": (lambda r: (r / "test/000003/rgb/000012.png").unlink(), 1, "rgb/000012.png", "missing"),
     "missing model": (lambda r: (r / "models/obj_000001.ply").unlink(), 1, "obj_000001.ply", "missing"),
     "missing scene_gt": (lambda r: (r / "test/000003/scene_gt.json").unlink(), 1, "scene_gt.json", "missing"),
-    "unparsable scene_camera": (lambda r: (r / "test/000003/scene_camera.json").write_text("{oops"), 1, "scene_camera.json", "JSON"),
+    "unparsable scene_camera": (
+        lambda r: (r / "test/000003/scene_camera.json").write_text("{oops"),
+        1,
+        "scene_camera.json",
+        "JSON",
+    ),
     "zero focal": (
-        lambda r: edit_json(r / "test/000003/scene_camera.json", lambda c: c["5"].update(cam_K=[0.0] + BOP_K[1:])),
-        1, "scene_camera.json image 5", "focal",
+        lambda r: edit_json(
+            r / "test/000003/scene_camera.json", lambda c: c["5"].update(cam_K=[0.0] + BOP_K[1:])
+        ),
+        1,
+        "scene_camera.json image 5",
+        "focal",
     ),
     "NaN pose": (
-        lambda r: edit_json(r / "test/000003/scene_gt.json", lambda g: g["20"][0].update(cam_t_m2c=[float("nan")] * 3)),
-        1, "scene_gt.json image 20", "NaN",
+        lambda r: edit_json(
+            r / "test/000003/scene_gt.json", lambda g: g["20"][0].update(cam_t_m2c=[float("nan")] * 3)
+        ),
+        1,
+        "scene_gt.json image 20",
+        "NaN",
     ),
-    "non-rigid pose": (lambda r: edit_json(r / "test/000003/scene_gt.json", _scale_R), 1, "scene_gt.json image 5", "non-rigid"),
+    "non-rigid pose": (
+        lambda r: edit_json(r / "test/000003/scene_gt.json", _scale_R),
+        1,
+        "scene_gt.json image 5",
+        "non-rigid",
+    ),
     "gt_info not parallel": (
-        lambda r: edit_json(r / "test/000003/scene_gt_info.json", lambda i: i["5"].pop()), 1, "scene_gt_info.json", "entries"
+        lambda r: edit_json(r / "test/000003/scene_gt_info.json", lambda i: i["5"].pop()),
+        1,
+        "scene_gt_info.json",
+        "entries",
     ),
     "image without gt": (
-        lambda r: edit_json(r / "test/000003/scene_gt.json", lambda g: g.pop("20")), 1, "scene_gt.json", "mismatch"
+        lambda r: edit_json(r / "test/000003/scene_gt.json", lambda g: g.pop("20")),
+        1,
+        "scene_gt.json",
+        "mismatch",
     ),
 }
 
@@ -265,7 +338,12 @@ def test_images_are_checked_but_not_decoded(tmp_path):
 
 @pytest.mark.parametrize(
     "text, expected",
-    [("0:200:4", slice(0, 200, 4)), ("::5", slice(None, None, 5)), ("10:", slice(10, None)), (" -5: ", slice(-5, None))],
+    [
+        ("0:200:4", slice(0, 200, 4)),
+        ("::5", slice(None, None, 5)),
+        ("10:", slice(10, None)),
+        (" -5: ", slice(-5, None)),
+    ],
 )
 def test_parse_slice(text, expected):
     assert parse_slice(text) == expected
@@ -288,7 +366,7 @@ def test_lmo_scene_2(lmo_root):
     assert np.all(seq.box.max - seq.box.min > 0.09) and np.all(seq.box.max - seq.box.min < 0.2)
     points = load_model_points(seq.mesh_path, seq.mesh_scale, max_points=3000)
     for K, T, (x0, y0, x1, y1) in zip(seq.K, seq.T_cam_obj, seq.boxes2d):
-        (u, v), = project(K, T, np.zeros((1, 3)))[0]  # the model origin is its centre
+        ((u, v),) = project(K, T, np.zeros((1, 3)))[0]  # the model origin is its centre
         assert x0 <= u <= x1 and y0 <= v <= y1
         # bbox_obj is the box of the whole projected model: checks row-major R and mm -> m
         uv, _ = project(K, T, points)

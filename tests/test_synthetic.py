@@ -139,7 +139,10 @@ def test_demo_sequences(tmp_path):
     assert scan.mesh_path.is_file() and query.mesh_path.is_file()
     for T in query.T_cam_obj:
         nearest = min(
-            (np.linalg.norm(camera_center(T) - camera_center(T_scan)), rotation_angle_deg(T[:3, :3], T_scan[:3, :3]))
+            (
+                np.linalg.norm(camera_center(T) - camera_center(T_scan)),
+                rotation_angle_deg(T[:3, :3], T_scan[:3, :3]),
+            )
             for T_scan in scan.T_cam_obj
         )
         assert nearest[0] > 0.01 or nearest[1] > 2  # a new viewpoint...
@@ -152,7 +155,9 @@ def test_demo_sequences(tmp_path):
 def test_image_background(tmp_path):
     obj = make_object("composite", 4)
     poses = orbit_poses(2, 0.6, (40, 40), rings=1, seed=2)
-    seq = render_sequence(tmp_path, obj, poses, K, background=BackgroundConfig(kind="image"), sensor=NO_DEGRADATION)
+    seq = render_sequence(
+        tmp_path, obj, poses, K, background=BackgroundConfig(kind="image"), sensor=NO_DEGRADATION
+    )
     a, b = seq.load_image(0), seq.load_image(1)
     mask = load_mask(seq, 0) | load_mask(seq, 1)
     assert np.abs(a.astype(int) - b.astype(int))[~mask].mean() > 20  # a fresh background per frame

@@ -34,7 +34,9 @@ def test_pose_change_and_jitter_known_values():
     moved = _rotation(3.0) @ T
     moved[:3, 3] += [0.01, 0, 0]
     rot, trans = pose_change(T, moved)
-    assert rot == pytest.approx(3.0, abs=1e-6) and trans == pytest.approx(np.linalg.norm(moved[:3, 3] - T[:3, 3]))
+    assert rot == pytest.approx(3.0, abs=1e-6) and trans == pytest.approx(
+        np.linalg.norm(moved[:3, 3] - T[:3, 3])
+    )
     gt = np.stack([T, moved, moved])
     assert jitter([T, moved, moved], gt)["deg_p50"] == pytest.approx(0.0, abs=1e-6)
     # a prediction that stands still while the object turns by 3 deg jitters by 3 deg; a break skips the pair
@@ -65,13 +67,19 @@ def test_tracker_follows_video_and_reinitialises_after_occlusion_and_cut():
     visible = np.array([i not in hidden for i in range(len(video))])
     ok = visible & np.isfinite(t_err)
     assert ok.sum() >= 0.8 * visible.sum()
-    assert np.median(t_err[ok]) < 1.0 and np.median(R_err[ok]) < 2.0, (np.median(t_err[ok]), np.median(R_err[ok]))
+    assert np.median(t_err[ok]) < 1.0 and np.median(R_err[ok]) < 2.0, (
+        np.median(t_err[ok]),
+        np.median(R_err[ok]),
+    )
     assert metrics.cmdeg_success(t_err[visible], R_err[visible], 5).mean() >= 0.8
     # the tracked frames are accurate too (no drift between keyframes)
     tracked = np.array([s == "tracked" for s in states])
     assert np.percentile(R_err[tracked], 90) < 5.0
 
-    ms = {s: np.median([r.timings_ms["total"] for r in results if r.state == s]) for s in ("tracked", "estimated")}
+    ms = {
+        s: np.median([r.timings_ms["total"] for r in results if r.state == s])
+        for s in ("tracked", "estimated")
+    }
     assert ms["tracked"] < ms["estimated"] / 4, ms
     assert any(r.num_map_points > 0 for r in results), "no online map point was triangulated"
 
@@ -128,7 +136,9 @@ def test_lost_frame_recovers_in_the_predicted_box_without_the_detector():
     tracker = Tracker(case.bundle)
     first = [tracker(video.load_image(i), video.K[i]) for i in range(3)]
     assert [r.state for r in first] == ["estimated", "tracked", "tracked"]
-    np.testing.assert_allclose(tracker.velocity, video.T_cam_obj[2] @ np.linalg.inv(video.T_cam_obj[1]), atol=0.02)
+    np.testing.assert_allclose(
+        tracker.velocity, video.T_cam_obj[2] @ np.linalg.inv(video.T_cam_obj[1]), atol=0.02
+    )
     blank = tracker(np.zeros_like(video.load_image(3)), video.K[3])
     assert blank.state == "lost" and blank.T_cam_obj is None
     back = tracker(video.load_image(4), video.K[4])
@@ -140,7 +150,9 @@ def test_client_box_is_used_for_estimation():
     case = tracking_case()
     video = case.video
     tracker = Tracker(case.bundle)
-    far_away = np.array([0, 0, 20, 20.0])  # a wrong client box: the estimator looks only there and finds nothing
+    far_away = np.array(
+        [0, 0, 20, 20.0]
+    )  # a wrong client box: the estimator looks only there and finds nothing
     assert tracker(video.load_image(0), video.K[0], far_away).state == "lost"
     assert tracker(video.load_image(0), video.K[0], video.boxes2d[0]).state == "estimated"
 
@@ -170,8 +182,27 @@ def test_cli_eval_track_uses_no_gt_box(tmp_path, capsys):
     bundle_path = tmp_path / "object.safetensors"
     save_bundle(case.bundle, bundle_path)
     cut = case.events["cut"]
-    args = ["eval", "--track", "--format", "scan", "--map-seq", str(case.root / "scan"), "--query-seq", str(case.root / "video")]
-    main([*args, "--query-frames", f"{cut - 5}:{cut + 5}", "--bundle", str(bundle_path), "--out", str(tmp_path / "out")])
+    args = [
+        "eval",
+        "--track",
+        "--format",
+        "scan",
+        "--map-seq",
+        str(case.root / "scan"),
+        "--query-seq",
+        str(case.root / "video"),
+    ]
+    main(
+        [
+            *args,
+            "--query-frames",
+            f"{cut - 5}:{cut + 5}",
+            "--bundle",
+            str(bundle_path),
+            "--out",
+            str(tmp_path / "out"),
+        ]
+    )
     assert "per-frame" in capsys.readouterr().out
     results = json.loads((tmp_path / "out" / "results.json").read_text())
     assert results["mapping"]["reused"] and results["dataset"]["breaks"] == [5]

@@ -53,7 +53,9 @@ def test_draw_box_skips_a_box_behind_the_camera():
 
 
 def test_save_overlay_and_plot_write_pngs(tmp_path):
-    path = save_overlay(tmp_path / "sub" / "frame.png", np.zeros((200, 200, 3), np.uint8), K, at(1.0), None, BOX, "f0")
+    path = save_overlay(
+        tmp_path / "sub" / "frame.png", np.zeros((200, 200, 3), np.uint8), K, at(1.0), None, BOX, "f0"
+    )
     saved = cv2.imread(str(path))
     assert saved.shape == (200, 200, 3) and saved[..., 1].any()
 
@@ -64,7 +66,10 @@ def test_save_overlay_and_plot_write_pngs(tmp_path):
 
 
 def test_markdown_table():
-    table = markdown_table([{"method": "ours", "5cm5deg": 0.8561, "ms": None}, {"method": "a|b", "5cm5deg": 1}], ["method", "5cm5deg", "ms"])
+    table = markdown_table(
+        [{"method": "ours", "5cm5deg": 0.8561, "ms": None}, {"method": "a|b", "5cm5deg": 1}],
+        ["method", "5cm5deg", "ms"],
+    )
     assert table.splitlines() == [
         "| method | 5cm5deg | ms |",
         "|---|---|---|",

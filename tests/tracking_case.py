@@ -50,6 +50,9 @@ def tracking_case() -> TrackingCase:
         if not (root / "video" / "video.json").is_file():  # written last by render_video
             shutil.rmtree(root, ignore_errors=True)
             render_video_case(root, "box", seed=1, config=VIDEO, n_scan=30)
-        save_bundle(build_bundle(read_scan(root / "scan"), MAPPING), bundle_path)  # written last: marks the case complete
-    return TrackingCase(root, load_bundle(bundle_path), read_scan(root / "video"), read_video_events(root / "video"))
-
+        save_bundle(
+            build_bundle(read_scan(root / "scan"), MAPPING), bundle_path
+        )  # written last: marks the case complete
+    return TrackingCase(
+        root, load_bundle(bundle_path), read_scan(root / "video"), read_video_events(root / "video")
+    )

@@ -85,7 +85,12 @@ def _checksum(arrays: dict[str, np.ndarray], meta_json: str) -> str:
 def bundle_to_bytes(bundle: Bundle) -> bytes:
     arrays = _arrays(bundle)
     meta_json = json.dumps(bundle.meta, sort_keys=True)
-    header = {"format": BUNDLE_FORMAT, "version": str(BUNDLE_VERSION), "meta": meta_json, "sha256": _checksum(arrays, meta_json)}
+    header = {
+        "format": BUNDLE_FORMAT,
+        "version": str(BUNDLE_VERSION),
+        "meta": meta_json,
+        "sha256": _checksum(arrays, meta_json),
+    }
     return save(arrays, metadata=header)
 
 
@@ -98,10 +103,14 @@ def bundle_from_bytes(data: bytes, source: str = "bundle") -> Bundle:
     if header.get("format") != BUNDLE_FORMAT:
         raise BundleError(f"{source}: not an {BUNDLE_FORMAT} file")
     if header.get("version") != str(BUNDLE_VERSION):
-        raise BundleError(f"{source}: unsupported bundle version {header.get('version')!r}, this build reads {BUNDLE_VERSION}")
+        raise BundleError(
+            f"{source}: unsupported bundle version {header.get('version')!r}, this build reads {BUNDLE_VERSION}"
+        )
     expected = {f.name for f in fields(Bundle)} - {"meta"}
     if set(arrays) != expected:
-        raise BundleError(f"{source}: bundle arrays do not match version {BUNDLE_VERSION}: missing {sorted(expected - set(arrays))}")
+        raise BundleError(
+            f"{source}: bundle arrays do not match version {BUNDLE_VERSION}: missing {sorted(expected - set(arrays))}"
+        )
     if _checksum(arrays, header.get("meta", "")) != header.get("sha256"):
         raise BundleError(f"{source}: checksum mismatch, the bundle is corrupt")
     return Bundle(**arrays, meta=json.loads(header["meta"]))

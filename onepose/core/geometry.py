@@ -69,10 +69,14 @@ def crop_affine(box2d: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return np.array([[sx, 0, -sx * x0 - 0.5], [0, sy, -sy * y0 - 0.5], [0, 0, 1.0]])
 
 
-def crop(image: np.ndarray, K: np.ndarray, box2d: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def crop(
+    image: np.ndarray, K: np.ndarray, box2d: np.ndarray, size: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Crop and resize `image` to the box; returns (crop, K of the crop, 3x3 crop-from-image affine)."""
     A = crop_affine(box2d, size)
-    out = cv2.warpAffine(image, A[:2], size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    out = cv2.warpAffine(
+        image, A[:2], size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    )
     return out, A @ K, A
 
 

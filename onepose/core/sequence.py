@@ -86,7 +86,10 @@ class PosedSequence:
             T_cam_obj=self.T_cam_obj[indices],
             frame_ids=[self.frame_ids[i] for i in indices],
             boxes2d=None if self.boxes2d is None else self.boxes2d[indices],
-            extra={k: v[indices] if isinstance(v, np.ndarray) and len(v) == len(self) else v for k, v in self.extra.items()},
+            extra={
+                k: v[indices] if isinstance(v, np.ndarray) and len(v) == len(self) else v
+                for k, v in self.extra.items()
+            },
         )
 
 
@@ -148,7 +151,11 @@ def validate(seq: PosedSequence) -> None:
     n = len(seq.image_paths)
     if n == 0:
         raise DataError(f"{seq.name}: sequence has no frames")
-    for what, count in (("intrinsics", len(seq.K)), ("poses", len(seq.T_cam_obj)), ("frame ids", len(seq.frame_ids))):
+    for what, count in (
+        ("intrinsics", len(seq.K)),
+        ("poses", len(seq.T_cam_obj)),
+        ("frame ids", len(seq.frame_ids)),
+    ):
         if count != n:
             raise DataError(f"{seq.name}: frame-count mismatch, {n} images but {count} {what}")
     if seq.boxes2d is not None and len(seq.boxes2d) != n:

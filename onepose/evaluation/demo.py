@@ -17,10 +17,22 @@ def run_demo(out_dir: Path | str, seed: int = 0, methods: list[str] | None = Non
     t0 = time.perf_counter()
     scan_dir, query_dir = render_demo(out_dir / "data", seed=seed)
     scan, query = read_scan(scan_dir), read_scan(query_dir)
-    print(f"rendered {len(scan)} scan frames and {len(query)} test frames of '{scan.name}' in {time.perf_counter() - t0:.1f} s")
-    results = evaluate(scan, query, EvalConfig(methods=methods or DEMO_METHODS, box="gt"), out_dir, {"format": "scan", "seed": seed})
+    print(
+        f"rendered {len(scan)} scan frames and {len(query)} test frames of '{scan.name}' in {time.perf_counter() - t0:.1f} s"
+    )
+    results = evaluate(
+        scan,
+        query,
+        EvalConfig(methods=methods or DEMO_METHODS, box="gt"),
+        out_dir,
+        {"format": "scan", "seed": seed},
+    )
     stats = results["mapping"]["xfeat"]
-    print(f"map: {stats['points']} points from {stats['images']} images, mean track length {stats['mean_track_length']:.1f}, {stats['seconds']:.1f} s")
+    print(
+        f"map: {stats['points']} points from {stats['images']} images, mean track length {stats['mean_track_length']:.1f}, {stats['seconds']:.1f} s"
+    )
     print(results_table(results))
-    print(f"\nresults: {out_dir / 'results.json'}  overlays: {out_dir / 'overlays'}  plot: {out_dir / 'accuracy.png'}")
+    print(
+        f"\nresults: {out_dir / 'results.json'}  overlays: {out_dir / 'overlays'}  plot: {out_dir / 'accuracy.png'}"
+    )
     return results

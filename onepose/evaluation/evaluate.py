@@ -34,7 +34,9 @@ def parse_method(name: str) -> tuple[str, str]:
 @dataclass
 class EvalConfig:
     methods: list[str] = field(default_factory=lambda: ["avg-nn"])
-    box: str = "gt"  # gt: projected 3D box with the GT pose; full: whole frame; given: the sequence's 2D boxes
+    box: str = (
+        "gt"  # gt: projected 3D box with the GT pose; full: whole frame; given: the sequence's 2D boxes
+    )
     mapping: MappingConfig = field(default_factory=MappingConfig)
     localize: LocalizeConfig = field(default_factory=LocalizeConfig)
     num_overlays: int = 8  # query frames drawn per method, evenly spaced
@@ -43,10 +45,18 @@ class EvalConfig:
 def machine_info() -> dict:
     cpu = platform.processor()
     try:
-        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+        cpu = next(
+            line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")
+        )
     except (OSError, StopIteration):
         pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(), "python": platform.python_version(), "torch": torch.__version__}
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+    }
 
 
 def mapping_for(feature: str, base: MappingConfig) -> MappingConfig:
@@ -62,11 +72,15 @@ def query_box(seq: PosedSequence, i: int, mode: str) -> np.ndarray | None:
     if mode == "full":
         return None
     if seq.boxes2d is None or np.isnan(seq.boxes2d[i]).any():
-        raise ValueError(f"{seq.name} frame {seq.frame_ids[i]}: --box given but the sequence has no 2D box for it")
+        raise ValueError(
+            f"{seq.name} frame {seq.frame_ids[i]}: --box given but the sequence has no 2D box for it"
+        )
     return seq.boxes2d[i]
 
 
-def correct_matches(result: LocalizationResult, bundle: Bundle, K: np.ndarray, T_gt: np.ndarray, config: LocalizeConfig) -> int:
+def correct_matches(
+    result: LocalizationResult, bundle: Bundle, K: np.ndarray, T_gt: np.ndarray, config: LocalizeConfig
+) -> int:
     """Matches whose 3D point reprojects with the GT pose within the PnP threshold (crop pixels)."""
     if result.correspondences is None or result.keypoints_image is None or not len(result.correspondences):
         return 0
@@ -76,11 +90,20 @@ def correct_matches(result: LocalizationResult, bundle: Bundle, K: np.ndarray, T
     return int((error < config.pnp.threshold_px).sum())
 
 
-def evaluate_method(bundle: Bundle, method: str, query: PosedSequence, config: EvalConfig, points: np.ndarray | None, out_dir: Path) -> tuple[dict, np.ndarray]:
+def evaluate_method(
+    bundle: Bundle,
+    method: str,
+    query: PosedSequence,
+    config: EvalConfig,
+    points: np.ndarray | None,
+    out_dir: Path,
+) -> tuple[dict, np.ndarray]:
     _, matcher = parse_method(method)
     localizer = Localizer(bundle, matcher, config.localize)
     records, timings, inliers, correct, precision = [], [], [], [], []
-    overlay_ids = set(np.linspace(0, len(query) - 1, min(config.num_overlays, len(query))).round().astype(int).tolist())
+    overlay_ids = set(
+        np.linspace(0, len(query) - 1, min(config.num_overlays, len(query))).round().astype(int).tolist()
+    )
     for i in tqdm(range(len(query)), desc=method, unit="frame", leave=False):
         image = query.load_image(i)
         result = localizer(image, query.K[i], query_box(query, i, config.box))
@@ -92,8 +115,18 @@ def evaluate_method(bundle: Bundle, method: str, query: PosedSequence, config: E
         if result.num_matches:
             precision.append(n_correct / result.num_matches)
         if i in overlay_ids:
-            text = f"{method} {query.frame_ids[i]}: " + (f"{result.num_inliers} inliers" if result.success else result.status)
-            viz.save_overlay(out_dir / "overlays" / method.replace(":", "_") / f"{query.frame_ids[i]}.jpg", image, query.K[i], query.T_cam_obj[i], result.T_cam_obj, query.box, text)
+            text = f"{method} {query.frame_ids[i]}: " + (
+                f"{result.num_inliers} inliers" if result.success else result.status
+            )
+            viz.save_overlay(
+                out_dir / "overlays" / method.replace(":", "_") / f"{query.frame_ids[i]}.jpg",
+                image,
+                query.K[i],
+                query.T_cam_obj[i],
+                result.T_cam_obj,
+                query.box,
+                text,
+            )
     summary = metrics.summarize(records, query.diameter, points=points, symmetric=query.symmetric)
     summary["timing_ms"] = {
         f"{stage}_{p}": value
@@ -109,7 +142,11 @@ def evaluate_method(bundle: Bundle, method: str, query: PosedSequence, config: E
 
 
 def evaluate(
-    map_seq: PosedSequence, query: PosedSequence, config: EvalConfig, out_dir: Path | str, dataset: dict | None = None,
+    map_seq: PosedSequence,
+    query: PosedSequence,
+    config: EvalConfig,
+    out_dir: Path | str,
+    dataset: dict | None = None,
     bundles: dict[str, Bundle] | None = None,
 ) -> dict:
     """bundles: prebuilt bundles by feature name (e.g. to compare matchers on one map); the others are built."""
@@ -129,7 +166,11 @@ def evaluate(
             t0 = time.perf_counter()
             bundles[feature] = build_bundle(map_seq, mapping)
             save_bundle(bundles[feature], out_dir / "bundles" / f"{feature}.safetensors")
-            mapping_info[feature] = {**bundles[feature].meta["stats"], "seconds": time.perf_counter() - t0, "config": asdict(mapping)}
+            mapping_info[feature] = {
+                **bundles[feature].meta["stats"],
+                "seconds": time.perf_counter() - t0,
+                "config": asdict(mapping),
+            }
         summary, max_err = evaluate_method(bundles[feature], method, query, config, points, out_dir)
         results["methods"][method] = summary
         curves[method] = (CURVE_THRESHOLDS, metrics.accuracy_curve(max_err, CURVE_THRESHOLDS))
@@ -137,7 +178,12 @@ def evaluate(
     results["dataset"].update({"map_frames": len(map_seq), "query_frames": len(query), "object": query.name})
     (out_dir / "results.json").write_text(json.dumps(results, indent=1, default=float))
     (out_dir / "results.md").write_text(results_table(results) + "\n")
-    viz.plot_accuracy(curves, out_dir / "accuracy.png", title=f"{query.name} ({config.box} box)", xlabel="threshold k (k cm, k deg)")
+    viz.plot_accuracy(
+        curves,
+        out_dir / "accuracy.png",
+        title=f"{query.name} ({config.box} box)",
+        xlabel="threshold k (k cm, k deg)",
+    )
     return results
 
 
@@ -145,12 +191,22 @@ def results_table(results: dict) -> str:
     rows = []
     for name, r in results["methods"].items():
         m, t = r["metrics"], r["timing_ms"]
-        rows.append({
-            "method": name, "frames": r["frames"], "failures": r["failures"],
-            "1cm1deg": m["1cm1deg"], "3cm3deg": m["3cm3deg"], "5cm5deg": m["5cm5deg"], "ADD-0.1d": m["add_0.1d"],
-            "ms total p50": t["total_p50"], "ms total p90": t["total_p90"],
-            "ms features": t["features_p50"], "ms matching": t["matching_p50"], "ms pnp": t["pnp_p50"],
-            "match precision": r.get("match_precision"), "correct matches": r.get("median_correct_matches"),
-        })
+        rows.append(
+            {
+                "method": name,
+                "frames": r["frames"],
+                "failures": r["failures"],
+                "1cm1deg": m["1cm1deg"],
+                "3cm3deg": m["3cm3deg"],
+                "5cm5deg": m["5cm5deg"],
+                "ADD-0.1d": m["add_0.1d"],
+                "ms total p50": t["total_p50"],
+                "ms total p90": t["total_p90"],
+                "ms features": t["features_p50"],
+                "ms matching": t["matching_p50"],
+                "ms pnp": t["pnp_p50"],
+                "match precision": r.get("match_precision"),
+                "correct matches": r.get("median_correct_matches"),
+            }
+        )
     return viz.markdown_table(rows, list(rows[0]) if rows else ["method"])
-

@@ -50,7 +50,9 @@ def adds_error(T_pred: np.ndarray | None, T_gt: np.ndarray, points: np.ndarray) 
     return float(distances.mean())
 
 
-def load_model_points(mesh_path: Path | str, scale: float = 1.0, max_points: int = 4096, seed: int = 0) -> np.ndarray:
+def load_model_points(
+    mesh_path: Path | str, scale: float = 1.0, max_points: int = 4096, seed: int = 0
+) -> np.ndarray:
     """Model vertices in metres (times `scale`), at most max_points, chosen by a seeded draw so runs agree."""
     mesh_path = Path(mesh_path)
     if not mesh_path.is_file():
@@ -61,7 +63,9 @@ def load_model_points(mesh_path: Path | str, scale: float = 1.0, max_points: int
         raise DataError(f"{mesh_path}: cannot read model ({e})") from e
     # a mesh, a point cloud (PLY without faces) or a scene of them (multi-material OBJ)
     geometries = loaded.dump() if isinstance(loaded, trimesh.Scene) else [loaded]
-    vertices = np.concatenate([np.asarray(g.vertices, np.float64).reshape(-1, 3) for g in geometries] or [np.empty((0, 3))])
+    vertices = np.concatenate(
+        [np.asarray(g.vertices, np.float64).reshape(-1, 3) for g in geometries] or [np.empty((0, 3))]
+    )
     if len(vertices) == 0:
         raise DataError(f"{mesh_path}: model has no vertices")
     if not np.all(np.isfinite(vertices)):
@@ -73,7 +77,9 @@ def load_model_points(mesh_path: Path | str, scale: float = 1.0, max_points: int
 
 
 def frame_errors(
-    records: list[tuple[np.ndarray | None, np.ndarray]], points: np.ndarray | None = None, symmetric: bool = False
+    records: list[tuple[np.ndarray | None, np.ndarray]],
+    points: np.ndarray | None = None,
+    symmetric: bool = False,
 ) -> dict[str, np.ndarray]:
     """Per-frame t_err_cm, R_err_deg and (with model points) add in metres; NaN for failed frames."""
     t_err, R_err = np.array([pose_errors(T_pred, T_gt) for T_pred, T_gt in records], float).reshape(-1, 2).T

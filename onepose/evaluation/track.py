@@ -41,7 +41,9 @@ def gt_box(seq: PosedSequence, i: int) -> np.ndarray:
     return geometry.box_from_projection(seq.K[i], seq.T_cam_obj[i], seq.box.corners())
 
 
-def jitter(poses: list[np.ndarray | None], gt: np.ndarray, breaks: set[int] = frozenset()) -> dict[str, float | None]:
+def jitter(
+    poses: list[np.ndarray | None], gt: np.ndarray, breaks: set[int] = frozenset()
+) -> dict[str, float | None]:
     """Frame-to-frame pose change against the GT change, over consecutive frames that both have a pose.
 
     Rotation: angle between the predicted and the GT relative rotation; translation: distance between the
@@ -55,7 +57,9 @@ def jitter(poses: list[np.ndarray | None], gt: np.ndarray, breaks: set[int] = fr
         dR_pred = poses[i][:3, :3] @ poses[i - 1][:3, :3].T
         dR_gt = gt[i][:3, :3] @ gt[i - 1][:3, :3].T
         rot.append(geometry.rotation_angle_deg(dR_pred, dR_gt))
-        trans.append(100 * np.linalg.norm((poses[i][:3, 3] - poses[i - 1][:3, 3]) - (gt[i][:3, 3] - gt[i - 1][:3, 3])))
+        trans.append(
+            100 * np.linalg.norm((poses[i][:3, 3] - poses[i - 1][:3, 3]) - (gt[i][:3, 3] - gt[i - 1][:3, 3]))
+        )
     out: dict[str, float | None] = {"pairs": len(rot)}
     for name, values in (("deg", rot), ("cm", trans)):
         out[f"{name}_p50"] = float(np.median(values)) if values else None
@@ -70,7 +74,9 @@ def timing(values: list[float]) -> dict[str, float | None]:
 
 
 def summarize_run(poses, query: PosedSequence, points, breaks: set[int]) -> dict:
-    summary = metrics.summarize(list(zip(poses, query.T_cam_obj)), query.diameter, points=points, symmetric=query.symmetric)
+    summary = metrics.summarize(
+        list(zip(poses, query.T_cam_obj)), query.diameter, points=points, symmetric=query.symmetric
+    )
     summary["jitter"] = jitter(poses, query.T_cam_obj, breaks)
     return summary
 
@@ -83,7 +89,9 @@ def run_tracker(tracker: Tracker, query: PosedSequence) -> tuple[dict, list]:
         states.append(result.state)
         ms[result.state].append(result.timings_ms["total"])
         if result.detection is not None:
-            detections.append(box_iou(result.detection.box, gt_box(query, i)) if result.detection.success else 0.0)
+            detections.append(
+                box_iou(result.detection.box, gt_box(query, i)) if result.detection.success else 0.0
+            )
         box_ious.append(box_iou(result.box, gt_box(query, i)) if result.success else 0.0)
     n = len(query)
     # per state: how many of its frames are right (a tracker that drifts shows as wrong "tracked" frames)
@@ -92,7 +100,10 @@ def run_tracker(tracker: Tracker, query: PosedSequence) -> tuple[dict, list]:
     good = metrics.cmdeg_success(t_err, R_err, 5)
     run = {
         "states": {s: states.count(s) / n for s in STATES} if n else {},
-        "5cm5deg_by_state": {s: float(np.mean([g for g, st in zip(good, states) if st == s])) if s in states else None for s in STATES},
+        "5cm5deg_by_state": {
+            s: float(np.mean([g for g, st in zip(good, states) if st == s])) if s in states else None
+            for s in STATES
+        },
         "errors_per_frame": {"t_err_cm": t_err.tolist(), "R_err_deg": R_err.tolist()},
         "timing_ms": {s: timing(v) for s, v in ms.items()},
         "detections": len(detections),
@@ -123,25 +134,40 @@ def run_per_frame(detector: Detector, localizer: Localizer, query: PosedSequence
     return run, poses
 
 
-def obtain_bundle(map_seq: PosedSequence, config: TrackEvalConfig, bundle_path: Path | None, out_dir: Path) -> tuple[Bundle, dict]:
+def obtain_bundle(
+    map_seq: PosedSequence, config: TrackEvalConfig, bundle_path: Path | None, out_dir: Path
+) -> tuple[Bundle, dict]:
     """The bundle at bundle_path when it exists (saves mapping time), else mapped now (and saved there)."""
     feature, _ = parse_method(config.method)
     if bundle_path is not None and bundle_path.is_file():
         bundle = load_bundle(bundle_path)
         if bundle.feature_name != feature:
-            raise ValueError(f"{bundle_path}: bundle has {bundle.feature_name} features, method {config.method!r} needs {feature}")
+            raise ValueError(
+                f"{bundle_path}: bundle has {bundle.feature_name} features, method {config.method!r} needs {feature}"
+            )
         return bundle, {"bundle": str(bundle_path), "reused": True, **bundle.meta["stats"]}
     mapping = mapping_for(feature, config.mapping)
     t0 = time.perf_counter()
     bundle = build_bundle(map_seq, mapping)
     path = bundle_path or out_dir / "bundles" / f"{feature}.safetensors"
     save_bundle(bundle, path)
-    return bundle, {"bundle": str(path), "reused": False, "seconds": time.perf_counter() - t0, "config": asdict(mapping), **bundle.meta["stats"]}
+    return bundle, {
+        "bundle": str(path),
+        "reused": False,
+        "seconds": time.perf_counter() - t0,
+        "config": asdict(mapping),
+        **bundle.meta["stats"],
+    }
 
 
 def evaluate_track(
-    map_seq: PosedSequence, query: PosedSequence, config: TrackEvalConfig, out_dir: Path | str,
-    dataset: dict | None = None, bundle_path: Path | None = None, breaks: set[int] = frozenset(),
+    map_seq: PosedSequence,
+    query: PosedSequence,
+    config: TrackEvalConfig,
+    out_dir: Path | str,
+    dataset: dict | None = None,
+    bundle_path: Path | None = None,
+    breaks: set[int] = frozenset(),
 ) -> dict:
     """breaks: query positions that start a new shot (excluded from jitter)."""
     out_dir = Path(out_dir)
@@ -159,7 +185,13 @@ def evaluate_track(
     results = {
         "runs": runs,
         "method": config.method,
-        "dataset": {**(dataset or {}), "map_frames": len(map_seq), "query_frames": len(query), "object": query.name, "breaks": sorted(breaks)},
+        "dataset": {
+            **(dataset or {}),
+            "map_frames": len(map_seq),
+            "query_frames": len(query),
+            "object": query.name,
+            "breaks": sorted(breaks),
+        },
         "mapping": mapping_info,
         "tracker_config": asdict(config.tracker),
         "machine": machine_info(),
@@ -176,17 +208,32 @@ def track_rows(results: dict, label: str | None = None) -> list[dict]:
         m, j, t = r["metrics"], r["jitter"], r["timing_ms"]
         # per-frame estimation: every frame is estimated, or lost when it gives no pose
         lost = r["failures"] / r["frames"] if r["frames"] else None
-        states = r.get("states", {"tracked": 0.0, "estimated": None if lost is None else 1 - lost, "lost": lost})
+        states = r.get(
+            "states", {"tracked": 0.0, "estimated": None if lost is None else 1 - lost, "lost": lost}
+        )
         row = {} if label is None else {"object": label}
-        row.update({
-            "run": name, "frames": r["frames"], "1cm1deg": m["1cm1deg"], "3cm3deg": m["3cm3deg"], "5cm5deg": m["5cm5deg"],
-            "ADD-0.1d": m["add_0.1d"], "jitter deg p50": j["deg_p50"], "jitter cm p50": j["cm_p50"],
-            "tracked": states["tracked"], "estimated": states["estimated"], "lost": states.get("lost"),
-            "tracked 5cm5deg": r.get("5cm5deg_by_state", {}).get("tracked"),
-            "detect ok": r["detection_success"], "detections": r["detections"],
-            "ms tracked p50": t.get("tracked", {}).get("p50"), "ms tracked p95": t.get("tracked", {}).get("p95"),
-            "ms estimated p50": t["estimated"]["p50"], "ms estimated p95": t["estimated"]["p95"],
-        })
+        row.update(
+            {
+                "run": name,
+                "frames": r["frames"],
+                "1cm1deg": m["1cm1deg"],
+                "3cm3deg": m["3cm3deg"],
+                "5cm5deg": m["5cm5deg"],
+                "ADD-0.1d": m["add_0.1d"],
+                "jitter deg p50": j["deg_p50"],
+                "jitter cm p50": j["cm_p50"],
+                "tracked": states["tracked"],
+                "estimated": states["estimated"],
+                "lost": states.get("lost"),
+                "tracked 5cm5deg": r.get("5cm5deg_by_state", {}).get("tracked"),
+                "detect ok": r["detection_success"],
+                "detections": r["detections"],
+                "ms tracked p50": t.get("tracked", {}).get("p50"),
+                "ms tracked p95": t.get("tracked", {}).get("p95"),
+                "ms estimated p50": t["estimated"]["p50"],
+                "ms estimated p95": t["estimated"]["p95"],
+            }
+        )
         rows.append(row)
     return rows
 

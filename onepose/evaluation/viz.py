@@ -92,7 +92,9 @@ def plot_accuracy(
     """PNG of accuracy against threshold, one line per method (curves from metrics.accuracy_curve)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    from matplotlib.backends.backend_agg import FigureCanvasAgg  # the eval extra; overlays and tables need only cv2
+    from matplotlib.backends.backend_agg import (
+        FigureCanvasAgg,
+    )  # the eval extra; overlays and tables need only cv2
     from matplotlib.figure import Figure
 
     figure = Figure(figsize=(5, 3.5), dpi=120)

@@ -6,7 +6,9 @@ import numpy as np
 from scipy.cluster.vq import kmeans2
 
 
-def vlad_codebook(descriptors: np.ndarray, num_clusters: int = 32, max_samples: int = 20000, seed: int = 0) -> np.ndarray:
+def vlad_codebook(
+    descriptors: np.ndarray, num_clusters: int = 32, max_samples: int = 20000, seed: int = 0
+) -> np.ndarray:
     rng = np.random.default_rng(seed)
     if len(descriptors) > max_samples:
         descriptors = descriptors[rng.choice(len(descriptors), max_samples, replace=False)]

@@ -31,7 +31,9 @@ class DetectorConfig:
     window_scales: tuple[float, ...] = (1.0, 0.5, 0.25)
     overlap: float = 0.5  # of neighbouring windows at one scale
     max_resolution: int = 2048  # cap on the resized frame's longer side, pixels
-    keypoints_per_crop: int | None = None  # per crop_size^2 of resized frame; None: the bundle's extraction budget
+    keypoints_per_crop: int | None = (
+        None  # per crop_size^2 of resized frame; None: the bundle's extraction budget
+    )
     min_inliers: int = 12  # a coarse pose with fewer inliers is no detection
     confident_inliers: int = 40  # stop at the first scale that reaches this many
     max_box_scale: float = 1.5  # reject boxes larger than this times the image's longer side
@@ -63,12 +65,18 @@ def windows(image_shape: tuple[int, ...], scale: float, overlap: float) -> list[
 
     def starts(length: float) -> np.ndarray:
         n = max(1, int(np.ceil((length - side) / step)) + 1)
-        return np.linspace(-0.5, length - 0.5 - side, n) if length > side else np.array([(length - side) / 2 - 0.5])
+        return (
+            np.linspace(-0.5, length - 0.5 - side, n)
+            if length > side
+            else np.array([(length - side) / 2 - 0.5])
+        )
 
     return [np.array([x, y, x + side, y + side]) for y in starts(h) for x in starts(w)]
 
 
-def plausible_box(box: np.ndarray, T: np.ndarray, corners: np.ndarray, image_shape: tuple[int, ...], max_scale: float) -> bool:
+def plausible_box(
+    box: np.ndarray, T: np.ndarray, corners: np.ndarray, image_shape: tuple[int, ...], max_scale: float
+) -> bool:
     """In front of the camera, centred inside the image and not absurdly large."""
     h, w = image_shape[:2]
     depth = geometry.transform(T, corners)[:, 2]
@@ -80,20 +88,31 @@ def plausible_box(box: np.ndarray, T: np.ndarray, corners: np.ndarray, image_sha
 class Detector:
     """Finds the object's 2D box in a frame with the estimator's features and matcher; holds no per-frame state."""
 
-    def __init__(self, bundle: Bundle, method: str = "avg-nn", config: DetectorConfig = DetectorConfig(), crop_size: int = 512):
+    def __init__(
+        self,
+        bundle: Bundle,
+        method: str = "avg-nn",
+        config: DetectorConfig = DetectorConfig(),
+        crop_size: int = 512,
+    ):
         self.bundle = bundle
         self.config = config
         self.corners = bundle.box.corners()
-        self.resolutions = {scale: min(config.max_resolution, round(crop_size / scale)) for scale in config.window_scales}
+        self.resolutions = {
+            scale: min(config.max_resolution, round(crop_size / scale)) for scale in config.window_scales
+        }
         features = FeatureConfig(**bundle.meta["features"])
         per_crop = config.keypoints_per_crop or features.max_keypoints
         # the budget grows with the area so that every window keeps the estimator's keypoint density
         self.extractors = {
-            r: load_extractor(replace(features, max_keypoints=round(per_crop * (r / crop_size) ** 2))) for r in set(self.resolutions.values())
+            r: load_extractor(replace(features, max_keypoints=round(per_crop * (r / crop_size) ** 2)))
+            for r in set(self.resolutions.values())
         }
         self.matcher = load_matcher(method, bundle.feature_name)
 
-    def describe(self, image: np.ndarray, K: np.ndarray, resolution: int) -> tuple[Features, np.ndarray, np.ndarray, tuple[int, int]]:
+    def describe(
+        self, image: np.ndarray, K: np.ndarray, resolution: int
+    ) -> tuple[Features, np.ndarray, np.ndarray, tuple[int, int]]:
         """Features of the frame resized to `resolution` (longer side): (features, their keypoints in image
         pixels, K of the resized frame, its size)."""
         h, w = image.shape[:2]
@@ -134,14 +153,21 @@ class Detector:
                 if result.T_cam_obj is None or result.num_inliers < self.config.min_inliers:
                     continue
                 box = geometry.box_from_projection(K, result.T_cam_obj, self.corners)
-                if not plausible_box(box, result.T_cam_obj, self.corners, image.shape, self.config.max_box_scale):
+                if not plausible_box(
+                    box, result.T_cam_obj, self.corners, image.shape, self.config.max_box_scale
+                ):
                     continue
                 if best is None or result.num_inliers > best[0]:
                     best = (result.num_inliers, box, result.T_cam_obj)
             if best is not None and best[0] >= self.config.confident_inliers:
                 break
         total = (time.perf_counter() - t0) * 1000
-        timings = {"features": features_ms, "matching": matching_ms, "pnp": total - features_ms - matching_ms, "total": total}
+        timings = {
+            "features": features_ms,
+            "matching": matching_ms,
+            "pnp": total - features_ms - matching_ms,
+            "total": total,
+        }
         if best is None:
             return Detection(None, None, 0, tried, timings)
         return Detection(best[1], best[2], best[0], tried, timings)
@@ -155,7 +181,9 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(inter / union) if union > 0 else 0.0
 
 
-def localize_without_box(detector: Detector, localizer: Localizer, image: np.ndarray, K: np.ndarray) -> tuple[Detection, LocalizationResult | None]:
+def localize_without_box(
+    detector: Detector, localizer: Localizer, image: np.ndarray, K: np.ndarray
+) -> tuple[Detection, LocalizationResult | None]:
     """Box-free estimation of one frame: the detector's box, then the estimator in it."""
     detection = detector(image, K)
     return detection, localizer(image, K, geometry.square_box(detection.box)) if detection.success else None

@@ -43,7 +43,9 @@ class LocalizationResult:
     crop_box: np.ndarray  # [x0, y0, x1, y1] in the original image
     timings_ms: dict[str, float]
     correspondences: Correspondences | None = None
-    keypoints_image: np.ndarray | None = None  # (M, 2) matched keypoints in original-image pixels, as correspondences
+    keypoints_image: np.ndarray | None = (
+        None  # (M, 2) matched keypoints in original-image pixels, as correspondences
+    )
     inliers: np.ndarray | None = None  # (M,) bool PnP inlier mask over correspondences
 
     @property
@@ -68,7 +70,9 @@ class Localizer:
         if not config.rotations:
             raise ValueError("LocalizeConfig.rotations needs at least one quarter-turn count, e.g. (0,)")
 
-    def __call__(self, image: np.ndarray, K: np.ndarray, box2d: np.ndarray | None = None) -> LocalizationResult:
+    def __call__(
+        self, image: np.ndarray, K: np.ndarray, box2d: np.ndarray | None = None
+    ) -> LocalizationResult:
         """box2d: [x0, y0, x1, y1] of the object in `image`; None localizes in the full frame."""
         t0 = time.perf_counter()
         size = self.config.crop_size
@@ -81,7 +85,13 @@ class Localizer:
             tick = time.perf_counter()
             status, T, inliers, error = "too_few_matches", None, np.zeros(len(corr), bool), None
             if len(corr) >= self.config.min_matches:
-                result = solve_pnp(features.keypoints[corr.keypoint_ids], self.bundle.points3d[corr.point_ids], K_crop, (size, size), self.config.pnp)
+                result = solve_pnp(
+                    features.keypoints[corr.keypoint_ids],
+                    self.bundle.points3d[corr.point_ids],
+                    K_crop,
+                    (size, size),
+                    self.config.pnp,
+                )
                 T, inliers, error = result.T_cam_obj, result.inliers, result.reprojection_error
                 status = "ok" if T is not None else "pnp_failed"
             timings["pnp"] += (time.perf_counter() - tick) * 1000
@@ -94,14 +104,31 @@ class Localizer:
         # crop pixels -> image pixels (the crop is an axis-aligned scale + shift), e.g. for optical flow
         keypoints_image = (features.keypoints[corr.keypoint_ids] - A[:2, 2]) / np.diag(A)[:2]
         timings["total"] = (time.perf_counter() - t0) * 1000
-        return LocalizationResult(T, status, len(features), len(corr), int(inliers.sum()), error, box, timings, corr, keypoints_image, inliers)
+        return LocalizationResult(
+            T,
+            status,
+            len(features),
+            len(corr),
+            int(inliers.sum()),
+            error,
+            box,
+            timings,
+            corr,
+            keypoints_image,
+            inliers,
+        )
 
-    def match(self, crop: np.ndarray, turns: int, timings: dict[str, float]) -> tuple[Features, Correspondences]:
+    def match(
+        self, crop: np.ndarray, turns: int, timings: dict[str, float]
+    ) -> tuple[Features, Correspondences]:
         """Features of the crop turned by `turns` quarter turns (keypoints in unturned crop pixels), matched."""
         t0 = time.perf_counter()
         features = self.extractor(np.ascontiguousarray(np.rot90(crop, turns)) if turns % 4 else crop)
         if turns % 4:
-            features = replace(features, keypoints=unrotate_keypoints(features.keypoints, turns, crop.shape[0]).astype(np.float32))
+            features = replace(
+                features,
+                keypoints=unrotate_keypoints(features.keypoints, turns, crop.shape[0]).astype(np.float32),
+            )
         t1 = time.perf_counter()
         corr = self.matcher(features, self.bundle)
         timings["features"] += (t1 - t0) * 1000

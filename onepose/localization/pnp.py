@@ -29,14 +29,21 @@ class PnPResult:
         return int(self.inliers.sum())
 
 
-def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, image_size: tuple[int, int], config: PnPConfig) -> PnPResult:
+def solve_pnp(
+    points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, image_size: tuple[int, int], config: PnPConfig
+) -> PnPResult:
     n = len(points2d)
     empty = PnPResult(None, np.zeros(n, bool), None)
     if n < 4:
         return empty
     p2, p3 = np.ascontiguousarray(points2d, np.float64), np.ascontiguousarray(points3d, np.float64)
     if config.backend == "pycolmap":
-        camera = pycolmap.Camera(model="PINHOLE", width=image_size[0], height=image_size[1], params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+        camera = pycolmap.Camera(
+            model="PINHOLE",
+            width=image_size[0],
+            height=image_size[1],
+            params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+        )
         options = pycolmap.AbsolutePoseEstimationOptions()
         options.ransac.max_error = config.threshold_px
         options.ransac.max_num_trials = config.max_iterations
@@ -50,8 +57,14 @@ def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, image_s
         inliers = np.asarray(result["inlier_mask"], bool)
     elif config.backend == "opencv":
         ok, rvec, tvec, idx = cv2.solvePnPRansac(
-            p3, p2, K, None, iterationsCount=config.max_iterations, reprojectionError=config.threshold_px,
-            confidence=config.confidence, flags=cv2.SOLVEPNP_P3P,
+            p3,
+            p2,
+            K,
+            None,
+            iterationsCount=config.max_iterations,
+            reprojectionError=config.threshold_px,
+            confidence=config.confidence,
+            flags=cv2.SOLVEPNP_P3P,
         )
         if not ok or idx is None:
             return empty

@@ -67,22 +67,31 @@ class MappingImage:
     features: Features
 
 
-def extract_mapping_images(seq: PosedSequence, config: MappingConfig, progress: Progress | None = None) -> list[MappingImage]:
+def extract_mapping_images(
+    seq: PosedSequence, config: MappingConfig, progress: Progress | None = None
+) -> list[MappingImage]:
     extractor = load_extractor(config.features)
     images = []
     for i in tqdm(range(len(seq)), desc="features", unit="img", leave=False):
         _report(progress, "features", i, len(seq))
         box2d = object_crop_box(seq.K[i], seq.T_cam_obj[i], seq.box)
-        crop, K_crop, A = geometry.crop(seq.load_image(i), seq.K[i], box2d, (config.crop_size, config.crop_size))
+        crop, K_crop, A = geometry.crop(
+            seq.load_image(i), seq.K[i], box2d, (config.crop_size, config.crop_size)
+        )
         images.append(MappingImage(K_crop, seq.T_cam_obj[i], float(A[0, 0]), extractor(crop)))
     return images
 
 
 def match_pairs(
-    images: list[MappingImage], pairs: list[tuple[int, int]], config: MappingConfig, progress: Progress | None = None
+    images: list[MappingImage],
+    pairs: list[tuple[int, int]],
+    config: MappingConfig,
+    progress: Progress | None = None,
 ) -> dict[tuple[int, int], np.ndarray]:
     """Matches of each pair that agree with the known epipolar geometry."""
-    matcher = PairMatcher(config.pair_matcher or default_pair_matcher(config.features.name), config.features.name)
+    matcher = PairMatcher(
+        config.pair_matcher or default_pair_matcher(config.features.name), config.features.name
+    )
     verified = {}
     for n, (i, j) in enumerate(tqdm(pairs, desc="matching", unit="pair", leave=False)):
         _report(progress, "matching", n, len(pairs))
@@ -99,7 +108,9 @@ def match_pairs(
     return verified
 
 
-def select_points(xyz: np.ndarray, tracks: list[np.ndarray], errors: np.ndarray, box: Box3D, config: MappingConfig) -> np.ndarray:
+def select_points(
+    xyz: np.ndarray, tracks: list[np.ndarray], errors: np.ndarray, box: Box3D, config: MappingConfig
+) -> np.ndarray:
     """Indices of points inside the box, merged within merge_distance_m, capped by track length."""
     inside = np.flatnonzero(box.contains(xyz))
     lengths = np.array([len(tracks[p]) for p in inside])
@@ -118,14 +129,21 @@ def select_points(xyz: np.ndarray, tracks: list[np.ndarray], errors: np.ndarray,
     if len(keep_arr) > config.max_points:
         lengths = np.array([len(tracks[p]) for p in keep_arr])
         # the smallest track-length threshold that leaves at most max_points; ties broken by error order
-        threshold = next((t for t in range(2, lengths.max() + 1) if (lengths >= t).sum() <= config.max_points), lengths.max())
+        threshold = next(
+            (t for t in range(2, lengths.max() + 1) if (lengths >= t).sum() <= config.max_points),
+            lengths.max(),
+        )
         keep_arr = keep_arr[lengths >= threshold][: config.max_points]
     return keep_arr
 
 
-def build_bundle(seq: PosedSequence, config: MappingConfig = MappingConfig(), progress: Progress | None = None) -> Bundle:
+def build_bundle(
+    seq: PosedSequence, config: MappingConfig = MappingConfig(), progress: Progress | None = None
+) -> Bundle:
     images = extract_mapping_images(seq, config, progress)
-    pairs = pairs_from_poses(seq.T_cam_obj, config.num_neighbors, config.min_rotation_deg, config.max_rotation_deg)
+    pairs = pairs_from_poses(
+        seq.T_cam_obj, config.num_neighbors, config.min_rotation_deg, config.max_rotation_deg
+    )
     verified = match_pairs(images, pairs, config, progress)
     _report(progress, "triangulation", 0, 1)
     keypoints = [im.features.keypoints for im in images]
@@ -146,10 +164,20 @@ def build_bundle(seq: PosedSequence, config: MappingConfig = MappingConfig(), pr
         track_images.append(track[:, 0])
         track_keypoints.append(track[:, 1])
     track_images = np.concatenate(track_images).astype(np.int32) if point_tracks else np.zeros(0, np.int32)
-    track_keypoints = np.concatenate(track_keypoints).astype(np.int32) if point_tracks else np.zeros(0, np.int32)
+    track_keypoints = (
+        np.concatenate(track_keypoints).astype(np.int32) if point_tracks else np.zeros(0, np.int32)
+    )
     track_offsets = np.concatenate([[0], np.cumsum([len(t) for t in point_tracks])]).astype(np.int64)
-    track_desc = all_desc[image_offsets[track_images] + track_keypoints] if len(track_images) else np.zeros((0, all_desc.shape[1]), np.float32)
-    mean_desc = np.add.reduceat(track_desc, track_offsets[:-1], axis=0) if point_tracks else np.zeros((0, all_desc.shape[1]), np.float32)
+    track_desc = (
+        all_desc[image_offsets[track_images] + track_keypoints]
+        if len(track_images)
+        else np.zeros((0, all_desc.shape[1]), np.float32)
+    )
+    mean_desc = (
+        np.add.reduceat(track_desc, track_offsets[:-1], axis=0)
+        if point_tracks
+        else np.zeros((0, all_desc.shape[1]), np.float32)
+    )
     mean_desc /= np.maximum(np.linalg.norm(mean_desc, axis=1, keepdims=True), 1e-12)
 
     codebook = vlad_codebook(all_desc, config.retrieval_clusters)

@@ -8,7 +8,10 @@ from onepose.core.geometry import camera_center
 
 
 def pairs_from_poses(
-    T_cam_obj: np.ndarray, num_neighbors: int = 10, min_rotation_deg: float = 10.0, max_rotation_deg: float = 75.0
+    T_cam_obj: np.ndarray,
+    num_neighbors: int = 10,
+    min_rotation_deg: float = 10.0,
+    max_rotation_deg: float = 75.0,
 ) -> list[tuple[int, int]]:
     """For each view, its nearest cameras (by centre distance) among views rotated by [min, max] degrees.
 

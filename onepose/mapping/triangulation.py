@@ -30,7 +30,9 @@ def epipolar_distance(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarr
     return np.maximum(d0, d1)
 
 
-def build_tracks(num_keypoints: list[int], pair_matches: dict[tuple[int, int], np.ndarray]) -> list[np.ndarray]:
+def build_tracks(
+    num_keypoints: list[int], pair_matches: dict[tuple[int, int], np.ndarray]
+) -> list[np.ndarray]:
     """Connected components of the match graph; each track is an (M, 2) array of (image, keypoint)."""
     offsets = np.concatenate([[0], np.cumsum(num_keypoints)])
     rows, cols = [], []
@@ -98,7 +100,9 @@ def triangulate_tracks(
         if len(np.unique(track[:, 0])) < config.min_track_length:
             continue
         points2d = np.stack([keypoints[i][k] for i, k in track]).astype(np.float64)
-        result = pycolmap.estimate_triangulation(points2d, [rigids[i] for i in track[:, 0]], [cameras[i] for i in track[:, 0]], options)
+        result = pycolmap.estimate_triangulation(
+            points2d, [rigids[i] for i in track[:, 0]], [cameras[i] for i in track[:, 0]], options
+        )
         if result is None:
             continue
         X = result["xyz"]
@@ -118,6 +122,4 @@ def triangulate_tracks(
         xyz.append(X)
         kept.append(np.array([[img, kp] for img, (kp, _) in sorted(best.items())], np.int64))
         errors.append(float(np.mean([e for _, e in best.values()])))
-    return TriangulatedPoints(
-        np.array(xyz, np.float64).reshape(-1, 3), kept, np.array(errors, np.float64)
-    )
+    return TriangulatedPoints(np.array(xyz, np.float64).reshape(-1, 3), kept, np.array(errors, np.float64))

@@ -54,7 +54,12 @@ class Propagation(nn.Module):
         self.q, self.k, self.v = (nn.Linear(dim, dim, bias=False) for _ in range(3))
         self.merge = nn.Linear(dim, dim, bias=False)
         self.attention = LinearAttention()
-        self.mlp = nn.Sequential(nn.Linear(2 * dim, 2 * dim, bias=False), nn.LayerNorm(2 * dim), nn.ReLU(), nn.Linear(2 * dim, dim, bias=False))
+        self.mlp = nn.Sequential(
+            nn.Linear(2 * dim, 2 * dim, bias=False),
+            nn.LayerNorm(2 * dim),
+            nn.ReLU(),
+            nn.Linear(2 * dim, dim, bias=False),
+        )
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, x: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
@@ -73,7 +78,12 @@ class Aggregation(nn.Module):
         super().__init__()
         self.num_heads = num_heads
         self.q, self.k, self.v = (nn.Linear(dim, dim, bias=False) for _ in range(3))
-        self.mlp = nn.Sequential(nn.Linear(2 * dim, 2 * dim, bias=False), nn.LayerNorm(2 * dim), nn.ReLU(), nn.Linear(2 * dim, dim, bias=False))
+        self.mlp = nn.Sequential(
+            nn.Linear(2 * dim, 2 * dim, bias=False),
+            nn.LayerNorm(2 * dim),
+            nn.ReLU(),
+            nn.Linear(2 * dim, dim, bias=False),
+        )
 
     def forward(self, points: torch.Tensor, leaves: torch.Tensor, leaf_mask: torch.Tensor) -> torch.Tensor:
         # points (B, M, D), leaves (B, M, L, D), leaf_mask (B, M, L) True for real leaves
@@ -107,10 +117,17 @@ class GATs(nn.Module):
         self.config = config
         c = config
         self.input_2d = nn.Linear(c.descriptor_dim, c.model_dim)
-        self.input_3d = nn.Linear(c.descriptor_dim, c.model_dim)  # points and leaves share the 3D side's input map
+        self.input_3d = nn.Linear(
+            c.descriptor_dim, c.model_dim
+        )  # points and leaves share the 3D side's input map
         self.stages = nn.ModuleList()
         for _ in range(c.num_stages):
-            stage = nn.ModuleDict({"self": Propagation(c.model_dim, c.num_heads), "cross": Propagation(c.model_dim, c.num_heads)})
+            stage = nn.ModuleDict(
+                {
+                    "self": Propagation(c.model_dim, c.num_heads),
+                    "cross": Propagation(c.model_dim, c.num_heads),
+                }
+            )
             if c.aggregation:
                 stage["aggregation"] = Aggregation(c.model_dim, c.num_heads)
             self.stages.append(stage)
@@ -131,7 +148,9 @@ class GATs(nn.Module):
             if isinstance(module, (Propagation, Aggregation)):
                 nn.init.zeros_(module.mlp[-1].weight)
 
-    def encode_map(self, points: torch.Tensor, leaves: torch.Tensor, leaf_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def encode_map(
+        self, points: torch.Tensor, leaves: torch.Tensor, leaf_mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The query-independent part: projected leaves and the 3D features after the first aggregation and
         self-attention (computed once per bundle at inference)."""
         x3d, leaves = self.input_3d(points), self.input_3d(leaves)
@@ -141,7 +160,11 @@ class GATs(nn.Module):
         return first["self"](x3d, x3d), leaves
 
     def forward(
-        self, query: torch.Tensor, points: torch.Tensor, leaves: torch.Tensor, leaf_mask: torch.Tensor,
+        self,
+        query: torch.Tensor,
+        points: torch.Tensor,
+        leaves: torch.Tensor,
+        leaf_mask: torch.Tensor,
         encoded_map: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """query (B, N, Din) keypoint descriptors; points (B, M, Din) mean track descriptors; leaves (B, M, L, Din)
@@ -161,7 +184,12 @@ class GATs(nn.Module):
         return dual_softmax(torch.einsum("bnd,bmd->bnm", f2d, f3d) / self.config.temperature)
 
 
-def sample_leaves(track_offsets: np.ndarray, track_descriptors: np.ndarray, num_leaves: int, rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+def sample_leaves(
+    track_offsets: np.ndarray,
+    track_descriptors: np.ndarray,
+    num_leaves: int,
+    rng: np.random.Generator | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """(P, L, D) leaf descriptors and (P, L) mask: up to num_leaves track descriptors per point, zero-padded.
 
     rng None takes evenly spaced track members (deterministic, for inference); else a random subset (training)."""

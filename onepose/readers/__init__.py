@@ -17,7 +17,9 @@ def parse_slice(text: str) -> slice:
     try:
         start, stop, *step = (int(p) if p.strip() else None for p in parts)
     except ValueError:
-        raise ValueError(f"malformed slice {text!r}: START, STOP and STEP must be integers or empty") from None
+        raise ValueError(
+            f"malformed slice {text!r}: START, STOP and STEP must be integers or empty"
+        ) from None
     step = step[0] if step else None
     if step == 0:
         raise ValueError(f"malformed slice {text!r}: STEP must not be zero")

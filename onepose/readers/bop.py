@@ -71,13 +71,17 @@ def read_bop_scene(
         key = str(image_id)
         if key not in gt or key not in gt_info:
             missing = gt_path if key not in gt else gt_info_path
-            raise DataError(f"{missing}: frame-count mismatch, image {image_id} of {cam_path.name} has no entry")
+            raise DataError(
+                f"{missing}: frame-count mismatch, image {image_id} of {cam_path.name} has no entry"
+            )
         annotations, infos = gt[key], gt_info[key]
         if len(annotations) != len(infos):
             raise DataError(
                 f"{gt_info_path}: image {image_id} has {len(infos)} entries but {gt_path.name} has {len(annotations)}"
             )
-        matches = [n for n, a in enumerate(annotations) if _field(a, "obj_id", gt_path, image_id) == object_id]
+        matches = [
+            n for n, a in enumerate(annotations) if _field(a, "obj_id", gt_path, image_id) == object_id
+        ]
         if len(matches) > 1:
             raise DataError(
                 f"{gt_path}: object {object_id} appears {len(matches)} times in image {image_id} (multi-instance unsupported)"
@@ -124,7 +128,9 @@ def list_bop_objects(root: Path | str, scene_id: int, split: str = "test") -> li
     """Object ids annotated in at least one image of the scene."""
     gt_path = Path(root) / split / f"{scene_id:06d}" / "scene_gt.json"
     gt = read_json(gt_path)
-    return sorted({int(_field(a, "obj_id", gt_path, k)) for k, annotations in gt.items() for a in annotations})
+    return sorted(
+        {int(_field(a, "obj_id", gt_path, k)) for k, annotations in gt.items() for a in annotations}
+    )
 
 
 def read_json(path: Path) -> dict:
@@ -163,7 +169,9 @@ def read_pose(annotation: dict, where: str) -> np.ndarray:
         raise DataError(f"{where}: missing or malformed cam_R_m2c / cam_t_m2c ({e})") from e
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
-    return check_pose(T, where)  # LM-O's rotations are off-orthonormal by up to 1e-2; check_pose re-orthonormalises
+    return check_pose(
+        T, where
+    )  # LM-O's rotations are off-orthonormal by up to 1e-2; check_pose re-orthonormalises
 
 
 def xywh_to_xyxy(box, where: str) -> np.ndarray:

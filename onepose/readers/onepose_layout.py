@@ -38,7 +38,11 @@ def read_onepose_sequence(seq_dir: Path | str, box_path: Path | str | None = Non
 
     indexed = {folder: index_files(seq_dir / folder, suffix) for folder, suffix in FRAME_FOLDERS.items()}
     all_ids = set().union(*indexed.values())
-    missing = [f"{folder}/{i}{FRAME_FOLDERS[folder]}" for folder, files in indexed.items() for i in sorted(all_ids - files.keys())]
+    missing = [
+        f"{folder}/{i}{FRAME_FOLDERS[folder]}"
+        for folder, files in indexed.items()
+        for i in sorted(all_ids - files.keys())
+    ]
     if missing:
         counts = ", ".join(f"{len(files)} in {folder}/" for folder, files in indexed.items())
         shown = ", ".join(missing[:10]) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")

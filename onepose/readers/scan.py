@@ -45,7 +45,9 @@ def read_scan(scan_dir: Path | str) -> PosedSequence:
     if not isinstance(meta, dict) or meta.get("format") != SCAN_FORMAT:
         raise DataError(f"{manifest}: not an {SCAN_FORMAT} manifest")
     if meta.get("version") != SCAN_VERSION:
-        raise DataError(f"{manifest}: unsupported scan version {meta.get('version')!r}, expected {SCAN_VERSION}")
+        raise DataError(
+            f"{manifest}: unsupported scan version {meta.get('version')!r}, expected {SCAN_VERSION}"
+        )
     try:
         frames = meta["frames"]
         box = Box3D(np.asarray(meta["box"]["min"], float), np.asarray(meta["box"]["max"], float))
@@ -108,7 +110,13 @@ def scan_manifest(
     for i, image in enumerate(image_names):
         box2d = None if boxes2d is None or np.isnan(boxes2d[i]).any() else boxes2d[i].tolist()
         frames.append(
-            {"id": Path(image).stem, "image": image, "K": K[i].tolist(), "T_cam_obj": T_cam_obj[i].tolist(), "box2d": box2d}
+            {
+                "id": Path(image).stem,
+                "image": image,
+                "K": K[i].tolist(),
+                "T_cam_obj": T_cam_obj[i].tolist(),
+                "box2d": box2d,
+            }
         )
     return {
         "format": SCAN_FORMAT,

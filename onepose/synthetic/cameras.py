@@ -13,7 +13,10 @@ def camera_matrix(image_size: tuple[int, int] = (640, 480), fov_deg: float = 60.
 
 
 def look_at(
-    eye: np.ndarray, target: np.ndarray, roll_deg: float = 0.0, up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    eye: np.ndarray,
+    target: np.ndarray,
+    roll_deg: float = 0.0,
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0),
 ) -> np.ndarray:
     """Object-to-camera pose (OpenCV axes) of a camera at `eye` looking at `target`, image up ~ `up`, then rolled."""
     eye = np.asarray(eye, float)
@@ -65,7 +68,9 @@ def orbit_poses(
     elevation = np.radians(np.clip(elevation + rng.uniform(-1, 1, n) * elevation_jitter_deg, -85, 85))
     dist = np.full(n, float(radius)) if np.ndim(radius) == 0 else rng.uniform(*radius, n)
     center = np.asarray(center, float)
-    direction = np.stack([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)], -1)
+    direction = np.stack(
+        [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)], -1
+    )
     targets = center + rng.uniform(-1, 1, (n, 3)) * look_jitter
     rolls = rng.uniform(-1, 1, n) * roll_deg
     return np.stack([look_at(center + d * direction[i], targets[i], rolls[i]) for i, d in enumerate(dist)])

@@ -33,8 +33,6 @@ def default_data_root() -> Path:
     return Path(env) if env else Path("..", "shared", "data")
 
 
-
-
 @dataclass
 class MeshPart:
     """One UV-mapped surface patch: local uv in [0, 1]^2, physical size of the uv square (metres)."""
@@ -63,7 +61,13 @@ def quad_part(origin: np.ndarray, a: np.ndarray, b: np.ndarray) -> MeshPart:
     uv = np.array([[0, 0], [0, 1], [1, 0], [1, 1]], np.float64)
     vertices = origin + uv[:, :1] * a + uv[:, 1:] * b
     normal = np.cross(a, b) / np.linalg.norm(np.cross(a, b))
-    return MeshPart(vertices, np.tile(normal, (4, 1)), _grid_faces(1, 1), uv, (float(np.linalg.norm(a)), float(np.linalg.norm(b))))
+    return MeshPart(
+        vertices,
+        np.tile(normal, (4, 1)),
+        _grid_faces(1, 1),
+        uv,
+        (float(np.linalg.norm(a)), float(np.linalg.norm(b))),
+    )
 
 
 def _box_parts(size: np.ndarray) -> list[MeshPart]:
@@ -93,7 +97,9 @@ def _revolution_part(r: np.ndarray, z: np.ndarray, segments: int = 72) -> MeshPa
     arc = np.concatenate([[0], np.cumsum(np.hypot(np.diff(r), np.diff(z)))])
     u, v = np.meshgrid(theta / (2 * np.pi), arc / arc[-1], indexing="ij")
     uv = np.stack([u, v], -1).reshape(-1, 2)
-    return MeshPart(vertices, normals, _grid_faces(segments, len(r) - 1), uv, (2 * np.pi * float(r.max()), float(arc[-1])))
+    return MeshPart(
+        vertices, normals, _grid_faces(segments, len(r) - 1), uv, (2 * np.pi * float(r.max()), float(arc[-1]))
+    )
 
 
 def _disc_part(radius: float, z: float, up: bool, segments: int = 72) -> MeshPart:
@@ -144,10 +150,16 @@ def _bottle_parts(rng: np.random.Generator, height: float, max_radius: float) ->
     r = np.interp(t, knots, radii)
     r = np.convolve(np.pad(r, 3, mode="edge"), np.ones(7) / 7, mode="valid")
     z = (t - 0.5) * height
-    return [_revolution_part(r, z), _disc_part(float(r[-1]), height / 2, True), _disc_part(float(r[0]), -height / 2, False)]
+    return [
+        _revolution_part(r, z),
+        _disc_part(float(r[-1]), height / 2, True),
+        _disc_part(float(r[0]), -height / 2, False),
+    ]
 
 
-def _primitive_parts(rng: np.random.Generator, kind: str, lo: float = 0.08, hi: float = 0.30, yaw: bool = False) -> list[MeshPart]:
+def _primitive_parts(
+    rng: np.random.Generator, kind: str, lo: float = 0.08, hi: float = 0.30, yaw: bool = False
+) -> list[MeshPart]:
     """Parts of one primitive whose largest extent lies in [lo, hi] metres, centred at the origin.
 
     Round primitives stand on their axis (z) or lie along x; yaw turns the result randomly about z.
@@ -183,7 +195,9 @@ def _composite_parts(rng: np.random.Generator) -> list[MeshPart]:
         vertices = np.concatenate([p.vertices for p in parts])
         candidates = vertices[rng.integers(len(vertices), size=8)]
         anchor = candidates[np.argmax(candidates[:, 2])] if rng.random() < 0.5 else candidates[0]
-        new = _primitive_parts(rng, str(rng.choice(["box", "cylinder", "sphere", "capsule"])), 0.04, 0.14, yaw=True)
+        new = _primitive_parts(
+            rng, str(rng.choice(["box", "cylinder", "sphere", "capsule"])), 0.04, 0.14, yaw=True
+        )
         nlo, nhi = _bounds(new)
         parts += [p.transformed(np.eye(3), anchor - (nlo + nhi) / 2) for p in new]
     lo, hi = _bounds(parts)
@@ -226,12 +240,17 @@ def _textured_mesh(
     uvs, offset, faces = [], 0, []
     for part, (w, h), (x, y) in zip(parts, sizes, corners):
         tile = make_texture(rng, h, w, photo_prob)
-        atlas[y - pad : y + h + pad, x - pad : x + w + pad] = cv2.copyMakeBorder(tile, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+        atlas[y - pad : y + h + pad, x - pad : x + w + pad] = cv2.copyMakeBorder(
+            tile, pad, pad, pad, pad, cv2.BORDER_REPLICATE
+        )
         # uv (0, 0) is the tile's bottom-left texel corner; image rows grow downwards, texture v upwards
         uvs.append(np.stack([(x + part.uv[:, 0] * w) / aw, 1 - (y + (1 - part.uv[:, 1]) * h) / ah], -1))
         faces.append(part.faces + offset)
         offset += len(part.vertices)
-    vertices, normals = np.concatenate([p.vertices for p in parts]), np.concatenate([p.normals for p in parts])
+    vertices, normals = (
+        np.concatenate([p.vertices for p in parts]),
+        np.concatenate([p.normals for p in parts]),
+    )
     return vertices, np.concatenate(faces), normals, np.concatenate(uvs), Image.fromarray(atlas)
 
 
@@ -258,12 +277,19 @@ class SyntheticObject:
 
 
 def _finish(
-    name: str, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, uv: np.ndarray, image: Image.Image
+    name: str,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    normals: np.ndarray,
+    uv: np.ndarray,
+    image: Image.Image,
 ) -> SyntheticObject:
     """Object with its mesh centred on its bounding box."""
     lo, hi = vertices.min(0), vertices.max(0)
     visual = trimesh.visual.TextureVisuals(uv=uv, image=image)
-    mesh = trimesh.Trimesh(vertices - (lo + hi) / 2, faces, vertex_normals=normals, visual=visual, process=False)
+    mesh = trimesh.Trimesh(
+        vertices - (lo + hi) / 2, faces, vertex_normals=normals, visual=visual, process=False
+    )
     half = (hi - lo) / 2 + BOX_PADDING
     return SyntheticObject(name, mesh, Box3D(-half, half))
 

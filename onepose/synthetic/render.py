@@ -63,7 +63,10 @@ class LightingConfig:
     directional: tuple[int, int] = (1, 2)  # inclusive range of counts
     directional_elevation_deg: tuple[float, float] = (30.0, 80.0)
     point: tuple[int, int] = (0, 2)
-    exposure: tuple[float, float] = (0.8, 1.3)  # irradiance of the floor under the object; 1 shows textures as they are
+    exposure: tuple[float, float] = (
+        0.8,
+        1.3,
+    )  # irradiance of the floor under the object; 1 shows textures as they are
     shadows: bool = True  # object shadows and contact occlusion on the floor
     roughness: tuple[float, float] = (0.35, 0.85)  # of the object's material: lower gives sharper highlights
 
@@ -90,7 +93,9 @@ def _irradiance(lights: list[_Light], points: np.ndarray, normal: np.ndarray) ->
     out = np.zeros(points.shape, np.float32)
     for light in lights:
         if light.direction is not None:
-            out += np.float32(max(0.0, float(normal @ light.direction)) / np.pi) * light.radiance.astype(np.float32)
+            out += np.float32(max(0.0, float(normal @ light.direction)) / np.pi) * light.radiance.astype(
+                np.float32
+            )
         else:
             d = light.position.astype(np.float32) - points
             dist = np.sqrt(np.einsum("...i,...i->...", d, d))
@@ -99,17 +104,23 @@ def _irradiance(lights: list[_Light], points: np.ndarray, normal: np.ndarray) ->
     return out
 
 
-def _random_lights(rng: np.random.Generator, config: LightingConfig, floor: np.ndarray) -> tuple[np.ndarray, list[_Light]]:
+def _random_lights(
+    rng: np.random.Generator, config: LightingConfig, floor: np.ndarray
+) -> tuple[np.ndarray, list[_Light]]:
     """Ambient colour and lights scaled so that the floor point `floor` receives the drawn exposure."""
 
     def tint() -> np.ndarray:  # warm to cool white of random relative strength
         t = rng.uniform(-1, 1)
-        return np.array([1 + 0.12 * t, 1.0, 1 - 0.12 * t]) * rng.uniform(0.95, 1.05, 3) * rng.uniform(0.3, 1.0)
+        return (
+            np.array([1 + 0.12 * t, 1.0, 1 - 0.12 * t]) * rng.uniform(0.95, 1.05, 3) * rng.uniform(0.3, 1.0)
+        )
 
     lights = []
     for _ in range(rng.integers(config.directional[0], config.directional[1] + 1)):
         az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(*config.directional_elevation_deg))
-        lights.append(_Light(tint(), direction=np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])))
+        lights.append(
+            _Light(tint(), direction=np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]))
+        )
     for _ in range(rng.integers(config.point[0], config.point[1] + 1)):
         az, el, dist = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(20, 70)), rng.uniform(0.6, 1.5)
         position = dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
@@ -148,11 +159,15 @@ def _pyrender_mesh(
     if image.shape[1] * 3 % 4:  # OpenGL unpacks texture rows 4-byte aligned: pad RGB rows by going RGBA
         image = np.concatenate([image, np.full(image.shape[:2] + (1,), 255, np.uint8)], -1)
     channels = "RGBA" if image.shape[2] == 4 else "RGB"
-    texture = pyrender.Texture(source=image, source_channels=channels, sampler=pyrender.Sampler(wrapS=wrap, wrapT=wrap))
+    texture = pyrender.Texture(
+        source=image, source_channels=channels, sampler=pyrender.Sampler(wrapS=wrap, wrapT=wrap)
+    )
     material = pyrender.MetallicRoughnessMaterial(
         baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=roughness, alphaMode="OPAQUE"
     )
-    primitive = pyrender.Primitive(positions=vertices, normals=normals, texcoord_0=uv, indices=faces, material=material)
+    primitive = pyrender.Primitive(
+        positions=vertices, normals=normals, texcoord_0=uv, indices=faces, material=material
+    )
     mesh = pyrender.Mesh([primitive])
     mesh._bounds = primitive.bounds  # pyrender 0.1.45 computes Mesh.bounds with np.infty, gone in NumPy 2
     return mesh
@@ -172,15 +187,21 @@ def _object_scene(
     scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=ambient)
     mesh = obj.mesh
     image = np.asarray(mesh.visual.material.image.convert("RGB"))
-    obj_node = scene.add(_pyrender_mesh(mesh.vertices, mesh.vertex_normals, mesh.faces, mesh.visual.uv, image, roughness))
+    obj_node = scene.add(
+        _pyrender_mesh(mesh.vertices, mesh.vertex_normals, mesh.faces, mesh.visual.uv, image, roughness)
+    )
     for k, light in enumerate(lights):
         strength = float(light.radiance.max())
         if light.direction is not None:
             source = pyrender.DirectionalLight(color=light.radiance / strength, intensity=strength)
-            scene.add_node(_light_node_type()(k, light=source, matrix=_light_pose(light.direction, np.zeros(3))))
+            scene.add_node(
+                _light_node_type()(k, light=source, matrix=_light_pose(light.direction, np.zeros(3)))
+            )
         else:
             source = pyrender.PointLight(color=light.radiance / strength, intensity=strength)
-            scene.add_node(_light_node_type()(k, light=source, matrix=_light_pose(light.position, np.zeros(3))))
+            scene.add_node(
+                _light_node_type()(k, light=source, matrix=_light_pose(light.position, np.zeros(3)))
+            )
     return scene, obj_node, scene.add(_pyrender_camera(np.eye(3)))
 
 
@@ -201,7 +222,11 @@ def _light_node_type() -> type:
 
 
 def _floor_loss(
-    obj: SyntheticObject, lights: list[_Light], ambient: np.ndarray, rng: np.random.Generator, res: float = 0.002
+    obj: SyntheticObject,
+    lights: list[_Light],
+    ambient: np.ndarray,
+    rng: np.random.Generator,
+    res: float = 0.002,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Irradiance lost on the floor around the object: its shadows and a contact occlusion under it.
 
@@ -216,7 +241,9 @@ def _floor_loss(
             xy = vertices[:, :2] - height[:, None] * light.direction[:2] / light.direction[2]
             shadows.append((xy, light.direction[2] * light.radiance / np.pi, rng.uniform(0.002, 0.008)))
     lit = ambient + _irradiance(lights, np.array([[0.0, 0.0, floor]]), np.array([0.0, 0.0, 1.0]))[0]
-    shadows.append((vertices[:, :2], 0.5 * lit, 0.3 * float(np.ptp(vertices[:, :2], 0).min()) + 0.01))  # contact
+    shadows.append(
+        (vertices[:, :2], 0.5 * lit, 0.3 * float(np.ptp(vertices[:, :2], 0).min()) + 0.01)
+    )  # contact
     lo = np.min([xy.min(0) - 3 * s for xy, _, s in shadows], 0)
     hi = np.max([xy.max(0) + 3 * s for xy, _, s in shadows], 0)
     size = np.ceil((hi - lo) / res).astype(int) + 1
@@ -291,7 +318,9 @@ def _make_room(
     floor_z = obj.floor_z
     up = np.array([0.0, 0.0, 1.0])
     directional = [light for light in lights if light.direction is not None]
-    quads = [quad_part(np.array([-half, -half, floor_z]), np.array([2 * half, 0, 0]), np.array([0, 2 * half, 0]))]
+    quads = [
+        quad_part(np.array([-half, -half, floor_z]), np.array([2 * half, 0, 0]), np.array([0, 2 * half, 0]))
+    ]
     for k in range(4):  # the wall at x = +half, turned by k quarter turns, facing inwards
         c, s = np.cos(k * np.pi / 2), np.sin(k * np.pi / 2)
         Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
@@ -316,7 +345,9 @@ def _make_room(
         meshes.append(mesh)
     floor_light = ambient + _irradiance(directional, np.zeros((1, 3)), up)[0]
     loss, origin, res = _floor_loss(obj, lights, ambient, rng) if shadows else (None, np.zeros(2), 1.0)
-    return _Room(meshes, floor_z, half, lights, floor_light.astype(np.float32), loss, origin.astype(np.float32), res)
+    return _Room(
+        meshes, floor_z, half, lights, floor_light.astype(np.float32), loss, origin.astype(np.float32), res
+    )
 
 
 def mask_box(mask: np.ndarray) -> np.ndarray:
@@ -358,7 +389,11 @@ def render_sequence(
 
     ambient, lights = _random_lights(scene_rng, lighting, np.array([0.0, 0.0, obj.floor_z]))
     scene, obj_node, camera = _object_scene(obj, ambient, lights, scene_rng.uniform(*lighting.roughness))
-    room = _make_room(scene, scene_rng, obj, ambient, lights, background, lighting.shadows) if background.kind == "room" else None
+    room = (
+        _make_room(scene, scene_rng, obj, ambient, lights, background, lighting.shadows)
+        if background.kind == "room"
+        else None
+    )
 
     names, boxes = [], []
     renderer = pyrender.OffscreenRenderer(width, height)
@@ -368,7 +403,9 @@ def render_sequence(
             scene.set_pose(camera, inverse(T) @ _GL_FROM_CV)
             color = renderer.render(scene, pyrender.RenderFlags.RGBA)[0].astype(np.float32)
             # single-sample pass: exactly the pixels whose centre the object covers
-            mask = renderer.render(scene, pyrender.RenderFlags.SEG, {obj_node: (255, 255, 255)})[0][..., 0] > 127
+            mask = (
+                renderer.render(scene, pyrender.RenderFlags.SEG, {obj_node: (255, 255, 255)})[0][..., 0] > 127
+            )
             if room is not None:  # second pass: the room alone, flat-shaded, then lit on the CPU
                 for mesh in [obj_node.mesh, *room.meshes]:
                     mesh.is_visible = not mesh.is_visible
@@ -377,7 +414,9 @@ def render_sequence(
                     mesh.is_visible = not mesh.is_visible
                 room.shade_floor(back, T, K_i)
             else:
-                back = make_texture(frame_rng, height, width, background.photo_prob, text=frame_rng.random() < 0.3)
+                back = make_texture(
+                    frame_rng, height, width, background.photo_prob, text=frame_rng.random() < 0.3
+                )
             image = color[..., :3] + back * (1 - color[..., 3:] / 255)  # colour is premultiplied by coverage
             sigma = frame_rng.uniform(*sensor.blur_sigma)
             if sigma > 0.05:
@@ -395,11 +434,15 @@ def render_sequence(
 
     write_obj(obj.mesh, out_dir / "mesh" / "model.obj")
     boxes = np.stack(boxes)
-    write_scan_manifest(out_dir, obj.name, obj.box, names, Ks, poses, boxes, mesh="mesh/model.obj", diameter=obj.diameter)
+    write_scan_manifest(
+        out_dir, obj.name, obj.box, names, Ks, poses, boxes, mesh="mesh/model.obj", diameter=obj.diameter
+    )
     return read_scan(out_dir)
 
 
-def render_depth(obj: SyntheticObject, poses: np.ndarray, K: np.ndarray, image_size: tuple[int, int] = (640, 480)) -> np.ndarray:
+def render_depth(
+    obj: SyntheticObject, poses: np.ndarray, K: np.ndarray, image_size: tuple[int, int] = (640, 480)
+) -> np.ndarray:
     """(N, H, W) float32 depth (metres along the optical axis) of the object alone at `poses`; 0 off the object.
 
     Used for visibility: a 3D point is seen by a view when its depth matches the rendered surface.
@@ -430,7 +473,9 @@ def write_obj(mesh: trimesh.Trimesh, path: Path) -> None:
     texture = path.with_suffix(".png")
     image = np.asarray(mesh.visual.material.image.convert("RGB"))
     cv2.imwrite(str(texture), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    path.with_suffix(".mtl").write_text(f"newmtl texture\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {texture.name}\n")
+    path.with_suffix(".mtl").write_text(
+        f"newmtl texture\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {texture.name}\n"
+    )
     f = mesh.faces + 1
     lines = [f"mtllib {path.with_suffix('.mtl').name}", "usemtl texture"]
     lines += [f"v {x:.7g} {y:.7g} {z:.7g}" for x, y, z in mesh.vertices]
@@ -463,8 +508,16 @@ def render_demo(
     reach = max(0.3, 1.9 * obj.diameter)
     scan = orbit_poses(n_scan, reach, (20, 50), rings=2, roll_deg=3, look_jitter=0.01, seed=seed)
     query = orbit_poses(
-        n_query, (0.9 * reach, 1.15 * reach), (25, 45), rings=1, waves=2, azimuth_offset_deg=97.0,
-        elevation_jitter_deg=4, roll_deg=15, look_jitter=0.02, seed=seed + 1,
+        n_query,
+        (0.9 * reach, 1.15 * reach),
+        (25, 45),
+        rings=1,
+        waves=2,
+        azimuth_offset_deg=97.0,
+        elevation_jitter_deg=4,
+        roll_deg=15,
+        look_jitter=0.02,
+        seed=seed + 1,
     )
     render_sequence(out_root / "scan", obj, scan, K, seed=2 * seed)
     render_sequence(out_root / "query", obj, query, K, seed=2 * seed + 1)

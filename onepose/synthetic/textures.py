@@ -33,8 +33,6 @@ _PHOTOS = (
 )
 
 
-
-
 @lru_cache(maxsize=2)
 def photo_paths(surfaces: bool = False) -> tuple[Path, ...]:
     """Sample photos shipped by installed packages (missing packages are skipped): object photos, or
@@ -64,7 +62,9 @@ def _palette(rng: np.random.Generator, n: int) -> np.ndarray:
     return cv2.cvtColor(hsv.astype(np.uint8)[None], cv2.COLOR_HSV2RGB)[0].astype(np.float32)
 
 
-def _noise(rng: np.random.Generator, h: int, w: int, octaves: int = 6, persistence: float = 0.6) -> np.ndarray:
+def _noise(
+    rng: np.random.Generator, h: int, w: int, octaves: int = 6, persistence: float = 0.6
+) -> np.ndarray:
     """Multi-scale value noise in [0, 1], shape (h, w)."""
     out = np.zeros((h, w), np.float32)
     amplitude = 1.0
@@ -94,7 +94,9 @@ def photo_texture(rng: np.random.Generator, h: int, w: int, surfaces: bool = Fal
     cw = ch * aspect
     y0, x0 = rng.uniform(0, ph - ch), rng.uniform(0, pw - cw)
     crop = photo[int(y0) : int(y0 + ch), int(x0) : int(x0 + cw)]
-    image = cv2.resize(crop, (w, h), interpolation=cv2.INTER_AREA if ch > h else cv2.INTER_CUBIC).astype(np.float32)
+    image = cv2.resize(crop, (w, h), interpolation=cv2.INTER_AREA if ch > h else cv2.INTER_CUBIC).astype(
+        np.float32
+    )
     if np.abs(image - image.mean(-1, keepdims=True)).max() < 10:
         hue = rng.uniform(0, 180)
         dark = [hue, rng.uniform(120, 255), rng.uniform(10, 50)]
@@ -116,18 +118,32 @@ def _draw_shapes(rng: np.random.Generator, image: np.ndarray, colors: np.ndarray
         kind = rng.integers(4)
         if kind == 0:
             axes = tuple(int(a) for a in size * rng.uniform(0.3, 1.0, 2))
-            cv2.ellipse(image, tuple(int(c) for c in center), axes, rng.uniform(0, 180), 0, 360, color, thickness, cv2.LINE_AA)
+            cv2.ellipse(
+                image,
+                tuple(int(c) for c in center),
+                axes,
+                rng.uniform(0, 180),
+                0,
+                360,
+                color,
+                thickness,
+                cv2.LINE_AA,
+            )
         elif kind == 1:
             pts = center + rng.normal(0, size, (int(rng.integers(3, 7)), 2))
             cv2.fillPoly(image, [pts.astype(np.int32)], color, cv2.LINE_AA)
         elif kind == 2:
             half = size * rng.uniform(0.3, 1.0, 2)
             p0, p1 = (center - half).astype(int), (center + half).astype(int)
-            cv2.rectangle(image, tuple(int(c) for c in p0), tuple(int(c) for c in p1), color, thickness, cv2.LINE_AA)
+            cv2.rectangle(
+                image, tuple(int(c) for c in p0), tuple(int(c) for c in p1), color, thickness, cv2.LINE_AA
+            )
         else:
             end = center + rng.normal(0, 2 * size, 2)
             thick = max(1, int(size * rng.uniform(0.03, 0.15)))
-            cv2.line(image, tuple(int(c) for c in center), tuple(int(c) for c in end), color, thick, cv2.LINE_AA)
+            cv2.line(
+                image, tuple(int(c) for c in center), tuple(int(c) for c in end), color, thick, cv2.LINE_AA
+            )
 
 
 def procedural_texture(rng: np.random.Generator, h: int, w: int, shapes: bool = True) -> np.ndarray:
@@ -155,12 +171,16 @@ def _draw_text(rng: np.random.Generator, image: np.ndarray, colors: np.ndarray, 
         scale = np.exp(rng.uniform(np.log(0.02), np.log(0.12))) * min(h, w) / 22
         thickness = max(1, int(scale * rng.uniform(1, 3)))
         org = (int(rng.uniform(-0.1, 0.9) * w), int(rng.uniform(0.05, 1.0) * h))
-        cv2.putText(canvas, word, org, font, scale, colors[rng.integers(len(colors))].tolist(), thickness, cv2.LINE_AA)
+        cv2.putText(
+            canvas, word, org, font, scale, colors[rng.integers(len(colors))].tolist(), thickness, cv2.LINE_AA
+        )
     if canvas is not image:
         image[:] = np.rot90(canvas, -1)
 
 
-def make_texture(rng: np.random.Generator, h: int, w: int, photo_prob: float = 0.5, text: bool = True) -> np.ndarray:
+def make_texture(
+    rng: np.random.Generator, h: int, w: int, photo_prob: float = 0.5, text: bool = True
+) -> np.ndarray:
     """Well-textured RGB uint8 image (h, w): a photo crop or a procedural pattern, with shapes and text on top."""
     h, w = max(int(h), 16), max(int(w), 16)
     colors = _palette(rng, 5)

@@ -75,7 +75,9 @@ def motion_blur(image: np.ndarray, motion_px: np.ndarray) -> np.ndarray:
     kernel = np.zeros((size, size), np.float32)
     c = size // 2
     d = motion_px / 2
-    cv2.line(kernel, (round(c - d[0]), round(c - d[1])), (round(c + d[0]), round(c + d[1])), 1.0, 1, cv2.LINE_AA)
+    cv2.line(
+        kernel, (round(c - d[0]), round(c - d[1])), (round(c + d[0]), round(c + d[1])), 1.0, 1, cv2.LINE_AA
+    )
     return cv2.filter2D(image, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REFLECT)
 
 
@@ -87,7 +89,9 @@ def occlusion_cover(i: int, start: int, stop: int) -> float:
     return float(min(1.0, (i - start + 1) / ramp, (stop - i) / ramp))
 
 
-def render_video(out_dir: Path | str, obj: SyntheticObject, config: VideoConfig = VideoConfig(), seed: int = 0) -> PosedSequence:
+def render_video(
+    out_dir: Path | str, obj: SyntheticObject, config: VideoConfig = VideoConfig(), seed: int = 0
+) -> PosedSequence:
     """Render an ordered hand-held video of `obj` into a scan folder (+ video.json with its events)."""
     out_dir = Path(out_dir)
     n = config.frames
@@ -104,7 +108,11 @@ def render_video(out_dir: Path | str, obj: SyntheticObject, config: VideoConfig 
         image = cv2.cvtColor(cv2.imread(str(seq.image_paths[i])), cv2.COLOR_BGR2RGB)
         # image motion over the exposure, centred on the frame; none across the cut
         neighbours = [j for j in (i - 1, i + 1) if 0 <= j < n and (cut is None or (j < cut) == (i < cut))]
-        motion = np.mean([(centre[i] - centre[j]) * (1 if j < i else -1) for j in neighbours], 0) if neighbours else np.zeros(2)
+        motion = (
+            np.mean([(centre[i] - centre[j]) * (1 if j < i else -1) for j in neighbours], 0)
+            if neighbours
+            else np.zeros(2)
+        )
         image = motion_blur(image, config.shutter * motion)
         share = occlusion_cover(i, *occ)
         if share > 0:  # a rectangle 1.4x the object's box slides in from the left
@@ -118,7 +126,13 @@ def render_video(out_dir: Path | str, obj: SyntheticObject, config: VideoConfig 
         cv2.imwrite(str(seq.image_paths[i]), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
         blur_px.append(float(np.linalg.norm(config.shutter * motion)))
         cover.append(share)
-    events = {"config": asdict(config), "cut": cut, "occlusion": list(occ), "occluded_share": cover, "blur_px": blur_px}
+    events = {
+        "config": asdict(config),
+        "cut": cut,
+        "occlusion": list(occ),
+        "occluded_share": cover,
+        "blur_px": blur_px,
+    }
     (out_dir / "video.json").write_text(json.dumps(events, indent=1))
     return read_scan(out_dir)
 
@@ -128,12 +142,21 @@ def read_video_events(seq_dir: Path | str) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def render_video_case(out_root: Path | str, kind: str, seed: int = 0, config: VideoConfig = VideoConfig(), n_scan: int = 60) -> tuple[Path, Path]:
+def render_video_case(
+    out_root: Path | str, kind: str, seed: int = 0, config: VideoConfig = VideoConfig(), n_scan: int = 60
+) -> tuple[Path, Path]:
     """A mapping scan (out_root/scan, two rings as in render_demo) and a video (out_root/video) of one object."""
     out_root = Path(out_root)
     obj = make_object(kind, seed)
     reach = max(0.3, 1.9 * obj.diameter)
     scan = orbit_poses(n_scan, reach, (20, 50), rings=2, roll_deg=3, look_jitter=0.01, seed=seed)
-    render_sequence(out_root / "scan", obj, scan, camera_matrix(config.image_size, config.fov_deg), config.image_size, seed=2 * seed)
+    render_sequence(
+        out_root / "scan",
+        obj,
+        scan,
+        camera_matrix(config.image_size, config.fov_deg),
+        config.image_size,
+        seed=2 * seed,
+    )
     render_video(out_root / "video", obj, config, seed=2 * seed + 1)
     return out_root / "scan", out_root / "video"

@@ -95,7 +95,9 @@ class TrackedPoints:
 
     @staticmethod
     def empty() -> TrackedPoints:
-        return TrackedPoints(np.zeros((0, 2), np.float32), np.zeros(0, np.int64), np.zeros((0, 2), np.float32))
+        return TrackedPoints(
+            np.zeros((0, 2), np.float32), np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
+        )
 
     def select(self, keep: np.ndarray) -> TrackedPoints:
         return TrackedPoints(self.uv[keep], self.point_ids[keep], self.origin_uv[keep])
@@ -106,7 +108,9 @@ class TrackedPoints:
 
 def pose_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """(rotation degrees, translation metres) between two object-to-camera poses."""
-    return geometry.rotation_angle_deg(T_a[:3, :3], T_b[:3, :3]), float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
+    return geometry.rotation_angle_deg(T_a[:3, :3], T_b[:3, :3]), float(
+        np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])
+    )
 
 
 class Tracker:
@@ -120,17 +124,22 @@ class Tracker:
         self.corners = bundle.box.corners()
         self.diameter = float(np.linalg.norm(bundle.box.max - bundle.box.min))
         self.flow_params = {
-            "winSize": (config.lk_window, config.lk_window), "maxLevel": config.lk_levels,
+            "winSize": (config.lk_window, config.lk_window),
+            "maxLevel": config.lk_levels,
             "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03),
         }
-        self.track_pnp = PnPConfig(threshold_px=config.pnp_threshold_px, max_iterations=1000, min_inliers=config.min_track_inliers)
+        self.track_pnp = PnPConfig(
+            threshold_px=config.pnp_threshold_px, max_iterations=1000, min_inliers=config.min_track_inliers
+        )
         self.reset()
 
     def reset(self) -> None:
         """Forget the stream: the next frame starts from the estimator."""
         self.T_cam_obj: np.ndarray | None = None  # of the last frame with a pose
         self.frames_without_pose = 0  # since that frame
-        self.velocity: np.ndarray | None = None  # T_t @ inv(T_t-1) of the last two consecutive frames of the track
+        self.velocity: np.ndarray | None = (
+            None  # T_t @ inv(T_t-1) of the last two consecutive frames of the track
+        )
         self.last_box: np.ndarray | None = None
         self._new_track()
 
@@ -145,7 +154,11 @@ class Tracker:
         """Constant-velocity prediction for this frame; None without a motion (no two consecutive poses in this
         track: after an unfollowable jump, e.g. LM-O's ~27 deg between frames, the last pose's box finds the
         object less often than the detector) or when the last pose is too old to say where the object is."""
-        if self.T_cam_obj is None or self.velocity is None or self.frames_without_pose > self.config.max_prediction_frames:
+        if (
+            self.T_cam_obj is None
+            or self.velocity is None
+            or self.frames_without_pose > self.config.max_prediction_frames
+        ):
             return None
         return np.linalg.matrix_power(self.velocity, self.frames_without_pose + 1) @ self.T_cam_obj
 
@@ -164,7 +177,12 @@ class Tracker:
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
         state, num_inliers, detection = "lost", 0, None
         last_pose = self.T_cam_obj
-        if self.T_cam_obj is not None and self.frames_without_pose == 0 and self.prev_gray is not None and len(self.points):
+        if (
+            self.T_cam_obj is not None
+            and self.frames_without_pose == 0
+            and self.prev_gray is not None
+            and len(self.points)
+        ):
             T, num_inliers = self._track(gray, K, timings)
             if T is not None:
                 self.T_cam_obj, state = T, "tracked"
@@ -182,10 +200,20 @@ class Tracker:
             state, num_inliers, detection = self._reinitialise(image, gray, K, box2d, timings)
         self._update_motion(last_pose, state, reinitialised)
         self.prev_gray = gray
-        box = geometry.box_from_projection(K, self.T_cam_obj, self.corners) if state != "lost" else self.last_box
+        box = (
+            geometry.box_from_projection(K, self.T_cam_obj, self.corners)
+            if state != "lost"
+            else self.last_box
+        )
         timings["total"] = (time.perf_counter() - t0) * 1000
         return TrackResult(
-            self.T_cam_obj if state != "lost" else None, state, box, num_inliers, timings, detection, len(self.online_xyz)
+            self.T_cam_obj if state != "lost" else None,
+            state,
+            box,
+            num_inliers,
+            timings,
+            detection,
+            len(self.online_xyz),
         )
 
     def _update_motion(self, last_pose: np.ndarray | None, state: str, reinitialised: bool) -> None:
@@ -193,7 +221,9 @@ class Tracker:
             self.frames_without_pose += 1
             return
         # a velocity only from consecutive frames of one track: a re-initialisation may follow a cut
-        self.velocity = None if reinitialised or last_pose is None else self.T_cam_obj @ np.linalg.inv(last_pose)
+        self.velocity = (
+            None if reinitialised or last_pose is None else self.T_cam_obj @ np.linalg.inv(last_pose)
+        )
         self.frames_without_pose = 0
 
     # ------------------------------------------------------------------------------------------
@@ -204,15 +234,23 @@ class Tracker:
         t0 = time.perf_counter()
         p0 = self.points.uv.reshape(-1, 1, 2)
         guess = self._predicted_uv(K)
-        flow = {"nextPts": None} if guess is None else {"nextPts": guess.reshape(-1, 1, 2), "flags": cv2.OPTFLOW_USE_INITIAL_FLOW}
+        flow = (
+            {"nextPts": None}
+            if guess is None
+            else {"nextPts": guess.reshape(-1, 1, 2), "flags": cv2.OPTFLOW_USE_INITIAL_FLOW}
+        )
         p1, status, _ = cv2.calcOpticalFlowPyrLK(self.prev_gray, gray, p0, **flow, **self.flow_params)
         back, status_back, _ = cv2.calcOpticalFlowPyrLK(gray, self.prev_gray, p1, None, **self.flow_params)
         p1, back = p1.reshape(-1, 2), back.reshape(-1, 2)
         h, w = gray.shape
         good = (
-            (status.ravel() == 1) & (status_back.ravel() == 1)
+            (status.ravel() == 1)
+            & (status_back.ravel() == 1)
             & (np.linalg.norm(back - self.points.uv, axis=1) < self.config.max_flow_error_px)
-            & (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] <= h - 1)
+            & (p1[:, 0] >= 0)
+            & (p1[:, 1] >= 0)
+            & (p1[:, 0] <= w - 1)
+            & (p1[:, 1] <= h - 1)
         )
         timings["flow"] = (time.perf_counter() - t0) * 1000
         points = self.points.select(good)
@@ -244,20 +282,28 @@ class Tracker:
         c = self.config
         if result.T_cam_obj is None or result.num_inliers < c.min_track_inliers:
             return False
-        if result.num_inliers < c.min_inlier_ratio * num_known or result.reprojection_error > c.max_reprojection_px:
+        if (
+            result.num_inliers < c.min_inlier_ratio * num_known
+            or result.reprojection_error > c.max_reprojection_px
+        ):
             return False
         rot, trans = pose_change(result.T_cam_obj, self.T_cam_obj)
         return rot <= c.max_jump_deg and trans <= c.max_jump_diameters * self.diameter
 
     def _agrees(self, T_estimate: np.ndarray, T_tracked: np.ndarray) -> bool:
         rot, trans = pose_change(T_estimate, T_tracked)
-        return rot <= self.config.max_keyframe_jump_deg and trans <= self.config.max_keyframe_jump_diameters * self.diameter
+        return (
+            rot <= self.config.max_keyframe_jump_deg
+            and trans <= self.config.max_keyframe_jump_diameters * self.diameter
+        )
 
     # ------------------------------------------------------------------------------------------
     # estimator keyframes
     # ------------------------------------------------------------------------------------------
 
-    def _estimate(self, image: np.ndarray, K: np.ndarray, box: np.ndarray, timings: dict) -> LocalizationResult | None:
+    def _estimate(
+        self, image: np.ndarray, K: np.ndarray, box: np.ndarray, timings: dict
+    ) -> LocalizationResult | None:
         result = self.localizer(image, K, box)
         for stage in ("crop", "features", "matching", "pnp"):
             timings[stage] = timings.get(stage, 0.0) + result.timings_ms[stage]
@@ -267,7 +313,9 @@ class Tracker:
             return None
         return result
 
-    def _reinitialise(self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, box2d: np.ndarray | None, timings: dict):
+    def _reinitialise(
+        self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, box2d: np.ndarray | None, timings: dict
+    ):
         """A fresh track from the estimator: the client's box, else the predicted pose's box, else a detection."""
         prediction = self.predicted_pose()
         self._new_track()
@@ -287,7 +335,9 @@ class Tracker:
         self.T_cam_obj = estimate.T_cam_obj
         return "estimated", self._add_keyframe(gray, K, estimate, timings), detection
 
-    def _add_keyframe(self, gray: np.ndarray, K: np.ndarray, estimate: LocalizationResult, timings: dict) -> int:
+    def _add_keyframe(
+        self, gray: np.ndarray, K: np.ndarray, estimate: LocalizationResult, timings: dict
+    ) -> int:
         """Merge the estimate's inliers with the tracked points, triangulate, adjust the window, seed corners."""
         t0 = time.perf_counter()
         inliers = estimate.inliers
@@ -296,7 +346,13 @@ class Tracker:
         tracked = self.points
         # tracked points keep their identity unless the estimator re-found the same 3D point
         known = (tracked.point_ids >= 0) & ~np.isin(tracked.point_ids, ids)
-        keyframe = Keyframe(estimate.T_cam_obj.copy(), K.copy(), gray.shape[::-1], [uv, tracked.uv[known]], [ids, tracked.point_ids[known]])
+        keyframe = Keyframe(
+            estimate.T_cam_obj.copy(),
+            K.copy(),
+            gray.shape[::-1],
+            [uv, tracked.uv[known]],
+            [ids, tracked.point_ids[known]],
+        )
         self.keyframes.append(keyframe)
         new_uv, new_ids = self._triangulate(tracked.select(tracked.point_ids < 0), keyframe)
         if len(self.keyframes) >= 2:
@@ -336,7 +392,9 @@ class Tracker:
             return empty
         previous = self.keyframes[-2]
         P0, P1 = previous.K @ previous.T_cam_obj[:3], keyframe.K @ keyframe.T_cam_obj[:3]
-        X = cv2.triangulatePoints(P0, P1, candidates.origin_uv.T.astype(np.float64), candidates.uv.T.astype(np.float64))
+        X = cv2.triangulatePoints(
+            P0, P1, candidates.origin_uv.T.astype(np.float64), candidates.uv.T.astype(np.float64)
+        )
         X = (X[:3] / X[3]).T
         ok = np.isfinite(X).all(1) & self.bundle.box.contains(X)
         for kf, uv in ((previous, candidates.origin_uv), (keyframe, candidates.uv)):
@@ -344,7 +402,9 @@ class Tracker:
             ok &= (depth > 0) & (np.linalg.norm(proj - uv, axis=1) < self.config.max_triangulation_px)
         rays0 = X - geometry.camera_center(previous.T_cam_obj)
         rays1 = X - geometry.camera_center(keyframe.T_cam_obj)
-        cos = np.sum(rays0 * rays1, 1) / np.maximum(np.linalg.norm(rays0, axis=1) * np.linalg.norm(rays1, axis=1), 1e-12)
+        cos = np.sum(rays0 * rays1, 1) / np.maximum(
+            np.linalg.norm(rays0, axis=1) * np.linalg.norm(rays1, axis=1), 1e-12
+        )
         ok &= cos < np.cos(np.radians(self.config.min_parallax_deg))
         if not ok.any():
             return empty
@@ -365,11 +425,19 @@ class Tracker:
         for image_id, kf in enumerate(self.keyframes, start=1):
             (w, h), K = kf.image_size, kf.K
             rec.add_camera_with_trivial_rig(
-                pycolmap.Camera(model="PINHOLE", width=w, height=h, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera_id=image_id)
+                pycolmap.Camera(
+                    model="PINHOLE",
+                    width=w,
+                    height=h,
+                    params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+                    camera_id=image_id,
+                )
             )
             uv, ids = np.concatenate(kf.uv).astype(np.float64), np.concatenate(kf.point_ids)
             image = pycolmap.Image(name=str(image_id), keypoints=uv, camera_id=image_id, image_id=image_id)
-            rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(kf.T_cam_obj[:3, :3]), kf.T_cam_obj[:3, 3]))
+            rec.add_image_with_trivial_frame(
+                image, pycolmap.Rigid3d(pycolmap.Rotation3d(kf.T_cam_obj[:3, :3]), kf.T_cam_obj[:3, 3])
+            )
             config.add_image(image_id)
             config.set_constant_cam_intrinsics(image_id)
             for k, pid in enumerate(ids.tolist()):

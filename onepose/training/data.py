@@ -40,17 +40,27 @@ class TrainingDataConfig:
     n_query: int = 12  # queries are cheap next to mapping: more samples per mapped object
     image_size: tuple[int, int] = (640, 480)
     # NN-matched mapping: measured better than LighterGlue-built maps on LM-O avg-nn, and 2x faster
-    mapping: MappingConfig = field(default_factory=lambda: MappingConfig(pair_matcher=PairMatcherConfig("nn")))
-    query_distance: tuple[float, float] = (0.75, 1.6)  # relative to the scan's: scale change between scan and query
+    mapping: MappingConfig = field(
+        default_factory=lambda: MappingConfig(pair_matcher=PairMatcherConfig("nn"))
+    )
+    query_distance: tuple[float, float] = (
+        0.75,
+        1.6,
+    )  # relative to the scan's: scale change between scan and query
     query_roll_deg: float = 25.0
     query_blur_sigma: tuple[float, float] = (0.0, 1.5)
-    box_scale: tuple[float, float] = (0.95, 1.3)  # query crops from a jittered box, as a detector or tracker gives
+    box_scale: tuple[float, float] = (
+        0.95,
+        1.3,
+    )  # query crops from a jittered box, as a detector or tracker gives
     box_shift: float = 0.08  # fraction of the box side
     match_radius_px: float = 3.0  # crop pixels
     depth_tolerance: float = 0.015  # relative to depth: a point farther behind the rendered surface is hidden
 
 
-def visible_points(points3d: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, depth: np.ndarray, tolerance: float) -> np.ndarray:
+def visible_points(
+    points3d: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, depth: np.ndarray, tolerance: float
+) -> np.ndarray:
     """Boolean (P,): the point projects inside `depth` (a rendered depth map) onto the surface it lies on."""
     uv, z = geometry.project(K, T_cam_obj, points3d)
     h, w = depth.shape
@@ -63,7 +73,9 @@ def visible_points(points3d: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, d
     return visible
 
 
-def assign_ground_truth(keypoints: np.ndarray, projections: np.ndarray, visible: np.ndarray, radius: float) -> np.ndarray:
+def assign_ground_truth(
+    keypoints: np.ndarray, projections: np.ndarray, visible: np.ndarray, radius: float
+) -> np.ndarray:
     """(N,) point index per keypoint, or -1: mutual nearest keypoint/visible-projection pairs within `radius`."""
     assignment = np.full(len(keypoints), -1, np.int64)
     candidates = np.flatnonzero(visible)
@@ -95,20 +107,42 @@ def render_object_scans(seed: int, work_dir: Path, config: TrainingDataConfig, k
     K = camera_matrix(config.image_size, rng.uniform(50, 70))
     reach = max(0.3, rng.uniform(1.6, 2.2) * obj.diameter)
     lo = rng.uniform(5, 30)
-    scan_poses = orbit_poses(config.n_scan, reach, (lo, lo + rng.uniform(20, 40)), rings=2, roll_deg=3, look_jitter=0.01, seed=seed)
+    scan_poses = orbit_poses(
+        config.n_scan, reach, (lo, lo + rng.uniform(20, 40)), rings=2, roll_deg=3, look_jitter=0.01, seed=seed
+    )
     query_poses = orbit_poses(
-        config.n_query, (config.query_distance[0] * reach, config.query_distance[1] * reach), (lo - 5, lo + 45), rings=1,
-        waves=rng.uniform(1, 3), azimuth_offset_deg=rng.uniform(0, 360), elevation_jitter_deg=5,
-        roll_deg=config.query_roll_deg, look_jitter=0.03 * obj.diameter, seed=seed + 1,
+        config.n_query,
+        (config.query_distance[0] * reach, config.query_distance[1] * reach),
+        (lo - 5, lo + 45),
+        rings=1,
+        waves=rng.uniform(1, 3),
+        azimuth_offset_deg=rng.uniform(0, 360),
+        elevation_jitter_deg=5,
+        roll_deg=config.query_roll_deg,
+        look_jitter=0.03 * obj.diameter,
+        seed=seed + 1,
     )
     backgrounds = [BackgroundConfig(kind=k) for k in rng.choice(["room", "image"], 2)]
-    scan = render_sequence(work_dir / "scan", obj, scan_poses, K, config.image_size, backgrounds[0], seed=2 * seed)
+    scan = render_sequence(
+        work_dir / "scan", obj, scan_poses, K, config.image_size, backgrounds[0], seed=2 * seed
+    )
     sensor = SensorConfig(blur_sigma=config.query_blur_sigma, noise_std=rng.uniform(1, 4))
-    query = render_sequence(work_dir / "query", obj, query_poses, K, config.image_size, backgrounds[1], sensor=sensor, seed=2 * seed + 1)
+    query = render_sequence(
+        work_dir / "query",
+        obj,
+        query_poses,
+        K,
+        config.image_size,
+        backgrounds[1],
+        sensor=sensor,
+        seed=2 * seed + 1,
+    )
     return obj, scan, query
 
 
-def make_training_object(seed: int, work_dir: Path, config: TrainingDataConfig = TrainingDataConfig(), kind: str | None = None) -> dict[str, np.ndarray]:
+def make_training_object(
+    seed: int, work_dir: Path, config: TrainingDataConfig = TrainingDataConfig(), kind: str | None = None
+) -> dict[str, np.ndarray]:
     """Arrays of one training object (see the module docstring)."""
     obj, scan, query = render_object_scans(seed, work_dir, config, kind)
     bundle = build_bundle(scan, config.mapping)
@@ -121,9 +155,13 @@ def make_training_object(seed: int, work_dir: Path, config: TrainingDataConfig =
         box = jittered_box(object_crop_box(query.K[i], query.T_cam_obj[i], query.box), rng, config)
         crop, K_crop, _ = geometry.crop(query.load_image(i), query.K[i], box, size)
         features = extractor(crop)
-        visible = visible_points(bundle.points3d, query.K[i], query.T_cam_obj[i], depths[i], config.depth_tolerance)
+        visible = visible_points(
+            bundle.points3d, query.K[i], query.T_cam_obj[i], depths[i], config.depth_tolerance
+        )
         projections, _ = geometry.project(K_crop, query.T_cam_obj[i], bundle.points3d)
-        assignments.append(assign_ground_truth(features.keypoints, projections, visible, config.match_radius_px))
+        assignments.append(
+            assign_ground_truth(features.keypoints, projections, visible, config.match_radius_px)
+        )
         keypoints.append(features.keypoints)
         descriptors.append(features.descriptors)
         Ks.append(K_crop)
@@ -144,7 +182,14 @@ def make_training_object(seed: int, work_dir: Path, config: TrainingDataConfig =
     }
 
 
-def generate(out_dir: Path | str, split: str, count: int, config: TrainingDataConfig = TrainingDataConfig(), shard: tuple[int, int] = (0, 1), keep_images: bool = False) -> list[Path]:
+def generate(
+    out_dir: Path | str,
+    split: str,
+    count: int,
+    config: TrainingDataConfig = TrainingDataConfig(),
+    shard: tuple[int, int] = (0, 1),
+    keep_images: bool = False,
+) -> list[Path]:
     """Write out_dir/split/NNNNNN.npz for objects [0, count) of the split (this shard's share); resumable."""
     out = Path(out_dir) / split
     out.mkdir(parents=True, exist_ok=True)
@@ -172,12 +217,16 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--split", choices=sorted(SPLIT_SEEDS), default="train")
     p.add_argument("--count", type=int, required=True)
-    p.add_argument("--shard", default="0/1", help="i/n: objects i, i+n, ... (run shards in parallel processes)")
+    p.add_argument(
+        "--shard", default="0/1", help="i/n: objects i, i+n, ... (run shards in parallel processes)"
+    )
     p.add_argument("--n-query", type=int, default=TrainingDataConfig.n_query, help="query views per object")
     p.add_argument("--keep-images", action="store_true", help="keep the rendered scan/query folders")
     args = p.parse_args()
     i, n = (int(v) for v in args.shard.split("/"))
-    generate(args.out, args.split, args.count, TrainingDataConfig(n_query=args.n_query), (i, n), args.keep_images)
+    generate(
+        args.out, args.split, args.count, TrainingDataConfig(n_query=args.n_query), (i, n), args.keep_images
+    )
 
 
 if __name__ == "__main__":

@@ -60,17 +60,28 @@ class TrainingObjects:
     def __init__(self, folder: Path):
         paths = sorted(Path(folder).glob("[0-9]*[0-9].npz"))
         if not paths:
-            raise FileNotFoundError(f"{folder}: no training objects (*.npz); generate them with python -m onepose.training.data")
+            raise FileNotFoundError(
+                f"{folder}: no training objects (*.npz); generate them with python -m onepose.training.data"
+            )
         self.objects = []
         for path in paths:
             with np.load(path, allow_pickle=False) as f:
                 self.objects.append({k: f[k] for k in f.files})
-        self.queries = [(o, q) for o, obj in enumerate(self.objects) for q in range(len(obj["query_offsets"]) - 1)]
+        self.queries = [
+            (o, q) for o, obj in enumerate(self.objects) for q in range(len(obj["query_offsets"]) - 1)
+        ]
 
     def __len__(self) -> int:
         return len(self.queries)
 
-    def sample(self, index: int, num_leaves: int, rng: np.random.Generator | None, max_keypoints: int | None = None, max_points: int | None = None) -> Sample:
+    def sample(
+        self,
+        index: int,
+        num_leaves: int,
+        rng: np.random.Generator | None,
+        max_keypoints: int | None = None,
+        max_points: int | None = None,
+    ) -> Sample:
         """Query `index` against its object's points; rng None: every keypoint and point, deterministic leaves."""
         o, q = self.queries[index]
         obj = self.objects[o]
@@ -91,7 +102,9 @@ class TrainingObjects:
         return Sample(desc, points, leaves, leaf_mask, assignment)
 
 
-def focal_loss(confidence: torch.Tensor, assignment: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
+def focal_loss(
+    confidence: torch.Tensor, assignment: torch.Tensor, alpha: float, gamma: float
+) -> torch.Tensor:
     """Focal loss on a (N, M) dual-softmax confidence matrix: GT pairs are positives, every other entry a negative."""
     c = confidence.clamp(1e-6, 1 - 1e-6)
     rows = torch.nonzero(assignment >= 0).squeeze(1)
@@ -143,7 +156,11 @@ def validate(model: GATs, data: TrainingObjects, device: torch.device) -> dict:
     model.train()
     by_threshold = {t: precision_recall(np.array(c)) for t, c in counts.items()}
     best = max(VAL_THRESHOLDS, key=lambda t: by_threshold[t]["f1"])
-    return {**by_threshold[best], "threshold": best, "by_threshold": {str(t): v for t, v in by_threshold.items()}}
+    return {
+        **by_threshold[best],
+        "threshold": best,
+        "by_threshold": {str(t): v for t, v in by_threshold.items()},
+    }
 
 
 def avg_nn_quality(data: TrainingObjects) -> dict[str, float]:
@@ -175,8 +192,14 @@ def train(train_dir: Path, val_dir: Path, out_dir: Path, config: TrainConfig, de
     baseline = avg_nn_quality(val_data)
     initial = validate(model, val_data, device) if start == 0 else None  # the identity initialisation
     info = {
-        "config": asdict(config), "train_objects": len(train_data.objects), "train_queries": len(train_data),
-        "val_objects": len(val_data.objects), "val_queries": len(val_data), "val_avg_nn": baseline, "val_initial": initial, "device": str(device),
+        "config": asdict(config),
+        "train_objects": len(train_data.objects),
+        "train_queries": len(train_data),
+        "val_objects": len(val_data.objects),
+        "val_queries": len(val_data),
+        "val_avg_nn": baseline,
+        "val_initial": initial,
+        "device": str(device),
     }
     (out_dir / "info.json").write_text(json.dumps(info, indent=1))
     log = (out_dir / "log.jsonl").open("a")
@@ -186,24 +209,53 @@ def train(train_dir: Path, val_dir: Path, out_dir: Path, config: TrainConfig, de
     for step in bar:
         losses = []
         for _ in range(config.batch_size):
-            sample = train_data.sample(int(rng.integers(len(train_data))), config.model.num_leaves, rng, config.max_keypoints, config.max_points)
+            sample = train_data.sample(
+                int(rng.integers(len(train_data))),
+                config.model.num_leaves,
+                rng,
+                config.max_keypoints,
+                config.max_points,
+            )
             confidence = model(*to_tensors(sample, device))[0]
-            loss = focal_loss(confidence, torch.from_numpy(sample.assignment).to(device), config.focal_alpha, config.focal_gamma)
+            loss = focal_loss(
+                confidence,
+                torch.from_numpy(sample.assignment).to(device),
+                config.focal_alpha,
+                config.focal_gamma,
+            )
             (loss / config.batch_size).backward()
             losses.append(loss.item())
         torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
         optimizer.step()
         optimizer.zero_grad()
         schedule.step()
-        record = {"step": step + 1, "loss": float(np.mean(losses)), "lr": schedule.get_last_lr()[0], "seconds": time.perf_counter() - t0}
+        record = {
+            "step": step + 1,
+            "loss": float(np.mean(losses)),
+            "lr": schedule.get_last_lr()[0],
+            "seconds": time.perf_counter() - t0,
+        }
         bar.set_postfix(loss=f"{record['loss']:.4f}")
         if (step + 1) % config.val_every == 0 or step + 1 == config.steps:
             record["val"] = validate(model, val_data, device)
             if record["val"]["f1"] > best["f1"]:
                 best = {**record["val"], "step": step + 1}
                 model.config = replace(model.config, match_threshold=record["val"]["threshold"])
-                save_model(model, out_dir / "best.safetensors", {"step": step + 1, "val": record["val"], "train_seconds": record["seconds"]})
-            torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(), "step": step + 1, "best_f1": best["f1"]}, checkpoint)
+                save_model(
+                    model,
+                    out_dir / "best.safetensors",
+                    {"step": step + 1, "val": record["val"], "train_seconds": record["seconds"]},
+                )
+            torch.save(
+                {
+                    "model": model.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "schedule": schedule.state_dict(),
+                    "step": step + 1,
+                    "best_f1": best["f1"],
+                },
+                checkpoint,
+            )
         log.write(json.dumps(record) + "\n")
         log.flush()
     info.update({"best": best, "train_seconds": time.perf_counter() - t0})
@@ -213,7 +265,12 @@ def train(train_dir: Path, val_dir: Path, out_dir: Path, config: TrainConfig, de
 
 def main() -> None:
     p = argparse.ArgumentParser(description="Train the GATs 2D-3D matcher on synthetic objects")
-    p.add_argument("--data", type=Path, required=True, help="folder with train/ and val/ from python -m onepose.training.data")
+    p.add_argument(
+        "--data",
+        type=Path,
+        required=True,
+        help="folder with train/ and val/ from python -m onepose.training.data",
+    )
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--steps", type=int, default=TrainConfig.steps)
     p.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
@@ -221,7 +278,9 @@ def main() -> None:
     p.add_argument("--val-every", type=int, default=TrainConfig.val_every)
     p.add_argument("--model-dim", type=int, default=GATsConfig.model_dim)
     p.add_argument("--stages", type=int, default=GATsConfig.num_stages)
-    p.add_argument("--no-aggregation", action="store_true", help="ablation: mean descriptors + self/cross layers only")
+    p.add_argument(
+        "--no-aggregation", action="store_true", help="ablation: mean descriptors + self/cross layers only"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -229,9 +288,22 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     model = GATsConfig(model_dim=args.model_dim, num_stages=args.stages, aggregation=not args.no_aggregation)
-    config = replace(TrainConfig(), model=model, steps=args.steps, batch_size=args.batch_size, lr_decay_every=args.lr_decay_every, val_every=args.val_every, seed=args.seed)
+    config = replace(
+        TrainConfig(),
+        model=model,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr_decay_every=args.lr_decay_every,
+        val_every=args.val_every,
+        seed=args.seed,
+    )
     info = train(args.data / "train", args.data / "val", args.out, config, torch.device(args.device))
-    print(json.dumps({"best": info["best"], "val_avg_nn": info["val_avg_nn"], "train_seconds": info["train_seconds"]}, indent=1))
+    print(
+        json.dumps(
+            {"best": info["best"], "val_avg_nn": info["val_avg_nn"], "train_seconds": info["train_seconds"]},
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

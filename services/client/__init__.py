@@ -10,4 +10,12 @@ from .client import (
 )
 from .loadtest import loadtest
 
-__all__ = ["OnePoseClient", "encode_image", "loadtest", "make_frame", "pose_matrix", "read_sequence_dir", "sequence_frames"]
+__all__ = [
+    "OnePoseClient",
+    "encode_image",
+    "loadtest",
+    "make_frame",
+    "pose_matrix",
+    "read_sequence_dir",
+    "sequence_frames",
+]

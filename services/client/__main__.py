@@ -28,7 +28,12 @@ from .client import (
 from .loadtest import loadtest
 
 # auto: the frame's box when sent, else the tracked pose's box, else the server's detector; detect: never a frame box
-BOX_SOURCES = {"auto": pb.BOX_SOURCE_UNSPECIFIED, "frame": pb.BOX_SOURCE_FRAME, "full": pb.BOX_SOURCE_FULL, "detect": pb.BOX_SOURCE_DETECT}
+BOX_SOURCES = {
+    "auto": pb.BOX_SOURCE_UNSPECIFIED,
+    "frame": pb.BOX_SOURCE_FRAME,
+    "full": pb.BOX_SOURCE_FULL,
+    "detect": pb.BOX_SOURCE_DETECT,
+}
 
 
 def load_sequence(args: argparse.Namespace):
@@ -46,7 +51,10 @@ def video_frames(path: Path, K: np.ndarray):
         ok, bgr = capture.read()
         if not ok:
             return
-        yield make_frame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), K, f"{n:06d}"), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        yield (
+            make_frame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), K, f"{n:06d}"),
+            cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
+        )
         n += 1
 
 
@@ -63,7 +71,9 @@ def cmd_register(client: OnePoseClient, args) -> None:
 
 def cmd_objects(client: OnePoseClient, args) -> None:
     for info in client.list_objects():
-        print(f"{info.object_id}\tv{info.version}\t{pb.ObjectStatus.Name(info.status)}\t{info.stats.points} points\t{info.error}")
+        print(
+            f"{info.object_id}\tv{info.version}\t{pb.ObjectStatus.Name(info.status)}\t{info.stats.points} points\t{info.error}"
+        )
 
 
 def cmd_stream(client: OnePoseClient, args) -> None:
@@ -83,42 +93,82 @@ def cmd_stream(client: OnePoseClient, args) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     poses, writer = [], None
     if args.lockstep:
-        responses = (response for response, _ in client.stream_poses_lockstep([args.object_id], frames, args.matcher, BOX_SOURCES[args.box]))
+        responses = (
+            response
+            for response, _ in client.stream_poses_lockstep(
+                [args.object_id], frames, args.matcher, BOX_SOURCES[args.box]
+            )
+        )
     else:
-        responses = client.stream_poses([args.object_id], frames, matcher=args.matcher, box_source=BOX_SOURCES[args.box])
+        responses = client.stream_poses(
+            [args.object_id], frames, matcher=args.matcher, box_source=BOX_SOURCES[args.box]
+        )
     for response in responses:
         entry = {"frame_id": response.frame_id, "status": pb.PoseStatus.Name(response.status)}
         if response.status != pb.POSE_STATUS_SKIPPED:
             r = response.results[0]
             T = pose_matrix(r.pose) if r.status == pb.POSE_STATUS_OK else None
-            entry.update(pose_status=pb.PoseStatus.Name(r.status), track_state=pb.TrackState.Name(r.track_state), inliers=r.num_inliers,
-                         total_ms=response.timings.total_ms, T_cam_obj=None if T is None else T.tolist())
+            entry.update(
+                pose_status=pb.PoseStatus.Name(r.status),
+                track_state=pb.TrackState.Name(r.track_state),
+                inliers=r.num_inliers,
+                total_ms=response.timings.total_ms,
+                T_cam_obj=None if T is None else T.tolist(),
+            )
             image, K = views[response.frame_id]
             drawn = viz.overlay(image, K, None, T, box, response.frame_id)
             if writer is None:
-                writer = cv2.VideoWriter(str(args.out / "overlay.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), args.video_fps, (drawn.shape[1], drawn.shape[0]))
+                writer = cv2.VideoWriter(
+                    str(args.out / "overlay.mp4"),
+                    cv2.VideoWriter_fourcc(*"mp4v"),
+                    args.video_fps,
+                    (drawn.shape[1], drawn.shape[0]),
+                )
             writer.write(cv2.cvtColor(drawn, cv2.COLOR_RGB2BGR))
         poses.append(entry)
     if writer is not None:
         writer.release()
     (args.out / "poses.json").write_text(json.dumps(poses, indent=1))
     found = sum(1 for p in poses if p.get("pose_status") == "POSE_STATUS_OK")
-    states = Counter(p["track_state"].removeprefix("TRACK_STATE_").lower() for p in poses if "track_state" in p)
-    print(f"{len(poses)} responses, {found} poses ({', '.join(f'{n} {s}' for s, n in sorted(states.items()))}); "
-          f"wrote {args.out / 'poses.json'} and {args.out / 'overlay.mp4'}")
+    states = Counter(
+        p["track_state"].removeprefix("TRACK_STATE_").lower() for p in poses if "track_state" in p
+    )
+    print(
+        f"{len(poses)} responses, {found} poses ({', '.join(f'{n} {s}' for s, n in sorted(states.items()))}); "
+        f"wrote {args.out / 'poses.json'} and {args.out / 'overlay.mp4'}"
+    )
 
 
 def cmd_loadtest(client: OnePoseClient, args) -> None:
     seq = read_sequence_dir(args.path)
     frames = list(sequence_frames(seq, with_pose=False))
-    result = loadtest(client, args.object_id, frames, args.streams, args.fps, args.duration, args.matcher, BOX_SOURCES[args.box])
-    rows = [{
-        "streams": result["streams"], "target fps": result["target_fps"], "achieved fps/stream": result["achieved_fps_per_stream"],
-        "p50 ms": result["latency_ms"]["p50"], "p95 ms": result["latency_ms"]["p95"], "p99 ms": result["latency_ms"]["p99"],
-        "skipped": result["skipped"], "errors": sum(result["errors"].values()),
-    }]
+    result = loadtest(
+        client,
+        args.object_id,
+        frames,
+        args.streams,
+        args.fps,
+        args.duration,
+        args.matcher,
+        BOX_SOURCES[args.box],
+    )
+    rows = [
+        {
+            "streams": result["streams"],
+            "target fps": result["target_fps"],
+            "achieved fps/stream": result["achieved_fps_per_stream"],
+            "p50 ms": result["latency_ms"]["p50"],
+            "p95 ms": result["latency_ms"]["p95"],
+            "p99 ms": result["latency_ms"]["p99"],
+            "skipped": result["skipped"],
+            "errors": sum(result["errors"].values()),
+        }
+    ]
     print(viz.markdown_table(rows, list(rows[0])))
-    print("server stage p50 ms:", {k: round(v, 1) for k, v in result["server_stage_ms_p50"].items() if v is not None})
+    print(
+        "server stage p50 ms:",
+        {k: round(v, 1) for k, v in result["server_stage_ms_p50"].items() if v is not None},
+    )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1))
@@ -131,7 +181,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--token", default=os.environ.get("ONEPOSE_TOKEN"))
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("register", help="upload a scan (scan/OnePose layout directory, or a BOP object) and map it")
+    p = sub.add_parser(
+        "register", help="upload a scan (scan/OnePose layout directory, or a BOP object) and map it"
+    )
     p.add_argument("path", nargs="?", type=Path)
     p.add_argument("--object-id", required=True)
     p.add_argument("--feature", default="xfeat")
@@ -145,7 +197,10 @@ def main(argv: list[str] | None = None) -> None:
     p = sub.add_parser("objects", help="list registered objects")
     p.set_defaults(func=cmd_objects)
 
-    for name, func, help_text in (("stream", cmd_stream, "stream frames, save poses + overlay video"), ("loadtest", cmd_loadtest, "concurrent streams at a fixed rate")):
+    for name, func, help_text in (
+        ("stream", cmd_stream, "stream frames, save poses + overlay video"),
+        ("loadtest", cmd_loadtest, "concurrent streams at a fixed rate"),
+    ):
         p = sub.add_parser(name, help=help_text)
         p.add_argument("path", nargs="?", type=Path, help="sequence directory (scan or OnePose layout)")
         p.add_argument("--object-id", required=True)
@@ -156,7 +211,11 @@ def main(argv: list[str] | None = None) -> None:
             p.add_argument("--video", type=Path)
             p.add_argument("--intrinsics", help="fx,fy,cx,cy of the video")
             p.add_argument("--video-fps", type=float, default=10.0)
-            p.add_argument("--lockstep", action="store_true", help="send each frame after the previous answer: no frame is dropped")
+            p.add_argument(
+                "--lockstep",
+                action="store_true",
+                help="send each frame after the previous answer: no frame is dropped",
+            )
             p.add_argument("--out", type=Path, default=Path("outputs/stream"))
         else:
             p.add_argument("--streams", type=int, default=2)

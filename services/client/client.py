@@ -22,7 +22,9 @@ TERMINAL = (pb.JOB_STATE_SUCCEEDED, pb.JOB_STATE_FAILED)
 
 
 def encode_image(image: np.ndarray, quality: int = 90) -> bytes:
-    ok, data = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    ok, data = cv2.imencode(
+        ".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
+    )
     if not ok:
         raise DataError("image could not be encoded as JPEG")
     return data.tobytes()
@@ -44,7 +46,11 @@ def make_frame(
     if size is None:
         raise ValueError("size (width, height) is needed with encoded image bytes")
     frame = pb.Frame(
-        image=image, width=size[0], height=size[1], frame_id=frame_id, timestamp=time.time() if timestamp is None else timestamp,
+        image=image,
+        width=size[0],
+        height=size[1],
+        frame_id=frame_id,
+        timestamp=time.time() if timestamp is None else timestamp,
         intrinsics=pb.Intrinsics(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2]),
     )
     if box is not None and not np.isnan(box).any():
@@ -66,7 +72,9 @@ def sequence_frames(seq: PosedSequence, with_pose: bool, with_box: bool = True) 
         else:
             image_or_bytes, size = seq.load_image(i), None
         box = seq.boxes2d[i] if with_box and seq.boxes2d is not None else None
-        yield make_frame(image_or_bytes, seq.K[i], seq.frame_ids[i], size, box, seq.T_cam_obj[i] if with_pose else None)
+        yield make_frame(
+            image_or_bytes, seq.K[i], seq.frame_ids[i], size, box, seq.T_cam_obj[i] if with_pose else None
+        )
 
 
 def read_sequence_dir(path: Path | str) -> PosedSequence:
@@ -80,8 +88,17 @@ def read_sequence_dir(path: Path | str) -> PosedSequence:
 
 
 class OnePoseClient:
-    def __init__(self, mapper: str | None = "127.0.0.1:50051", localizer: str | None = "127.0.0.1:50052", token: str | None = None, max_message_bytes: int = 8 * MiB):
-        options = [("grpc.max_send_message_length", max_message_bytes), ("grpc.max_receive_message_length", max_message_bytes)]
+    def __init__(
+        self,
+        mapper: str | None = "127.0.0.1:50051",
+        localizer: str | None = "127.0.0.1:50052",
+        token: str | None = None,
+        max_message_bytes: int = 8 * MiB,
+    ):
+        options = [
+            ("grpc.max_send_message_length", max_message_bytes),
+            ("grpc.max_receive_message_length", max_message_bytes),
+        ]
         self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
         self._channels = []
         if mapper:
@@ -90,7 +107,9 @@ class OnePoseClient:
             self.mapper = pb_grpc.MapperStub(channel)
         if localizer:
             # round_robin spreads streams over every address a (headless) DNS name resolves to
-            channel = grpc.insecure_channel(localizer, options=[*options, ("grpc.lb_policy_name", "round_robin")])
+            channel = grpc.insecure_channel(
+                localizer, options=[*options, ("grpc.lb_policy_name", "round_robin")]
+            )
             self._channels.append(channel)
             self.localizer = pb_grpc.LocalizerStub(channel)
 
@@ -107,21 +126,44 @@ class OnePoseClient:
     # --- mapping ------------------------------------------------------------------------------
 
     def register_scan(
-        self, seq: PosedSequence, object_id: str, name: str | None = None, feature: str = "xfeat", replace: bool = False, progress: bool = True, box: Box3D | None = None
+        self,
+        seq: PosedSequence,
+        object_id: str,
+        name: str | None = None,
+        feature: str = "xfeat",
+        replace: bool = False,
+        progress: bool = True,
+        box: Box3D | None = None,
     ) -> pb.UploadScanResponse:
-        header = pb.ScanHeader(object_id=object_id, name=name or seq.name, box=box3d_to_proto(box or seq.box), feature=feature, replace=replace)
+        header = pb.ScanHeader(
+            object_id=object_id,
+            name=name or seq.name,
+            box=box3d_to_proto(box or seq.box),
+            feature=feature,
+            replace=replace,
+        )
 
         def requests() -> Iterator[pb.UploadScanRequest]:
             yield pb.UploadScanRequest(header=header)
-            for frame in tqdm(sequence_frames(seq, with_pose=True), total=len(seq), desc=f"upload {object_id}", unit="frame", disable=not progress):
+            for frame in tqdm(
+                sequence_frames(seq, with_pose=True),
+                total=len(seq),
+                desc=f"upload {object_id}",
+                unit="frame",
+                disable=not progress,
+            ):
                 yield pb.UploadScanRequest(frame=frame)
 
         return self.mapper.UploadScan(requests(), metadata=self.metadata)
 
     def watch_job(self, job_id: str, timeout: float | None = None) -> Iterator[pb.JobProgress]:
-        return self.mapper.WatchJob(pb.WatchJobRequest(job_id=job_id), metadata=self.metadata, timeout=timeout)
+        return self.mapper.WatchJob(
+            pb.WatchJobRequest(job_id=job_id), metadata=self.metadata, timeout=timeout
+        )
 
-    def wait_for_job(self, job_id: str, progress: bool = True, timeout: float | None = 3600) -> pb.JobProgress:
+    def wait_for_job(
+        self, job_id: str, progress: bool = True, timeout: float | None = 3600
+    ) -> pb.JobProgress:
         last = None
         with tqdm(total=100, desc=f"map {job_id}", unit="%", disable=not progress) as bar:
             for last in self.watch_job(job_id, timeout):
@@ -138,7 +180,9 @@ class OnePoseClient:
     def list_objects(self, page_size: int = 100) -> Iterator[pb.ObjectInfo]:
         token = ""
         while True:
-            page = self.mapper.ListObjects(pb.ListObjectsRequest(page_size=page_size, page_token=token), metadata=self.metadata)
+            page = self.mapper.ListObjects(
+                pb.ListObjectsRequest(page_size=page_size, page_token=token), metadata=self.metadata
+            )
             yield from page.objects
             token = page.next_page_token
             if not token:
@@ -148,28 +192,53 @@ class OnePoseClient:
         self.mapper.DeleteObject(pb.DeleteObjectRequest(object_id=object_id), metadata=self.metadata)
 
     def remap_object(self, object_id: str, feature: str = "") -> pb.UploadScanResponse:
-        return self.mapper.RemapObject(pb.RemapObjectRequest(object_id=object_id, feature=feature), metadata=self.metadata)
+        return self.mapper.RemapObject(
+            pb.RemapObjectRequest(object_id=object_id, feature=feature), metadata=self.metadata
+        )
 
     # --- localization -------------------------------------------------------------------------
 
-    def localize(self, object_id: str, frame: pb.Frame, matcher: str = "avg-nn", box_source: int = pb.BOX_SOURCE_UNSPECIFIED, timeout: float = 30) -> pb.LocalizeResponse:
-        request = pb.LocalizeRequest(object_id=object_id, frame=frame, options=pb.LocalizeOptions(matcher=matcher, box_source=box_source))
+    def localize(
+        self,
+        object_id: str,
+        frame: pb.Frame,
+        matcher: str = "avg-nn",
+        box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
+        timeout: float = 30,
+    ) -> pb.LocalizeResponse:
+        request = pb.LocalizeRequest(
+            object_id=object_id,
+            frame=frame,
+            options=pb.LocalizeOptions(matcher=matcher, box_source=box_source),
+        )
         return self.localizer.Localize(request, metadata=self.metadata, timeout=timeout)
 
     def stream_poses(
-        self, object_ids: list[str], frames: Iterable[pb.Frame], matcher: str = "avg-nn", box_source: int = pb.BOX_SOURCE_UNSPECIFIED
+        self,
+        object_ids: list[str],
+        frames: Iterable[pb.Frame],
+        matcher: str = "avg-nn",
+        box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
     ) -> Iterator[pb.StreamPosesResponse]:
         """Responses as they come: one per processed frame, plus SKIPPED ones for frames dropped by latest-frame-wins."""
 
         def requests() -> Iterator[pb.StreamPosesRequest]:
-            yield pb.StreamPosesRequest(config=pb.StreamConfig(object_ids=object_ids, options=pb.LocalizeOptions(matcher=matcher, box_source=box_source)))
+            yield pb.StreamPosesRequest(
+                config=pb.StreamConfig(
+                    object_ids=object_ids, options=pb.LocalizeOptions(matcher=matcher, box_source=box_source)
+                )
+            )
             for frame in frames:
                 yield pb.StreamPosesRequest(frame=frame)
 
         return self.localizer.StreamPoses(requests(), metadata=self.metadata)
 
     def stream_poses_lockstep(
-        self, object_ids: list[str], frames: Iterable[pb.Frame], matcher: str = "avg-nn", box_source: int = pb.BOX_SOURCE_UNSPECIFIED
+        self,
+        object_ids: list[str],
+        frames: Iterable[pb.Frame],
+        matcher: str = "avg-nn",
+        box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
     ) -> Iterator[tuple[pb.StreamPosesResponse, float]]:
         """(response, round trip ms) for every frame: the next frame goes when the previous answer arrived, so
         none is dropped (a recorded video processed offline; a live camera uses `stream_poses`)."""

@@ -21,11 +21,22 @@ class StreamStats:
     not_found: int = 0
     skipped: int = 0
     latencies_ms: list[float] = field(default_factory=list)
-    server_ms: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in ("decode", "features", "matching", "pnp", "total")})
+    server_ms: dict[str, list[float]] = field(
+        default_factory=lambda: {k: [] for k in ("decode", "features", "matching", "pnp", "total")}
+    )
     errors: Counter = field(default_factory=Counter)
 
 
-def run_stream(client: OnePoseClient, object_id: str, frames: list[pb.Frame], fps: float, duration_s: float, matcher: str, box_source: int, name: str) -> StreamStats:
+def run_stream(
+    client: OnePoseClient,
+    object_id: str,
+    frames: list[pb.Frame],
+    fps: float,
+    duration_s: float,
+    matcher: str,
+    box_source: int,
+    name: str,
+) -> StreamStats:
     stats = StreamStats()
     sent_at: dict[str, float] = {}
     lock = threading.Lock()
@@ -57,14 +68,29 @@ def run_stream(client: OnePoseClient, object_id: str, frames: list[pb.Frame], fp
             stats.ok += result.status == pb.POSE_STATUS_OK
             stats.not_found += result.status == pb.POSE_STATUS_NOT_FOUND
             t = response.timings
-            for key, value in (("decode", t.decode_ms), ("features", t.features_ms), ("matching", t.matching_ms), ("pnp", t.pnp_ms), ("total", t.total_ms)):
+            for key, value in (
+                ("decode", t.decode_ms),
+                ("features", t.features_ms),
+                ("matching", t.matching_ms),
+                ("pnp", t.pnp_ms),
+                ("total", t.total_ms),
+            ):
                 stats.server_ms[key].append(value)
     except grpc.RpcError as e:
         stats.errors[e.code().name] += 1
     return stats
 
 
-def loadtest(client: OnePoseClient, object_id: str, frames: list[pb.Frame], streams: int, fps: float, duration_s: float, matcher: str = "avg-nn", box_source: int = pb.BOX_SOURCE_UNSPECIFIED) -> dict:
+def loadtest(
+    client: OnePoseClient,
+    object_id: str,
+    frames: list[pb.Frame],
+    streams: int,
+    fps: float,
+    duration_s: float,
+    matcher: str = "avg-nn",
+    box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
+) -> dict:
     results: list[StreamStats] = [StreamStats() for _ in range(streams)]
 
     def worker(k: int) -> None:
@@ -83,14 +109,25 @@ def loadtest(client: OnePoseClient, object_id: str, frames: list[pb.Frame], stre
     def pct(values, q):
         return float(np.percentile(values, q)) if len(values) else None
 
-    server = {k: pct([v for r in results for v in r.server_ms[k]], 50) for k in ("decode", "features", "matching", "pnp", "total")}
+    server = {
+        k: pct([v for r in results for v in r.server_ms[k]], 50)
+        for k in ("decode", "features", "matching", "pnp", "total")
+    }
     return {
-        "streams": streams, "target_fps": fps, "duration_s": duration_s, "wall_s": wall,
-        "sent": sum(r.sent for r in results), "processed": processed, "poses": sum(r.ok for r in results),
-        "skipped": sum(r.skipped for r in results), "errors": dict(sum((r.errors for r in results), Counter())),
+        "streams": streams,
+        "target_fps": fps,
+        "duration_s": duration_s,
+        "wall_s": wall,
+        "sent": sum(r.sent for r in results),
+        "processed": processed,
+        "poses": sum(r.ok for r in results),
+        "skipped": sum(r.skipped for r in results),
+        "errors": dict(sum((r.errors for r in results), Counter())),
         "achieved_fps_per_stream": processed / streams / duration_s if streams else 0.0,
         "achieved_fps_total": processed / duration_s,
         "latency_ms": {"p50": pct(latencies, 50), "p95": pct(latencies, 95), "p99": pct(latencies, 99)},
         "server_stage_ms_p50": server,
-        "transport_ms_p50": None if server["total"] is None or not len(latencies) else pct(latencies, 50) - server["total"],
+        "transport_ms_p50": None
+        if server["total"] is None or not len(latencies)
+        else pct(latencies, 50) - server["total"],
     }

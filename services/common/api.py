@@ -18,7 +18,17 @@ from onepose.core.sequence import (
     decode_image,
 )
 
-__all__ = ["pb", "pb_grpc", "frame_image", "frame_intrinsics", "frame_box", "pose_to_matrix", "matrix_to_pose", "box3d_from_proto", "box3d_to_proto"]
+__all__ = [
+    "pb",
+    "pb_grpc",
+    "frame_image",
+    "frame_intrinsics",
+    "frame_box",
+    "pose_to_matrix",
+    "matrix_to_pose",
+    "box3d_from_proto",
+    "box3d_to_proto",
+]
 
 
 def _finite(values, n: int, what: str) -> np.ndarray:
@@ -43,12 +53,16 @@ def frame_image(frame: pb.Frame, where: str, max_side: int) -> np.ndarray:
     if frame.width == 0 or frame.height == 0:
         raise DataError(f"{where}: width and height must be set")
     if max(frame.width, frame.height) > max_side:
-        raise DataError(f"{where}: frame {frame.width}x{frame.height} exceeds the {max_side} px limit per side")
+        raise DataError(
+            f"{where}: frame {frame.width}x{frame.height} exceeds the {max_side} px limit per side"
+        )
     if not frame.image:
         raise DataError(f"{where}: image bytes are empty")
     image = decode_image(frame.image, where)
     if image.shape[1] != frame.width or image.shape[0] != frame.height:
-        raise DataError(f"{where}: image is {image.shape[1]}x{image.shape[0]} but the frame declares {frame.width}x{frame.height}")
+        raise DataError(
+            f"{where}: image is {image.shape[1]}x{image.shape[0]} but the frame declares {frame.width}x{frame.height}"
+        )
     return image
 
 

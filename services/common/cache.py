@@ -124,7 +124,9 @@ class VersionResolver:
     While a refresh is in flight, other callers get the known version instead of waiting for it.
     """
 
-    def __init__(self, fetch: Callable[[str], int], ttl_s: float = 2.0, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self, fetch: Callable[[str], int], ttl_s: float = 2.0, clock: Callable[[], float] = time.monotonic
+    ):
         self._fetch = fetch
         self.ttl_s = ttl_s
         self._clock = clock

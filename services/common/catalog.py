@@ -27,7 +27,9 @@ STATUSES = ("uploading", "queued", "mapping", "ready", "failed")
 
 def validate_object_id(object_id: str) -> str:
     if not OBJECT_ID.fullmatch(object_id or ""):
-        raise ValueError(f"invalid object id {object_id!r}: use 1-64 characters [a-z0-9_-], starting with a letter or digit")
+        raise ValueError(
+            f"invalid object id {object_id!r}: use 1-64 characters [a-z0-9_-], starting with a letter or digit"
+        )
     return object_id
 
 
@@ -85,7 +87,9 @@ def published_version(store: ObjectStore, object_id: str) -> int:
     """The version a localizer should serve; KeyNotFound for unknown objects, NotReady before the first version."""
     version = read_record(store, object_id).version
     if version == 0:
-        raise NotReady(f"object {object_id!r} has no published version yet (still mapping, or mapping failed)")
+        raise NotReady(
+            f"object {object_id!r} has no published version yet (still mapping, or mapping failed)"
+        )
     return version
 
 
@@ -102,7 +106,9 @@ def list_records(store: ObjectStore, page_size: int, page_token: str = "") -> tu
     return records, (ids[page_size - 1] if len(ids) > page_size else "")
 
 
-def publish(store: ObjectStore, object_id: str, version: int, bundle_bytes: bytes, stats: dict) -> ObjectRecord:
+def publish(
+    store: ObjectStore, object_id: str, version: int, bundle_bytes: bytes, stats: dict
+) -> ObjectRecord:
     """Bundle first, manifest last."""
     store.put(bundle_key(object_id, version), bundle_bytes)
     record = read_record(store, object_id)
@@ -130,7 +136,7 @@ def download_scan(store: ObjectStore, object_id: str, version: int, into: Path |
     if prefix + "scan.json" not in keys:
         raise KeyNotFound(f"object {object_id!r} version {version}: stored scan is incomplete (no scan.json)")
     for key in keys:
-        path = target / key[len(prefix):]
+        path = target / key[len(prefix) :]
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(store.get(key))
     return target

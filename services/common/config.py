@@ -15,16 +15,26 @@ def _env(name: str, default: str) -> str:
 @dataclass(frozen=True)
 class ServiceConfig:
     # storage: file:///abs/path (embedded default) or s3://bucket/prefix (endpoint: ONEPOSE_S3_ENDPOINT)
-    store: str = field(default_factory=lambda: _env("ONEPOSE_STORE", "file://" + os.path.abspath("outputs/store")))
+    store: str = field(
+        default_factory=lambda: _env("ONEPOSE_STORE", "file://" + os.path.abspath("outputs/store"))
+    )
     # job queue: inprocess (embedded default: jobs run in the mapper process) or redis://host:port/db (RQ workers)
     queue: str = field(default_factory=lambda: _env("ONEPOSE_QUEUE", "inprocess"))
     # comma-separated bearer tokens; empty disables authentication (local use only)
-    auth_tokens: tuple[str, ...] = field(default_factory=lambda: tuple(t.strip() for t in _env("ONEPOSE_AUTH_TOKENS", "").split(",") if t.strip()))
+    auth_tokens: tuple[str, ...] = field(
+        default_factory=lambda: tuple(
+            t.strip() for t in _env("ONEPOSE_AUTH_TOKENS", "").split(",") if t.strip()
+        )
+    )
     mapper_addr: str = field(default_factory=lambda: _env("ONEPOSE_MAPPER_ADDR", "0.0.0.0:50051"))
     localizer_addr: str = field(default_factory=lambda: _env("ONEPOSE_LOCALIZER_ADDR", "0.0.0.0:50052"))
-    metrics_port: int = field(default_factory=lambda: int(_env("ONEPOSE_METRICS_PORT", "0")))  # 0: no metrics endpoint
+    metrics_port: int = field(
+        default_factory=lambda: int(_env("ONEPOSE_METRICS_PORT", "0"))
+    )  # 0: no metrics endpoint
     cache_bytes: int = field(default_factory=lambda: int(_env("ONEPOSE_CACHE_BYTES", str(2048 * MiB))))
-    max_message_bytes: int = field(default_factory=lambda: int(_env("ONEPOSE_MAX_MESSAGE_BYTES", str(8 * MiB))))
+    max_message_bytes: int = field(
+        default_factory=lambda: int(_env("ONEPOSE_MAX_MESSAGE_BYTES", str(8 * MiB)))
+    )
     max_frame_side: int = field(default_factory=lambda: int(_env("ONEPOSE_MAX_FRAME_SIDE", "4096")))
     max_streams: int = field(default_factory=lambda: int(_env("ONEPOSE_MAX_STREAMS", "16")))
     max_stream_objects: int = field(default_factory=lambda: int(_env("ONEPOSE_MAX_STREAM_OBJECTS", "4")))
@@ -40,4 +50,9 @@ class ServiceConfig:
 
     def describe(self) -> dict:
         """The configuration for logs, tokens redacted."""
-        return {f.name: ("<redacted>" if f.name == "auth_tokens" and getattr(self, f.name) else getattr(self, f.name)) for f in fields(self)}
+        return {
+            f.name: (
+                "<redacted>" if f.name == "auth_tokens" and getattr(self, f.name) else getattr(self, f.name)
+            )
+            for f in fields(self)
+        }

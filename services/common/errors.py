@@ -81,4 +81,3 @@ def grpc_errors(method: Callable) -> Callable:
             handle(e, context)
 
     return wrapper
-

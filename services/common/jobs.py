@@ -123,7 +123,9 @@ class InProcessQueue:
     embedded mapper does not grow without bound.
     """
 
-    def __init__(self, workers: int = 1, allowed_modules: Sequence[str] | None = None, keep_finished: int = 1000):
+    def __init__(
+        self, workers: int = 1, allowed_modules: Sequence[str] | None = None, keep_finished: int = 1000
+    ):
         self._allowed = tuple(allowed_modules) if allowed_modules is not None else allowed_job_modules()
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="onepose-job")
         self._lock = threading.Lock()

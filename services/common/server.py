@@ -22,19 +22,28 @@ HEALTH_PREFIX = "/grpc.health.v1.Health/"
 
 RPC_TOTAL = Counter("onepose_rpc_total", "Finished RPCs", ["service", "method", "code"])
 STAGE_SECONDS = Histogram(
-    "onepose_stage_seconds", "Per-stage latency", ["stage"],
+    "onepose_stage_seconds",
+    "Per-stage latency",
+    ["stage"],
     buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10),
 )
 ACTIVE_STREAMS = Gauge("onepose_active_streams", "Open StreamPoses streams")
 FRAMES_SKIPPED = Counter("onepose_frames_skipped_total", "Frames dropped because a newer one arrived")
-CACHE_EVENTS = Counter("onepose_bundle_cache_total", "Bundle cache lookups and the loads (misses) they caused", ["event"])
+CACHE_EVENTS = Counter(
+    "onepose_bundle_cache_total", "Bundle cache lookups and the loads (misses) they caused", ["event"]
+)
 CACHE_BYTES = Gauge("onepose_bundle_cache_bytes", "Bytes of bundles held by the cache")
 QUEUE_DEPTH = Gauge("onepose_mapping_queue_depth", "Mapping jobs waiting")
 
 
 class JsonFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
-        entry = {"ts": round(record.created, 3), "level": record.levelname, "logger": record.name, "msg": record.getMessage()}
+        entry = {
+            "ts": round(record.created, 3),
+            "level": record.levelname,
+            "logger": record.name,
+            "msg": record.getMessage(),
+        }
         entry.update(getattr(record, "fields", {}))
         if record.exc_info:
             entry["exc"] = self.formatException(record.exc_info)
@@ -60,12 +69,17 @@ class BearerAuth(grpc.ServerInterceptor):
         value = dict(metadata or ()).get("authorization", "")
         if not value.startswith("Bearer "):
             return False
-        given = value[len("Bearer "):].strip().encode()
+        given = value[len("Bearer ") :].strip().encode()
         return any(hmac.compare_digest(given, t) for t in self.tokens)
 
     def intercept_service(self, continuation, details):
         handler = continuation(details)
-        if not self.tokens or handler is None or details.method.startswith(HEALTH_PREFIX) or self.authorized(details.invocation_metadata):
+        if (
+            not self.tokens
+            or handler is None
+            or details.method.startswith(HEALTH_PREFIX)
+            or self.authorized(details.invocation_metadata)
+        ):
             return handler
         return _denied(handler, f"missing or invalid bearer token for {details.method}")
 
@@ -81,13 +95,19 @@ def _denied(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandl
         "stream_stream": grpc.stream_stream_rpc_method_handler,
     }
     kind = next(k for k in kinds if getattr(handler, k) is not None)
-    return kinds[kind](abort, request_deserializer=handler.request_deserializer, response_serializer=handler.response_serializer)
+    return kinds[kind](
+        abort,
+        request_deserializer=handler.request_deserializer,
+        response_serializer=handler.response_serializer,
+    )
 
 
 class GrpcServer:
     """A grpc.Server with auth, health (readiness from `ready()`), reflection and graceful shutdown."""
 
-    def __init__(self, config: ServiceConfig, address: str, service_names: list[str], ready: Callable[[], bool]):
+    def __init__(
+        self, config: ServiceConfig, address: str, service_names: list[str], ready: Callable[[], bool]
+    ):
         self.config = config
         self.server = grpc.server(
             futures.ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="rpc"),
@@ -100,10 +120,14 @@ class GrpcServer:
                 ("grpc.max_connection_age_grace_ms", int(config.grace_s * 1000)),
             ],
         )
-        self.health = health.HealthServicer(experimental_non_blocking=True, experimental_thread_pool=futures.ThreadPoolExecutor(max_workers=2))
+        self.health = health.HealthServicer(
+            experimental_non_blocking=True, experimental_thread_pool=futures.ThreadPoolExecutor(max_workers=2)
+        )
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         self.service_names = service_names
-        reflection.enable_server_reflection([*service_names, health.SERVICE_NAME, reflection.SERVICE_NAME], self.server)
+        reflection.enable_server_reflection(
+            [*service_names, health.SERVICE_NAME, reflection.SERVICE_NAME], self.server
+        )
         self.port = self.server.add_insecure_port(address)
         self.ready = ready
         self._stop = threading.Event()
@@ -150,7 +174,9 @@ def serve(name: str, create: Callable[[ServiceConfig], tuple[GrpcServer, object]
     start_metrics(config.metrics_port)
     server, service = create(config)
     server.start()
-    logging.getLogger(f"onepose.{name}").info(f"{name} serving", extra={"fields": {"port": server.port, **config.describe()}})
+    logging.getLogger(f"onepose.{name}").info(
+        f"{name} serving", extra={"fields": {"port": server.port, **config.describe()}}
+    )
     server.wait_for_signal()
     return service
 

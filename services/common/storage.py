@@ -104,7 +104,9 @@ class LocalStore:
             fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=_TMP_SUFFIX)
             try:
                 with os.fdopen(fd, "wb") as f:
-                    os.fchmod(f.fileno(), 0o644)  # mkstemp's 0600 would hide it from other users of the volume
+                    os.fchmod(
+                        f.fileno(), 0o644
+                    )  # mkstemp's 0600 would hide it from other users of the volume
                     f.write(data)
                     f.flush()
                     os.fsync(f.fileno())
@@ -211,7 +213,11 @@ class S3Store:
 
     def _create_bucket(self) -> None:
         region = self._s3.meta.region_name
-        extra = {} if region in (None, "us-east-1") else {"CreateBucketConfiguration": {"LocationConstraint": region}}
+        extra = (
+            {}
+            if region in (None, "us-east-1")
+            else {"CreateBucketConfiguration": {"LocationConstraint": region}}
+        )
         with _s3_errors(f"bucket {self.bucket}"):
             try:
                 self._s3.create_bucket(Bucket=self.bucket, **extra)
@@ -257,10 +263,14 @@ class S3Store:
         for i in range(0, len(keys), 1000):  # DeleteObjects takes at most 1000 keys
             batch = [{"Key": self.prefix + k} for k in keys[i : i + 1000]]
             with _s3_errors(f"prefix {prefix!r}"):
-                response = self._s3.delete_objects(Bucket=self.bucket, Delete={"Objects": batch, "Quiet": True})
+                response = self._s3.delete_objects(
+                    Bucket=self.bucket, Delete={"Objects": batch, "Quiet": True}
+                )
             if response.get("Errors"):
                 err = response["Errors"][0]
-                raise StoreError(f"delete of {err.get('Key')!r} failed: {err.get('Code')} {err.get('Message')}")
+                raise StoreError(
+                    f"delete of {err.get('Key')!r} failed: {err.get('Code')} {err.get('Message')}"
+                )
         return len(keys)
 
     def ping(self) -> None:

@@ -95,7 +95,9 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         self.config = config
         self.store = store
         self.cache: LRUCache[Bundle] = LRUCache(config.cache_bytes, self._load_bundle, lambda b: b.nbytes())
-        self.versions = VersionResolver(lambda object_id: catalog.published_version(store, object_id), ttl_s=config.version_ttl_s)
+        self.versions = VersionResolver(
+            lambda object_id: catalog.published_version(store, object_id), ttl_s=config.version_ttl_s
+        )
         self._streams = 0
         self._streams_lock = threading.Lock()
         load_extractor(FeatureConfig())  # the default model is loaded before the server reports SERVING
@@ -107,8 +109,13 @@ class LocalizerService(pb_grpc.LocalizerServicer):
     def _load_bundle(self, key: tuple[str, int]) -> Bundle:
         object_id, version = key
         CACHE_EVENTS.labels("load").inc()
-        bundle = bundle_from_bytes(self.store.get(catalog.bundle_key(object_id, version)), f"object {object_id} v{version}")
-        log.info("loaded bundle", extra={"fields": {"object_id": object_id, "version": version, "bytes": bundle.nbytes()}})
+        bundle = bundle_from_bytes(
+            self.store.get(catalog.bundle_key(object_id, version)), f"object {object_id} v{version}"
+        )
+        log.info(
+            "loaded bundle",
+            extra={"fields": {"object_id": object_id, "version": version, "bytes": bundle.nbytes()}},
+        )
         return bundle
 
     def bundle(self, object_id: str) -> tuple[int, Bundle]:
@@ -139,7 +146,15 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 engines[key] = Localizer(bundle, matcher)
         return version, engines[key]
 
-    def _localize(self, engines: dict, object_ids: list[str], matcher: str, box_source: int, pending: PendingFrame, tracking: bool = False) -> pb.StreamPosesResponse:
+    def _localize(
+        self,
+        engines: dict,
+        object_ids: list[str],
+        matcher: str,
+        box_source: int,
+        pending: PendingFrame,
+        tracking: bool = False,
+    ) -> pb.StreamPosesResponse:
         """One frame for every object: from the stream's trackers when tracking, else estimated from scratch."""
         frame = pending.frame
         where = f"frame {frame.frame_id or '(no id)'}"
@@ -168,7 +183,14 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 detection, result = localize_without_box(detector, localizer, image, K)
                 timings["detect"] += detection.timings_ms["total"]
                 if result is None:
-                    results.append(pb.PoseResult(object_id=object_id, object_version=version, status=pb.POSE_STATUS_NOT_FOUND, detail="not_detected"))
+                    results.append(
+                        pb.PoseResult(
+                            object_id=object_id,
+                            object_version=version,
+                            status=pb.POSE_STATUS_NOT_FOUND,
+                            detail="not_detected",
+                        )
+                    )
                     continue
             else:
                 result = localizer(image, K, box)
@@ -176,13 +198,19 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             results.append(pose_result(object_id, version, result))
         timings["total"] = elapsed_ms(pending.received)
         observe_stages(timings)
-        return pb.StreamPosesResponse(frame_id=frame.frame_id, results=results, timings=stage_timings(timings), status=pb.POSE_STATUS_OK)
+        return pb.StreamPosesResponse(
+            frame_id=frame.frame_id, results=results, timings=stage_timings(timings), status=pb.POSE_STATUS_OK
+        )
 
     @grpc_errors
     def Localize(self, request, context):
         matcher, box_source = self._options(request.options)
-        response = self._localize({}, [request.object_id], matcher, box_source, PendingFrame(request.frame, time.perf_counter()))
-        return pb.LocalizeResponse(frame_id=response.frame_id, result=response.results[0], timings=response.timings)
+        response = self._localize(
+            {}, [request.object_id], matcher, box_source, PendingFrame(request.frame, time.perf_counter())
+        )
+        return pb.LocalizeResponse(
+            frame_id=response.frame_id, result=response.results[0], timings=response.timings
+        )
 
     @grpc_errors
     def StreamPoses(self, request_iterator, context):
@@ -196,15 +224,21 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             raise LimitExceeded(f"a stream may track at most {self.config.max_stream_objects} objects")
         matcher, box_source = self._options(first.config.options)
         for object_id in object_ids:
-            self.bundle(object_id)  # fail fast: NOT_FOUND / FAILED_PRECONDITION / UNAVAILABLE before any frame
+            self.bundle(
+                object_id
+            )  # fail fast: NOT_FOUND / FAILED_PRECONDITION / UNAVAILABLE before any frame
         with self._open_stream():
-            yield from self._serve_stream(request_iterator, context, object_ids, matcher, box_source, not first.config.disable_tracking)
+            yield from self._serve_stream(
+                request_iterator, context, object_ids, matcher, box_source, not first.config.disable_tracking
+            )
 
     @contextmanager
     def _open_stream(self):
         with self._streams_lock:
             if self._streams >= self.config.max_streams:
-                raise LimitExceeded(f"the localizer is serving its limit of {self.config.max_streams} streams; retry later")
+                raise LimitExceeded(
+                    f"the localizer is serving its limit of {self.config.max_streams} streams; retry later"
+                )
             self._streams += 1
             ACTIVE_STREAMS.set(self._streams)
         try:
@@ -218,7 +252,15 @@ class LocalizerService(pb_grpc.LocalizerServicer):
     def active_streams(self) -> int:
         return self._streams
 
-    def _serve_stream(self, requests: Iterator[pb.StreamPosesRequest], context, object_ids, matcher, box_source, tracking: bool):
+    def _serve_stream(
+        self,
+        requests: Iterator[pb.StreamPosesRequest],
+        context,
+        object_ids,
+        matcher,
+        box_source,
+        tracking: bool,
+    ):
         mailbox = LatestFrame()
         errors: list[Exception] = []
 
@@ -265,17 +307,31 @@ def with_pose(out: pb.PoseResult, T_cam_obj) -> pb.PoseResult:
 
 def pose_result(object_id: str, version: int, result: LocalizationResult) -> pb.PoseResult:
     out = pb.PoseResult(
-        object_id=object_id, object_version=version, num_matches=result.num_matches, num_inliers=result.num_inliers,
-        reprojection_error=result.reprojection_error or 0.0, detail=result.status,
+        object_id=object_id,
+        object_version=version,
+        num_matches=result.num_matches,
+        num_inliers=result.num_inliers,
+        reprojection_error=result.reprojection_error or 0.0,
+        detail=result.status,
     )
     return with_pose(out, result.T_cam_obj)
 
 
-TRACK_STATES = {"tracked": pb.TRACK_STATE_TRACKED, "estimated": pb.TRACK_STATE_ESTIMATED, "lost": pb.TRACK_STATE_LOST}
+TRACK_STATES = {
+    "tracked": pb.TRACK_STATE_TRACKED,
+    "estimated": pb.TRACK_STATE_ESTIMATED,
+    "lost": pb.TRACK_STATE_LOST,
+}
 
 
 def track_pose_result(object_id: str, version: int, track: TrackResult) -> pb.PoseResult:
-    out = pb.PoseResult(object_id=object_id, object_version=version, num_inliers=track.num_inliers, detail=track.state, track_state=TRACK_STATES[track.state])
+    out = pb.PoseResult(
+        object_id=object_id,
+        object_version=version,
+        num_inliers=track.num_inliers,
+        detail=track.state,
+        track_state=TRACK_STATES[track.state],
+    )
     return with_pose(out, track.T_cam_obj)
 
 
@@ -286,11 +342,16 @@ def add_stages(timings: dict[str, float], stages: dict[str, float]) -> None:
 
 def stage_timings(t: dict[str, float]) -> pb.StageTimings:
     return pb.StageTimings(
-        decode_ms=t["decode"], crop_ms=t["crop"], features_ms=t["features"], matching_ms=t["matching"], pnp_ms=t["pnp"],
-        flow_ms=t["flow"], detect_ms=t["detect"], total_ms=t["total"],
+        decode_ms=t["decode"],
+        crop_ms=t["crop"],
+        features_ms=t["features"],
+        matching_ms=t["matching"],
+        pnp_ms=t["pnp"],
+        flow_ms=t["flow"],
+        detect_ms=t["detect"],
+        total_ms=t["total"],
     )
 
 
 def add_to_server(service: LocalizerService, server: grpc.Server) -> None:
     pb_grpc.add_LocalizerServicer_to_server(service, server)
-

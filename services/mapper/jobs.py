@@ -20,7 +20,13 @@ log = logging.getLogger("onepose.mapper.jobs")
 
 
 def map_object(
-    progress: Callable[[str, float, str], None], store_url: str, object_id: str, version: int, scan_version: int, feature: str, pair_matcher: str = ""
+    progress: Callable[[str, float, str], None],
+    store_url: str,
+    object_id: str,
+    version: int,
+    scan_version: int,
+    feature: str,
+    pair_matcher: str = "",
 ) -> dict:
     """Build `version` of an object from the scan stored with `scan_version`, then publish it.
 
@@ -36,14 +42,20 @@ def map_object(
     t0 = time.perf_counter()
     try:
         seq = read_scan(scan_dir)
-        config = MappingConfig(features=FeatureConfig(feature), pair_matcher=PairMatcherConfig(pair_matcher) if pair_matcher else None)
+        config = MappingConfig(
+            features=FeatureConfig(feature),
+            pair_matcher=PairMatcherConfig(pair_matcher) if pair_matcher else None,
+        )
         bundle = build_bundle(seq, config, lambda stage, f: progress(stage, 0.05 + 0.9 * f, stage))
         stats = {**bundle.meta["stats"], "frames": len(seq), "mapping_seconds": time.perf_counter() - t0}
         progress("publishing", 0.97, f"{stats['points']} points")
         catalog.publish(store, object_id, version, bundle_to_bytes(bundle), stats)
     except Exception as e:
         record = catalog.read_record(store, object_id)
-        record.status, record.error = ("ready" if record.version else "failed"), f"mapping v{version} failed: {e}"
+        record.status, record.error = (
+            ("ready" if record.version else "failed"),
+            f"mapping v{version} failed: {e}",
+        )
         catalog.write_record(store, record)
         raise
     finally:

@@ -44,7 +44,12 @@ STATUS = {
     "ready": pb.OBJECT_STATUS_READY,
     "failed": pb.OBJECT_STATUS_FAILED,
 }
-JOB_STATE = {"queued": pb.JOB_STATE_QUEUED, "running": pb.JOB_STATE_RUNNING, "succeeded": pb.JOB_STATE_SUCCEEDED, "failed": pb.JOB_STATE_FAILED}
+JOB_STATE = {
+    "queued": pb.JOB_STATE_QUEUED,
+    "running": pb.JOB_STATE_RUNNING,
+    "succeeded": pb.JOB_STATE_SUCCEEDED,
+    "failed": pb.JOB_STATE_FAILED,
+}
 
 
 def object_info(record: catalog.ObjectRecord) -> pb.ObjectInfo:
@@ -59,8 +64,11 @@ def object_info(record: catalog.ObjectRecord) -> pb.ObjectInfo:
         pending_version=record.pending_version,
         box=pb.Box3D(min=record.box_min, max=record.box_max),
         stats=pb.ObjectStats(
-            frames=s.get("frames", 0), points=s.get("points", 0), images=s.get("images", 0),
-            mean_track_length=s.get("mean_track_length", 0.0), mapping_seconds=s.get("mapping_seconds", 0.0),
+            frames=s.get("frames", 0),
+            points=s.get("points", 0),
+            images=s.get("images", 0),
+            mean_track_length=s.get("mean_track_length", 0.0),
+            mapping_seconds=s.get("mapping_seconds", 0.0),
             bundle_bytes=s.get("bundle_bytes", 0),
         ),
     )
@@ -96,7 +104,9 @@ class MapperService(pb_grpc.MapperServicer):
             raise DataError("scan header: 3D box is missing")
         return header, feature
 
-    def _store_frames(self, requests: Iterator[pb.UploadScanRequest], object_id: str, version: int, header: pb.ScanHeader) -> int:
+    def _store_frames(
+        self, requests: Iterator[pb.UploadScanRequest], object_id: str, version: int, header: pb.ScanHeader
+    ) -> int:
         """Validate and store every frame, then scan.json; returns the frame count."""
         prefix = catalog.scan_prefix(object_id, version)
         names, Ks, poses, boxes = [], [], [], []
@@ -127,7 +137,9 @@ class MapperService(pb_grpc.MapperServicer):
         if len(names) < MIN_SCAN_FRAMES:
             raise DataError(f"scan has {len(names)} frames; at least {MIN_SCAN_FRAMES} are needed")
         box3d = box3d_from_proto(header.box, "scan header")
-        manifest = scan_manifest(header.name or object_id, box3d, names, np.stack(Ks), np.stack(poses), np.stack(boxes))
+        manifest = scan_manifest(
+            header.name or object_id, box3d, names, np.stack(Ks), np.stack(poses), np.stack(boxes)
+        )
         self.store.put(prefix + "scan.json", json.dumps(manifest).encode())
         return len(names)
 
@@ -137,13 +149,22 @@ class MapperService(pb_grpc.MapperServicer):
         catalog.write_record(self.store, record)
         self.queue.submit(
             MAP_JOB,
-            {"store_url": self.config.store, "object_id": record.object_id, "version": version, "scan_version": scan_version,
-             "feature": record.feature, "pair_matcher": self.config.mapping_pair_matcher},
+            {
+                "store_url": self.config.store,
+                "object_id": record.object_id,
+                "version": version,
+                "scan_version": scan_version,
+                "feature": record.feature,
+                "pair_matcher": self.config.mapping_pair_matcher,
+            },
             job_id=job_id,
             retries=self.config.job_retries,
         )
         QUEUE_DEPTH.set(self.queue.depth())
-        log.info("queued mapping", extra={"fields": {"object_id": record.object_id, "version": version, "job_id": job_id}})
+        log.info(
+            "queued mapping",
+            extra={"fields": {"object_id": record.object_id, "version": version, "job_id": job_id}},
+        )
         return job_id
 
     @grpc_errors
@@ -166,7 +187,9 @@ class MapperService(pb_grpc.MapperServicer):
             # a rejected or cancelled upload leaves nothing behind; earlier versions are untouched
             self.store.delete_prefix(catalog.scan_prefix(object_id, version))
             raise
-        log.info("stored scan", extra={"fields": {"object_id": object_id, "version": version, "frames": frames}})
+        log.info(
+            "stored scan", extra={"fields": {"object_id": object_id, "version": version, "frames": frames}}
+        )
         job_id = self._submit(record, version, version)
         return pb.UploadScanResponse(object=object_info(record), job_id=job_id)
 
@@ -189,8 +212,12 @@ class MapperService(pb_grpc.MapperServicer):
         while context.is_active():
             status = self.queue.status(request.job_id)
             progress = pb.JobProgress(
-                job_id=status.job_id, state=JOB_STATE[status.state], stage=status.stage, fraction=status.fraction,
-                message=status.error or status.message, attempt=status.attempt,
+                job_id=status.job_id,
+                state=JOB_STATE[status.state],
+                stage=status.stage,
+                fraction=status.fraction,
+                message=status.error or status.message,
+                attempt=status.attempt,
             )
             if progress != last:
                 if match := JOB_ID.fullmatch(request.job_id):

@@ -10,7 +10,9 @@ from ..common.server import setup_logging, start_metrics
 def main() -> None:
     config = ServiceConfig()
     if not config.queue.startswith("redis://"):
-        raise SystemExit("ONEPOSE_QUEUE must be a redis:// URL for separate workers (inprocess runs jobs in the mapper)")
+        raise SystemExit(
+            "ONEPOSE_QUEUE must be a redis:// URL for separate workers (inprocess runs jobs in the mapper)"
+        )
     setup_logging(config.log_level)
     start_metrics(config.metrics_port)
     run_worker(config.queue, "onepose-mapping")

@@ -47,11 +47,24 @@ METRICS_PORT = 9100
 
 # Every environment variable the services read (plus the AWS SDK's and OpenMP's).
 KNOWN_ENV = {
-    "ONEPOSE_STORE", "ONEPOSE_S3_ENDPOINT", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY",
-    "AWS_DEFAULT_REGION", "ONEPOSE_QUEUE", "ONEPOSE_AUTH_TOKENS", "ONEPOSE_MAPPER_ADDR",
-    "ONEPOSE_LOCALIZER_ADDR", "ONEPOSE_METRICS_PORT", "ONEPOSE_CACHE_BYTES",
-    "ONEPOSE_MAX_MESSAGE_BYTES", "ONEPOSE_MAX_STREAMS", "ONEPOSE_MAX_SCAN_FRAMES",
-    "ONEPOSE_MAX_SCAN_BYTES", "ONEPOSE_VERSION_TTL_S", "ONEPOSE_LOG_LEVEL", "OMP_NUM_THREADS",
+    "ONEPOSE_STORE",
+    "ONEPOSE_S3_ENDPOINT",
+    "AWS_ACCESS_KEY_ID",
+    "AWS_SECRET_ACCESS_KEY",
+    "AWS_DEFAULT_REGION",
+    "ONEPOSE_QUEUE",
+    "ONEPOSE_AUTH_TOKENS",
+    "ONEPOSE_MAPPER_ADDR",
+    "ONEPOSE_LOCALIZER_ADDR",
+    "ONEPOSE_METRICS_PORT",
+    "ONEPOSE_CACHE_BYTES",
+    "ONEPOSE_MAX_MESSAGE_BYTES",
+    "ONEPOSE_MAX_STREAMS",
+    "ONEPOSE_MAX_SCAN_FRAMES",
+    "ONEPOSE_MAX_SCAN_BYTES",
+    "ONEPOSE_VERSION_TTL_S",
+    "ONEPOSE_LOG_LEVEL",
+    "OMP_NUM_THREADS",
 }
 SECRET_ENV = {"ONEPOSE_AUTH_TOKENS", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"}
 
@@ -71,7 +84,9 @@ KNOWN_ENV |= _service_env_names()
 # Oldest Kubernetes the manifests target (grpc probes are GA from 1.27) and the newest schema shipped.
 K8S_MIN_VERSION = "1.27.0"
 
-INSTALL_HINT = "install it with `.venv/bin/pip install compose-go kubernetes-validate` (both are in the [test] extra)"
+INSTALL_HINT = (
+    "install it with `.venv/bin/pip install compose-go kubernetes-validate` (both are in the [test] extra)"
+)
 
 
 def _unavailable(reason: str):
@@ -90,7 +105,11 @@ def _services_tree_or_skip() -> Path:
 
 def _module_exists(module: str) -> bool:
     base = REPO.joinpath(*module.split("."))
-    return base.with_suffix(".py").is_file() or (base / "__main__.py").is_file() or (base / "__init__.py").is_file()
+    return (
+        base.with_suffix(".py").is_file()
+        or (base / "__main__.py").is_file()
+        or (base / "__init__.py").is_file()
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -105,7 +124,10 @@ def _is_native_executable(path: Path) -> bool:
     except OSError:
         return False
     # ELF (Linux), Mach-O (macOS, both byte orders and fat), PE (Windows). A '#!' script is refused.
-    return magic in (b"\x7fELF", b"\xcf\xfa\xed\xfe", b"\xfe\xed\xfa\xcf", b"\xca\xfe\xba\xbe") or magic[:2] == b"MZ"
+    return (
+        magic in (b"\x7fELF", b"\xcf\xfa\xed\xfe", b"\xfe\xed\xfa\xcf", b"\xca\xfe\xba\xbe")
+        or magic[:2] == b"MZ"
+    )
 
 
 @lru_cache(maxsize=1)
@@ -153,9 +175,7 @@ def _duration_s(value: str | int | float) -> float:
 def _compose_env() -> dict[str, str]:
     """The caller's environment without the variables the compose file interpolates, so defaults apply."""
     return {
-        k: v
-        for k, v in os.environ.items()
-        if not k.startswith(("ONEPOSE_", "MINIO_", "AWS_", "COMPOSE_"))
+        k: v for k, v in os.environ.items() if not k.startswith(("ONEPOSE_", "MINIO_", "AWS_", "COMPOSE_"))
     }
 
 
@@ -180,7 +200,9 @@ def empty_env_file(tmp_path_factory) -> Path:
 
 def _compose_model(binary: Path, env_file: Path, **extra_env: str) -> dict:
     env = _compose_env() | extra_env
-    proc = _run_compose(binary, "-f", str(COMPOSE_FILE), "--env-file", str(env_file), "config", "--format", "json", env=env)
+    proc = _run_compose(
+        binary, "-f", str(COMPOSE_FILE), "--env-file", str(env_file), "config", "--format", "json", env=env
+    )
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout)
 
@@ -192,7 +214,9 @@ def compose(compose_bin: Path, empty_env_file: Path) -> dict:
 
 def test_compose_binary_is_the_go_binary_not_the_python_wrapper(compose_bin: Path):
     assert compose_bin.parent.name == "compose"
-    assert compose_bin.parent.parent.name == "site-packages" or compose_bin.parent.parent.name.endswith("-packages")
+    assert compose_bin.parent.parent.name == "site-packages" or compose_bin.parent.parent.name.endswith(
+        "-packages"
+    )
     assert _is_native_executable(compose_bin), "a native executable, not the wheel's Python entry point"
     proc = _run_compose(compose_bin, "version")
     assert proc.returncode == 0, proc.stderr
@@ -264,7 +288,9 @@ def test_compose_ports_healthchecks_and_dependencies(compose: dict):
         else:
             assert published == {(port, port)}, name
             test = svc["healthcheck"]["test"]
-            assert test[0] == "CMD" and "services.healthcheck" in test and any(str(port) in t for t in test), test
+            assert (
+                test[0] == "CMD" and "services.healthcheck" in test and any(str(port) in t for t in test)
+            ), test
             addr_var = "ONEPOSE_MAPPER_ADDR" if name == "mapper" else "ONEPOSE_LOCALIZER_ADDR"
             assert svc["environment"][addr_var].endswith(f":{port}"), name
         assert svc["restart"] in ("unless-stopped", "always", "on-failure"), name
@@ -272,7 +298,9 @@ def test_compose_ports_healthchecks_and_dependencies(compose: dict):
         if port is not None:
             stop_s = _duration_s(svc["stop_grace_period"])
             drain_s = float(svc["environment"].get("ONEPOSE_SHUTDOWN_GRACE_S", "20"))
-            assert drain_s < stop_s, f"{name}: server drain {drain_s}s must end before compose kills at {stop_s}s"
+            assert drain_s < stop_s, (
+                f"{name}: server drain {drain_s}s must end before compose kills at {stop_s}s"
+            )
         limits = svc["deploy"]["resources"]["limits"]
         assert limits.get("cpus") and limits.get("memory"), name
         deps = svc["depends_on"]
@@ -289,8 +317,16 @@ def test_compose_ports_healthchecks_and_dependencies(compose: dict):
 def test_compose_environment_is_consistent(compose: dict):
     services = compose["services"]
     envs = {name: services[name]["environment"] for name in COMMANDS}
-    shared = ["ONEPOSE_STORE", "ONEPOSE_S3_ENDPOINT", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY",
-              "AWS_DEFAULT_REGION", "ONEPOSE_QUEUE", "ONEPOSE_AUTH_TOKENS", "ONEPOSE_METRICS_PORT"]
+    shared = [
+        "ONEPOSE_STORE",
+        "ONEPOSE_S3_ENDPOINT",
+        "AWS_ACCESS_KEY_ID",
+        "AWS_SECRET_ACCESS_KEY",
+        "AWS_DEFAULT_REGION",
+        "ONEPOSE_QUEUE",
+        "ONEPOSE_AUTH_TOKENS",
+        "ONEPOSE_METRICS_PORT",
+    ]
     for name, env in envs.items():
         assert set(env) <= KNOWN_ENV, f"{name}: unknown variables {set(env) - KNOWN_ENV}"
         for key in shared:
@@ -317,8 +353,13 @@ def test_compose_environment_is_consistent(compose: dict):
 
 
 def test_compose_tokens_and_credentials_come_from_the_environment(compose_bin: Path, empty_env_file: Path):
-    model = _compose_model(compose_bin, empty_env_file, ONEPOSE_AUTH_TOKENS="tok-a,tok-b",
-                           MINIO_ROOT_USER="u1", MINIO_ROOT_PASSWORD="p1-long-enough")
+    model = _compose_model(
+        compose_bin,
+        empty_env_file,
+        ONEPOSE_AUTH_TOKENS="tok-a,tok-b",
+        MINIO_ROOT_USER="u1",
+        MINIO_ROOT_PASSWORD="p1-long-enough",
+    )
     services = model["services"]
     for name in COMMANDS:
         env = services[name]["environment"]
@@ -331,8 +372,11 @@ def test_compose_env_example_matches_compose_variables(compose_bin: Path):
     """deploy/compose.env.example documents the variables compose interpolates, and is a valid env file."""
     example = DEPLOY / "compose.env.example"
     assert example.is_file()
-    names = {line.split("=", 1)[0].strip() for line in example.read_text().splitlines()
-             if line.strip() and not line.lstrip().startswith("#")}
+    names = {
+        line.split("=", 1)[0].strip()
+        for line in example.read_text().splitlines()
+        if line.strip() and not line.lstrip().startswith("#")
+    }
     used = set(re.findall(r"\$\{([A-Z_][A-Z0-9_]*)", COMPOSE_FILE.read_text()))
     assert names <= used, f"example sets variables compose does not read: {names - used}"
     assert {"ONEPOSE_AUTH_TOKENS", "MINIO_ROOT_USER", "MINIO_ROOT_PASSWORD"} <= names
@@ -420,8 +464,10 @@ def test_manifest_validates_against_kubernetes_schema(kv, index: int, version: s
         _kv_validate(kv, doc, target)
     except kv.ValidationError as e:
         path = ".".join(str(p) for p in e.path)
-        pytest.fail(f"{name}: {doc['kind']}/{doc['metadata']['name']} invalid for Kubernetes {target}: {path}: {e.message}",
-                    pytrace=False)
+        pytest.fail(
+            f"{name}: {doc['kind']}/{doc['metadata']['name']} invalid for Kubernetes {target}: {path}: {e.message}",
+            pytrace=False,
+        )
     except (kv.SchemaNotFoundError, kv.InvalidSchemaError) as e:
         pytest.fail(f"{name}: {e.message}", pytrace=False)
 
@@ -440,20 +486,33 @@ def _broken_variants(manifests: list[dict]) -> dict[str, dict]:
     variant("misspelt field (strict)", lambda d: d["spec"].__setitem__("replica", 2))
     variant("containers missing", lambda d: pod(d).pop("containers"))
     variant("container without name", lambda d: pod(d)["containers"][0].pop("name"))
-    variant("grpc probe without port", lambda d: pod(d)["containers"][0]["readinessProbe"]["grpc"].pop("port"))
-    variant("grpc probe port is a name", lambda d: pod(d)["containers"][0]["livenessProbe"]["grpc"].__setitem__("port", "grpc"))
+    variant(
+        "grpc probe without port", lambda d: pod(d)["containers"][0]["readinessProbe"]["grpc"].pop("port")
+    )
+    variant(
+        "grpc probe port is a name",
+        lambda d: pod(d)["containers"][0]["livenessProbe"]["grpc"].__setitem__("port", "grpc"),
+    )
     variant("env value is a number", lambda d: pod(d)["containers"][0]["env"][0].__setitem__("value", 1))
     hpa = _by_kind(manifests, "HorizontalPodAutoscaler")["localizer"]
     variant("hpa without scaleTargetRef", lambda d: d["spec"].pop("scaleTargetRef"), base=hpa)
     svc = _by_kind(manifests, "Service")["mapper"]
-    variant("service port out of type", lambda d: d["spec"]["ports"][0].__setitem__("port", "fifty"), base=svc)
+    variant(
+        "service port out of type", lambda d: d["spec"]["ports"][0].__setitem__("port", "fifty"), base=svc
+    )
     return variants
 
 
 BROKEN_K8S_CASES = [
-    "replicas is a string", "misspelt field (strict)", "containers missing", "container without name",
-    "grpc probe without port", "grpc probe port is a name", "env value is a number",
-    "hpa without scaleTargetRef", "service port out of type",
+    "replicas is a string",
+    "misspelt field (strict)",
+    "containers missing",
+    "container without name",
+    "grpc probe without port",
+    "grpc probe port is a name",
+    "env value is a number",
+    "hpa without scaleTargetRef",
+    "service port out of type",
 ]
 
 
@@ -466,7 +525,9 @@ def test_schema_validation_rejects_a_broken_manifest(kv, manifests: list[dict], 
 
 def test_schema_validation_rejects_an_unknown_kind(kv):
     with pytest.raises(kv.SchemaNotFoundError):
-        _kv_validate(kv, {"apiVersion": "apps/v1", "kind": "Deploymnet", "metadata": {"name": "x"}}, K8S_MIN_VERSION)
+        _kv_validate(
+            kv, {"apiVersion": "apps/v1", "kind": "Deploymnet", "metadata": {"name": "x"}}, K8S_MIN_VERSION
+        )
 
 
 def test_kustomization_lists_every_manifest():
@@ -553,7 +614,9 @@ def test_deployments_drain_and_resources(manifests: list[dict]):
             pre_s = int(pre["exec"]["command"][-1]) if "exec" in pre else int(pre["sleep"]["seconds"])
             drain_s = float(env.get("ONEPOSE_SHUTDOWN_GRACE_S", "20"))  # the server's default
             assert drain_s >= 30, f"{name}: {drain_s} s to drain streams after SIGTERM"
-            assert grace >= pre_s + drain_s + 10, f"{name}: grace {grace}s < preStop {pre_s}s + drain {drain_s}s + margin"
+            assert grace >= pre_s + drain_s + 10, (
+                f"{name}: grace {grace}s < preStop {pre_s}s + drain {drain_s}s + margin"
+            )
         else:
             assert grace >= 300, f"{name}: a mapping job needs time to finish"
         res = c["resources"]
@@ -624,7 +687,11 @@ def test_deployment_selectors_match_their_pods(manifests: list[dict]):
     for name, deploy in _by_kind(manifests, "Deployment").items():
         selector = deploy["spec"]["selector"]["matchLabels"]
         assert _matches(selector, _pod_labels(deploy)), name
-        others = [n for n, d in _by_kind(manifests, "Deployment").items() if n != name and _matches(selector, _pod_labels(d))]
+        others = [
+            n
+            for n, d in _by_kind(manifests, "Deployment").items()
+            if n != name and _matches(selector, _pod_labels(d))
+        ]
         assert not others, f"{name}'s selector also selects {others}"
 
 
@@ -632,7 +699,12 @@ def test_services_select_the_right_pods_and_ports(manifests: list[dict]):
     deployments = _by_kind(manifests, "Deployment")
     services = _by_kind(manifests, "Service")
     assert {"mapper", "localizer", "localizer-headless", "redis"} <= set(services)
-    expected = {"mapper": "mapper", "localizer": "localizer", "localizer-headless": "localizer", "redis": "redis"}
+    expected = {
+        "mapper": "mapper",
+        "localizer": "localizer",
+        "localizer-headless": "localizer",
+        "redis": "redis",
+    }
     for svc_name, svc in services.items():
         selected = [n for n, d in deployments.items() if _matches(svc["spec"]["selector"], _pod_labels(d))]
         assert selected == [expected[svc_name]], f"Service {svc_name} selects {selected}"
@@ -674,8 +746,11 @@ def test_pdb_covers_the_localizer(manifests: list[dict]):
     assert pdb["apiVersion"] == "policy/v1"
     localizer = _by_kind(manifests, "Deployment")["localizer"]
     assert _matches(pdb["spec"]["selector"]["matchLabels"], _pod_labels(localizer))
-    others = [n for n, d in _by_kind(manifests, "Deployment").items()
-              if n != "localizer" and _matches(pdb["spec"]["selector"]["matchLabels"], _pod_labels(d))]
+    others = [
+        n
+        for n, d in _by_kind(manifests, "Deployment").items()
+        if n != "localizer" and _matches(pdb["spec"]["selector"]["matchLabels"], _pod_labels(d))
+    ]
     assert not others
     assert ("minAvailable" in pdb["spec"]) != ("maxUnavailable" in pdb["spec"])
 
@@ -715,8 +790,11 @@ def _dockerfile_instructions() -> list[tuple[str, str]]:
 
 
 def _dockerignore_patterns() -> list[str]:
-    return [line.strip() for line in DOCKERIGNORE.read_text().splitlines()
-            if line.strip() and not line.strip().startswith("#")]
+    return [
+        line.strip()
+        for line in DOCKERIGNORE.read_text().splitlines()
+        if line.strip() and not line.strip().startswith("#")
+    ]
 
 
 def _copy_sources(args: str) -> list[str]:
@@ -760,8 +838,10 @@ def test_dockerfile_installs_cpu_torch_first_and_no_dev_deps():
 
 def test_dockerfile_generates_grpc_code_with_protoc():
     runs = " ".join(a for i, a in _dockerfile_instructions() if i == "RUN")
-    expected = ("-m grpc_tools.protoc -Iservices/_proto=protos --python_out=. --grpc_python_out=. "
-                "--pyi_out=. protos/onepose/v1/onepose.proto")
+    expected = (
+        "-m grpc_tools.protoc -Iservices/_proto=protos --python_out=. --grpc_python_out=. "
+        "--pyi_out=. protos/onepose/v1/onepose.proto"
+    )
     assert expected in re.sub(r"\s+", " ", runs)
     assert (REPO / "protos" / "onepose" / "v1" / "onepose.proto").is_file()
 

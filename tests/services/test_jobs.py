@@ -35,12 +35,22 @@ def wait_for(predicate, timeout_s: float, what: str):
 
 
 def wait_state(queue, job_id: str, states: set[str], timeout_s: float = 15) -> JobStatus:
-    return wait_for(lambda: (s := queue.status(job_id)).state in states and s, timeout_s, f"{job_id} in {states}")
+    return wait_for(
+        lambda: (s := queue.status(job_id)).state in states and s, timeout_s, f"{job_id} in {states}"
+    )
 
 
 def test_check_job_func():
     assert check_job_func("services.mapper.jobs:build", ["services."]) == "services.mapper.jobs:build"
-    for bad in ["os:system", "services", "services.x", "services.x:", "services.x:a.b", "servicesx.y:f", "a:b:c"]:
+    for bad in [
+        "os:system",
+        "services",
+        "services.x",
+        "services.x:",
+        "services.x:a.b",
+        "servicesx.y:f",
+        "a:b:c",
+    ]:
         with pytest.raises(ValueError):
             check_job_func(bad, ["services."])
 
@@ -142,7 +152,9 @@ def test_inprocess_submit_is_idempotent(inprocess, tmp_path):
 
 @pytest.fixture
 def rq_queue(redis_url):
-    q = RQQueue(redis_url, name=f"test-{uuid.uuid4().hex[:8]}", job_timeout_s=60, allowed_modules=TEST_MODULES)
+    q = RQQueue(
+        redis_url, name=f"test-{uuid.uuid4().hex[:8]}", job_timeout_s=60, allowed_modules=TEST_MODULES
+    )
     yield q
     q.close()
 
@@ -159,7 +171,9 @@ def start_worker(redis_url, rq_queue, tmp_path):
         )
         env = dict(os.environ, PYTHONPATH=str(REPO), ONEPOSE_JOB_MODULES=",".join(TEST_MODULES))
         log = open(tmp_path / f"worker-{len(procs)}.log", "wb")
-        proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", code], cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT
+        )
         log.close()
         procs.append(proc)
         return proc
@@ -186,7 +200,13 @@ def test_rq_success_with_progress(rq_queue, start_worker, tmp_path):
     assert (st.state, st.fraction, st.attempt, rq_queue.depth()) == ("running", 0.25, 1, 0)
     gate.touch()
     st = wait_state(rq_queue, "job-1", {"succeeded", "failed"})
-    assert (st.state, st.result, st.fraction, st.stage, st.error) == ("succeeded", {"waited": True}, 1.0, "done", None)
+    assert (st.state, st.result, st.fraction, st.stage, st.error) == (
+        "succeeded",
+        {"waited": True},
+        1.0,
+        "done",
+        None,
+    )
     with pytest.raises(JobNotFound):
         rq_queue.status("no-such-job")
 

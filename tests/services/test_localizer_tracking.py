@@ -37,7 +37,9 @@ def stream(services, frames, box_source, disable_tracking=False):
 
     def requests():
         options = pb.LocalizeOptions(matcher="avg-nn", box_source=box_source)
-        yield pb.StreamPosesRequest(config=pb.StreamConfig(object_ids=["obj-t"], options=options, disable_tracking=disable_tracking))
+        yield pb.StreamPosesRequest(
+            config=pb.StreamConfig(object_ids=["obj-t"], options=options, disable_tracking=disable_tracking)
+        )
         for frame in frames:
             turn.acquire()
             yield pb.StreamPosesRequest(frame=frame)
@@ -61,7 +63,9 @@ def test_stream_tracks_without_boxes(tracking_services):
         r = a.results[0]
         assert r.status == pb.POSE_STATUS_OK and r.detail in ("tracked", "estimated")
         assert pose_error_cm(r.pose, case.video.T_cam_obj[int(a.frame_id)]) < 3
-    tracked_ms = np.median([a.timings.total_ms for a, s in zip(answers, states) if s == pb.TRACK_STATE_TRACKED])
+    tracked_ms = np.median(
+        [a.timings.total_ms for a, s in zip(answers, states) if s == pb.TRACK_STATE_TRACKED]
+    )
     assert tracked_ms < answers[0].timings.total_ms / 4
     assert answers[0].timings.detect_ms > 0 and any(a.timings.flow_ms > 0 for a in answers[1:])
 
@@ -77,7 +81,10 @@ def test_stream_without_tracking_and_client_boxes(tracking_services):
     wrong.CopyFrom(frames[0])
     wrong.box.CopyFrom(pb.Box2D(x0=0, y0=0, x1=20, y1=20))
     answers = stream(services, [wrong, frames[1]], pb.BOX_SOURCE_FRAME)
-    assert answers[0].results[0].track_state == pb.TRACK_STATE_LOST and answers[0].results[0].status == pb.POSE_STATUS_NOT_FOUND
+    assert (
+        answers[0].results[0].track_state == pb.TRACK_STATE_LOST
+        and answers[0].results[0].status == pb.POSE_STATUS_NOT_FOUND
+    )
     assert answers[1].results[0].track_state == pb.TRACK_STATE_ESTIMATED
 
 
@@ -85,10 +92,33 @@ def test_client_cli_streams_a_video_without_boxes(tracking_services, tmp_path, c
     from services.client.__main__ import main
 
     services, case = tracking_services
-    address = ["--mapper", f"127.0.0.1:{services.mapper.port}", "--localizer", f"127.0.0.1:{services.localizer.port}", "--token", TOKEN]
-    main([*address, "stream", str(case.root / "video"), "--object-id", "obj-t", "--box", "detect", "--lockstep", "--out", str(tmp_path)])
+    address = [
+        "--mapper",
+        f"127.0.0.1:{services.mapper.port}",
+        "--localizer",
+        f"127.0.0.1:{services.localizer.port}",
+        "--token",
+        TOKEN,
+    ]
+    main(
+        [
+            *address,
+            "stream",
+            str(case.root / "video"),
+            "--object-id",
+            "obj-t",
+            "--box",
+            "detect",
+            "--lockstep",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     poses = json.loads((tmp_path / "poses.json").read_text())
     states = Counter(p["track_state"] for p in poses if "track_state" in p)
     assert states["TRACK_STATE_TRACKED"] >= len(case.video) / 2, states
     printed = capsys.readouterr().out
-    assert f"{states['TRACK_STATE_TRACKED']} tracked" in printed and f"{states['TRACK_STATE_ESTIMATED']} estimated" in printed
+    assert (
+        f"{states['TRACK_STATE_TRACKED']} tracked" in printed
+        and f"{states['TRACK_STATE_ESTIMATED']} estimated" in printed
+    )

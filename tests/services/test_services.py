@@ -45,6 +45,7 @@ def free_port() -> int:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
 
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -62,14 +63,29 @@ def bundle_bytes(scans) -> bytes:
 
 
 def publish_object(store, object_id: str, bundle: bytes, box, version: int = 1) -> None:
-    record = catalog.ObjectRecord(object_id=object_id, name=object_id, feature="xfeat", box_min=box.min.tolist(), box_max=box.max.tolist())
+    record = catalog.ObjectRecord(
+        object_id=object_id,
+        name=object_id,
+        feature="xfeat",
+        box_min=box.min.tolist(),
+        box_max=box.max.tolist(),
+    )
     record.pending_version = version
     catalog.write_record(store, record)
     catalog.publish(store, object_id, version, bundle, {"points": 1})
 
 
 def base_config(store_url: str, **overrides) -> ServiceConfig:
-    return replace(ServiceConfig(), store=store_url, queue="inprocess", auth_tokens=(TOKEN,), metrics_port=0, mapping_pair_matcher="nn", version_ttl_s=0.5, **overrides)
+    return replace(
+        ServiceConfig(),
+        store=store_url,
+        queue="inprocess",
+        auth_tokens=(TOKEN,),
+        metrics_port=0,
+        mapping_pair_matcher="nn",
+        version_ttl_s=0.5,
+        **overrides,
+    )
 
 
 class Services:
@@ -79,7 +95,9 @@ class Services:
         self.localizer, self.localizer_service = create_localizer(config, "127.0.0.1:0")
         self.mapper.start()
         self.localizer.start()
-        self.client = OnePoseClient(f"127.0.0.1:{self.mapper.port}", f"127.0.0.1:{self.localizer.port}", token=TOKEN)
+        self.client = OnePoseClient(
+            f"127.0.0.1:{self.mapper.port}", f"127.0.0.1:{self.localizer.port}", token=TOKEN
+        )
 
     def stop(self) -> None:
         self.client.close()
@@ -155,18 +173,29 @@ def test_register_map_localize_stream(services, scans):
 def test_health_reflection_and_auth(ready, scans):
     channel = grpc.insecure_channel(f"127.0.0.1:{ready.localizer.port}")
     health = health_pb2_grpc.HealthStub(channel)
-    assert health.Check(health_pb2.HealthCheckRequest(service="onepose.v1.Localizer")).status == health_pb2.HealthCheckResponse.SERVING
+    assert (
+        health.Check(health_pb2.HealthCheckRequest(service="onepose.v1.Localizer")).status
+        == health_pb2.HealthCheckResponse.SERVING
+    )
     frame = query_frames(scans)[0]
     anonymous = OnePoseClient(f"127.0.0.1:{ready.mapper.port}", f"127.0.0.1:{ready.localizer.port}")
     wrong = OnePoseClient(f"127.0.0.1:{ready.mapper.port}", f"127.0.0.1:{ready.localizer.port}", token="nope")
     for client in (anonymous, wrong):
         assert_code(lambda: client.localize("obj-a", frame), grpc.StatusCode.UNAUTHENTICATED, "bearer token")
         assert_code(lambda: client.get_object("obj-a"), grpc.StatusCode.UNAUTHENTICATED, "bearer token")
-        assert_code(lambda: client.stream_poses(["obj-a"], iter([frame])), grpc.StatusCode.UNAUTHENTICATED, "bearer token")
+        assert_code(
+            lambda: client.stream_poses(["obj-a"], iter([frame])),
+            grpc.StatusCode.UNAUTHENTICATED,
+            "bearer token",
+        )
     from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
     stub = reflection_pb2_grpc.ServerReflectionStub(channel)
-    reply = next(stub.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")]), metadata=ready.client.metadata))
+    reply = next(
+        stub.ServerReflectionInfo(
+            iter([reflection_pb2.ServerReflectionRequest(list_services="")]), metadata=ready.client.metadata
+        )
+    )
     assert "onepose.v1.Localizer" in {s.name for s in reply.list_services_response.service}
     assert ready.client.localize("obj-a", frame).result.status == pb.POSE_STATUS_OK
     channel.close()
@@ -186,15 +215,31 @@ def corrupt(frame: pb.Frame, **changes) -> pb.Frame:
 @pytest.mark.parametrize(
     "make_request,code,text",
     [
-        (lambda f: ("obj-a", corrupt(f, image=b"\x89PNG not really")), grpc.StatusCode.INVALID_ARGUMENT, "cannot be decoded"),
+        (
+            lambda f: ("obj-a", corrupt(f, image=b"\x89PNG not really")),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "cannot be decoded",
+        ),
         (lambda f: ("obj-a", corrupt(f, fx=float("nan"))), grpc.StatusCode.INVALID_ARGUMENT, "NaN"),
-        (lambda f: ("obj-a", corrupt(f, fx=-5.0)), grpc.StatusCode.INVALID_ARGUMENT, "non-positive focal length"),
+        (
+            lambda f: ("obj-a", corrupt(f, fx=-5.0)),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "non-positive focal length",
+        ),
         (lambda f: ("obj-a", corrupt(f, width=f.width + 1)), grpc.StatusCode.INVALID_ARGUMENT, "declares"),
-        (lambda f: ("obj-a", corrupt(f, width=9000, height=9000)), grpc.StatusCode.INVALID_ARGUMENT, "limit per side"),
+        (
+            lambda f: ("obj-a", corrupt(f, width=9000, height=9000)),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "limit per side",
+        ),
         (lambda f: ("obj-a", corrupt(f, image=b"")), grpc.StatusCode.INVALID_ARGUMENT, "empty"),
         (lambda f: ("no-such-object", f), grpc.StatusCode.NOT_FOUND, "no-such-object"),
         (lambda f: ("../../etc", f), grpc.StatusCode.INVALID_ARGUMENT, "invalid object id"),
-        (lambda f: ("obj-a", corrupt(f, image=os.urandom(9 * 1024 * 1024))), grpc.StatusCode.RESOURCE_EXHAUSTED, ""),
+        (
+            lambda f: ("obj-a", corrupt(f, image=os.urandom(9 * 1024 * 1024))),
+            grpc.StatusCode.RESOURCE_EXHAUSTED,
+            "",
+        ),
     ],
 )
 def test_localize_bad_input_then_serves(ready, scans, make_request, code, text):
@@ -207,17 +252,33 @@ def test_localize_bad_input_then_serves(ready, scans, make_request, code, text):
 def test_bad_stream_requests(ready, scans):
     frame = query_frames(scans)[0]
     client = ready.client
-    assert_code(lambda: client.stream_poses(["obj-a"], iter([frame]), matcher="superglue"), grpc.StatusCode.INVALID_ARGUMENT, "unknown matcher")
+    assert_code(
+        lambda: client.stream_poses(["obj-a"], iter([frame]), matcher="superglue"),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "unknown matcher",
+    )
     assert_code(lambda: client.stream_poses(["missing"], iter([frame])), grpc.StatusCode.NOT_FOUND, "missing")
-    assert_code(lambda: client.stream_poses(["obj-a"], iter([corrupt(frame, image=b"junk")])), grpc.StatusCode.INVALID_ARGUMENT, "cannot be decoded")
+    assert_code(
+        lambda: client.stream_poses(["obj-a"], iter([corrupt(frame, image=b"junk")])),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "cannot be decoded",
+    )
     frameless = corrupt(frame)
     frameless.ClearField("box")
-    assert_code(lambda: client.stream_poses(["obj-a"], iter([frameless]), box_source=pb.BOX_SOURCE_FRAME), grpc.StatusCode.INVALID_ARGUMENT, "has none")
+    assert_code(
+        lambda: client.stream_poses(["obj-a"], iter([frameless]), box_source=pb.BOX_SOURCE_FRAME),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "has none",
+    )
     record = catalog.read_record(ready.mapper_service.store, "obj-a")
     record.object_id = "not-ready"
     record.version, record.versions = 0, []
     catalog.write_record(ready.mapper_service.store, record)
-    assert_code(lambda: client.stream_poses(["not-ready"], iter([frame])), grpc.StatusCode.FAILED_PRECONDITION, "no published version")
+    assert_code(
+        lambda: client.stream_poses(["not-ready"], iter([frame])),
+        grpc.StatusCode.FAILED_PRECONDITION,
+        "no published version",
+    )
     assert [r.status for r in client.stream_poses(["obj-a"], iter([frame]))] == [pb.POSE_STATUS_OK]
 
 
@@ -236,6 +297,7 @@ def test_lockstep_stream_stopped_early_releases_its_request_thread(ready, scans)
     senders[0].join(timeout=10)
     assert not senders[0].is_alive(), "the request thread still waits for a turn"
 
+
 def upload(client: OnePoseClient, header: pb.ScanHeader, frames):
     def requests():
         yield pb.UploadScanRequest(header=header)
@@ -253,7 +315,12 @@ def test_upload_errors_leave_stored_data_intact(ready, scans):
     store = ready.mapper_service.store
     client = ready.client
     before = sorted(store.list("objects/"))
-    header = pb.ScanHeader(object_id="obj-a", name="a", box=pb.Box3D(min=scans[0].box.min.tolist(), max=scans[0].box.max.tolist()), replace=True)
+    header = pb.ScanHeader(
+        object_id="obj-a",
+        name="a",
+        box=pb.Box3D(min=scans[0].box.min.tolist(), max=scans[0].box.max.tolist()),
+        replace=True,
+    )
     frames = scan_frames(scans)[:5]
     nan_pose = corrupt(frames[2])
     nan_pose.camera_pose.translation[0] = float("nan")
@@ -262,7 +329,11 @@ def test_upload_errors_leave_stored_data_intact(ready, scans):
     cases = [
         ([*frames[:2], nan_pose], grpc.StatusCode.INVALID_ARGUMENT, "NaN"),
         ([*frames[:2], skewed], grpc.StatusCode.INVALID_ARGUMENT, "non-rigid"),
-        ([*frames[:2], corrupt(frames[2], image=b"\xff\xd8 broken jpeg")], grpc.StatusCode.INVALID_ARGUMENT, "cannot be decoded"),
+        (
+            [*frames[:2], corrupt(frames[2], image=b"\xff\xd8 broken jpeg")],
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "cannot be decoded",
+        ),
         (frames[:2], grpc.StatusCode.INVALID_ARGUMENT, "at least 3"),
     ]
     for bad_frames, code, text in cases:
@@ -277,8 +348,11 @@ def test_upload_errors_leave_stored_data_intact(ready, scans):
     no_box = pb.ScanHeader(object_id="obj-b")
     assert_code(lambda: upload(client, no_box, frames), grpc.StatusCode.INVALID_ARGUMENT, "box is missing")
     assert_code(
-        lambda: client.mapper.UploadScan(iter([pb.UploadScanRequest(frame=frames[0])]), metadata=client.metadata),
-        grpc.StatusCode.INVALID_ARGUMENT, "must be a header",
+        lambda: client.mapper.UploadScan(
+            iter([pb.UploadScanRequest(frame=frames[0])]), metadata=client.metadata
+        ),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "must be a header",
     )
     assert sorted(store.list("objects/")) == before
     assert client.get_object("obj-a").version == 1
@@ -288,9 +362,15 @@ def test_upload_errors_leave_stored_data_intact(ready, scans):
 def test_upload_limits(tmp_path, scans):
     s = Services(base_config("file://" + str(tmp_path / "store"), max_scan_frames=4, max_scan_bytes=10**9))
     try:
-        header = pb.ScanHeader(object_id="big", box=pb.Box3D(min=scans[0].box.min.tolist(), max=scans[0].box.max.tolist()))
+        header = pb.ScanHeader(
+            object_id="big", box=pb.Box3D(min=scans[0].box.min.tolist(), max=scans[0].box.max.tolist())
+        )
         frames = scan_frames(scans)
-        assert_code(lambda: upload(s.client, header, frames[:6]), grpc.StatusCode.RESOURCE_EXHAUSTED, "limit of 4 frames")
+        assert_code(
+            lambda: upload(s.client, header, frames[:6]),
+            grpc.StatusCode.RESOURCE_EXHAUSTED,
+            "limit of 4 frames",
+        )
         assert s.mapper_service.store.list("objects/") == []
     finally:
         s.stop()
@@ -306,7 +386,9 @@ def test_upload_limits(tmp_path, scans):
 def test_truncated_upload_stores_nothing(ready, scans):
     store = ready.mapper_service.store
     before = sorted(store.list("objects/"))
-    header = pb.ScanHeader(object_id="obj-cut", box=pb.Box3D(min=scans[0].box.min.tolist(), max=scans[0].box.max.tolist()))
+    header = pb.ScanHeader(
+        object_id="obj-cut", box=pb.Box3D(min=scans[0].box.min.tolist(), max=scans[0].box.max.tolist())
+    )
     frames = scan_frames(scans)
 
     def requests():
@@ -317,7 +399,10 @@ def test_truncated_upload_stores_nothing(ready, scans):
 
     with pytest.raises(grpc.RpcError) as e:
         ready.client.mapper.UploadScan(requests(), metadata=ready.client.metadata)
-    assert e.value.code() in (grpc.StatusCode.CANCELLED, grpc.StatusCode.UNKNOWN)  # the client library reports its own failure as UNKNOWN
+    assert e.value.code() in (
+        grpc.StatusCode.CANCELLED,
+        grpc.StatusCode.UNKNOWN,
+    )  # the client library reports its own failure as UNKNOWN
     deadline = time.time() + 5
     while sorted(store.list("objects/")) != before and time.time() < deadline:
         time.sleep(0.1)
@@ -357,7 +442,11 @@ def test_stream_limit_and_disconnect_release(tmp_path, scans, bundle_bytes):
         firsts = [next(c) for c in calls]  # both streams are open and answering
         assert all(f.status == pb.POSE_STATUS_OK for f in firsts)
         assert s.localizer_service.active_streams == 2
-        assert_code(lambda: s.client.stream_poses(["obj-a"], iter([frame])), grpc.StatusCode.RESOURCE_EXHAUSTED, "limit of 2 streams")
+        assert_code(
+            lambda: s.client.stream_poses(["obj-a"], iter([frame])),
+            grpc.StatusCode.RESOURCE_EXHAUSTED,
+            "limit of 2 streams",
+        )
         calls[0].cancel()  # a client disconnecting mid-stream
         deadline = time.time() + 5
         while s.localizer_service.active_streams > 1 and time.time() < deadline:
@@ -384,7 +473,9 @@ def test_cache_hit_miss_new_version_and_eviction(tmp_path, scans, bundle_bytes):
         assert (cache.stats().misses, cache.stats().hits) == (1, 0)
         assert s.client.localize("obj-a", frame).result.status == pb.POSE_STATUS_OK
         assert (cache.stats().misses, cache.stats().hits) == (1, 1)
-        assert s.client.localize("obj-b", frame).result.status == pb.POSE_STATUS_OK  # evicts obj-a: only one fits
+        assert (
+            s.client.localize("obj-b", frame).result.status == pb.POSE_STATUS_OK
+        )  # evicts obj-a: only one fits
         assert cache.stats().evictions == 1 and cache.stats().entries == 1
         assert s.client.localize("obj-a", frame).result.status == pb.POSE_STATUS_OK
         assert cache.stats().misses == 3
@@ -405,10 +496,18 @@ def test_cache_hit_miss_new_version_and_eviction(tmp_path, scans, bundle_bytes):
 
 def test_store_outage_cached_objects_still_localize(tmp_path, scans, bundle_bytes, monkeypatch):
     port = free_port()
-    moto = subprocess.Popen([str(Path(sys.executable).parent / "moto_server"), "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    moto = subprocess.Popen(
+        [str(Path(sys.executable).parent / "moto_server"), "-H", "127.0.0.1", "-p", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         endpoint = f"http://127.0.0.1:{port}"
-        for key, value in (("AWS_ACCESS_KEY_ID", "test"), ("AWS_SECRET_ACCESS_KEY", "test"), ("AWS_DEFAULT_REGION", "us-east-1")):
+        for key, value in (
+            ("AWS_ACCESS_KEY_ID", "test"),
+            ("AWS_SECRET_ACCESS_KEY", "test"),
+            ("AWS_DEFAULT_REGION", "us-east-1"),
+        ):
             monkeypatch.setenv(key, value)
         monkeypatch.setenv("ONEPOSE_S3_ENDPOINT", endpoint)
         deadline = time.time() + 20
@@ -445,12 +544,26 @@ def test_killed_worker_job_is_retried_and_never_half_published(tmp_path, scans, 
     store_url = "file://" + str(tmp_path / "store")
     s = Services(replace(base_config(store_url), queue=redis_url))
     env = {
-        **os.environ, "ONEPOSE_STORE": store_url, "ONEPOSE_QUEUE": redis_url, "ONEPOSE_MAPPING_PAIR_MATCHER": "nn", "TQDM_DISABLE": "1",
+        **os.environ,
+        "ONEPOSE_STORE": store_url,
+        "ONEPOSE_QUEUE": redis_url,
+        "ONEPOSE_MAPPING_PAIR_MATCHER": "nn",
+        "TQDM_DISABLE": "1",
         # short heartbeats so the abandoned job is noticed within seconds, not the production ~minute
-        "ONEPOSE_WORKER_HEARTBEAT_S": "1", "ONEPOSE_WORKER_HEARTBEAT_GRACE_S": "2", "ONEPOSE_WORKER_MAINTENANCE_S": "1", "ONEPOSE_WORKER_POLL_S": "1",
+        "ONEPOSE_WORKER_HEARTBEAT_S": "1",
+        "ONEPOSE_WORKER_HEARTBEAT_GRACE_S": "2",
+        "ONEPOSE_WORKER_MAINTENANCE_S": "1",
+        "ONEPOSE_WORKER_POLL_S": "1",
     }
     worker_cmd = [sys.executable, "-m", "services.mapper.worker"]
-    first = subprocess.Popen(worker_cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    first = subprocess.Popen(
+        worker_cmd,
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     second = None
     try:
         up = s.client.register_scan(scans[0], "obj-k", progress=False)
@@ -463,8 +576,18 @@ def test_killed_worker_job_is_retried_and_never_half_published(tmp_path, scans, 
         first.wait()
         store = LocalStore(tmp_path / "store")
         assert s.client.get_object("obj-k").version == 0
-        assert not store.exists(catalog.bundle_key("obj-k", 1)) or catalog.read_record(store, "obj-k").version == 0
-        second = subprocess.Popen(worker_cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        assert (
+            not store.exists(catalog.bundle_key("obj-k", 1))
+            or catalog.read_record(store, "obj-k").version == 0
+        )
+        second = subprocess.Popen(
+            worker_cmd,
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
         final = s.client.wait_for_job(up.job_id, progress=False, timeout=240)
         assert final.state == pb.JOB_STATE_SUCCEEDED, final.message
         assert final.attempt >= 2
@@ -483,7 +606,9 @@ def test_delete_and_remap(ready, scans):
     scan_dir = Path(scans[0].image_paths[0]).parents[1]
     for path in scan_dir.rglob("*"):  # the stored scan of version 1, as an upload leaves it
         if path.is_file() and path.parent.name != "mesh":
-            ready.mapper_service.store.put(catalog.scan_prefix("obj-a", 1) + str(path.relative_to(scan_dir)), path.read_bytes())
+            ready.mapper_service.store.put(
+                catalog.scan_prefix("obj-a", 1) + str(path.relative_to(scan_dir)), path.read_bytes()
+            )
     remap = client.remap_object("obj-a")
     final = client.wait_for_job(remap.job_id, progress=False, timeout=300)
     assert final.state == pb.JOB_STATE_SUCCEEDED, final.message
@@ -495,7 +620,11 @@ def test_delete_and_remap(ready, scans):
 
 
 def test_watch_unknown_job_is_not_found(ready):
-    assert_code(lambda: ready.client.watch_job("map-nothing-v1-00000000"), grpc.StatusCode.NOT_FOUND, "map-nothing-v1-00000000")
+    assert_code(
+        lambda: ready.client.watch_job("map-nothing-v1-00000000"),
+        grpc.StatusCode.NOT_FOUND,
+        "map-nothing-v1-00000000",
+    )
 
 
 def test_list_objects_pages(ready, scans, bundle_bytes):
@@ -503,8 +632,21 @@ def test_list_objects_pages(ready, scans, bundle_bytes):
         publish_object(ready.mapper_service.store, f"obj-{n}", bundle_bytes, scans[0].box)
     page = ready.client.mapper.ListObjects(pb.ListObjectsRequest(page_size=2), metadata=ready.client.metadata)
     assert [o.object_id for o in page.objects] == ["obj-0", "obj-1"] and page.next_page_token == "obj-1"
-    assert [o.object_id for o in ready.client.list_objects(page_size=2)] == ["obj-0", "obj-1", "obj-2", "obj-3", "obj-4", "obj-a"]
-    assert_code(lambda: ready.client.mapper.ListObjects(pb.ListObjectsRequest(page_size=501), metadata=ready.client.metadata), grpc.StatusCode.INVALID_ARGUMENT, "page_size")
+    assert [o.object_id for o in ready.client.list_objects(page_size=2)] == [
+        "obj-0",
+        "obj-1",
+        "obj-2",
+        "obj-3",
+        "obj-4",
+        "obj-a",
+    ]
+    assert_code(
+        lambda: ready.client.mapper.ListObjects(
+            pb.ListObjectsRequest(page_size=501), metadata=ready.client.metadata
+        ),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "page_size",
+    )
 
 
 def test_loadtest_reports(ready, scans):
@@ -519,7 +661,9 @@ def test_loadtest_reports(ready, scans):
 
 def test_make_frame_round_trip():
     image = np.zeros((20, 30, 3), np.uint8)
-    frame = make_frame(image, np.array([[10.0, 0, 15], [0, 10, 10], [0, 0, 1]]), "x", box=np.array([1, 2, 3, 4.0]))
+    frame = make_frame(
+        image, np.array([[10.0, 0, 15], [0, 10, 10], [0, 0, 1]]), "x", box=np.array([1, 2, 3, 4.0])
+    )
     assert (frame.width, frame.height) == (30, 20) and frame.box.x1 == 3 and frame.image[:2] == b"\xff\xd8"
 
 
@@ -533,7 +677,10 @@ def test_metrics_endpoint_counts_frames(ready, scans):
     ready.client.localize("obj-a", query_frames(scans)[0])
     text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
     assert 'onepose_stage_seconds_count{stage="features"}' in text
-    assert 'onepose_bundle_cache_total{event="load"}' in text and 'onepose_bundle_cache_total{event="lookup"}' in text
+    assert (
+        'onepose_bundle_cache_total{event="load"}' in text
+        and 'onepose_bundle_cache_total{event="lookup"}' in text
+    )
     assert "onepose_active_streams" in text
 
 
@@ -568,7 +715,14 @@ def test_client_cli_stream_writes_poses_and_video(ready, scans, tmp_path, capsys
     from services.client.__main__ import main
 
     query_dir = Path(scans[1].image_paths[0]).parents[1]
-    address = ["--mapper", f"127.0.0.1:{ready.mapper.port}", "--localizer", f"127.0.0.1:{ready.localizer.port}", "--token", TOKEN]
+    address = [
+        "--mapper",
+        f"127.0.0.1:{ready.mapper.port}",
+        "--localizer",
+        f"127.0.0.1:{ready.localizer.port}",
+        "--token",
+        TOKEN,
+    ]
     main([*address, "stream", str(query_dir), "--object-id", "obj-a", "--out", str(tmp_path)])
     poses = json.loads((tmp_path / "poses.json").read_text())
     assert sorted(p["frame_id"] for p in poses) == sorted(scans[1].frame_ids)

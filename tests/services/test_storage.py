@@ -58,7 +58,8 @@ def test_list_and_delete_prefix(store):
 
 
 @pytest.mark.parametrize(
-    "key", ["", "/abs", "../x", "a/../../x", "a/./b", "a//b", "a/", "a\\b", "sp ace", "ü", "x" * 513, "a?b", "~"]
+    "key",
+    ["", "/abs", "../x", "a/../../x", "a/./b", "a//b", "a/", "a\\b", "sp ace", "ü", "x" * 513, "a?b", "~"],
 )
 def test_invalid_keys_are_refused(store, key):
     with pytest.raises(ValueError):

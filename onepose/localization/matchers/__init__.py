@@ -37,7 +37,9 @@ MATCHERS: dict[str, MatcherFactory] = {
     "avg-nn": lambda feature: AvgNNMatcher(),
     "kmeans-nn": lambda feature: KMeansNNMatcher(),
     "gats": shipped_gats("gats"),
-    "avg-attn": shipped_gats("avg-attn"),  # the ablation: same attention layers on mean descriptors, no aggregation
+    "avg-attn": shipped_gats(
+        "avg-attn"
+    ),  # the ablation: same attention layers on mean descriptors, no aggregation
     "2d2d-interval": lambda feature: TwoDTwoDMatcher(feature, "interval"),
     "2d2d-retrieval": lambda feature: TwoDTwoDMatcher(feature, "retrieval"),
 }

@@ -35,14 +35,22 @@ class GATsMatcher:
 
     @torch.no_grad()
     def map_inputs(self, bundle: Bundle) -> tuple:
-        leaves, mask = sample_leaves(bundle.track_offsets, bundle.track_descriptors, self.model.config.num_leaves)
-        inputs = torch.from_numpy(bundle.point_descriptors)[None], torch.from_numpy(leaves)[None], torch.from_numpy(mask)[None]
+        leaves, mask = sample_leaves(
+            bundle.track_offsets, bundle.track_descriptors, self.model.config.num_leaves
+        )
+        inputs = (
+            torch.from_numpy(bundle.point_descriptors)[None],
+            torch.from_numpy(leaves)[None],
+            torch.from_numpy(mask)[None],
+        )
         return inputs, self.model.encode_map(*inputs)
 
     @torch.no_grad()
     def confidence(self, query: Features, bundle: Bundle) -> torch.Tensor:
         inputs, encoded_map = self.inputs(bundle)
-        return self.model(torch.from_numpy(query.descriptors).float()[None], *inputs, encoded_map=encoded_map)[0]
+        return self.model(
+            torch.from_numpy(query.descriptors).float()[None], *inputs, encoded_map=encoded_map
+        )[0]
 
     def __call__(self, query: Features, bundle: Bundle) -> Correspondences:
         if len(query) == 0 or len(bundle.points3d) == 0:
@@ -56,7 +64,9 @@ def shipped_gats(variant: str) -> Callable[[str], GATsMatcher]:
 
     def factory(feature_name: str) -> GATsMatcher:
         if feature_name != "xfeat":
-            raise ValueError(f"the shipped {variant} weights are trained on xfeat descriptors, not {feature_name}")
+            raise ValueError(
+                f"the shipped {variant} weights are trained on xfeat descriptors, not {feature_name}"
+            )
         return GATsMatcher(WEIGHTS_DIR / f"{variant}_xfeat.safetensors")
 
     return factory

@@ -26,7 +26,9 @@ class KMeansNNMatcher:
                 desc = spherical_kmeans(desc, self.k, self.iterations)
             centres.append(desc)
             owners.append(np.full(len(desc), p))
-        return torch.from_numpy(np.concatenate(centres).astype(np.float32)), torch.from_numpy(np.concatenate(owners))
+        return torch.from_numpy(np.concatenate(centres).astype(np.float32)), torch.from_numpy(
+            np.concatenate(owners)
+        )
 
     def __call__(self, query: Features, bundle: Bundle) -> Correspondences:
         centres, owners = self.centres(bundle)
@@ -37,12 +39,16 @@ class KMeansNNMatcher:
         best_point = owners[best_centre]
         # each point's best keypoint: the best keypoint of its best centre
         centre_score, centre_query = sim.max(0)
-        point_score = torch.full((len(bundle.points3d),), -2.0).scatter_reduce(0, owners, centre_score, "amax")
+        point_score = torch.full((len(bundle.points3d),), -2.0).scatter_reduce(
+            0, owners, centre_score, "amax"
+        )
         top = centre_score == point_score[owners]
         point_query = torch.full((len(bundle.points3d),), -1, dtype=torch.long)
         point_query[owners[top]] = centre_query[top]
         keep = point_query[best_point] == torch.arange(len(sim))
-        return Correspondences(torch.nonzero(keep).squeeze(1).numpy(), best_point[keep].numpy(), score[keep].numpy())
+        return Correspondences(
+            torch.nonzero(keep).squeeze(1).numpy(), best_point[keep].numpy(), score[keep].numpy()
+        )
 
 
 def spherical_kmeans(desc: np.ndarray, k: int, iterations: int) -> np.ndarray:

@@ -29,14 +29,21 @@ class TwoDTwoDMatcher:
         n = bundle.num_images
         if self.references == "interval":
             return np.unique(np.linspace(0, n - 1, min(self.num_references, n)).round().astype(int))
-        return retrieve(vlad(query.descriptors, bundle.vlad_codebook), bundle.image_global, self.num_references)
+        return retrieve(
+            vlad(query.descriptors, bundle.vlad_codebook), bundle.image_global, self.num_references
+        )
 
     def __call__(self, query: Features, bundle: Bundle) -> Correspondences:
         crop = bundle.meta["crop_size"]
         q_ids, p_ids, scores = [], [], []
         for ref in self.select_references(query, bundle):
             s = bundle.image_slice(int(ref))
-            ref_features = Features(bundle.keypoints[s], bundle.descriptors[s].astype(np.float32), np.ones(s.stop - s.start, np.float32), (crop, crop))
+            ref_features = Features(
+                bundle.keypoints[s],
+                bundle.descriptors[s].astype(np.float32),
+                np.ones(s.stop - s.start, np.float32),
+                (crop, crop),
+            )
             matches, match_scores = self.pair_matcher(query, ref_features)
             points = bundle.keypoint_point3d[s][matches[:, 1]]
             lifted = points >= 0
@@ -48,4 +55,6 @@ class TwoDTwoDMatcher:
         order = np.argsort(-sc, kind="stable")
         _, first = np.unique(q[order], return_index=True)
         keep = order[first]
-        return Correspondences(q[keep].astype(np.int64), p[keep].astype(np.int64), sc[keep].astype(np.float32))
+        return Correspondences(
+            q[keep].astype(np.int64), p[keep].astype(np.int64), sc[keep].astype(np.float32)
+        )
