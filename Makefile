@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 
 PROTO_OUT := services/_proto/onepose/v1/onepose_pb2.py
 
-.PHONY: install protos demo demo-library test bench-lmo gats-data train-gats clean
+.PHONY: install protos demo demo-library test lint bench-lmo gats-data train-gats clean
 
 install: $(STAMP) $(PROTO_OUT)
 
@@ -35,6 +35,11 @@ demo-library: install
 
 test: install
 	$(PY) -m pytest -q
+
+# lint and formatting (ruff, configured in pyproject.toml); CI runs the same two commands
+lint: install
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 bench-lmo: install
 	$(PY) bench/lmo.py --out bench/results/lmo

@@ -1,40 +1,41 @@
 """The paper's matcher ablation on our data: held-out synthetic objects (never trained on) and LM-O scene 2.
 
-    python bench/ablation.py --out bench/results/ablation [--synthetic 8] [--lmo-objects 1 5 ...] [--method gats ...]
+    python bench/ablation.py --out bench/results/ablation [--synthetic 8] [--lmo-objects 1 5 ...]
+        [--method gats ...]
 
 Every method localizes the same query frames with GT boxes against the same map per object (XFeat maps built
 with mutual-NN pair matching, as the GATs training data; SIFT maps with NN + ratio). Synthetic test objects
-are rendered from the "test" seed range of onepose.training.data into OUT/data (skipped when present); LM-O maps
-frames 0:200:4 and queries 2:200:4. Per object runs go to OUT/{synthetic,lmo}/..., the tables to
+are rendered from the "test" seed range of onepose.training.data into OUT/data (skipped when present); LM-O
+maps frames 0:200:4 and queries 2:200:4. Per object runs go to OUT/{synthetic,lmo}/..., the tables to
 OUT/summary.md and OUT/summary.json.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).parent))
-from lmo import NAMES, default_root  # noqa: E402
+from common import (
+    ABLATION_MAPPING,
+    LMO_PROTOCOL,
+    LMO_SCENE,
+    SYNTHETIC_QUERIES,
+    default_root,
+    lmo_dataset,
+    lmo_label,
+    lmo_sequences,
+    machine_info,
+    synthetic_objects,
+    write_results,
+)
 
 from onepose.core.bundle import load_bundle
-from onepose.evaluation.evaluate import (
-    EvalConfig,
-    evaluate,
-    machine_info,
-    parse_method,
-    results_table,
-)
+from onepose.evaluation.evaluate import EvalConfig, evaluate, parse_method, results_table
+from onepose.evaluation.results import EvalResults
 from onepose.evaluation.viz import markdown_table
-from onepose.features.matching import PairMatcherConfig
-from onepose.mapping.build import MappingConfig
-from onepose.readers import list_bop_objects, read_bop_scene, read_scan
-from onepose.training.data import TrainingDataConfig, object_seed, render_object_scans
+from onepose.readers import list_bop_objects, read_scan
 
 METHODS = ["gats", "avg-attn", "avg-nn", "kmeans-nn", "sift:avg-nn", "2d2d-interval", "2d2d-retrieval"]
 LABELS = {
@@ -46,25 +47,13 @@ LABELS = {
     "2d2d-interval": "2D-2D LighterGlue, 5 refs at intervals",
     "2d2d-retrieval": "2D-2D LighterGlue, 5 refs by retrieval",
 }
-MAPPING = MappingConfig(pair_matcher=PairMatcherConfig("nn"))
-SYNTHETIC_QUERIES = 16
-
-
-def synthetic_objects(data: Path, count: int) -> list[tuple[str, Path]]:
-    objects = []
-    for i in range(count):
-        folder = data / f"test_{i:03d}"
-        if not (folder / "query" / "scan.json").is_file():
-            render_object_scans(object_seed("test", i), folder, TrainingDataConfig(n_query=SYNTHETIC_QUERIES))
-        objects.append((f"test_{i:03d}", folder))
-    return objects
 
 
 def run(out: Path, map_seq, query, methods: list[str], dataset: dict, bundle_dir: Path | None) -> None:
     """Evaluate the methods not yet in out/results.json, against the bundles of earlier runs when present."""
     path = out / "results.json"
-    previous = json.loads(path.read_text()) if path.is_file() else {"methods": {}, "mapping": {}}
-    done = previous["methods"]
+    previous = EvalResults.load(path) if path.is_file() else None
+    done = previous.methods if previous else {}
     missing = [m for m in methods if m not in done]
     if not missing:
         print(f"{out}: done already")
@@ -80,14 +69,14 @@ def run(out: Path, map_seq, query, methods: list[str], dataset: dict, bundle_dir
     results = evaluate(
         map_seq,
         query,
-        EvalConfig(methods=missing, box="gt", mapping=MAPPING, num_overlays=4),
+        EvalConfig(methods=missing, box="gt", mapping=ABLATION_MAPPING, num_overlays=4),
         out,
         dataset,
         bundles,
     )
-    results["methods"] = {**done, **results["methods"]}
-    results["mapping"] = {**previous["mapping"], **results["mapping"]}
-    path.write_text(json.dumps(results, indent=1, default=float))
+    results.methods = {**done, **results.methods}
+    results.mapping = {**(previous.mapping if previous else {}), **results.mapping}
+    results.save(path)
     (out / "results.md").write_text(results_table(results) + "\n")
     print(f"{out}: {missing} in {time.perf_counter() - t0:.0f} s", flush=True)
 
@@ -95,11 +84,12 @@ def run(out: Path, map_seq, query, methods: list[str], dataset: dict, bundle_dir
 def rows_of(folder: Path, methods: list[str], label) -> tuple[list[dict], dict[str, list[dict]]]:
     rows, per_method = [], {m: [] for m in methods}
     for path in sorted(folder.glob("*/results.json")):
-        res = json.loads(path.read_text())
+        res = EvalResults.load(path)
         for m in methods:
-            if m not in res["methods"]:
+            if m not in res.methods:
                 continue
-            r, t = res["methods"][m]["metrics"], res["methods"][m]["timing_ms"]
+            result = res.methods[m]
+            r, t = result.metrics, result.timing_ms
             row = {
                 "object": label(path.parent.name),
                 "method": m,
@@ -107,11 +97,11 @@ def rows_of(folder: Path, methods: list[str], label) -> tuple[list[dict], dict[s
                 "3cm3deg": r["3cm3deg"],
                 "5cm5deg": r["5cm5deg"],
                 "ADD-0.1d": r["add_0.1d"],
-                "match precision": res["methods"][m]["match_precision"],
-                "correct matches": res["methods"][m]["median_correct_matches"],
+                "match precision": result.match_precision,
+                "correct matches": result.median_correct_matches,
                 "ms matching": t["matching_p50"],
                 "ms total": t["total_p50"],
-                "points": res["mapping"][parse_method(m)[0]]["points"],
+                "points": res.mapping[parse_method(m)[0]]["points"],
             }
             rows.append(row)
             per_method[m].append(row)
@@ -132,7 +122,7 @@ def summarize(out: Path, methods: list[str]) -> tuple[str, dict]:
     text, summary = [], {"machine": machine_info(), "mean": {}}
     for split, label in (
         ("synthetic", str),
-        ("lmo", lambda name: f"{int(name[4:])} {NAMES.get(int(name[4:]), '')}"),
+        ("lmo", lambda name: lmo_label(int(name[4:]))),
     ):
         rows, per_method = rows_of(out / split, methods, label)
         if not rows:
@@ -188,38 +178,36 @@ def main() -> None:
                 {"format": "scan", "object": name},
                 None,
             )
-        lmo_ok = (args.lmo_root / "test" / "000002").is_dir()
+        lmo_ok = (args.lmo_root / "test" / f"{LMO_SCENE:06d}").is_dir()
         if not lmo_ok:
             print(
-                f"LM-O scene 2 not found under {args.lmo_root}: LM-O rows skipped (set ONEPOSE_SHARED_DATA)"
+                f"LM-O scene {LMO_SCENE} not found under {args.lmo_root}: "
+                "LM-O rows skipped (set ONEPOSE_SHARED_DATA)"
             )
         objects = (
-            (list_bop_objects(args.lmo_root, 2) if args.lmo_objects is None else args.lmo_objects)
+            (list_bop_objects(args.lmo_root, LMO_SCENE) if args.lmo_objects is None else args.lmo_objects)
             if lmo_ok
             else []
         )
         for obj in objects:
-            map_seq = read_bop_scene(args.lmo_root, 2, obj, slice(0, 200, 4))
-            query = read_bop_scene(args.lmo_root, 2, obj, slice(2, 200, 4))
+            map_seq, query = lmo_sequences(args.lmo_root, obj)
             bundle_dir = args.lmo_bundles / f"obj_{obj:02d}" / "bundles" if args.lmo_bundles else None
             run(
                 args.out / "lmo" / f"obj_{obj:02d}",
                 map_seq,
                 query,
                 methods,
-                {"format": "bop", "scene": 2, "object": obj},
+                lmo_dataset(obj),
                 bundle_dir,
             )
     table, summary = summarize(args.out, methods)
-    header = (
-        "# Matcher ablation: held-out synthetic objects and LM-O scene 2 (GT boxes)\n\n"
-        "Command: `python bench/ablation.py --out bench/results/ablation --lmo-bundles bench/results/lmo-nn-mapping`\n\n"
-        f"Machine: {summary['machine']}\n\nXFeat maps built with mutual-NN pair matching (as the GATs training data), "
-        f"SIFT maps with NN + ratio; synthetic: {SYNTHETIC_QUERIES} query views per object in another scene; LM-O: map 0:200:4, query 2:200:4.\n\n"
-        + (f"{args.note}\n\n" if args.note else "")
+    note = (
+        "XFeat maps built with mutual-NN pair matching (as the GATs training data), "
+        f"SIFT maps with NN + ratio; synthetic: {SYNTHETIC_QUERIES} query views per object in another scene; "
+        f"LM-O: {LMO_PROTOCOL}." + (f"\n\n{args.note}" if args.note else "")
     )
-    (args.out / "summary.md").write_text(header + table + "\n")
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+    title = f"Matcher ablation: held-out synthetic objects and LM-O scene {LMO_SCENE} (GT boxes)"
+    write_results(args.out, "summary", title, table, summary, summary["machine"], note)
     print(table)
 
 

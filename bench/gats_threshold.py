@@ -9,19 +9,15 @@ Nothing here feeds back into the shipped model or its threshold.
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parent))
-from lmo import NAMES, default_root  # noqa: E402
+from common import default_root, lmo_dataset, lmo_label, lmo_sequences, machine_info, write_results
 
 from onepose.core.bundle import load_bundle
-from onepose.evaluation.evaluate import EvalConfig, evaluate, machine_info
+from onepose.evaluation.evaluate import EvalConfig, evaluate
 from onepose.evaluation.viz import markdown_table
 from onepose.localization.matchers import GATsMatcher, register_matcher
 from onepose.models.gats import WEIGHTS_DIR
-from onepose.readers import read_bop_scene
 
 THRESHOLDS = [0.005, 0.02, 0.05, 0.1, 0.2]
 
@@ -43,35 +39,32 @@ def main() -> None:
         methods.append(f"gats@{t}")
     rows = []
     for obj in args.objects:
-        map_seq = read_bop_scene(args.root, 2, obj, slice(0, 200, 4))
-        query = read_bop_scene(args.root, 2, obj, slice(2, 200, 4))
+        map_seq, query = lmo_sequences(args.root, obj)
         bundle = load_bundle(args.bundles / f"obj_{obj:02d}" / "bundles" / "xfeat.safetensors")
         results = evaluate(
             map_seq,
             query,
             EvalConfig(methods=methods, box="gt", num_overlays=0),
             args.out / f"obj_{obj:02d}",
-            {"format": "bop", "scene": 2, "object": obj},
+            lmo_dataset(obj),
             {"xfeat": bundle},
         )
-        for m, r in results["methods"].items():
+        for m, r in results.methods.items():
             rows.append(
                 {
-                    "object": f"{obj} {NAMES.get(obj, '')}",
+                    "object": lmo_label(obj),
                     "threshold": float(m.split("@")[1]),
-                    **{k: r["metrics"][k] for k in ("3cm3deg", "5cm5deg", "add_0.1d")},
-                    "match precision": r["match_precision"],
-                    "correct matches": r["median_correct_matches"],
+                    **{k: r.metrics[k] for k in ("3cm3deg", "5cm5deg", "add_0.1d")},
+                    "match precision": r.match_precision,
+                    "correct matches": r.median_correct_matches,
                 }
             )
     table = markdown_table(
         rows, ["object", "threshold", "3cm3deg", "5cm5deg", "add_0.1d", "match precision", "correct matches"]
     )
-    (args.out / "summary.md").write_text(
-        "# Diagnostic: GATs on LM-O against the confidence threshold (NOT used to select the shipped 0.1)\n\n"
-        f"Command: `python bench/gats_threshold.py --objects {' '.join(map(str, args.objects))}`\n\nMachine: {machine_info()}\n\n{table}\n"
-    )
-    (args.out / "summary.json").write_text(json.dumps({"machine": machine_info(), "rows": rows}, indent=1))
+    info = machine_info()
+    title = "Diagnostic: GATs on LM-O against the confidence threshold (NOT used to select the shipped 0.1)"
+    write_results(args.out, "summary", title, table, {"machine": info, "rows": rows}, info)
     print(table)
 
 

@@ -9,29 +9,32 @@ unless --force. The summary table (per object and mean) goes to OUT/summary.md a
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from common import (
+    LMO_PROTOCOL,
+    LMO_SCENE,
+    default_root,
+    lmo_dataset,
+    lmo_label,
+    lmo_sequences,
+    machine_info,
+    write_results,
+)
 
-from onepose.evaluation.evaluate import EvalConfig, evaluate, machine_info
+from onepose.evaluation.evaluate import EvalConfig, evaluate, parse_method
+from onepose.evaluation.results import EvalResults
 from onepose.evaluation.viz import markdown_table
 from onepose.features.matching import PairMatcherConfig
 from onepose.mapping.build import MappingConfig
-from onepose.readers import list_bop_objects, read_bop_scene
+from onepose.readers import list_bop_objects
 
 DEFAULT_METHODS = ["avg-nn", "2d2d-interval", "2d2d-retrieval", "sift:avg-nn"]
-# slower extras, run with --method: "sift:2d2d-retrieval", "aliked-n16:2d2d-retrieval" (ALIKED + LightGlue, ~1 s per query)
-NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
-
-
-def default_root() -> Path:
-    env = os.environ.get("ONEPOSE_SHARED_DATA")
-    base = Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "data"
-    return base / "bop" / "lmo"
+# slower extras, run with --method: "sift:2d2d-retrieval", "aliked-n16:2d2d-retrieval"
+# (ALIKED + LightGlue, ~1 s per query)
 
 
 def summarize(out: Path, objects: list[int], methods: list[str]) -> tuple[str, dict]:
@@ -54,25 +57,24 @@ def summarize(out: Path, objects: list[int], methods: list[str]) -> tuple[str, d
         path = out / f"obj_{obj:02d}" / "results.json"
         if not path.is_file():
             continue
-        res = json.loads(path.read_text())
-        summary["objects"][obj] = res
+        res = EvalResults.load(path)
+        summary["objects"][obj] = res.to_json()
         for m in methods:
-            if m not in res["methods"]:
+            if m not in res.methods:
                 continue
-            r = res["methods"][m]
-            feature = m.rpartition(":")[0] or "xfeat"
+            r = res.methods[m]
             row = {
-                "object": f"{obj} {NAMES.get(obj, '')}",
+                "object": lmo_label(obj),
                 "method": m,
-                "1cm1deg": r["metrics"]["1cm1deg"],
-                "3cm3deg": r["metrics"]["3cm3deg"],
-                "5cm5deg": r["metrics"]["5cm5deg"],
-                "ADD-0.1d": r["metrics"]["add_0.1d"],
-                "ms total": r["timing_ms"]["total_p50"],
-                "ms features": r["timing_ms"]["features_p50"],
-                "ms matching": r["timing_ms"]["matching_p50"],
-                "ms pnp": r["timing_ms"]["pnp_p50"],
-                "points": res["mapping"][feature]["points"],
+                "1cm1deg": r.metrics["1cm1deg"],
+                "3cm3deg": r.metrics["3cm3deg"],
+                "5cm5deg": r.metrics["5cm5deg"],
+                "ADD-0.1d": r.metrics["add_0.1d"],
+                "ms total": r.timing_ms["total_p50"],
+                "ms features": r.timing_ms["features_p50"],
+                "ms matching": r.timing_ms["matching_p50"],
+                "ms pnp": r.timing_ms["pnp_p50"],
+                "points": res.mapping[parse_method(m)[0]]["points"],
             }
             rows.append(row)
             per_method[m].append(row)
@@ -99,18 +101,19 @@ def main() -> None:
         help="XFeat mapping pair matcher (default: LighterGlue)",
     )
     args = parser.parse_args()
-    if not (args.root / "test" / "000002").is_dir():
-        sys.exit(f"LM-O scene 2 not found under {args.root}: set ONEPOSE_SHARED_DATA or pass --root")
+    if not (args.root / "test" / f"{LMO_SCENE:06d}").is_dir():
+        sys.exit(
+            f"LM-O scene {LMO_SCENE} not found under {args.root}: set ONEPOSE_SHARED_DATA or pass --root"
+        )
     methods = args.method or DEFAULT_METHODS
-    objects = args.objects or list_bop_objects(args.root, 2)
+    objects = args.objects or list_bop_objects(args.root, LMO_SCENE)
     for obj in objects:
         out = args.out / f"obj_{obj:02d}"
         if (out / "results.json").is_file() and not args.force:
             print(f"object {obj}: done already ({out})")
             continue
         t0 = time.perf_counter()
-        map_seq = read_bop_scene(args.root, 2, obj, slice(0, 200, 4))
-        query = read_bop_scene(args.root, 2, obj, slice(2, 200, 4))
+        map_seq, query = lmo_sequences(args.root, obj)
         mapping = MappingConfig(
             pair_matcher=PairMatcherConfig(args.pair_matcher) if args.pair_matcher else None
         )
@@ -119,19 +122,13 @@ def main() -> None:
             query,
             EvalConfig(methods=methods, box="gt", mapping=mapping),
             out,
-            {"format": "bop", "scene": 2, "object": obj},
+            lmo_dataset(obj),
         )
         print(f"object {obj}: {time.perf_counter() - t0:.0f} s", flush=True)
     table, summary = summarize(args.out, objects, methods)
     matcher = args.pair_matcher or "lighterglue"
-    (args.out / "summary.md").write_text(
-        f"# LM-O scene 2, GT boxes, map 0:200:4, query 2:200:4, XFeat mapping pairs matched with {matcher}\n\n"
-        f"Command: `python bench/lmo.py --out {args.out}"
-        + (f" --pair-matcher {args.pair_matcher}" if args.pair_matcher else "")
-        + "`\n\n"
-        f"machine: {summary['machine']}\n\n{table}\n"
-    )
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+    title = f"LM-O scene {LMO_SCENE}, GT boxes, {LMO_PROTOCOL}, XFeat mapping pairs matched with {matcher}"
+    write_results(args.out, "summary", title, table, summary, summary["machine"])
     print(table)
 
 

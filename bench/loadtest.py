@@ -10,7 +10,6 @@ STREAMSxFPS configuration. Prints a markdown table and writes OUT/results.json w
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -19,10 +18,10 @@ import time
 from pathlib import Path
 
 import grpc
+from common import REPO, machine_info, write_results
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from onepose.core.bundle import bundle_to_bytes
-from onepose.evaluation.evaluate import machine_info
 from onepose.evaluation.viz import markdown_table
 from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_scan
@@ -32,8 +31,6 @@ from services.client.loadtest import loadtest
 from services.common import catalog
 from services.common.api import pb
 from services.common.storage import LocalStore
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def wait_serving(address: str, timeout_s: float = 120) -> None:
@@ -131,14 +128,16 @@ def main() -> None:
         server.terminate()
         server.wait(timeout=30)
     table = markdown_table(rows, list(rows[0]))
-    args.out.mkdir(parents=True, exist_ok=True)
     machine = machine_info()
-    (args.out / "results.json").write_text(
-        json.dumps({"machine": machine, "duration_s": args.duration, "runs": results}, indent=1)
-    )
-    (args.out / "results.md").write_text(
-        f"# Localizer load test (loopback, avg-nn, 640x480 PNG frames with the renderer's 2D boxes)\n\nmachine: {machine}\n\n"
-        f"Stage columns are server p50 ms per frame; transport+queue = client p50 round trip - server p50 total.\n\n{table}\n"
+    write_results(
+        args.out,
+        "results",
+        "Localizer load test (loopback, avg-nn, 640x480 PNG frames with the renderer's 2D boxes)",
+        table,
+        {"machine": machine, "duration_s": args.duration, "runs": results},
+        machine,
+        "Stage columns are server p50 ms per frame; "
+        "transport+queue = client p50 round trip - server p50 total.",
     )
     print(table)
 

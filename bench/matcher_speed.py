@@ -10,15 +10,14 @@ excluded, as in a long-running localizer.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from common import machine_info, write_results
 
 from onepose.core.bundle import Bundle
-from onepose.evaluation.evaluate import machine_info
 from onepose.evaluation.viz import markdown_table
 from onepose.features.extractors import Features
 from onepose.localization.matchers import load_matcher
@@ -94,15 +93,15 @@ def main() -> None:
             row[f"{name} ms p50"] = float(np.median(times))
         rows.append(row)
         print(row, flush=True)
-    args.out.mkdir(parents=True, exist_ok=True)
     info = {**machine_info(), "torch_threads": torch.get_num_threads()}
     table = markdown_table(rows, list(rows[0]))
-    (args.out / "results.json").write_text(
-        json.dumps({"machine": info, "keypoints": args.keypoints, "rows": rows}, indent=1)
-    )
-    (args.out / "results.md").write_text(
-        f"# 2D-3D matching time per query, {args.keypoints} query keypoints (median of {args.repeats})\n\n"
-        f"Command: `python bench/matcher_speed.py --threads {args.threads}`\n\nMachine: {info}\n\n{table}\n"
+    write_results(
+        args.out,
+        "results",
+        f"2D-3D matching time per query, {args.keypoints} query keypoints (median of {args.repeats})",
+        table,
+        {"machine": info, "keypoints": args.keypoints, "rows": rows},
+        info,
     )
     print(table)
 

@@ -14,20 +14,15 @@ Rotation also runs with test-time rotation search (quarter turns of the crop, Lo
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).parent))
-from ablation import MAPPING, synthetic_objects  # noqa: E402
+from common import ABLATION_MAPPING, machine_info, synthetic_objects, write_results
 
 from onepose.core.bundle import load_bundle, save_bundle
 from onepose.core.geometry import object_crop_box
 from onepose.evaluation import metrics, viz
-from onepose.evaluation.evaluate import machine_info
 from onepose.localization.localizer import LocalizeConfig, Localizer
 from onepose.mapping.build import build_bundle
 from onepose.readers import read_scan
@@ -116,7 +111,7 @@ def main() -> None:
         if bundle_path.is_file():
             bundle = load_bundle(bundle_path)
         else:
-            bundle = build_bundle(read_scan(folder / "scan"), MAPPING)
+            bundle = build_bundle(read_scan(folder / "scan"), ABLATION_MAPPING)
             save_bundle(bundle, bundle_path)
         for m in args.methods:
             base.setdefault(m, {})[name] = Localizer(bundle, m)
@@ -171,12 +166,13 @@ def main() -> None:
             xlabel=study,
         )
         lines.append(f"## {study}\n\n![{study}]({study}.png)\n\n" + viz.markdown_table(rows, list(rows[0])))
-    (args.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
-    (args.out / "results.md").write_text(
-        f"# Robustness on held-out synthetic objects ({len(queries)} query views per level, GT boxes)\n\n"
-        f"Command: `python {' '.join(sys.argv)}`\n\nMachine: {results['machine']}\n\n"
-        + "\n\n".join(lines)
-        + "\n"
+    write_results(
+        args.out,
+        "results",
+        f"Robustness on held-out synthetic objects ({len(queries)} query views per level, GT boxes)",
+        "\n\n".join(lines),
+        results,
+        results["machine"],
     )
 
 

@@ -13,23 +13,19 @@ A finished sequence is not rerun unless --force. Summary: OUT/summary.md and OUT
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from common import LMO_SCENE, NAMES, default_root, lmo_dataset, lmo_sequences, machine_info, write_results
 
-from onepose.evaluation.evaluate import machine_info
+from onepose.evaluation.results import TRACKING_RUN, TrackResults
 from onepose.evaluation.track import TrackEvalConfig, evaluate_track, track_rows
 from onepose.evaluation.viz import markdown_table
 from onepose.features.matching import PairMatcherConfig
 from onepose.mapping.build import MappingConfig
-from onepose.readers import list_bop_objects, read_bop_scene, read_scan
+from onepose.readers import list_bop_objects, read_scan
 from onepose.synthetic.video import VideoConfig, read_video_events, render_video_case
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from lmo import NAMES, default_root
 
 BUDGET_MS = 1000 / 30
 
@@ -58,22 +54,27 @@ def run_synthetic(
 def run_lmo(root: Path, obj: int, out: Path, bundles: Path, config: TrackEvalConfig, force: bool) -> None:
     if (out / "results.json").is_file() and not force:
         return
-    map_seq = read_bop_scene(root, 2, obj, slice(0, 200, 4))
-    query = read_bop_scene(root, 2, obj, slice(2, 200, 4))
-    dataset = {"format": "bop", "scene": 2, "object": obj, "map_frames": "0:200:4", "query_frames": "2:200:4"}
+    map_seq, query = lmo_sequences(root, obj)
     evaluate_track(
-        map_seq, query, config, out, dataset, bundles / f"obj_{obj:02d}" / "bundles" / "xfeat.safetensors"
+        map_seq,
+        query,
+        config,
+        out,
+        lmo_dataset(obj),
+        bundles / f"obj_{obj:02d}" / "bundles" / "xfeat.safetensors",
     )
 
 
-def summarize(out: Path, note: str = "") -> tuple[str, dict]:
+def summarize(out: Path) -> tuple[str, dict]:
+    """(markdown body, summary.json data) over every finished sequence under out."""
     summary: dict = {"machine": machine_info(), "sequences": {}, "mean": {}}
-    sections = []
+    sections, tracked = [], []
     for group in ("synthetic", "lmo"):
         rows = []
         for path in sorted((out / group).glob("*/results.json")):
-            res = json.loads(path.read_text())
-            summary["sequences"][f"{group}/{path.parent.name}"] = res
+            res = TrackResults.load(path)
+            summary["sequences"][f"{group}/{path.parent.name}"] = res.to_json()
+            tracked.append(res.runs[TRACKING_RUN].timing_ms["tracked"])
             name = path.parent.name
             rows += track_rows(res, f"{name} {NAMES.get(int(name[4:]), '')}" if group == "lmo" else name)
         if not rows:
@@ -89,24 +90,15 @@ def summarize(out: Path, note: str = "") -> tuple[str, dict]:
             mean_rows.append(mean)
         summary["mean"][group] = mean_rows
         sections.append(f"## {group}\n\n" + markdown_table(rows + mean_rows, list(rows[0])))
-    tracked = [r["runs"]["tracking"]["timing_ms"]["tracked"] for r in summary["sequences"].values()]
     all_p50 = [t["p50"] for t in tracked if t["p50"] is not None]
-    m = summary["machine"]
     budget = (
         f"Tracked-frame latency p50 (median over sequences with tracked frames): {np.median(all_p50):.1f} ms "
-        f"against the {BUDGET_MS:.1f} ms budget of a 30 fps stream ({'within' if np.median(all_p50) < BUDGET_MS else 'OVER'} budget)."
+        f"against the {BUDGET_MS:.1f} ms budget of a 30 fps stream "
+        f"({'within' if np.median(all_p50) < BUDGET_MS else 'OVER'} budget)."
         if all_p50
         else "No tracked frames."
     )
-    text = "\n\n".join(
-        [
-            "# Tracking benchmark (`onepose eval --track`, no GT box)",
-            f"Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']} with {m['torch_threads']} threads. {note}".strip(),
-            budget,
-            *sections,
-        ]
-    )
-    return text, summary
+    return "\n\n".join([budget, *sections]), summary
 
 
 def main() -> None:
@@ -151,7 +143,7 @@ def main() -> None:
                 kind, seed, args.frames, args.out / "synthetic" / kind, args.data / kind, config, args.force
             )
     if args.lmo is not None:
-        for obj in args.lmo or list_bop_objects(args.root, 2):
+        for obj in args.lmo or list_bop_objects(args.root, LMO_SCENE):
             run_lmo(
                 args.root,
                 obj,
@@ -160,9 +152,9 @@ def main() -> None:
                 TrackEvalConfig(method=args.method, baseline=not args.no_baseline),
                 args.force,
             )
-    text, summary = summarize(args.out, args.note)
-    (args.out / "summary.md").write_text(text + "\n")
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+    text, summary = summarize(args.out)
+    title = "Tracking benchmark (`onepose eval --track`, no GT box)"
+    write_results(args.out, "summary", title, text, summary, summary["machine"], args.note)
     print(text)
     print(f"\n{time.perf_counter() - t0:.0f} s; wrote {args.out / 'summary.md'}")
 

@@ -91,7 +91,7 @@ def cmd_map(args: argparse.Namespace) -> None:
     seq = read_data(args, "map")
     bundle = build_bundle(seq, mapping_config(args))
     save_bundle(bundle, args.out)
-    print(json.dumps({"bundle": str(args.out), **bundle.meta["stats"]}, indent=1))
+    print(json.dumps({"bundle": str(args.out), **bundle.mapping_stats}, indent=1))
 
 
 def cmd_localize(args: argparse.Namespace) -> None:
@@ -108,7 +108,7 @@ def cmd_localize(args: argparse.Namespace) -> None:
         "num_matches": result.num_matches,
         "num_inliers": result.num_inliers,
         "reprojection_error_px": result.reprojection_error,
-        "timings_ms": result.timings_ms,
+        "timings_ms": result.timings_ms.measured(),
     }
     if args.overlay:
         from onepose.evaluation.viz import save_overlay
@@ -222,7 +222,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--method",
         action="append",
-        help="[feature:]matcher, repeatable (avg-nn, gats, avg-attn, kmeans-nn, 2d2d-interval, 2d2d-retrieval, sift:avg-nn, ...)",
+        help="[feature:]matcher, repeatable "
+        "(avg-nn, gats, avg-attn, kmeans-nn, 2d2d-interval, 2d2d-retrieval, sift:avg-nn, ...)",
     )
     add_localize_args(p)
     p.add_argument("--out", type=Path, required=True)

@@ -23,16 +23,13 @@ from onepose.synthetic.video import VideoConfig, render_video_case
 from .client.client import OnePoseClient, pose_matrix, sequence_frames
 from .common.api import pb
 from .common.config import ServiceConfig
+from .common.states import TRACK_STATE
 from .localizer.server import create_server as create_localizer
 from .mapper.server import create_server as create_mapper
 
 OBJECT_ID = "demo-object"
 VIDEO = VideoConfig(frames=90)
-TRACK_STATES = {
-    pb.TRACK_STATE_TRACKED: "tracked",
-    pb.TRACK_STATE_ESTIMATED: "estimated",
-    pb.TRACK_STATE_LOST: "lost",
-}
+TRACK_STATE_OF_PROTO = {proto: state for state, proto in TRACK_STATE.items()}
 
 
 DEMO_MATCHERS = ("avg-nn", "gats")
@@ -54,14 +51,16 @@ def run(out_dir: Path, seed: int = 0, matchers: tuple[str, ...] = DEMO_MATCHERS)
     mapper.start()
     localizer.start()
     print(
-        f"mapper on 127.0.0.1:{mapper.port}, localizer on 127.0.0.1:{localizer.port} (store {config.store}, in-process queue)"
+        f"mapper on 127.0.0.1:{mapper.port}, localizer on 127.0.0.1:{localizer.port} "
+        f"(store {config.store}, in-process queue)"
     )
     try:
         t0 = time.perf_counter()
         scan_dir, query_dir = render_video_case(out_dir / "data", "box", seed, VIDEO)
         scan, query = read_scan(scan_dir), read_scan(query_dir)
         print(
-            f"rendered {len(scan)} scan frames and {len(query)} test frames of '{scan.name}' in {time.perf_counter() - t0:.1f} s"
+            f"rendered {len(scan)} scan frames and {len(query)} test frames of '{scan.name}' "
+            f"in {time.perf_counter() - t0:.1f} s"
         )
         with OnePoseClient(f"127.0.0.1:{mapper.port}", f"127.0.0.1:{localizer.port}", token=token) as client:
             upload = client.register_scan(scan, OBJECT_ID, replace=True)
@@ -70,7 +69,8 @@ def run(out_dir: Path, seed: int = 0, matchers: tuple[str, ...] = DEMO_MATCHERS)
                 raise SystemExit(f"mapping failed: {final.message}")
             info = client.get_object(OBJECT_ID)
             print(
-                f"object {OBJECT_ID} v{info.version}: {info.stats.points} points from {info.stats.images} images, mapped in {info.stats.mapping_seconds:.1f} s"
+                f"object {OBJECT_ID} v{info.version}: {info.stats.points} points "
+                f"from {info.stats.images} images, mapped in {info.stats.mapping_seconds:.1f} s"
             )
             summaries, rows = {}, []
             for matcher in matchers:
@@ -93,7 +93,7 @@ def report(query, results, out_dir: Path, matcher: str) -> tuple[dict, dict]:
     """Accuracy, tracking states and latency of one stream: (summary, table row); overlays go to out_dir."""
     index = {fid: i for i, fid in enumerate(query.frame_ids)}
     records, server_ms, client_ms = [], [], []
-    state_ms: dict[str, list[float]] = {name: [] for name in TRACK_STATES.values()}
+    state_ms: dict[str, list[float]] = {state: [] for state in TRACK_STATE}
     for response, round_trip in results:
         i = index[response.frame_id]
         r = response.results[0]
@@ -101,7 +101,7 @@ def report(query, results, out_dir: Path, matcher: str) -> tuple[dict, dict]:
         records.append((T, query.T_cam_obj[i]))
         server_ms.append(response.timings.total_ms)
         client_ms.append(round_trip)
-        state_ms.setdefault(TRACK_STATES.get(r.track_state, "untracked"), []).append(
+        state_ms.setdefault(TRACK_STATE_OF_PROTO.get(r.track_state, "untracked"), []).append(
             response.timings.total_ms
         )
         if i % max(1, len(query) // 6) == 0:

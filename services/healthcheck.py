@@ -1,4 +1,5 @@
-"""`python -m services.healthcheck HOST:PORT [SERVICE]`: exit 0 when the server reports SERVING (container probes)."""
+"""`python -m services.healthcheck HOST:PORT [SERVICE]`: exit 0 when the server reports SERVING
+(container probes)."""
 
 import sys
 

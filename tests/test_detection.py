@@ -3,10 +3,10 @@
 import cv2
 import numpy as np
 import pytest
-from tracking_case import tracking_case
 
 from onepose.core import geometry
 from onepose.localization.detection import Detector, DetectorConfig, box_iou, windows
+from tests.helpers.tracking_case import tracking_case
 
 
 def test_windows_tile_the_image():
@@ -27,7 +27,6 @@ def test_box_iou():
     assert box_iou(a, np.array([20, 20, 30, 30.0])) == 0.0
 
 
-@pytest.mark.slow
 def test_detector_finds_the_rendered_object():
     case = tracking_case()
     video, events = case.video, case.events
@@ -42,7 +41,6 @@ def test_detector_finds_the_rendered_object():
     assert np.median(ious) > 0.7, ious
 
 
-@pytest.mark.slow
 def test_detector_reports_no_box_without_the_object():
     case = tracking_case()
     rng = np.random.default_rng(0)
@@ -52,7 +50,6 @@ def test_detector_reports_no_box_without_the_object():
     assert not detection.success and detection.box is None and detection.windows == every_window == 42
 
 
-@pytest.mark.slow
 def test_detector_finds_the_object_off_centre_in_a_larger_cluttered_frame():
     """The frame pasted into a corner of a 4x larger canvas of clutter: the object covers ~5 % of it."""
     case = tracking_case()

@@ -1,4 +1,5 @@
-"""Map a small rendered scan and localize a separate rendered test sequence, through the library and the CLI."""
+"""Map a small rendered scan and localize a separate rendered test sequence,
+through the library and the CLI."""
 
 import json
 
@@ -11,8 +12,6 @@ from onepose.evaluation.evaluate import EvalConfig, evaluate
 from onepose.readers import read_scan
 from onepose.synthetic.render import render_demo
 
-pytestmark = pytest.mark.slow
-
 
 @pytest.fixture(scope="module")
 def demo_data(tmp_path_factory):
@@ -22,14 +21,14 @@ def demo_data(tmp_path_factory):
 def test_map_and_localize_rendered_object(demo_data, tmp_path):
     scan, query = read_scan(demo_data[0]), read_scan(demo_data[1])
     results = evaluate(scan, query, EvalConfig(methods=["avg-nn"], num_overlays=2), tmp_path)
-    stats = results["mapping"]["xfeat"]
+    stats = results.mapping["xfeat"]
     assert stats["points"] > 300 and stats["mean_reprojection_px"] < 2.0
-    r = results["methods"]["avg-nn"]
-    assert r["frames"] == 12
-    assert r["metrics"]["5cm5deg"] >= 0.9, r
-    assert r["metrics"]["add_0.1d"] >= 0.9, r
+    r = results.methods["avg-nn"]
+    assert r.frames == 12
+    assert r.metrics["5cm5deg"] >= 0.9, r
+    assert r.metrics["add_0.1d"] >= 0.9, r
     saved = json.loads((tmp_path / "results.json").read_text())
-    assert saved["methods"]["avg-nn"]["metrics"] == r["metrics"]
+    assert saved["methods"]["avg-nn"]["metrics"] == r.metrics and saved["version"] == 1
     assert (tmp_path / "accuracy.png").stat().st_size > 1000
     assert len(list((tmp_path / "overlays" / "avg-nn").glob("*.jpg"))) == 2
     bundle = load_bundle(tmp_path / "bundles" / "xfeat.safetensors")

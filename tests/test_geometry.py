@@ -15,7 +15,11 @@ from onepose.mapping.triangulation import (
 K = np.array([[600.0, 0, 320], [0, 590.0, 240], [0, 0, 1]])
 
 
-def look_at(center: np.ndarray, target=np.zeros(3), up=np.array([0, 0, 1.0])) -> np.ndarray:
+ORIGIN = np.zeros(3)
+Z_UP = np.array([0, 0, 1.0])
+
+
+def look_at(center: np.ndarray, target=ORIGIN, up=Z_UP) -> np.ndarray:
     z = target - center
     z /= np.linalg.norm(z)
     x = np.cross(z, up)

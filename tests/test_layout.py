@@ -37,7 +37,8 @@ def is_under(name: str, roots: tuple[str, ...]) -> bool:
     return any(name == r or name.startswith(r + ".") for r in roots)
 
 
-# what `python -m services.mapper | services.mapper.worker | services.localizer` import (their __main__ serves)
+# what `python -m services.mapper | services.mapper.worker | services.localizer` import
+# (their __main__ serves)
 @pytest.mark.parametrize(
     "entry",
     ["services.mapper.server", "services.mapper.jobs", "services.mapper.worker", "services.localizer.server"],
@@ -69,7 +70,10 @@ def test_whole_library_imports_no_service_package():
 
 def test_importing_the_renderer_changes_no_environment_variable():
     # cv2 sets LD_LIBRARY_PATH when first imported: take the snapshot after it
-    code = "import os, cv2; before = dict(os.environ); import onepose.synthetic.render; print(dict(os.environ) == before)"
+    code = (
+        "import os, cv2; before = dict(os.environ); "
+        "import onepose.synthetic.render; print(dict(os.environ) == before)"
+    )
     env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}  # unset, as on a fresh machine
     out = subprocess.run(
         [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, check=True

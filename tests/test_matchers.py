@@ -1,8 +1,8 @@
 import numpy as np
-from test_bundle import make_bundle
 
 from onepose.features.extractors import Features
 from onepose.localization.matchers import AvgNNMatcher, TwoDTwoDMatcher
+from tests.helpers.bundles import make_bundle
 
 
 class FixedPairs:

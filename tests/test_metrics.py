@@ -23,7 +23,10 @@ def rot(axis: str, deg: float) -> np.ndarray:
     return R
 
 
-def pose(R=np.eye(3), t=(0, 0, 1.0)) -> np.ndarray:
+IDENTITY = np.eye(3)
+
+
+def pose(R=IDENTITY, t=(0, 0, 1.0)) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
     return T
@@ -125,7 +128,10 @@ def test_accuracy_curve_and_percentiles():
     assert percentiles([]) == {"p50": None, "p90": None}
 
 
-PLY = "ply\nformat ascii 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+PLY = (
+    "ply\nformat ascii 1.0\nelement vertex {n}\n"
+    "property float x\nproperty float y\nproperty float z\nend_header\n"
+)
 
 
 def test_load_model_points_scales_and_subsamples_deterministically(tmp_path):

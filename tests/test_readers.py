@@ -164,7 +164,11 @@ MODELS_INFO = {
         "size_z": 40.0,
     },
 }
-TINY_PLY = "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n"
+TINY_PLY = (
+    "ply\nformat ascii 1.0\nelement vertex 3\n"
+    "property float x\nproperty float y\nproperty float z\nend_header\n"
+    "0 0 0\n1 0 0\n0 1 0\n"
+)
 
 
 def annotation(obj_id: int, image_id: int) -> dict:
@@ -365,7 +369,7 @@ def test_lmo_scene_2(lmo_root):
     assert seq.diameter == pytest.approx(0.201404) and not seq.symmetric
     assert np.all(seq.box.max - seq.box.min > 0.09) and np.all(seq.box.max - seq.box.min < 0.2)
     points = load_model_points(seq.mesh_path, seq.mesh_scale, max_points=3000)
-    for K, T, (x0, y0, x1, y1) in zip(seq.K, seq.T_cam_obj, seq.boxes2d):
+    for K, T, (x0, y0, x1, y1) in zip(seq.K, seq.T_cam_obj, seq.boxes2d, strict=True):
         ((u, v),) = project(K, T, np.zeros((1, 3)))[0]  # the model origin is its centre
         assert x0 <= u <= x1 and y0 <= v <= y1
         # bbox_obj is the box of the whole projected model: checks row-major R and mm -> m

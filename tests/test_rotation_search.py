@@ -1,11 +1,12 @@
-"""Test-time rotation search: keypoints found on a turned crop map back to the crop exactly; turned views localize."""
+"""Test-time rotation search: keypoints found on a turned crop map back to the crop exactly;
+turned views localize."""
 
 import numpy as np
 import pytest
-from tracking_case import tracking_case
 
 from onepose.evaluation import metrics
 from onepose.localization.localizer import LocalizeConfig, Localizer, unrotate_keypoints
+from tests.helpers.tracking_case import tracking_case
 
 
 @pytest.mark.parametrize("turns", [0, 1, 2, 3, 5])
@@ -25,10 +26,9 @@ def test_empty_rotation_list_is_rejected():
 
 class _TinyBundle:
     feature_name = "sift"
-    meta = {"features": {"name": "sift", "max_keypoints": 100, "detection_threshold": None}}
+    feature_settings = {"name": "sift", "max_keypoints": 100, "detection_threshold": None}
 
 
-@pytest.mark.slow
 def test_search_localizes_a_quarter_turned_view_and_keeps_an_upright_one():
     """np.rot90 of a rendered frame = the camera rolled by 90 deg: x' = y, y' = w - 1 - x."""
     case = tracking_case()

@@ -1,10 +1,10 @@
-"""Tracker on rendered video with a known answer: accuracy, re-initialisation after occlusion and cut, no drift."""
+"""Tracker on rendered video with a known answer: accuracy,
+re-initialisation after occlusion and cut, no drift."""
 
 import json
 
 import numpy as np
 import pytest
-from tracking_case import tracking_case
 
 from onepose.cli import main
 from onepose.core.bundle import save_bundle
@@ -15,8 +15,7 @@ from onepose.synthetic.cameras import camera_matrix, orbit_poses
 from onepose.synthetic.meshes import make_object
 from onepose.synthetic.render import render_sequence
 from onepose.tracking.tracker import Tracker, TrackerConfig, pose_change
-
-pytestmark = pytest.mark.slow
+from tests.helpers.tracking_case import tracking_case
 
 
 def _rotation(deg: float, axis: int = 1) -> np.ndarray:
@@ -63,7 +62,9 @@ def test_tracker_follows_video_and_reinitialises_after_occlusion_and_cut():
     # across the cut the flow cannot follow: the cut frame is re-estimated (or lost), never "tracked"
     assert states[cut] != "tracked", states[cut - 2 : cut + 3]
 
-    t_err, R_err = np.array([metrics.pose_errors(r.T_cam_obj, T) for r, T in zip(results, video.T_cam_obj)]).T
+    t_err, R_err = np.array(
+        [metrics.pose_errors(r.T_cam_obj, T) for r, T in zip(results, video.T_cam_obj, strict=True)]
+    ).T
     visible = np.array([i not in hidden for i in range(len(video))])
     ok = visible & np.isfinite(t_err)
     assert ok.sum() >= 0.8 * visible.sum()
@@ -76,11 +77,15 @@ def test_tracker_follows_video_and_reinitialises_after_occlusion_and_cut():
     tracked = np.array([s == "tracked" for s in states])
     assert np.percentile(R_err[tracked], 90) < 5.0
 
-    ms = {
-        s: np.median([r.timings_ms["total"] for r in results if r.state == s])
-        for s in ("tracked", "estimated")
-    }
-    assert ms["tracked"] < ms["estimated"] / 4, ms
+    # tracking is cheap because a tracked frame runs optical flow and PnP, not the estimator (which a
+    # keyframe that fails to agree may retry): stages that ran, not wall times, which a loaded machine skews
+    ran = [set(r.timings_ms.measured()) for r in results]
+    assert all({"flow", "pnp"} <= ran[i] for i in range(len(results)) if states[i] == "tracked"), ran
+    assert all("estimate" in ran[i] for i in range(len(results)) if states[i] == "estimated"), ran
+    flow_only = [
+        not {"features", "estimate", "detect"} & ran[i] for i in range(len(results)) if states[i] == "tracked"
+    ]
+    assert sum(flow_only) >= 0.8 * len(flow_only), ran
     assert any(r.num_map_points > 0 for r in results), "no online map point was triangulated"
 
 

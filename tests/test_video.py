@@ -1,7 +1,6 @@
 """Synthetic hand-held videos: motion of a few degrees per frame, one cut, motion blur, the occluder."""
 
 import numpy as np
-import pytest
 
 from onepose.synthetic.meshes import make_object
 from onepose.synthetic.video import (
@@ -41,7 +40,6 @@ def test_occlusion_ramps_in_and_out():
     assert max(covers) == 1.0 and 0 < covers[2] < 1
 
 
-@pytest.mark.slow
 def test_render_video_records_events(tmp_path):
     config = VideoConfig(frames=12, occlusion=(0.25, 0.75), cut_at=0.5, image_size=(160, 120))
     seq = render_video(tmp_path / "video", make_object("box", 2), config, seed=1)

@@ -1,1 +1,1 @@
-"""Data every pipeline step shares: posed sequences, pose geometry and the bundle file format."""
+"""Data every pipeline step shares: posed sequences, pose geometry, the bundle file format, stage timings."""

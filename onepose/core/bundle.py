@@ -6,6 +6,7 @@ import hashlib
 import json
 from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from safetensors import SafetensorError
@@ -45,15 +46,33 @@ class Bundle:
     vlad_codebook: np.ndarray  # (C, D) float32
     box_min: np.ndarray  # (3,)
     box_max: np.ndarray  # (3,)
-    meta: dict = field(default_factory=dict)  # name, feature config, crop size, frame ids, mapping stats
+    # name, feature config, crop size, frame ids, mapping stats; read it through the properties below,
+    # which are the keys other layers rely on (the on-disk JSON stays as written by the mapping)
+    meta: dict = field(default_factory=dict)
 
     @property
     def box(self) -> Box3D:
         return Box3D(self.box_min.astype(np.float64), self.box_max.astype(np.float64))
 
     @property
+    def feature_settings(self) -> dict[str, Any]:
+        """The mapping's `onepose.features.extractors.FeatureConfig` fields:
+        queries must be described alike."""
+        return self.meta["features"]
+
+    @property
     def feature_name(self) -> str:
-        return self.meta["features"]["name"]
+        return self.feature_settings["name"]
+
+    @property
+    def crop_size(self) -> int:
+        """Side of the square mapping crops, pixels: the frame of the stored keypoints."""
+        return int(self.meta["crop_size"])
+
+    @property
+    def mapping_stats(self) -> dict[str, Any]:
+        """JSON-ready counts of the mapping (images, pairs, points, mean track length...)."""
+        return self.meta["stats"]
 
     @property
     def num_images(self) -> int:
@@ -104,12 +123,14 @@ def bundle_from_bytes(data: bytes, source: str = "bundle") -> Bundle:
         raise BundleError(f"{source}: not an {BUNDLE_FORMAT} file")
     if header.get("version") != str(BUNDLE_VERSION):
         raise BundleError(
-            f"{source}: unsupported bundle version {header.get('version')!r}, this build reads {BUNDLE_VERSION}"
+            f"{source}: unsupported bundle version {header.get('version')!r}, "
+            f"this build reads {BUNDLE_VERSION}"
         )
     expected = {f.name for f in fields(Bundle)} - {"meta"}
     if set(arrays) != expected:
         raise BundleError(
-            f"{source}: bundle arrays do not match version {BUNDLE_VERSION}: missing {sorted(expected - set(arrays))}"
+            f"{source}: bundle arrays do not match version {BUNDLE_VERSION}: "
+            f"missing {sorted(expected - set(arrays))}"
         )
     if _checksum(arrays, header.get("meta", "")) != header.get("sha256"):
         raise BundleError(f"{source}: checksum mismatch, the bundle is corrupt")

@@ -26,7 +26,8 @@ class Box3D:
         return cls(corners.min(0), corners.max(0))
 
     def corners(self) -> np.ndarray:
-        """8x3 corners in the OnePose order: [-,-,-],[+,-,-],[+,-,+],[-,-,+],[-,+,-],[+,+,-],[+,+,+],[-,+,+]."""
+        """8x3 corners in the OnePose order:
+        [-,-,-],[+,-,-],[+,-,+],[-,-,+],[-,+,-],[+,+,-],[+,+,+],[-,+,+]."""
         lo, hi = self.min, self.max
         signs = np.array(
             [[0, 0, 0], [1, 0, 0], [1, 0, 1], [0, 0, 1], [0, 1, 0], [1, 1, 0], [1, 1, 1], [0, 1, 1]],

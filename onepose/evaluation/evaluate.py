@@ -1,8 +1,8 @@
-"""Evaluation: map a posed sequence, localize a query sequence with several methods, write metrics and figures."""
+"""Evaluation: map a posed sequence, localize a query sequence with several methods,
+write metrics and figures."""
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import time
@@ -18,6 +18,7 @@ from onepose.core.bundle import Bundle, save_bundle
 from onepose.core.geometry import object_crop_box
 from onepose.core.sequence import PosedSequence
 from onepose.evaluation import metrics, viz
+from onepose.evaluation.results import EvalResults, MethodResult
 from onepose.localization.localizer import LocalizationResult, LocalizeConfig, Localizer
 from onepose.mapping.build import MappingConfig, build_bundle
 
@@ -108,7 +109,7 @@ def evaluate_method(
         image = query.load_image(i)
         result = localizer(image, query.K[i], query_box(query, i, config.box))
         records.append((result.T_cam_obj, query.T_cam_obj[i]))
-        timings.append(result.timings_ms)
+        timings.append(result.timings_ms.measured())
         inliers.append(result.num_inliers)
         n_correct = correct_matches(result, bundle, query.K[i], query.T_cam_obj[i], config.localize)
         correct.append(n_correct)
@@ -148,16 +149,19 @@ def evaluate(
     out_dir: Path | str,
     dataset: dict | None = None,
     bundles: dict[str, Bundle] | None = None,
-) -> dict:
-    """bundles: prebuilt bundles by feature name (e.g. to compare matchers on one map); the others are built."""
+) -> EvalResults:
+    """bundles: prebuilt bundles by feature name (e.g. to compare matchers on one map);
+    the others are built."""
     if config.box not in BOX_MODES:
         raise ValueError(f"unknown box mode {config.box!r}; choose one of {BOX_MODES}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     points = metrics.load_model_points(query.mesh_path, query.mesh_scale) if query.mesh_path else None
     bundles = dict(bundles or {})
-    mapping_info = {feature: {**b.meta["stats"], "prebuilt": True} for feature, b in bundles.items()}
-    results: dict = {"methods": {}, "dataset": dataset or {}, "machine": machine_info(), "box": config.box}
+    mapping_info = {feature: {**b.mapping_stats, "prebuilt": True} for feature, b in bundles.items()}
+    results = EvalResults(
+        methods={}, dataset=dataset or {}, machine=machine_info(), box=config.box, mapping=mapping_info
+    )
     curves = {}
     for method in config.methods:
         feature, _ = parse_method(method)
@@ -167,16 +171,15 @@ def evaluate(
             bundles[feature] = build_bundle(map_seq, mapping)
             save_bundle(bundles[feature], out_dir / "bundles" / f"{feature}.safetensors")
             mapping_info[feature] = {
-                **bundles[feature].meta["stats"],
+                **bundles[feature].mapping_stats,
                 "seconds": time.perf_counter() - t0,
                 "config": asdict(mapping),
             }
         summary, max_err = evaluate_method(bundles[feature], method, query, config, points, out_dir)
-        results["methods"][method] = summary
+        results.methods[method] = MethodResult(**summary)
         curves[method] = (CURVE_THRESHOLDS, metrics.accuracy_curve(max_err, CURVE_THRESHOLDS))
-    results["mapping"] = mapping_info
-    results["dataset"].update({"map_frames": len(map_seq), "query_frames": len(query), "object": query.name})
-    (out_dir / "results.json").write_text(json.dumps(results, indent=1, default=float))
+    results.dataset.update({"map_frames": len(map_seq), "query_frames": len(query), "object": query.name})
+    results.save(out_dir / "results.json")
     (out_dir / "results.md").write_text(results_table(results) + "\n")
     viz.plot_accuracy(
         curves,
@@ -187,15 +190,15 @@ def evaluate(
     return results
 
 
-def results_table(results: dict) -> str:
+def results_table(results: EvalResults) -> str:
     rows = []
-    for name, r in results["methods"].items():
-        m, t = r["metrics"], r["timing_ms"]
+    for name, r in results.methods.items():
+        m, t = r.metrics, r.timing_ms
         rows.append(
             {
                 "method": name,
-                "frames": r["frames"],
-                "failures": r["failures"],
+                "frames": r.frames,
+                "failures": r.failures,
                 "1cm1deg": m["1cm1deg"],
                 "3cm3deg": m["3cm3deg"],
                 "5cm5deg": m["5cm5deg"],
@@ -205,8 +208,8 @@ def results_table(results: dict) -> str:
                 "ms features": t["features_p50"],
                 "ms matching": t["matching_p50"],
                 "ms pnp": t["pnp_p50"],
-                "match precision": r.get("match_precision"),
-                "correct matches": r.get("median_correct_matches"),
+                "match precision": r.match_precision,
+                "correct matches": r.median_correct_matches,
             }
         )
     return viz.markdown_table(rows, list(rows[0]) if rows else ["method"])

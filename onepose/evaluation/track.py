@@ -1,4 +1,5 @@
-"""`onepose eval --track`: query frames in order, no GT box anywhere; tracking against box-free per-frame estimation.
+"""`onepose eval --track`: query frames in order, no GT box anywhere;
+tracking against box-free per-frame estimation.
 
 Two runs over the same frames: the Tracker (estimator keyframes + optical flow), and "per-frame" estimation
 with the bundle-only detector's box on every frame. GT poses are used only for the metrics: cm-deg,
@@ -8,7 +9,6 @@ ADD-0.1d, jitter (how far each frame-to-frame pose change is from the GT change)
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -21,12 +21,13 @@ from onepose.core.bundle import Bundle, load_bundle, save_bundle
 from onepose.core.sequence import PosedSequence
 from onepose.evaluation import metrics, viz
 from onepose.evaluation.evaluate import machine_info, mapping_for, parse_method
+from onepose.evaluation.results import PER_FRAME_RUN, TRACKING_RUN, PerFrameRun, TrackingRun, TrackResults
 from onepose.localization.detection import Detector, box_iou, localize_without_box
 from onepose.localization.localizer import Localizer
 from onepose.mapping.build import MappingConfig, build_bundle
-from onepose.tracking.tracker import STATES, Tracker, TrackerConfig
+from onepose.tracking.tracker import Tracker, TrackerConfig, TrackState
 
-BASELINE = "per-frame"  # detector box + estimator on every frame, no tracking
+BASELINE = PER_FRAME_RUN  # detector box + estimator on every frame, no tracking
 
 
 @dataclass
@@ -75,19 +76,22 @@ def timing(values: list[float]) -> dict[str, float | None]:
 
 def summarize_run(poses, query: PosedSequence, points, breaks: set[int]) -> dict:
     summary = metrics.summarize(
-        list(zip(poses, query.T_cam_obj)), query.diameter, points=points, symmetric=query.symmetric
+        list(zip(poses, query.T_cam_obj, strict=True)),
+        query.diameter,
+        points=points,
+        symmetric=query.symmetric,
     )
     summary["jitter"] = jitter(poses, query.T_cam_obj, breaks)
     return summary
 
 
 def run_tracker(tracker: Tracker, query: PosedSequence) -> tuple[dict, list]:
-    poses, states, ms, detections, box_ious = [], [], {s: [] for s in STATES}, [], []
+    poses, states, ms, detections, box_ious = [], [], {s: [] for s in TrackState}, [], []
     for i in tqdm(range(len(query)), desc="track", unit="frame", leave=False):
         result = tracker(query.load_image(i), query.K[i])
         poses.append(result.T_cam_obj)
         states.append(result.state)
-        ms[result.state].append(result.timings_ms["total"])
+        ms[result.state].append(result.timings_ms.total)
         if result.detection is not None:
             detections.append(
                 box_iou(result.detection.box, gt_box(query, i)) if result.detection.success else 0.0
@@ -95,14 +99,16 @@ def run_tracker(tracker: Tracker, query: PosedSequence) -> tuple[dict, list]:
         box_ious.append(box_iou(result.box, gt_box(query, i)) if result.success else 0.0)
     n = len(query)
     # per state: how many of its frames are right (a tracker that drifts shows as wrong "tracked" frames)
-    errors = metrics.frame_errors(list(zip(poses, query.T_cam_obj)))
+    errors = metrics.frame_errors(list(zip(poses, query.T_cam_obj, strict=True)))
     t_err, R_err = errors["t_err_cm"], errors["R_err_deg"]
     good = metrics.cmdeg_success(t_err, R_err, 5)
     run = {
-        "states": {s: states.count(s) / n for s in STATES} if n else {},
+        "states": {s: states.count(s) / n for s in TrackState} if n else {},
         "5cm5deg_by_state": {
-            s: float(np.mean([g for g, st in zip(good, states) if st == s])) if s in states else None
-            for s in STATES
+            s: float(np.mean([g for g, st in zip(good, states, strict=True) if st == s]))
+            if s in states
+            else None
+            for s in TrackState
         },
         "errors_per_frame": {"t_err_cm": t_err.tolist(), "R_err_deg": R_err.tolist()},
         "timing_ms": {s: timing(v) for s, v in ms.items()},
@@ -122,7 +128,7 @@ def run_per_frame(detector: Detector, localizer: Localizer, query: PosedSequence
         detection, result = localize_without_box(detector, localizer, image, query.K[i])
         T = None if result is None else result.T_cam_obj
         ms.append((time.perf_counter() - t0) * 1000)
-        detect_ms.append(detection.timings_ms["total"])
+        detect_ms.append(detection.timings_ms.total)
         ious.append(box_iou(detection.box, gt_box(query, i)) if detection.success else 0.0)
         poses.append(T)
     run = {
@@ -143,9 +149,10 @@ def obtain_bundle(
         bundle = load_bundle(bundle_path)
         if bundle.feature_name != feature:
             raise ValueError(
-                f"{bundle_path}: bundle has {bundle.feature_name} features, method {config.method!r} needs {feature}"
+                f"{bundle_path}: bundle has {bundle.feature_name} features, "
+                f"method {config.method!r} needs {feature}"
             )
-        return bundle, {"bundle": str(bundle_path), "reused": True, **bundle.meta["stats"]}
+        return bundle, {"bundle": str(bundle_path), "reused": True, **bundle.mapping_stats}
     mapping = mapping_for(feature, config.mapping)
     t0 = time.perf_counter()
     bundle = build_bundle(map_seq, mapping)
@@ -156,7 +163,7 @@ def obtain_bundle(
         "reused": False,
         "seconds": time.perf_counter() - t0,
         "config": asdict(mapping),
-        **bundle.meta["stats"],
+        **bundle.mapping_stats,
     }
 
 
@@ -168,54 +175,59 @@ def evaluate_track(
     dataset: dict | None = None,
     bundle_path: Path | None = None,
     breaks: set[int] = frozenset(),
-) -> dict:
+) -> TrackResults:
     """breaks: query positions that start a new shot (excluded from jitter)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     bundle, mapping_info = obtain_bundle(map_seq, config, bundle_path, out_dir)
     _, matcher = parse_method(config.method)
     points = metrics.load_model_points(query.mesh_path, query.mesh_scale) if query.mesh_path else None
-    runs = {}
+    runs: dict[str, TrackingRun | PerFrameRun] = {}
     tracker = Tracker(bundle, matcher, config.tracker)
     track_run, poses = run_tracker(tracker, query)
-    runs["tracking"] = {**summarize_run(poses, query, points, breaks), **track_run}
+    runs[TRACKING_RUN] = TrackingRun.from_json(
+        {**summarize_run(poses, query, points, breaks), **track_run}, TRACKING_RUN
+    )
     if config.baseline:
         base_run, poses = run_per_frame(tracker.detector, tracker.localizer, query)
-        runs[BASELINE] = {**summarize_run(poses, query, points, breaks), **base_run}
-    results = {
-        "runs": runs,
-        "method": config.method,
-        "dataset": {
+        runs[BASELINE] = PerFrameRun(**summarize_run(poses, query, points, breaks), **base_run)
+    results = TrackResults(
+        runs=runs,
+        method=config.method,
+        dataset={
             **(dataset or {}),
             "map_frames": len(map_seq),
             "query_frames": len(query),
             "object": query.name,
             "breaks": sorted(breaks),
         },
-        "mapping": mapping_info,
-        "tracker_config": asdict(config.tracker),
-        "machine": machine_info(),
-        "gt_box": "none: boxes come from the detector or the tracked pose; GT only scores",
-    }
-    (out_dir / "results.json").write_text(json.dumps(results, indent=1, default=float))
+        mapping=mapping_info,
+        tracker_config=asdict(config.tracker),
+        machine=machine_info(),
+        gt_box="none: boxes come from the detector or the tracked pose; GT only scores",
+    )
+    results.save(out_dir / "results.json")
     (out_dir / "results.md").write_text(track_table(results) + "\n")
     return results
 
 
-def track_rows(results: dict, label: str | None = None) -> list[dict]:
+def track_rows(results: TrackResults, label: str | None = None) -> list[dict]:
     rows = []
-    for name, r in results["runs"].items():
-        m, j, t = r["metrics"], r["jitter"], r["timing_ms"]
+    for name, r in results.runs.items():
+        m, j, t = r.metrics, r.jitter, r.timing_ms
+        tracking = isinstance(r, TrackingRun)
         # per-frame estimation: every frame is estimated, or lost when it gives no pose
-        lost = r["failures"] / r["frames"] if r["frames"] else None
-        states = r.get(
-            "states", {"tracked": 0.0, "estimated": None if lost is None else 1 - lost, "lost": lost}
+        lost = r.failures / r.frames if r.frames else None
+        states = (
+            r.states
+            if tracking
+            else {"tracked": 0.0, "estimated": None if lost is None else 1 - lost, "lost": lost}
         )
         row = {} if label is None else {"object": label}
         row.update(
             {
                 "run": name,
-                "frames": r["frames"],
+                "frames": r.frames,
                 "1cm1deg": m["1cm1deg"],
                 "3cm3deg": m["3cm3deg"],
                 "5cm5deg": m["5cm5deg"],
@@ -225,9 +237,9 @@ def track_rows(results: dict, label: str | None = None) -> list[dict]:
                 "tracked": states["tracked"],
                 "estimated": states["estimated"],
                 "lost": states.get("lost"),
-                "tracked 5cm5deg": r.get("5cm5deg_by_state", {}).get("tracked"),
-                "detect ok": r["detection_success"],
-                "detections": r["detections"],
+                "tracked 5cm5deg": r.by_state_5cm5deg.get("tracked") if tracking else None,
+                "detect ok": r.detection_success,
+                "detections": r.detections,
                 "ms tracked p50": t.get("tracked", {}).get("p50"),
                 "ms tracked p95": t.get("tracked", {}).get("p95"),
                 "ms estimated p50": t["estimated"]["p50"],
@@ -238,6 +250,6 @@ def track_rows(results: dict, label: str | None = None) -> list[dict]:
     return rows
 
 
-def track_table(results: dict) -> str:
+def track_table(results: TrackResults) -> str:
     rows = track_rows(results)
     return viz.markdown_table(rows, list(rows[0]) if rows else ["run"])

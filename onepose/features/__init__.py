@@ -1,1 +1,1 @@
-"""Local features (XFeat, SIFT, ALIKED), their 2D-2D matching and VLAD retrieval, shared by mapping and localization."""
+"""Local features (XFeat, SIFT, ALIKED), their 2D-2D matching and VLAD retrieval."""

@@ -146,7 +146,8 @@ class PairMatcher:
 
 
 def default_pair_matcher(feature_name: str) -> PairMatcherConfig:
-    """The field's pairing of features and matchers: LighterGlue for XFeat, LightGlue for ALIKED, NN+ratio for SIFT."""
+    """The field's pairing of features and matchers: LighterGlue for XFeat, LightGlue for ALIKED,
+    NN+ratio for SIFT."""
     if feature_name == "xfeat":
         return PairMatcherConfig("lighterglue")
     if feature_name.startswith("aliked"):

@@ -17,6 +17,7 @@ import numpy as np
 
 from onepose.core import geometry
 from onepose.core.bundle import Bundle
+from onepose.core.timings import StageTimings
 from onepose.features.extractors import FeatureConfig, Features, load_extractor
 from onepose.localization.localizer import LocalizationResult, Localizer, full_frame_box
 from onepose.localization.matchers import load_matcher
@@ -48,7 +49,7 @@ class Detection:
     T_cam_obj: np.ndarray | None  # the coarse pose behind it
     num_inliers: int
     windows: int  # windows with enough matches for PnP
-    timings_ms: dict[str, float]
+    timings_ms: StageTimings
 
     @property
     def success(self) -> bool:
@@ -86,7 +87,8 @@ def plausible_box(
 
 
 class Detector:
-    """Finds the object's 2D box in a frame with the estimator's features and matcher; holds no per-frame state."""
+    """Finds the object's 2D box in a frame with the estimator's features and matcher;
+    holds no per-frame state."""
 
     def __init__(
         self,
@@ -101,7 +103,7 @@ class Detector:
         self.resolutions = {
             scale: min(config.max_resolution, round(crop_size / scale)) for scale in config.window_scales
         }
-        features = FeatureConfig(**bundle.meta["features"])
+        features = FeatureConfig(**bundle.feature_settings)
         per_crop = config.keypoints_per_crop or features.max_keypoints
         # the budget grows with the area so that every window keeps the estimator's keypoint density
         self.extractors = {
@@ -162,12 +164,9 @@ class Detector:
             if best is not None and best[0] >= self.config.confident_inliers:
                 break
         total = (time.perf_counter() - t0) * 1000
-        timings = {
-            "features": features_ms,
-            "matching": matching_ms,
-            "pnp": total - features_ms - matching_ms,
-            "total": total,
-        }
+        timings = StageTimings(
+            features=features_ms, matching=matching_ms, pnp=total - features_ms - matching_ms, total=total
+        )
         if best is None:
             return Detection(None, None, 0, tried, timings)
         return Detection(best[1], best[2], best[0], tried, timings)

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from enum import StrEnum
 
 import numpy as np
 
 from onepose.core import geometry
 from onepose.core.bundle import Bundle
+from onepose.core.timings import StageTimings
 from onepose.features.extractors import FeatureConfig, Features, load_extractor
 from onepose.localization.matchers import Correspondences, load_matcher
 from onepose.localization.pnp import PnPConfig, solve_pnp
@@ -19,29 +21,40 @@ class LocalizeConfig:
     crop_size: int = 512
     pnp: PnPConfig = field(default_factory=PnPConfig)
     min_matches: int = 6
-    # Test-time rotation search: quarter turns of the crop to try, keeping the one whose pose has the most inliers.
+    # Test-time rotation search: quarter turns of the crop to try,
+    # keeping the one whose pose has the most inliers.
     # XFeat descriptors are not rotation invariant; (0, 1, 2, 3) covers objects turned in the image at 4x the
     # feature and matching cost.
     rotations: tuple[int, ...] = (0,)
 
 
 def unrotate_keypoints(keypoints: np.ndarray, turns: int, size: int) -> np.ndarray:
-    """Keypoints of np.rot90(crop, turns) (counter-clockwise quarter turns of a size x size crop) in crop pixels."""
+    """Keypoints of np.rot90(crop, turns) (counter-clockwise quarter turns of a size x size crop)
+    in crop pixels."""
     for _ in range(turns % 4):
         keypoints = np.stack([size - 1 - keypoints[:, 1], keypoints[:, 0]], 1)
     return keypoints
 
 
+class LocalizeStatus(StrEnum):
+    """Outcome of one localization; the values are the services' PoseResult.detail."""
+
+    OK = "ok"
+    TOO_FEW_MATCHES = "too_few_matches"
+    PNP_FAILED = "pnp_failed"
+    NOT_DETECTED = "not_detected"  # no box given and the detector found none: the estimator did not run
+
+
 @dataclass
 class LocalizationResult:
     T_cam_obj: np.ndarray | None  # object-to-camera of the full image; None on failure
-    status: str  # ok | too_few_matches | pnp_failed
+    status: LocalizeStatus
     num_keypoints: int
     num_matches: int
     num_inliers: int
     reprojection_error: float | None  # crop pixels
     crop_box: np.ndarray  # [x0, y0, x1, y1] in the original image
-    timings_ms: dict[str, float]
+    timings_ms: StageTimings
     correspondences: Correspondences | None = None
     keypoints_image: np.ndarray | None = (
         None  # (M, 2) matched keypoints in original-image pixels, as correspondences
@@ -65,7 +78,7 @@ class Localizer:
         self.bundle = bundle
         self.method = method
         self.config = config
-        self.extractor = load_extractor(FeatureConfig(**bundle.meta["features"]))
+        self.extractor = load_extractor(FeatureConfig(**bundle.feature_settings))
         self.matcher = load_matcher(method, bundle.feature_name)
         if not config.rotations:
             raise ValueError("LocalizeConfig.rotations needs at least one quarter-turn count, e.g. (0,)")
@@ -78,12 +91,12 @@ class Localizer:
         size = self.config.crop_size
         box = full_frame_box(image.shape) if box2d is None else geometry.square_box(np.asarray(box2d, float))
         crop, K_crop, A = geometry.crop(image, K, box, (size, size))
-        timings = {"crop": (time.perf_counter() - t0) * 1000, "features": 0.0, "matching": 0.0, "pnp": 0.0}
+        timings = StageTimings(crop=(time.perf_counter() - t0) * 1000, features=0.0, matching=0.0, pnp=0.0)
         best: tuple | None = None
         for turns in self.config.rotations:
             features, corr = self.match(crop, turns, timings)
             tick = time.perf_counter()
-            status, T, inliers, error = "too_few_matches", None, np.zeros(len(corr), bool), None
+            status, T, inliers, error = LocalizeStatus.TOO_FEW_MATCHES, None, np.zeros(len(corr), bool), None
             if len(corr) >= self.config.min_matches:
                 result = solve_pnp(
                     features.keypoints[corr.keypoint_ids],
@@ -93,8 +106,8 @@ class Localizer:
                     self.config.pnp,
                 )
                 T, inliers, error = result.T_cam_obj, result.inliers, result.reprojection_error
-                status = "ok" if T is not None else "pnp_failed"
-            timings["pnp"] += (time.perf_counter() - tick) * 1000
+                status = LocalizeStatus.OK if T is not None else LocalizeStatus.PNP_FAILED
+            timings.pnp += (time.perf_counter() - tick) * 1000
             # the turn whose pose explains the most matches: the match count alone favours wrong turns
             # for matchers that always return many (mostly wrong) mutual neighbours, such as Avg + NN
             rank = (T is not None, int(inliers.sum()), len(corr))
@@ -103,7 +116,7 @@ class Localizer:
         _, features, corr, status, T, inliers, error = best  # type: ignore[misc]  # rotations is non-empty (checked in __init__)
         # crop pixels -> image pixels (the crop is an axis-aligned scale + shift), e.g. for optical flow
         keypoints_image = (features.keypoints[corr.keypoint_ids] - A[:2, 2]) / np.diag(A)[:2]
-        timings["total"] = (time.perf_counter() - t0) * 1000
+        timings.total = (time.perf_counter() - t0) * 1000
         return LocalizationResult(
             T,
             status,
@@ -118,10 +131,9 @@ class Localizer:
             inliers,
         )
 
-    def match(
-        self, crop: np.ndarray, turns: int, timings: dict[str, float]
-    ) -> tuple[Features, Correspondences]:
-        """Features of the crop turned by `turns` quarter turns (keypoints in unturned crop pixels), matched."""
+    def match(self, crop: np.ndarray, turns: int, timings: StageTimings) -> tuple[Features, Correspondences]:
+        """Features of the crop turned by `turns` quarter turns
+        (keypoints in unturned crop pixels), matched."""
         t0 = time.perf_counter()
         features = self.extractor(np.ascontiguousarray(np.rot90(crop, turns)) if turns % 4 else crop)
         if turns % 4:
@@ -131,6 +143,6 @@ class Localizer:
             )
         t1 = time.perf_counter()
         corr = self.matcher(features, self.bundle)
-        timings["features"] += (t1 - t0) * 1000
-        timings["matching"] += (time.perf_counter() - t1) * 1000
+        timings.features += (t1 - t0) * 1000
+        timings.matching += (time.perf_counter() - t1) * 1000
         return features, corr

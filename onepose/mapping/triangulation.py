@@ -52,7 +52,7 @@ def build_tracks(
     splits = np.flatnonzero(np.diff(labels)) + 1
     image_of = np.searchsorted(offsets, nodes, side="right") - 1
     tracks = []
-    for group_nodes, group_images in zip(np.split(nodes, splits), np.split(image_of, splits)):
+    for group_nodes, group_images in zip(np.split(nodes, splits), np.split(image_of, splits), strict=True):
         if len(group_nodes) >= 2:
             tracks.append(np.stack([group_images, group_nodes - offsets[group_images]], 1))
     return tracks
@@ -87,7 +87,7 @@ def triangulate_tracks(
     """
     cameras = [
         pycolmap.Camera(model="PINHOLE", width=w, height=h, params=[k[0, 0], k[1, 1], k[0, 2], k[1, 2]])
-        for k, (w, h) in zip(K, image_sizes)
+        for k, (w, h) in zip(K, image_sizes, strict=True)
     ]
     rigids = [pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3]) for T in T_cam_obj]
     options = pycolmap.EstimateTriangulationOptions()
@@ -114,7 +114,7 @@ def triangulate_tracks(
         proj = np.einsum("nij,nj->ni", K[obs[:, 0]], p_cam)
         err = np.linalg.norm(proj[:, :2] / proj[:, 2:] - pts, axis=1)
         best = {}
-        for (img, kp), e in zip(obs, err):
+        for (img, kp), e in zip(obs, err, strict=True):
             if img not in best or e < best[img][1]:
                 best[img] = (kp, e)
         if len(best) < config.min_track_length:

@@ -105,7 +105,8 @@ def dual_softmax(similarity: torch.Tensor) -> torch.Tensor:
 
     One exp against the global maximum serves both softmaxes (torch's softmax over the strided dim -2 alone
     costs more than the rest of the model on a CPU). Exact while the similarity range stays within ~80
-    (unit vectors over a temperature >= 0.025); beyond, far-off rows or columns underflow to zero confidence."""
+    (unit vectors over a temperature >= 0.025); beyond,
+    far-off rows or columns underflow to zero confidence."""
     e = (similarity - similarity.amax((-2, -1), keepdim=True)).exp()
     tiny = torch.finfo(e.dtype).tiny
     return e * e / (e.sum(-1, keepdim=True).clamp_min(tiny) * e.sum(-2, keepdim=True).clamp_min(tiny))
@@ -167,8 +168,8 @@ class GATs(nn.Module):
         leaf_mask: torch.Tensor,
         encoded_map: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """query (B, N, Din) keypoint descriptors; points (B, M, Din) mean track descriptors; leaves (B, M, L, Din)
-        with leaf_mask (B, M, L); encoded_map: encode_map's output for these points, if already computed.
+        """query (B, N, Din) keypoint descriptors; points (B, M, Din) mean track descriptors; leaves (B, M, L,
+        Din) with leaf_mask (B, M, L); encoded_map: encode_map's output for these points, if already computed.
         Returns the (B, N, M) dual-softmax confidence matrix."""
         x3d, leaves = encoded_map if encoded_map is not None else self.encode_map(points, leaves, leaf_mask)
         x2d = self.input_2d(query)
@@ -192,7 +193,8 @@ def sample_leaves(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(P, L, D) leaf descriptors and (P, L) mask: up to num_leaves track descriptors per point, zero-padded.
 
-    rng None takes evenly spaced track members (deterministic, for inference); else a random subset (training)."""
+    rng None takes evenly spaced track members (deterministic, for inference); else a random subset
+    (training)."""
     lengths = np.diff(track_offsets)
     count = np.minimum(lengths, num_leaves)
     slots = np.arange(num_leaves)
@@ -210,7 +212,8 @@ def sample_leaves(
 
 
 def mutual_matches(confidence: torch.Tensor, threshold: float) -> tuple[np.ndarray, np.ndarray]:
-    """(K, 2) mutual-argmax index pairs of a (N, M) confidence matrix above threshold, and their confidences."""
+    """(K, 2) mutual-argmax index pairs of a (N, M) confidence matrix above threshold,
+    and their confidences."""
     if confidence.numel() == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
     best_point = confidence.argmax(1)

@@ -7,7 +7,8 @@
         rgb/XXXXXX.png               XXXXXX = image id as 6 digits
         scene_camera.json            per image id: cam_K (row-major 3x3)
         scene_gt.json                per image id: [{obj_id, cam_R_m2c (row-major), cam_t_m2c (mm)}]
-        scene_gt_info.json           per image id, parallel to scene_gt: bbox_obj, bbox_visib (x, y, w, h), visib_fract
+        scene_gt_info.json           per image id, parallel to scene_gt: bbox_obj, bbox_visib (x, y, w, h),
+                                     visib_fract
 
 A static scene seen by a moving camera gives each object a posed sequence: model-to-camera is
 exactly the object-to-camera pose that PosedSequence stores.
@@ -77,14 +78,16 @@ def read_bop_scene(
         annotations, infos = gt[key], gt_info[key]
         if len(annotations) != len(infos):
             raise DataError(
-                f"{gt_info_path}: image {image_id} has {len(infos)} entries but {gt_path.name} has {len(annotations)}"
+                f"{gt_info_path}: image {image_id} has {len(infos)} entries "
+                f"but {gt_path.name} has {len(annotations)}"
             )
         matches = [
             n for n, a in enumerate(annotations) if _field(a, "obj_id", gt_path, image_id) == object_id
         ]
         if len(matches) > 1:
             raise DataError(
-                f"{gt_path}: object {object_id} appears {len(matches)} times in image {image_id} (multi-instance unsupported)"
+                f"{gt_path}: object {object_id} appears {len(matches)} times in image {image_id} "
+                "(multi-instance unsupported)"
             )
         if not matches:
             continue

@@ -1,1 +1,1 @@
-"""Synthetic scans and videos rendered offscreen: tools for tests, GATs training and demos, never needed to serve."""
+"""Synthetic scans and videos rendered offscreen: tools for tests, training and demos, not for serving."""

@@ -18,7 +18,8 @@ def look_at(
     roll_deg: float = 0.0,
     up: tuple[float, float, float] = (0.0, 0.0, 1.0),
 ) -> np.ndarray:
-    """Object-to-camera pose (OpenCV axes) of a camera at `eye` looking at `target`, image up ~ `up`, then rolled."""
+    """Object-to-camera pose (OpenCV axes) of a camera at `eye` looking at `target`, image up ~ `up`,
+    then rolled."""
     eye = np.asarray(eye, float)
     z = np.asarray(target, float) - eye
     z /= np.linalg.norm(z)

@@ -1,6 +1,8 @@
-"""Synthetic objects: procedural textured meshes (boxes, cylinders, bottles, composites) and the shared YCB meshes.
+"""Synthetic objects: procedural textured meshes (boxes, cylinders, bottles, composites)
+and the shared YCB meshes.
 
-Object frame: metres, z up, mesh centred on its bounding-box centre; the object rests on the plane z = mesh minimum."""
+Object frame: metres, z up, mesh centred on its bounding-box centre;
+the object rests on the plane z = mesh minimum."""
 
 from __future__ import annotations
 
@@ -28,7 +30,8 @@ MAX_TEXTURE_SIDE = 2048
 
 
 def default_data_root() -> Path:
-    """ONEPOSE_SHARED_DATA, else ../shared/data from the working directory (never relative to the installed code)."""
+    """ONEPOSE_SHARED_DATA, else ../shared/data from the working directory
+    (never relative to the installed code)."""
     env = os.environ.get("ONEPOSE_SHARED_DATA")
     return Path(env) if env else Path("..", "shared", "data")
 
@@ -49,7 +52,8 @@ class MeshPart:
 
 
 def _grid_faces(nu: int, nv: int) -> np.ndarray:
-    """Two triangles per cell of a (nu+1) x (nv+1) vertex grid indexed i * (nv+1) + j; normal = d/du x d/dv."""
+    """Two triangles per cell of a (nu+1) x (nv+1) vertex grid indexed i * (nv+1) + j;
+    normal = d/du x d/dv."""
     i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
     a = (i * (nv + 1) + j).ravel()
     b, c, d = a + nv + 1, a + nv + 2, a + 1
@@ -211,7 +215,8 @@ def _bounds(parts: list[MeshPart]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _pack(sizes: list[tuple[int, int]], pad: int) -> tuple[list[tuple[int, int]], tuple[int, int]]:
-    """Shelf-pack (w, h) rectangles (each grown by pad on all sides); returns top-left corners and atlas (w, h)."""
+    """Shelf-pack (w, h) rectangles (each grown by pad on all sides);
+    returns top-left corners and atlas (w, h)."""
     area = sum((w + 2 * pad) * (h + 2 * pad) for w, h in sizes)
     width = max(max(w for w, _ in sizes) + 2 * pad, int(np.sqrt(area) * 1.15))
     order = sorted(range(len(sizes)), key=lambda i: -sizes[i][1])
@@ -238,7 +243,7 @@ def _textured_mesh(
     corners, (aw, ah) = _pack(sizes, pad)
     atlas = np.zeros((ah, aw, 3), np.uint8)
     uvs, offset, faces = [], 0, []
-    for part, (w, h), (x, y) in zip(parts, sizes, corners):
+    for part, (w, h), (x, y) in zip(parts, sizes, corners, strict=True):
         tile = make_texture(rng, h, w, photo_prob)
         atlas[y - pad : y + h + pad, x - pad : x + w + pad] = cv2.copyMakeBorder(
             tile, pad, pad, pad, pad, cv2.BORDER_REPLICATE

@@ -81,7 +81,8 @@ class SensorConfig:
 
 @dataclass(frozen=True)
 class _Light:
-    """Directional (direction: unit vector towards the light) or point (position) light; radiance in pyrender units."""
+    """Directional (direction: unit vector towards the light) or point (position) light;
+    radiance in pyrender units."""
 
     radiance: np.ndarray  # (3,) linear RGB
     direction: np.ndarray | None = None
@@ -89,7 +90,8 @@ class _Light:
 
 
 def _irradiance(lights: list[_Light], points: np.ndarray, normal: np.ndarray) -> np.ndarray:
-    """(..., 3) diffuse irradiance (pyrender's Lambert term, no shadows) at points (..., 3) sharing a normal."""
+    """(..., 3) diffuse irradiance (pyrender's Lambert term, no shadows) at points (..., 3)
+    sharing a normal."""
     out = np.zeros(points.shape, np.float32)
     for light in lights:
         if light.direction is not None:
@@ -182,7 +184,8 @@ def _pyrender_camera(K: np.ndarray) -> pyrender.IntrinsicsCamera:
 def _object_scene(
     obj: SyntheticObject, ambient: np.ndarray, lights: list[_Light], roughness: float
 ) -> tuple[pyrender.Scene, pyrender.Node, pyrender.Node]:
-    """Scene (transparent background) with the object and its lights; returns it, the object node, the camera node."""
+    """Scene (transparent background) with the object and its lights; returns it, the object node,
+    the camera node."""
     pyrender = _pyrender()
     scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=ambient)
     mesh = obj.mesh
@@ -351,7 +354,8 @@ def _make_room(
 
 
 def mask_box(mask: np.ndarray) -> np.ndarray:
-    """Tight box [x0, y0, x1, y1] of a mask in pixel-edge coordinates (pixel i spans i-0.5..i+0.5); NaN if empty."""
+    """Tight box [x0, y0, x1, y1] of a mask in pixel-edge coordinates (pixel i spans i-0.5..i+0.5);
+    NaN if empty."""
     ys, xs = np.nonzero(mask)
     if len(xs) == 0:
         return np.full(4, np.nan)
@@ -398,7 +402,7 @@ def render_sequence(
     names, boxes = [], []
     renderer = pyrender.OffscreenRenderer(width, height)
     try:
-        for i, (T, K_i) in enumerate(zip(poses, Ks)):
+        for i, (T, K_i) in enumerate(zip(poses, Ks, strict=True)):
             camera.camera = _pyrender_camera(K_i)
             scene.set_pose(camera, inverse(T) @ _GL_FROM_CV)
             color = renderer.render(scene, pyrender.RenderFlags.RGBA)[0].astype(np.float32)
@@ -443,7 +447,8 @@ def render_sequence(
 def render_depth(
     obj: SyntheticObject, poses: np.ndarray, K: np.ndarray, image_size: tuple[int, int] = (640, 480)
 ) -> np.ndarray:
-    """(N, H, W) float32 depth (metres along the optical axis) of the object alone at `poses`; 0 off the object.
+    """(N, H, W) float32 depth (metres along the optical axis) of the object alone at `poses`;
+    0 off the object.
 
     Used for visibility: a 3D point is seen by a view when its depth matches the rendered surface.
     """
@@ -458,7 +463,7 @@ def render_depth(
     renderer = pyrender.OffscreenRenderer(*image_size)
     try:
         depths = []
-        for T, K_i in zip(poses, Ks):
+        for T, K_i in zip(poses, Ks, strict=True):
             camera.camera = _pyrender_camera(K_i)
             scene.set_pose(camera, inverse(T) @ _GL_FROM_CV)
             depths.append(renderer.render(scene, pyrender.RenderFlags.DEPTH_ONLY).astype(np.float32))

@@ -1,5 +1,6 @@
 """Textures for synthetic objects and rooms: photos shipped inside installed packages (scikit-image's and
-matplotlib's sample data) and procedural ones (multi-scale noise, colour blobs, shapes and text drawn with OpenCV)."""
+matplotlib's sample data) and procedural ones (multi-scale noise, colour blobs,
+shapes and text drawn with OpenCV)."""
 
 from __future__ import annotations
 
@@ -85,7 +86,8 @@ def _colormap(values: np.ndarray, colors: np.ndarray) -> np.ndarray:
 
 
 def photo_texture(rng: np.random.Generator, h: int, w: int, surfaces: bool = False) -> np.ndarray:
-    """Random crop of a shipped photo with colour jitter (greyscale ones get a random duotone), (h, w, 3) float32."""
+    """Random crop of a shipped photo with colour jitter (greyscale ones get a random duotone),
+    (h, w, 3) float32."""
     paths = photo_paths(surfaces) or photo_paths(not surfaces)
     photo = _load_photo(paths[rng.integers(len(paths))])
     ph, pw = photo.shape[:2]
@@ -181,7 +183,8 @@ def _draw_text(rng: np.random.Generator, image: np.ndarray, colors: np.ndarray, 
 def make_texture(
     rng: np.random.Generator, h: int, w: int, photo_prob: float = 0.5, text: bool = True
 ) -> np.ndarray:
-    """Well-textured RGB uint8 image (h, w): a photo crop or a procedural pattern, with shapes and text on top."""
+    """Well-textured RGB uint8 image (h, w): a photo crop or a procedural pattern,
+    with shapes and text on top."""
     h, w = max(int(h), 16), max(int(w), 16)
     colors = _palette(rng, 5)
     if rng.random() < photo_prob and photo_paths():

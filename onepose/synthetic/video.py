@@ -1,4 +1,5 @@
-"""Synthetic ordered video sequences for tracking: hand-held motion at 30 fps, motion blur, an occluder, a cut.
+"""Synthetic ordered video sequences for tracking: hand-held motion at 30 fps, motion blur,
+an occluder, a cut.
 
 The frames are rendered by `synthetic.render_sequence` (a consistent room, so the background moves with
 the camera as in a real video) and post-processed here: a line blur along each frame's image motion,
@@ -45,7 +46,8 @@ def _smooth_noise(rng: np.random.Generator, n: int, periods: tuple[float, ...]) 
 
 
 def handheld_poses(n: int, reach: float, config: VideoConfig, seed: int = 0) -> tuple[np.ndarray, int | None]:
-    """(n, 4, 4) object-to-camera poses of a hand circling the object, and the index of the first frame after the cut."""
+    """(n, 4, 4) object-to-camera poses of a hand circling the object,
+    and the index of the first frame after the cut."""
     rng = np.random.default_rng(seed)
     speed = config.deg_per_frame * (1 + 0.6 * _smooth_noise(rng, n, (90.0, 37.0)))
     azimuth = rng.uniform(0, 360) + np.cumsum(speed)
@@ -145,7 +147,8 @@ def read_video_events(seq_dir: Path | str) -> dict | None:
 def render_video_case(
     out_root: Path | str, kind: str, seed: int = 0, config: VideoConfig = VideoConfig(), n_scan: int = 60
 ) -> tuple[Path, Path]:
-    """A mapping scan (out_root/scan, two rings as in render_demo) and a video (out_root/video) of one object."""
+    """A mapping scan (out_root/scan, two rings as in render_demo) and a video (out_root/video)
+    of one object."""
     out_root = Path(out_root)
     obj = make_object(kind, seed)
     reach = max(0.3, 1.9 * obj.diameter)

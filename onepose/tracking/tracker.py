@@ -1,4 +1,5 @@
-"""Pose tracking of one object in one stream: estimator keyframes, optical flow in between, online map, window BA.
+"""Pose tracking of one object in one stream: estimator keyframes, optical flow in between,
+online map, window BA.
 
 Per frame: the previous frame's points (keyframe inliers with their bundle 3D points, plus points of
 the online map) are followed by pyramidal Lucas-Kanade (forward-backward checked) and the pose comes
@@ -16,6 +17,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import cv2
 import numpy as np
@@ -24,11 +26,18 @@ import pycolmap
 from onepose.core import geometry
 from onepose.core.bundle import Bundle
 from onepose.core.geometry import object_crop_box
+from onepose.core.timings import StageTimings
 from onepose.localization.detection import Detection, Detector, DetectorConfig
 from onepose.localization.localizer import LocalizationResult, LocalizeConfig, Localizer
 from onepose.localization.pnp import PnPConfig, solve_pnp
 
-STATES = ("tracked", "estimated", "lost")
+
+class TrackState(StrEnum):
+    """Where a frame's pose came from."""
+
+    TRACKED = "tracked"  # optical flow from the previous frame + PnP
+    ESTIMATED = "estimated"  # the estimator ran: first frame, keyframe or re-initialisation
+    LOST = "lost"  # no pose
 
 
 @dataclass(frozen=True)
@@ -64,10 +73,10 @@ class TrackerConfig:
 @dataclass
 class TrackResult:
     T_cam_obj: np.ndarray | None
-    state: str  # tracked | estimated | lost
+    state: TrackState
     box: np.ndarray | None  # tight box of the projected 3D box of the pose, else the last box tried
     num_inliers: int
-    timings_ms: dict[str, float]
+    timings_ms: StageTimings
     detection: Detection | None = None  # when the detector ran on this frame
     num_map_points: int = 0  # online map points triangulated in this track
 
@@ -151,9 +160,10 @@ class Tracker:
         self.frames_since_keyframe = 0
 
     def predicted_pose(self) -> np.ndarray | None:
-        """Constant-velocity prediction for this frame; None without a motion (no two consecutive poses in this
-        track: after an unfollowable jump, e.g. LM-O's ~27 deg between frames, the last pose's box finds the
-        object less often than the detector) or when the last pose is too old to say where the object is."""
+        """Constant-velocity prediction for this frame; None without a motion (no two consecutive poses in
+        this track: after an unfollowable jump, e.g. LM-O's ~27 deg between frames, the last pose's box finds
+        the object less often than the detector)
+        or when the last pose is too old to say where the object is."""
         if (
             self.T_cam_obj is None
             or self.velocity is None
@@ -173,9 +183,9 @@ class Tracker:
     def __call__(self, image: np.ndarray, K: np.ndarray, box2d: np.ndarray | None = None) -> TrackResult:
         """box2d: the client's box of the object, used instead of predicted or detected boxes when given."""
         t0 = time.perf_counter()
-        timings: dict[str, float] = {}
+        timings = StageTimings()
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
-        state, num_inliers, detection = "lost", 0, None
+        state, num_inliers, detection = TrackState.LOST, 0, None
         last_pose = self.T_cam_obj
         if (
             self.T_cam_obj is not None
@@ -185,29 +195,29 @@ class Tracker:
         ):
             T, num_inliers = self._track(gray, K, timings)
             if T is not None:
-                self.T_cam_obj, state = T, "tracked"
+                self.T_cam_obj, state = T, TrackState.TRACKED
                 self.frames_since_keyframe += 1
                 if self.frames_since_keyframe >= self.config.keyframe_interval:
                     box = box2d if box2d is not None else object_crop_box(K, T, self.bundle.box)
                     estimate = self._estimate(image, K, box, timings)
                     if estimate is not None and self._agrees(estimate.T_cam_obj, T):
                         num_inliers = self._add_keyframe(gray, K, estimate, timings)
-                        state = "estimated"
+                        state = TrackState.ESTIMATED
                     else:  # keep tracking; retry at the next frame
                         self.frames_since_keyframe = self.config.keyframe_interval - 1
-        reinitialised = state == "lost"
+        reinitialised = state == TrackState.LOST
         if reinitialised:
             state, num_inliers, detection = self._reinitialise(image, gray, K, box2d, timings)
         self._update_motion(last_pose, state, reinitialised)
         self.prev_gray = gray
         box = (
             geometry.box_from_projection(K, self.T_cam_obj, self.corners)
-            if state != "lost"
+            if state != TrackState.LOST
             else self.last_box
         )
-        timings["total"] = (time.perf_counter() - t0) * 1000
+        timings.total = (time.perf_counter() - t0) * 1000
         return TrackResult(
-            self.T_cam_obj if state != "lost" else None,
+            self.T_cam_obj if state != TrackState.LOST else None,
             state,
             box,
             num_inliers,
@@ -216,8 +226,8 @@ class Tracker:
             len(self.online_xyz),
         )
 
-    def _update_motion(self, last_pose: np.ndarray | None, state: str, reinitialised: bool) -> None:
-        if state == "lost":  # the motion survives lost frames: the prediction extrapolates over them
+    def _update_motion(self, last_pose: np.ndarray | None, state: TrackState, reinitialised: bool) -> None:
+        if state == TrackState.LOST:  # the motion survives lost frames: the prediction extrapolates over them
             self.frames_without_pose += 1
             return
         # a velocity only from consecutive frames of one track: a re-initialisation may follow a cut
@@ -230,7 +240,7 @@ class Tracker:
     # tracking
     # ------------------------------------------------------------------------------------------
 
-    def _track(self, gray: np.ndarray, K: np.ndarray, timings: dict) -> tuple[np.ndarray | None, int]:
+    def _track(self, gray: np.ndarray, K: np.ndarray, timings: StageTimings) -> tuple[np.ndarray | None, int]:
         t0 = time.perf_counter()
         p0 = self.points.uv.reshape(-1, 1, 2)
         guess = self._predicted_uv(K)
@@ -252,12 +262,12 @@ class Tracker:
             & (p1[:, 0] <= w - 1)
             & (p1[:, 1] <= h - 1)
         )
-        timings["flow"] = (time.perf_counter() - t0) * 1000
+        timings.flow = (time.perf_counter() - t0) * 1000
         points = self.points.select(good)
         points.uv = p1[good]
         known = np.flatnonzero(points.point_ids >= 0)
         result = solve_pnp(points.uv[known], self.xyz(points.point_ids[known]), K, (w, h), self.track_pnp)
-        timings["pnp"] = (time.perf_counter() - t0) * 1000 - timings["flow"]
+        timings.pnp = (time.perf_counter() - t0) * 1000 - timings.flow
         if not self._plausible_track(result, len(known)):
             return None, result.num_inliers
         keep = np.ones(len(points), bool)
@@ -302,21 +312,26 @@ class Tracker:
     # ------------------------------------------------------------------------------------------
 
     def _estimate(
-        self, image: np.ndarray, K: np.ndarray, box: np.ndarray, timings: dict
+        self, image: np.ndarray, K: np.ndarray, box: np.ndarray, timings: StageTimings
     ) -> LocalizationResult | None:
         result = self.localizer(image, K, box)
-        for stage in ("crop", "features", "matching", "pnp"):
-            timings[stage] = timings.get(stage, 0.0) + result.timings_ms[stage]
-        timings["estimate"] = timings.get("estimate", 0.0) + result.timings_ms["total"]
+        timings.add(result.timings_ms)
+        timings.estimate = (timings.estimate or 0.0) + result.timings_ms.total
         self.last_box = box
         if not result.success or result.num_inliers < self.config.min_keyframe_inliers:
             return None
         return result
 
     def _reinitialise(
-        self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, box2d: np.ndarray | None, timings: dict
-    ):
-        """A fresh track from the estimator: the client's box, else the predicted pose's box, else a detection."""
+        self,
+        image: np.ndarray,
+        gray: np.ndarray,
+        K: np.ndarray,
+        box2d: np.ndarray | None,
+        timings: StageTimings,
+    ) -> tuple[TrackState, int, Detection | None]:
+        """A fresh track from the estimator: the client's box, else the predicted pose's box,
+        else a detection."""
         prediction = self.predicted_pose()
         self._new_track()
         estimate, detection = None, None
@@ -327,18 +342,19 @@ class Tracker:
                 estimate = self._estimate(image, K, object_crop_box(K, prediction, self.bundle.box), timings)
             if estimate is None:
                 detection = self.detector(image, K)
-                timings["detect"] = detection.timings_ms["total"]
+                timings.detect = detection.timings_ms.total
                 if detection.success:
                     estimate = self._estimate(image, K, geometry.square_box(detection.box), timings)
         if estimate is None:
-            return "lost", 0, detection
+            return TrackState.LOST, 0, detection
         self.T_cam_obj = estimate.T_cam_obj
-        return "estimated", self._add_keyframe(gray, K, estimate, timings), detection
+        return TrackState.ESTIMATED, self._add_keyframe(gray, K, estimate, timings), detection
 
     def _add_keyframe(
-        self, gray: np.ndarray, K: np.ndarray, estimate: LocalizationResult, timings: dict
+        self, gray: np.ndarray, K: np.ndarray, estimate: LocalizationResult, timings: StageTimings
     ) -> int:
-        """Merge the estimate's inliers with the tracked points, triangulate, adjust the window, seed corners."""
+        """Merge the estimate's inliers with the tracked points, triangulate, adjust the window,
+        seed corners."""
         t0 = time.perf_counter()
         inliers = estimate.inliers
         uv = estimate.keypoints_image[inliers].astype(np.float32)
@@ -368,11 +384,12 @@ class Tracker:
             np.concatenate([all_uv[order], candidates]).astype(np.float32),
         )
         self.frames_since_keyframe = 0
-        timings["keyframe"] = (time.perf_counter() - t0) * 1000
+        timings.keyframe = (time.perf_counter() - t0) * 1000
         return len(uv)
 
     def _corners(self, gray: np.ndarray, K: np.ndarray, T: np.ndarray, existing: np.ndarray) -> np.ndarray:
-        """Corners inside the projected 3D box, away from points already tracked: candidates for the online map."""
+        """Corners inside the projected 3D box, away from points already tracked:
+        candidates for the online map."""
         if self.config.new_corners <= 0:
             return np.zeros((0, 2), np.float32)
         mask = np.zeros(gray.shape, np.uint8)

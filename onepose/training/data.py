@@ -2,7 +2,8 @@
 are not in the map, with ground-truth 2D-3D assignments from the known poses and a visibility check.
 
 One object is one `.npz` (no pickle): its bundle's points and track descriptors, and its queries' keypoints,
-descriptors and assignments (index into the points, -1 for a keypoint with no visible point within the radius).
+descriptors and assignments (index into the points, -1 for a keypoint with no visible point within the
+radius).
 """
 
 from __future__ import annotations
@@ -76,7 +77,8 @@ def visible_points(
 def assign_ground_truth(
     keypoints: np.ndarray, projections: np.ndarray, visible: np.ndarray, radius: float
 ) -> np.ndarray:
-    """(N,) point index per keypoint, or -1: mutual nearest keypoint/visible-projection pairs within `radius`."""
+    """(N,) point index per keypoint, or -1: mutual nearest keypoint/visible-projection pairs within
+    `radius`."""
     assignment = np.full(len(keypoints), -1, np.int64)
     candidates = np.flatnonzero(visible)
     if len(candidates) == 0 or len(keypoints) == 0:

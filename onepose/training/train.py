@@ -1,4 +1,5 @@
-"""Train the GATs matcher on the synthetic data of `onepose.training.data` (CPU or GPU, reproducible from a seed).
+"""Train the GATs matcher on the synthetic data of `onepose.training.data`
+(CPU or GPU, reproducible from a seed).
 
     python -m onepose.training.train --data DATA --out runs/gats
 
@@ -82,7 +83,8 @@ class TrainingObjects:
         max_keypoints: int | None = None,
         max_points: int | None = None,
     ) -> Sample:
-        """Query `index` against its object's points; rng None: every keypoint and point, deterministic leaves."""
+        """Query `index` against its object's points; rng None: every keypoint and point,
+        deterministic leaves."""
         o, q = self.queries[index]
         obj = self.objects[o]
         s = slice(obj["query_offsets"][q], obj["query_offsets"][q + 1])
@@ -105,7 +107,8 @@ class TrainingObjects:
 def focal_loss(
     confidence: torch.Tensor, assignment: torch.Tensor, alpha: float, gamma: float
 ) -> torch.Tensor:
-    """Focal loss on a (N, M) dual-softmax confidence matrix: GT pairs are positives, every other entry a negative."""
+    """Focal loss on a (N, M) dual-softmax confidence matrix: GT pairs are positives,
+    every other entry a negative."""
     c = confidence.clamp(1e-6, 1 - 1e-6)
     rows = torch.nonzero(assignment >= 0).squeeze(1)
     c_pos = c[rows, assignment[rows]]

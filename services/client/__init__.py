@@ -1,4 +1,4 @@
-"""Python client of the OnePose services: `OnePoseClient` plus helpers to build frames from images or sequences."""
+"""Python client of the OnePose services: `OnePoseClient` and helpers that build frames from images."""
 
 from .client import (
     OnePoseClient,

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections import Counter
 from pathlib import Path
@@ -18,6 +17,7 @@ from onepose.evaluation import viz
 from onepose.readers import read_bop_scene
 
 from ..common.api import pb
+from ..common.config import ClientConfig
 from .client import (
     OnePoseClient,
     make_frame,
@@ -27,7 +27,8 @@ from .client import (
 )
 from .loadtest import loadtest
 
-# auto: the frame's box when sent, else the tracked pose's box, else the server's detector; detect: never a frame box
+# auto: the frame's box when sent, else the tracked pose's box, else the server's detector;
+# detect: never a frame box
 BOX_SOURCES = {
     "auto": pb.BOX_SOURCE_UNSPECIFIED,
     "frame": pb.BOX_SOURCE_FRAME,
@@ -72,7 +73,8 @@ def cmd_register(client: OnePoseClient, args) -> None:
 def cmd_objects(client: OnePoseClient, args) -> None:
     for info in client.list_objects():
         print(
-            f"{info.object_id}\tv{info.version}\t{pb.ObjectStatus.Name(info.status)}\t{info.stats.points} points\t{info.error}"
+            f"{info.object_id}\tv{info.version}\t{pb.ObjectStatus.Name(info.status)}\t"
+            f"{info.stats.points} points\t{info.error}"
         )
 
 
@@ -134,7 +136,8 @@ def cmd_stream(client: OnePoseClient, args) -> None:
         p["track_state"].removeprefix("TRACK_STATE_").lower() for p in poses if "track_state" in p
     )
     print(
-        f"{len(poses)} responses, {found} poses ({', '.join(f'{n} {s}' for s, n in sorted(states.items()))}); "
+        f"{len(poses)} responses, {found} poses "
+        f"({', '.join(f'{n} {s}' for s, n in sorted(states.items()))}); "
         f"wrote {args.out / 'poses.json'} and {args.out / 'overlay.mp4'}"
     )
 
@@ -175,10 +178,11 @@ def cmd_loadtest(client: OnePoseClient, args) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
+    defaults = ClientConfig()
     parser = argparse.ArgumentParser(prog="python -m services.client")
-    parser.add_argument("--mapper", default=os.environ.get("ONEPOSE_MAPPER", "127.0.0.1:50051"))
-    parser.add_argument("--localizer", default=os.environ.get("ONEPOSE_LOCALIZER", "127.0.0.1:50052"))
-    parser.add_argument("--token", default=os.environ.get("ONEPOSE_TOKEN"))
+    parser.add_argument("--mapper", default=defaults.mapper)
+    parser.add_argument("--localizer", default=defaults.localizer)
+    parser.add_argument("--token", default=defaults.token)
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser(

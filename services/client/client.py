@@ -39,7 +39,8 @@ def make_frame(
     pose: np.ndarray | None = None,
     timestamp: float | None = None,
 ) -> pb.Frame:
-    """A Frame message; `image` is an RGB array (JPEG-encoded here) or already-encoded JPEG/PNG bytes with `size`."""
+    """A Frame message; `image` is an RGB array (JPEG-encoded here)
+    or already-encoded JPEG/PNG bytes with `size`."""
     if isinstance(image, np.ndarray):
         size = (image.shape[1], image.shape[0])
         image = encode_image(image)
@@ -220,7 +221,8 @@ class OnePoseClient:
         matcher: str = "avg-nn",
         box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
     ) -> Iterator[pb.StreamPosesResponse]:
-        """Responses as they come: one per processed frame, plus SKIPPED ones for frames dropped by latest-frame-wins."""
+        """Responses as they come: one per processed frame,
+        plus SKIPPED ones for frames dropped by latest-frame-wins."""
 
         def requests() -> Iterator[pb.StreamPosesRequest]:
             yield pb.StreamPosesRequest(

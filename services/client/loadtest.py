@@ -1,4 +1,5 @@
-"""Load test of a running localizer: N concurrent StreamPoses streams at F fps for D seconds (loopback only)."""
+"""Load test of a running localizer: N concurrent StreamPoses streams at F fps for D seconds
+(loopback only)."""
 
 from __future__ import annotations
 

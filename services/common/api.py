@@ -17,6 +17,7 @@ from onepose.core.sequence import (
     check_pose,
     decode_image,
 )
+from onepose.core.timings import StageTimings
 
 __all__ = [
     "pb",
@@ -28,6 +29,7 @@ __all__ = [
     "matrix_to_pose",
     "box3d_from_proto",
     "box3d_to_proto",
+    "stage_timings_to_proto",
 ]
 
 
@@ -61,7 +63,8 @@ def frame_image(frame: pb.Frame, where: str, max_side: int) -> np.ndarray:
     image = decode_image(frame.image, where)
     if image.shape[1] != frame.width or image.shape[0] != frame.height:
         raise DataError(
-            f"{where}: image is {image.shape[1]}x{image.shape[0]} but the frame declares {frame.width}x{frame.height}"
+            f"{where}: image is {image.shape[1]}x{image.shape[0]} "
+            f"but the frame declares {frame.width}x{frame.height}"
         )
     return image
 
@@ -97,3 +100,8 @@ def box3d_from_proto(box: pb.Box3D, where: str) -> Box3D:
 
 def box3d_to_proto(box: Box3D) -> pb.Box3D:
     return pb.Box3D(min=box.min.tolist(), max=box.max.tolist())
+
+
+def stage_timings_to_proto(timings: StageTimings) -> pb.StageTimings:
+    """Stage `x` goes to field `x_ms`; stages that did not run read 0."""
+    return pb.StageTimings(**{f"{stage}_ms": ms for stage, ms in timings.measured().items()})

@@ -1,4 +1,5 @@
-"""In-memory caches for the stateless localizer: loaded bundles by size (LRU) and published versions by age (TTL).
+"""In-memory caches for the stateless localizer: loaded bundles by size (LRU)
+and published versions by age (TTL).
 
 Both are thread-safe (the gRPC server is a thread pool) and single-flight: concurrent misses on one key
 share a single load, so a burst of requests for a cold object reads it from storage once.

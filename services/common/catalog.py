@@ -16,19 +16,30 @@ import re
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 from .errors import NotReady
 from .storage import KeyNotFound, ObjectStore
 
 OBJECT_ID = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
-STATUSES = ("uploading", "queued", "mapping", "ready", "failed")
+
+
+class ObjectStatus(StrEnum):
+    """An object's lifecycle; the values are stored in manifests."""
+
+    UPLOADING = "uploading"
+    QUEUED = "queued"
+    MAPPING = "mapping"
+    READY = "ready"  # a published version exists
+    FAILED = "failed"  # the latest mapping failed; an earlier version may still be published
 
 
 def validate_object_id(object_id: str) -> str:
     if not OBJECT_ID.fullmatch(object_id or ""):
         raise ValueError(
-            f"invalid object id {object_id!r}: use 1-64 characters [a-z0-9_-], starting with a letter or digit"
+            f"invalid object id {object_id!r}: "
+            "use 1-64 characters [a-z0-9_-], starting with a letter or digit"
         )
     return object_id
 
@@ -62,12 +73,15 @@ class ObjectRecord:
     box_max: list[float] = field(default_factory=list)
     version: int = 0  # published version, 0 when none
     pending_version: int = 0  # version being uploaded or mapped, 0 when none
-    status: str = "uploading"
+    status: ObjectStatus = ObjectStatus.UPLOADING
     error: str = ""
     stats: dict = field(default_factory=dict)  # of the published version
     versions: list[int] = field(default_factory=list)  # published versions, oldest first
     job_id: str = ""
     updated: float = field(default_factory=time.time)
+
+    def __post_init__(self) -> None:
+        self.status = ObjectStatus(self.status)  # manifests store the plain value
 
     def next_version(self) -> int:
         return max([self.version, self.pending_version, *self.versions]) + 1
@@ -84,7 +98,8 @@ def write_record(store: ObjectStore, record: ObjectRecord) -> None:
 
 
 def published_version(store: ObjectStore, object_id: str) -> int:
-    """The version a localizer should serve; KeyNotFound for unknown objects, NotReady before the first version."""
+    """The version a localizer should serve; KeyNotFound for unknown objects,
+    NotReady before the first version."""
     version = read_record(store, object_id).version
     if version == 0:
         raise NotReady(
@@ -116,7 +131,7 @@ def publish(
     record.versions = sorted({*record.versions, version})
     if record.pending_version == version:
         record.pending_version = 0
-    record.status, record.error = "ready", ""
+    record.status, record.error = ObjectStatus.READY, ""
     record.stats = {**stats, "bundle_bytes": len(bundle_bytes)}
     write_record(store, record)
     return record

@@ -1,52 +1,124 @@
-"""Service configuration, from environment variables only. Every variable is listed here, with its default."""
+"""Every environment variable the services and the client read, with its default and meaning.
+
+`ServiceConfig()` and `ClientConfig()` read the environment when built; the code that needs a setting gets it
+from one of them, and nothing else in services/ reads an ONEPOSE_* variable (a test checks). An empty
+value counts as unset. `python -m services.common.config --markdown` prints the settings table of README.md.
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
+from typing import Any
 
 MiB = 1024 * 1024
+_JOB_MODULES = "services."
 
 
-def _env(name: str, default: str) -> str:
-    return os.environ.get(name, default)
+def _setting(
+    env: str,
+    default: str,
+    meaning: str,
+    parse: Callable[[str], Any] = str,
+    computed: Callable[[], str] | None = None,
+) -> Any:
+    """A field read from $env when the config is built, converted by `parse`. Unset or empty: `default`, or
+    `computed()` where the default depends on the process (its cwd); `default` is what the table shows."""
+
+    def read() -> Any:
+        return parse(os.environ.get(env) or (computed() if computed else default))
+
+    return field(default_factory=read, metadata={"env": env, "default": default, "meaning": meaning})
+
+
+def _csv(value: str) -> tuple[str, ...]:
+    return tuple(p.strip() for p in value.split(",") if p.strip())
 
 
 @dataclass(frozen=True)
 class ServiceConfig:
-    # storage: file:///abs/path (embedded default) or s3://bucket/prefix (endpoint: ONEPOSE_S3_ENDPOINT)
-    store: str = field(
-        default_factory=lambda: _env("ONEPOSE_STORE", "file://" + os.path.abspath("outputs/store"))
+    store: str = _setting(
+        "ONEPOSE_STORE",
+        "file://$PWD/outputs/store",
+        "bundle store: `file:///abs/path` (embedded) or `s3://bucket/prefix`",
+        computed=lambda: "file://" + os.path.abspath("outputs/store"),
     )
-    # job queue: inprocess (embedded default: jobs run in the mapper process) or redis://host:port/db (RQ workers)
-    queue: str = field(default_factory=lambda: _env("ONEPOSE_QUEUE", "inprocess"))
-    # comma-separated bearer tokens; empty disables authentication (local use only)
-    auth_tokens: tuple[str, ...] = field(
-        default_factory=lambda: tuple(
-            t.strip() for t in _env("ONEPOSE_AUTH_TOKENS", "").split(",") if t.strip()
-        )
+    s3_endpoint: str = _setting(
+        "ONEPOSE_S3_ENDPOINT", "", "S3 endpoint URL of an `s3://` store (MinIO, ...); empty: AWS"
     )
-    mapper_addr: str = field(default_factory=lambda: _env("ONEPOSE_MAPPER_ADDR", "0.0.0.0:50051"))
-    localizer_addr: str = field(default_factory=lambda: _env("ONEPOSE_LOCALIZER_ADDR", "0.0.0.0:50052"))
-    metrics_port: int = field(
-        default_factory=lambda: int(_env("ONEPOSE_METRICS_PORT", "0"))
-    )  # 0: no metrics endpoint
-    cache_bytes: int = field(default_factory=lambda: int(_env("ONEPOSE_CACHE_BYTES", str(2048 * MiB))))
-    max_message_bytes: int = field(
-        default_factory=lambda: int(_env("ONEPOSE_MAX_MESSAGE_BYTES", str(8 * MiB)))
+    queue: str = _setting(
+        "ONEPOSE_QUEUE",
+        "inprocess",
+        "job queue: `inprocess` (jobs run in the mapper process) or `redis://host:port/db` (RQ workers)",
     )
-    max_frame_side: int = field(default_factory=lambda: int(_env("ONEPOSE_MAX_FRAME_SIDE", "4096")))
-    max_streams: int = field(default_factory=lambda: int(_env("ONEPOSE_MAX_STREAMS", "16")))
-    max_stream_objects: int = field(default_factory=lambda: int(_env("ONEPOSE_MAX_STREAM_OBJECTS", "4")))
-    max_scan_frames: int = field(default_factory=lambda: int(_env("ONEPOSE_MAX_SCAN_FRAMES", "2000")))
-    max_scan_bytes: int = field(default_factory=lambda: int(_env("ONEPOSE_MAX_SCAN_BYTES", str(2048 * MiB))))
-    version_ttl_s: float = field(default_factory=lambda: float(_env("ONEPOSE_VERSION_TTL_S", "2.0")))
-    workers: int = field(default_factory=lambda: int(_env("ONEPOSE_GRPC_WORKERS", "32")))
-    grace_s: float = field(default_factory=lambda: float(_env("ONEPOSE_SHUTDOWN_GRACE_S", "20")))
-    # mapping pair matcher override (lighterglue | lightglue | nn); empty: the feature's default
-    mapping_pair_matcher: str = field(default_factory=lambda: _env("ONEPOSE_MAPPING_PAIR_MATCHER", ""))
-    job_retries: int = field(default_factory=lambda: int(_env("ONEPOSE_JOB_RETRIES", "2")))
-    log_level: str = field(default_factory=lambda: _env("ONEPOSE_LOG_LEVEL", "INFO"))
+    job_modules: tuple[str, ...] = _setting(
+        "ONEPOSE_JOB_MODULES",
+        _JOB_MODULES,
+        "comma-separated package prefixes job functions may come from (checked on submit and in the worker)",
+        lambda v: _csv(v) or _csv(_JOB_MODULES),
+    )
+    auth_tokens: tuple[str, ...] = _setting(
+        "ONEPOSE_AUTH_TOKENS",
+        "",
+        "comma-separated bearer tokens; empty disables authentication (local use only)",
+        _csv,
+    )
+    mapper_addr: str = _setting("ONEPOSE_MAPPER_ADDR", "0.0.0.0:50051", "mapper gRPC listen address")
+    localizer_addr: str = _setting("ONEPOSE_LOCALIZER_ADDR", "0.0.0.0:50052", "localizer gRPC listen address")
+    metrics_port: int = _setting(
+        "ONEPOSE_METRICS_PORT", "0", "Prometheus metrics port; 0: no metrics endpoint", int
+    )
+    cache_bytes: int = _setting(
+        "ONEPOSE_CACHE_BYTES", str(2048 * MiB), "localizer bundle cache size in bytes (2 GiB)", int
+    )
+    max_message_bytes: int = _setting(
+        "ONEPOSE_MAX_MESSAGE_BYTES", str(8 * MiB), "largest gRPC message in bytes (8 MiB)", int
+    )
+    max_frame_side: int = _setting(
+        "ONEPOSE_MAX_FRAME_SIDE", "4096", "largest accepted image side in pixels", int
+    )
+    max_streams: int = _setting("ONEPOSE_MAX_STREAMS", "16", "concurrent pose streams per localizer", int)
+    max_stream_objects: int = _setting("ONEPOSE_MAX_STREAM_OBJECTS", "4", "objects tracked per stream", int)
+    max_scan_frames: int = _setting("ONEPOSE_MAX_SCAN_FRAMES", "2000", "frames per uploaded scan", int)
+    max_scan_bytes: int = _setting(
+        "ONEPOSE_MAX_SCAN_BYTES", str(2048 * MiB), "bytes per uploaded scan (2 GiB)", int
+    )
+    version_ttl_s: float = _setting(
+        "ONEPOSE_VERSION_TTL_S",
+        "2.0",
+        "seconds a localizer trusts its view of an object's published version",
+        float,
+    )
+    workers: int = _setting("ONEPOSE_GRPC_WORKERS", "32", "gRPC server threads", int)
+    grace_s: float = _setting(
+        "ONEPOSE_SHUTDOWN_GRACE_S", "20", "seconds in-flight RPCs get to finish after SIGTERM", float
+    )
+    mapping_pair_matcher: str = _setting(
+        "ONEPOSE_MAPPING_PAIR_MATCHER",
+        "",
+        "mapping pair matcher override (`lighterglue`, `lightglue`, `nn`); empty: the feature's default",
+    )
+    job_retries: int = _setting("ONEPOSE_JOB_RETRIES", "2", "retries of a failed mapping job", int)
+    log_level: str = _setting("ONEPOSE_LOG_LEVEL", "INFO", "log level (JSON logs)")
+    # RQ worker timings (see jobs.WorkerTiming): how fast the job of a killed worker goes to another one
+    worker_heartbeat_s: int = _setting(
+        "ONEPOSE_WORKER_HEARTBEAT_S", "10", "seconds between a mapping worker's heartbeats", int
+    )
+    worker_heartbeat_grace_s: int = _setting(
+        "ONEPOSE_WORKER_HEARTBEAT_GRACE_S",
+        "20",
+        "seconds past a missed heartbeat before the worker's job counts as abandoned",
+        int,
+    )
+    worker_maintenance_s: int = _setting(
+        "ONEPOSE_WORKER_MAINTENANCE_S", "30", "seconds between a worker's checks for abandoned jobs", int
+    )
+    worker_poll_s: int = _setting(
+        "ONEPOSE_WORKER_POLL_S", "20", "seconds an idle worker waits on Redis per poll", int
+    )
 
     def describe(self) -> dict:
         """The configuration for logs, tokens redacted."""
@@ -56,3 +128,41 @@ class ServiceConfig:
             )
             for f in fields(self)
         }
+
+
+@dataclass(frozen=True)
+class ClientConfig:
+    """Defaults of the `python -m services.client` options."""
+
+    mapper: str = _setting("ONEPOSE_MAPPER", "127.0.0.1:50051", "client: mapper address (`--mapper`)")
+    localizer: str = _setting(
+        "ONEPOSE_LOCALIZER", "127.0.0.1:50052", "client: localizer address (`--localizer`)"
+    )
+    token: str = _setting("ONEPOSE_TOKEN", "", "client: bearer token (`--token`); empty: none")
+
+
+def settings_table() -> str:
+    """The Markdown table of every setting (README.md holds it verbatim)."""
+    rows = ["| variable | default | meaning |", "|---|---|---|"]
+    for cls in (ServiceConfig, ClientConfig):
+        for f in fields(cls):
+            default = f"`{f.metadata['default']}`" if f.metadata["default"] else "(empty)"
+            rows.append(f"| `{f.metadata['env']}` | {default} | {f.metadata['meaning']} |")
+    return "\n".join(rows) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m services.common.config")
+    parser.add_argument(
+        "--markdown", action="store_true", help="print the settings table instead of the current values"
+    )
+    if parser.parse_args(argv).markdown:
+        print(settings_table(), end="")
+    else:
+        client = ClientConfig()
+        client_values = {**vars(client), "token": "<redacted>" if client.token else ""}
+        print(json.dumps({"services": ServiceConfig().describe(), "client": client_values}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -48,7 +48,8 @@ def status_of(error: BaseException) -> grpc.StatusCode | None:
 
 
 def grpc_errors(method: Callable) -> Callable:
-    """Abort with the mapped status and the error's message; unexpected errors become INTERNAL (and are logged)."""
+    """Abort with the mapped status and the error's message; unexpected errors become INTERNAL
+    (and are logged)."""
 
     def handle(error: Exception, context: grpc.ServicerContext):
         code = status_of(error)

@@ -1,8 +1,8 @@
 """Background jobs (mapping): an in-process thread pool by default, RQ over Redis when distributed.
 
 A job is named by import path, "package.module:function", and must live under an allow-listed package
-prefix ($ONEPOSE_JOB_MODULES, default "services."), checked where it is submitted and again where it runs,
-so a message in the queue cannot run arbitrary code. Job functions look like
+prefix (ServiceConfig.job_modules, default "services."), checked where it is submitted and again where it
+runs, so a message in the queue cannot run arbitrary code. Job functions look like
 
     def build_map(progress: Callable[[str, float, str], None], **kwargs) -> dict
 
@@ -24,26 +24,30 @@ import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Any, Protocol
 
 import redis
 import rq
 from rq.exceptions import DuplicateJobError, NoSuchJobError
+from rq.executions import Execution
 from rq.job import Job as RQJob
 from rq.job import JobStatus as RQState
 from rq.results import Result
 from rq.serializers import JSONSerializer
 
-JOB_MODULES_ENV = "ONEPOSE_JOB_MODULES"
-DEFAULT_JOB_MODULES = ("services.",)
 
-QUEUED, RUNNING, SUCCEEDED, FAILED = "queued", "running", "succeeded", "failed"
+class JobState(StrEnum):
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
 
 
 @dataclass
 class JobStatus:
     job_id: str
-    state: str  # "queued" | "running" | "succeeded" | "failed"
+    state: JobState
     stage: str  # last progress() report
     fraction: float
     message: str
@@ -68,12 +72,6 @@ class JobQueue(Protocol):
         """Jobs waiting to start."""
 
     def close(self) -> None: ...
-
-
-def allowed_job_modules() -> tuple[str, ...]:
-    """Package prefixes job functions may come from: $ONEPOSE_JOB_MODULES (comma-separated) or services."""
-    env = os.environ.get(JOB_MODULES_ENV, "")
-    return tuple(p.strip() for p in env.split(",") if p.strip()) or DEFAULT_JOB_MODULES
 
 
 def check_job_func(func: str, allowed: Sequence[str]) -> str:
@@ -123,10 +121,8 @@ class InProcessQueue:
     embedded mapper does not grow without bound.
     """
 
-    def __init__(
-        self, workers: int = 1, allowed_modules: Sequence[str] | None = None, keep_finished: int = 1000
-    ):
-        self._allowed = tuple(allowed_modules) if allowed_modules is not None else allowed_job_modules()
+    def __init__(self, workers: int = 1, *, allowed_modules: Sequence[str], keep_finished: int = 1000):
+        self._allowed = tuple(allowed_modules)
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="onepose-job")
         self._lock = threading.Lock()
         self._jobs: dict[str, JobStatus] = {}
@@ -140,13 +136,13 @@ class InProcessQueue:
             if job_id in self._jobs:
                 return job_id
             self._pool.submit(self._run, job_id, fn, kwargs, retries)  # RuntimeError once closed
-            self._jobs[job_id] = JobStatus(job_id, QUEUED, "", 0.0, "", 0, None, None)
+            self._jobs[job_id] = JobStatus(job_id, JobState.QUEUED, "", 0.0, "", 0, None, None)
         return job_id
 
     def _update(self, job_id: str, **changes: Any) -> None:
         with self._lock:
             self._jobs[job_id] = dataclasses.replace(self._jobs[job_id], **changes)
-            if changes.get("state") in (SUCCEEDED, FAILED):
+            if changes.get("state") in (JobState.SUCCEEDED, JobState.FAILED):
                 self._finished.append(job_id)
                 while len(self._finished) > self._keep_finished:
                     self._jobs.pop(self._finished.popleft(), None)
@@ -156,14 +152,14 @@ class InProcessQueue:
             self._update(job_id, stage=stage, fraction=_clamp(fraction), message=message)
 
         for attempt in range(1, retries + 2):
-            self._update(job_id, state=RUNNING, attempt=attempt, stage="", fraction=0.0, message="")
+            self._update(job_id, state=JobState.RUNNING, attempt=attempt, stage="", fraction=0.0, message="")
             try:
                 result = _checked_result(fn(progress, **kwargs))
             except Exception as e:
                 if attempt > retries:
-                    self._update(job_id, state=FAILED, error=_error_text(e))
+                    self._update(job_id, state=JobState.FAILED, error=_error_text(e))
                 continue
-            self._update(job_id, state=SUCCEEDED, fraction=1.0, result=result)
+            self._update(job_id, state=JobState.SUCCEEDED, fraction=1.0, result=result)
             return
 
     def status(self, job_id: str) -> JobStatus:
@@ -174,7 +170,7 @@ class InProcessQueue:
 
     def depth(self) -> int:
         with self._lock:
-            return sum(s.state == QUEUED for s in self._jobs.values())
+            return sum(s.state == JobState.QUEUED for s in self._jobs.values())
 
     def close(self) -> None:
         """Drop jobs not yet started and wait for the running ones."""
@@ -189,17 +185,19 @@ def _clamp(fraction: float) -> float:
 
 # rq states not listed here (queued, scheduled for a retry interval, deferred, rate limited...) are waiting
 _STATES = {
-    RQState.STARTED: RUNNING,
-    RQState.FINISHED: SUCCEEDED,
-    RQState.FAILED: FAILED,
-    RQState.STOPPED: FAILED,
-    RQState.CANCELED: FAILED,
+    RQState.STARTED: JobState.RUNNING,
+    RQState.FINISHED: JobState.SUCCEEDED,
+    RQState.FAILED: JobState.FAILED,
+    RQState.STOPPED: JobState.FAILED,
+    RQState.CANCELED: JobState.FAILED,
 }
 
 
 class _GuardedJob(RQJob):
     """An rq Job that only ever calls the entry point below: rq would otherwise import and run whatever
     function name a message in Redis carries."""
+
+    allowed_modules: tuple[str, ...] = ()  # set by the _Worker performing it; empty (no worker) runs nothing
 
     @property
     def func(self):
@@ -212,7 +210,7 @@ def _rq_entry(func: str, kwargs: dict) -> dict:
     """Runs inside the rq work horse: resolves `func` against this worker's allow-list, counts the
     attempt and stores progress in job.meta, which status() reads from any process."""
     job = rq.get_current_job()
-    fn = resolve_job_func(func, allowed_job_modules())
+    fn = resolve_job_func(func, job.allowed_modules)
     meta = job.meta
     meta.update(attempt=int(meta.get("attempt", 0)) + 1, stage="", fraction=0.0, message="", error=None)
     job.save_meta()
@@ -241,9 +239,10 @@ class RQQueue:
         name: str = "onepose-mapping",
         job_timeout_s: int = 3600,
         result_ttl_s: int = 7 * 24 * 3600,
-        allowed_modules: Sequence[str] | None = None,
+        *,
+        allowed_modules: Sequence[str],
     ):
-        self._allowed = tuple(allowed_modules) if allowed_modules is not None else allowed_job_modules()
+        self._allowed = tuple(allowed_modules)
         self._redis = redis.Redis.from_url(redis_url)
         self._queue = rq.Queue(name, connection=self._redis, serializer=JSONSerializer, job_class=_GuardedJob)
         self.job_timeout_s = job_timeout_s
@@ -272,19 +271,19 @@ class RQQueue:
             job = _GuardedJob.fetch(job_id, connection=self._redis, serializer=JSONSerializer)
         except NoSuchJobError:
             raise JobNotFound(job_id) from None
-        state = _STATES.get(job.get_status(refresh=False), QUEUED)
+        state = _STATES.get(job.get_status(refresh=False), JobState.QUEUED)
         meta = job.meta
         error = result = None
-        if state == FAILED:
+        if state == JobState.FAILED:
             # the entry point's message, else rq's (a job abandoned by a dead worker never reached it)
             error = meta.get("error") or _last_line(job.latest_result())
-        elif state == SUCCEEDED:
+        elif state == JobState.SUCCEEDED:
             result = job.return_value()
         return JobStatus(
             job_id=job_id,
             state=state,
             stage=str(meta.get("stage", "")),
-            fraction=1.0 if state == SUCCEEDED else float(meta.get("fraction", 0.0)),
+            fraction=1.0 if state == JobState.SUCCEEDED else float(meta.get("fraction", 0.0)),
             message=str(meta.get("message", "")),
             attempt=int(meta.get("attempt", 0)),
             error=error,
@@ -307,9 +306,14 @@ class _Worker(rq.Worker):
     """rq's forking worker with a configurable abandoned-job delay (rq fixes the grace at 60 s; see
     WorkerTiming), and a work horse that dies with it."""
 
-    def __init__(self, *args: Any, heartbeat_grace_s: int, **kwargs: Any):
+    def __init__(self, *args: Any, heartbeat_grace_s: int, allowed_modules: tuple[str, ...], **kwargs: Any):
         super().__init__(*args, **kwargs)
         self.heartbeat_grace_s = heartbeat_grace_s
+        self.allowed_modules = allowed_modules
+
+    def perform_job(self, job: RQJob, queue: rq.Queue, execution: Execution) -> bool:
+        job.allowed_modules = self.allowed_modules  # read by _rq_entry, in this work horse
+        return super().perform_job(job, queue, execution)
 
     def get_heartbeat_ttl(self, job: RQJob, working_time: float = 0.0) -> int:
         # rq shrinks this as the job nears its timeout; a job overrunning it (the horse is only killed at
@@ -351,21 +355,10 @@ class WorkerTiming:
     one when its job ends). Smaller is faster recovery for more Redis traffic; the grace must cover a
     stalled heartbeat (a Redis failover, a paused VM) or a live job would be run twice."""
 
-    heartbeat_interval_s: int = 10
-    heartbeat_grace_s: int = 20
-    maintenance_interval_s: int = 30
-    poll_timeout_s: int = 20
-
-    @classmethod
-    def from_env(cls) -> WorkerTiming:
-        """Defaults overridden by $ONEPOSE_WORKER_HEARTBEAT_S, _HEARTBEAT_GRACE_S, _MAINTENANCE_S, _POLL_S."""
-        env = {
-            "heartbeat_interval_s": "ONEPOSE_WORKER_HEARTBEAT_S",
-            "heartbeat_grace_s": "ONEPOSE_WORKER_HEARTBEAT_GRACE_S",
-            "maintenance_interval_s": "ONEPOSE_WORKER_MAINTENANCE_S",
-            "poll_timeout_s": "ONEPOSE_WORKER_POLL_S",
-        }
-        return cls(**{field: int(os.environ[var]) for field, var in env.items() if os.environ.get(var)})
+    heartbeat_interval_s: int
+    heartbeat_grace_s: int
+    maintenance_interval_s: int
+    poll_timeout_s: int
 
 
 def run_worker(
@@ -373,16 +366,16 @@ def run_worker(
     name: str = "onepose-mapping",
     burst: bool = False,
     *,
-    timing: WorkerTiming | None = None,
+    timing: WorkerTiming,
+    allowed_modules: Sequence[str],
     worker_name: str | None = None,
     logging_level: str | None = "INFO",
 ) -> bool:
     """Run an RQ worker on queue `name` until stopped (SIGTERM: finish the current job first, then exit),
     or until the queue is empty with `burst`. Returns whether any job ran.
 
-    `timing` defaults to WorkerTiming.from_env(). Jobs may only come from this process' $ONEPOSE_JOB_MODULES.
+    Jobs may only come from packages under `allowed_modules` (ServiceConfig.job_modules of this process).
     """
-    timing = timing or WorkerTiming.from_env()
     worker = _Worker(
         [name],
         name=worker_name,
@@ -393,14 +386,16 @@ def run_worker(
         maintenance_interval=timing.maintenance_interval_s,
         worker_ttl=timing.poll_timeout_s + 15,  # rq blocks on Redis for worker_ttl - 15 s when idle
         heartbeat_grace_s=timing.heartbeat_grace_s,
+        allowed_modules=tuple(allowed_modules),
     )
     return worker.work(burst=burst, logging_level=logging_level)
 
 
-def queue_from_url(url: str) -> JobQueue:
-    """'' or 'inprocess' -> InProcessQueue; 'redis://...' / 'rediss://...' -> RQQueue."""
+def queue_from_url(url: str, allowed_modules: Sequence[str]) -> JobQueue:
+    """'' or 'inprocess' -> InProcessQueue; 'redis://...' / 'rediss://...' -> RQQueue; both accept only jobs
+    under `allowed_modules`."""
     if url in ("", "inprocess"):
-        return InProcessQueue()
+        return InProcessQueue(allowed_modules=allowed_modules)
     if url.startswith(("redis://", "rediss://", "unix://")):
-        return RQQueue(url)
+        return RQQueue(url, allowed_modules=allowed_modules)
     raise ValueError(f"unsupported job queue URL {url!r} (use 'inprocess' or redis://host:port/db)")

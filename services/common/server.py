@@ -10,11 +10,14 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from concurrent import futures
+from dataclasses import asdict
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 from prometheus_client import Counter, Gauge, Histogram, start_http_server
+
+from onepose.core.timings import StageTimings
 
 from .config import ServiceConfig
 
@@ -153,7 +156,8 @@ class GrpcServer:
             self._set_health()
 
     def stop(self, grace_s: float | None = None) -> None:
-        """Report NOT_SERVING, refuse new RPCs, let running ones (streams included) finish within the grace."""
+        """Report NOT_SERVING, refuse new RPCs, let running ones (streams included)
+        finish within the grace."""
         self._stop.set()
         self.health.enter_graceful_shutdown()
         self.server.stop(self.config.grace_s if grace_s is None else grace_s).wait()
@@ -168,7 +172,8 @@ class GrpcServer:
 
 
 def serve(name: str, create: Callable[[ServiceConfig], tuple[GrpcServer, object]]):
-    """Run a server built by `create` from the environment's config until SIGTERM/SIGINT; returns its service."""
+    """Run a server built by `create` from the environment's config until SIGTERM/SIGINT;
+    returns its service."""
     config = ServiceConfig()
     setup_logging(config.log_level)
     start_metrics(config.metrics_port)
@@ -186,9 +191,10 @@ def start_metrics(port: int) -> None:
         start_http_server(port)
 
 
-def observe_stages(timings_ms: dict[str, float]) -> None:
-    for stage, ms in timings_ms.items():
-        STAGE_SECONDS.labels(stage).observe(ms / 1000)
+def observe_stages(timings: StageTimings) -> None:
+    """Every stage of every frame, 0 for those that did not run (as the responses report them)."""
+    for stage, ms in asdict(timings).items():
+        STAGE_SECONDS.labels(stage).observe((ms or 0.0) / 1000)
 
 
 def elapsed_ms(t0: float) -> float:

@@ -19,7 +19,6 @@ import boto3
 import botocore.config
 import botocore.exceptions
 
-S3_ENDPOINT_ENV = "ONEPOSE_S3_ENDPOINT"
 MAX_KEY_LEN = 512
 _KEY_CHARS = re.compile(r"[A-Za-z0-9._/-]+")
 # In-progress LocalStore writes end with '~', a character no key may contain, so list() never sees them.
@@ -307,17 +306,15 @@ def _s3_errors(what: str) -> Iterator[None]:
         raise StoreError(f"S3 error for {what}: {e}") from e
 
 
-def store_from_url(url: str, **kw) -> ObjectStore:
-    """'file:///abs/path' or a plain path -> LocalStore; 's3://bucket[/prefix]' -> S3Store.
-
-    For S3 the endpoint defaults to $ONEPOSE_S3_ENDPOINT (unset: AWS); `kw` goes to the store's constructor.
+def store_from_url(url: str, s3_endpoint: str = "", **kw) -> ObjectStore:
+    """'file:///abs/path' or a plain path -> LocalStore; 's3://bucket[/prefix]' -> S3Store at `s3_endpoint`
+    (ServiceConfig.s3_endpoint; empty: AWS). `kw` goes to the store's constructor.
     """
     parsed = urlparse(url)
     if parsed.scheme == "s3":
         if not parsed.netloc:
             raise ValueError(f"no bucket in {url!r}")
-        kw.setdefault("endpoint_url", os.environ.get(S3_ENDPOINT_ENV) or None)
-        return S3Store(parsed.netloc, prefix=parsed.path, **kw)
+        return S3Store(parsed.netloc, prefix=parsed.path, endpoint_url=s3_endpoint or None, **kw)
     if parsed.scheme == "file":
         if parsed.netloc not in ("", "localhost"):
             raise ValueError(f"file URLs must be file:///absolute/path, got {url!r}")

@@ -9,7 +9,7 @@ from .service import LocalizerService, add_to_server
 
 
 def create_server(config: ServiceConfig, address: str | None = None) -> tuple[GrpcServer, LocalizerService]:
-    service = LocalizerService(config, store_from_url(config.store))
+    service = LocalizerService(config, store_from_url(config.store, config.s3_endpoint))
     server = GrpcServer(config, address or config.localizer_addr, ["onepose.v1.Localizer"], service.ready)
     add_to_server(service, server.server)
     return server, service

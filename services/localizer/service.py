@@ -15,12 +15,14 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 import grpc
+import numpy as np
 
 from onepose.core.bundle import Bundle, bundle_from_bytes
 from onepose.core.sequence import DataError
+from onepose.core.timings import StageTimings
 from onepose.features.extractors import FeatureConfig, load_extractor
 from onepose.localization.detection import Detector, localize_without_box
-from onepose.localization.localizer import LocalizationResult, Localizer, full_frame_box
+from onepose.localization.localizer import LocalizationResult, Localizer, LocalizeStatus, full_frame_box
 from onepose.localization.matchers import MATCHERS
 from onepose.tracking.tracker import Tracker, TrackResult
 
@@ -32,6 +34,7 @@ from ..common.api import (
     matrix_to_pose,
     pb,
     pb_grpc,
+    stage_timings_to_proto,
 )
 from ..common.cache import LRUCache, VersionResolver
 from ..common.config import ServiceConfig
@@ -44,10 +47,10 @@ from ..common.server import (
     elapsed_ms,
     observe_stages,
 )
+from ..common.states import LOCALIZE_POSE_STATUS, TRACK_POSE_STATUS, TRACK_STATE
 from ..common.storage import ObjectStore
 
 log = logging.getLogger("onepose.localizer")
-STAGES = ("crop", "features", "matching", "pnp", "flow", "detect")
 
 
 @dataclass
@@ -132,7 +135,8 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         return matcher, options.box_source
 
     def _engine(self, engines: dict, object_id: str, matcher: str, kind: str):
-        """The stream's Localizer / Detector / Tracker of an object, rebuilt when a new version is published."""
+        """The stream's Localizer / Detector / Tracker of an object,
+        rebuilt when a new version is published."""
         version, bundle = self.bundle(object_id)
         key = (object_id, version, matcher, kind)
         if key not in engines:
@@ -155,7 +159,8 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         pending: PendingFrame,
         tracking: bool = False,
     ) -> pb.StreamPosesResponse:
-        """One frame for every object: from the stream's trackers when tracking, else estimated from scratch."""
+        """One frame for every object: from the stream's trackers when tracking,
+        else estimated from scratch."""
         frame = pending.frame
         where = f"frame {frame.frame_id or '(no id)'}"
         t0 = time.perf_counter()
@@ -168,38 +173,41 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             box = None
         if box_source == pb.BOX_SOURCE_FULL:
             box = full_frame_box(image.shape) if tracking else None
-        timings = {"decode": elapsed_ms(t0), **dict.fromkeys(STAGES, 0.0)}
+        timings = StageTimings(decode=elapsed_ms(t0))
         results = []
         for object_id in object_ids:
             if tracking:
                 version, tracker = self._engine(engines, object_id, matcher, "tracker")
                 track: TrackResult = tracker(image, K, box)
-                add_stages(timings, track.timings_ms)
+                timings.add(track.timings_ms)
                 results.append(track_pose_result(object_id, version, track))
                 continue
             version, localizer = self._engine(engines, object_id, matcher, "localizer")
             if box_source == pb.BOX_SOURCE_DETECT:
                 _, detector = self._engine(engines, object_id, matcher, "detector")
                 detection, result = localize_without_box(detector, localizer, image, K)
-                timings["detect"] += detection.timings_ms["total"]
+                timings.detect = (timings.detect or 0.0) + detection.timings_ms.total
                 if result is None:
                     results.append(
                         pb.PoseResult(
                             object_id=object_id,
                             object_version=version,
-                            status=pb.POSE_STATUS_NOT_FOUND,
-                            detail="not_detected",
+                            status=LOCALIZE_POSE_STATUS[LocalizeStatus.NOT_DETECTED],
+                            detail=LocalizeStatus.NOT_DETECTED,
                         )
                     )
                     continue
             else:
                 result = localizer(image, K, box)
-            add_stages(timings, result.timings_ms)
+            timings.add(result.timings_ms)
             results.append(pose_result(object_id, version, result))
-        timings["total"] = elapsed_ms(pending.received)
+        timings.total = elapsed_ms(pending.received)
         observe_stages(timings)
         return pb.StreamPosesResponse(
-            frame_id=frame.frame_id, results=results, timings=stage_timings(timings), status=pb.POSE_STATUS_OK
+            frame_id=frame.frame_id,
+            results=results,
+            timings=stage_timings_to_proto(timings),
+            status=pb.POSE_STATUS_OK,
         )
 
     @grpc_errors
@@ -295,12 +303,8 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         reader.join(timeout=1.0)
 
 
-def with_pose(out: pb.PoseResult, T_cam_obj) -> pb.PoseResult:
-    """OK with the pose, or NOT_FOUND without one."""
-    if T_cam_obj is None:
-        out.status = pb.POSE_STATUS_NOT_FOUND
-    else:
-        out.status = pb.POSE_STATUS_OK
+def with_pose(out: pb.PoseResult, T_cam_obj: np.ndarray | None) -> pb.PoseResult:
+    if T_cam_obj is not None:
         out.pose.CopyFrom(matrix_to_pose(T_cam_obj))
     return out
 
@@ -309,6 +313,7 @@ def pose_result(object_id: str, version: int, result: LocalizationResult) -> pb.
     out = pb.PoseResult(
         object_id=object_id,
         object_version=version,
+        status=LOCALIZE_POSE_STATUS[result.status],
         num_matches=result.num_matches,
         num_inliers=result.num_inliers,
         reprojection_error=result.reprojection_error or 0.0,
@@ -317,40 +322,16 @@ def pose_result(object_id: str, version: int, result: LocalizationResult) -> pb.
     return with_pose(out, result.T_cam_obj)
 
 
-TRACK_STATES = {
-    "tracked": pb.TRACK_STATE_TRACKED,
-    "estimated": pb.TRACK_STATE_ESTIMATED,
-    "lost": pb.TRACK_STATE_LOST,
-}
-
-
 def track_pose_result(object_id: str, version: int, track: TrackResult) -> pb.PoseResult:
     out = pb.PoseResult(
         object_id=object_id,
         object_version=version,
+        status=TRACK_POSE_STATUS[track.state],
         num_inliers=track.num_inliers,
         detail=track.state,
-        track_state=TRACK_STATES[track.state],
+        track_state=TRACK_STATE[track.state],
     )
     return with_pose(out, track.T_cam_obj)
-
-
-def add_stages(timings: dict[str, float], stages: dict[str, float]) -> None:
-    for stage in STAGES:
-        timings[stage] += stages.get(stage, 0.0)
-
-
-def stage_timings(t: dict[str, float]) -> pb.StageTimings:
-    return pb.StageTimings(
-        decode_ms=t["decode"],
-        crop_ms=t["crop"],
-        features_ms=t["features"],
-        matching_ms=t["matching"],
-        pnp_ms=t["pnp"],
-        flow_ms=t["flow"],
-        detect_ms=t["detect"],
-        total_ms=t["total"],
-    )
 
 
 def add_to_server(service: LocalizerService, server: grpc.Server) -> None:

@@ -14,6 +14,7 @@ from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_scan
 
 from ..common import catalog
+from ..common.config import ServiceConfig
 from ..common.storage import store_from_url
 
 log = logging.getLogger("onepose.mapper.jobs")
@@ -33,9 +34,10 @@ def map_object(
     Safe to run again after a crash: the bundle key is overwritten atomically and the manifest is
     only updated once the bundle is complete.
     """
-    store = store_from_url(store_url)
+    # the S3 endpoint of the process running the job (the mapper, or a worker elsewhere), not the submitter's
+    store = store_from_url(store_url, ServiceConfig().s3_endpoint)
     record = catalog.read_record(store, object_id)
-    record.status = "mapping"
+    record.status = catalog.ObjectStatus.MAPPING
     catalog.write_record(store, record)
     progress("download", 0.0, f"fetching scan v{scan_version}")
     scan_dir = catalog.download_scan(store, object_id, scan_version)
@@ -47,13 +49,13 @@ def map_object(
             pair_matcher=PairMatcherConfig(pair_matcher) if pair_matcher else None,
         )
         bundle = build_bundle(seq, config, lambda stage, f: progress(stage, 0.05 + 0.9 * f, stage))
-        stats = {**bundle.meta["stats"], "frames": len(seq), "mapping_seconds": time.perf_counter() - t0}
+        stats = {**bundle.mapping_stats, "frames": len(seq), "mapping_seconds": time.perf_counter() - t0}
         progress("publishing", 0.97, f"{stats['points']} points")
         catalog.publish(store, object_id, version, bundle_to_bytes(bundle), stats)
     except Exception as e:
         record = catalog.read_record(store, object_id)
         record.status, record.error = (
-            ("ready" if record.version else "failed"),
+            (catalog.ObjectStatus.READY if record.version else catalog.ObjectStatus.FAILED),
             f"mapping v{version} failed: {e}",
         )
         catalog.write_record(store, record)

@@ -28,8 +28,9 @@ from ..common.api import (
 )
 from ..common.config import ServiceConfig
 from ..common.errors import AlreadyExists, LimitExceeded, grpc_errors
-from ..common.jobs import JobQueue
+from ..common.jobs import JobQueue, JobState
 from ..common.server import QUEUE_DEPTH
+from ..common.states import JOB_STATE, OBJECT_STATUS
 from ..common.storage import KeyNotFound, ObjectStore
 
 log = logging.getLogger("onepose.mapper")
@@ -37,19 +38,6 @@ log = logging.getLogger("onepose.mapper")
 MAP_JOB = "services.mapper.jobs:map_object"
 JOB_ID = re.compile(r"map-(?P<object_id>.+)-v(?P<version>\d+)-[0-9a-f]{8}")
 MIN_SCAN_FRAMES = 3
-STATUS = {
-    "uploading": pb.OBJECT_STATUS_UPLOADING,
-    "queued": pb.OBJECT_STATUS_QUEUED,
-    "mapping": pb.OBJECT_STATUS_MAPPING,
-    "ready": pb.OBJECT_STATUS_READY,
-    "failed": pb.OBJECT_STATUS_FAILED,
-}
-JOB_STATE = {
-    "queued": pb.JOB_STATE_QUEUED,
-    "running": pb.JOB_STATE_RUNNING,
-    "succeeded": pb.JOB_STATE_SUCCEEDED,
-    "failed": pb.JOB_STATE_FAILED,
-}
 
 
 def object_info(record: catalog.ObjectRecord) -> pb.ObjectInfo:
@@ -57,7 +45,7 @@ def object_info(record: catalog.ObjectRecord) -> pb.ObjectInfo:
     return pb.ObjectInfo(
         object_id=record.object_id,
         version=record.version,
-        status=STATUS[record.status],
+        status=OBJECT_STATUS[record.status],
         name=record.name,
         feature=record.feature,
         error=record.error,
@@ -145,7 +133,12 @@ class MapperService(pb_grpc.MapperServicer):
 
     def _submit(self, record: catalog.ObjectRecord, version: int, scan_version: int) -> str:
         job_id = f"map-{record.object_id}-v{version}-{uuid.uuid4().hex[:8]}"  # parsed back by JOB_ID
-        record.pending_version, record.status, record.error, record.job_id = version, "queued", "", job_id
+        record.pending_version, record.status, record.error, record.job_id = (
+            version,
+            catalog.ObjectStatus.QUEUED,
+            "",
+            job_id,
+        )
         catalog.write_record(self.store, record)
         self.queue.submit(
             MAP_JOB,
@@ -224,7 +217,7 @@ class MapperService(pb_grpc.MapperServicer):
                     progress.object_id, progress.version = match["object_id"], int(match["version"])
                 yield progress
                 last = progress
-            if status.state in ("succeeded", "failed"):
+            if status.state in (JobState.SUCCEEDED, JobState.FAILED):
                 return
             time.sleep(0.2)
 

@@ -1,9 +1,10 @@
-"""`python -m services.mapper.worker`: an RQ worker executing mapping jobs (run as many as needed, anywhere)."""
+"""`python -m services.mapper.worker`: an RQ worker executing mapping jobs
+(run as many as needed, anywhere)."""
 
 from __future__ import annotations
 
 from ..common.config import ServiceConfig
-from ..common.jobs import run_worker
+from ..common.jobs import WorkerTiming, run_worker
 from ..common.server import setup_logging, start_metrics
 
 
@@ -15,7 +16,13 @@ def main() -> None:
         )
     setup_logging(config.log_level)
     start_metrics(config.metrics_port)
-    run_worker(config.queue, "onepose-mapping")
+    timing = WorkerTiming(
+        heartbeat_interval_s=config.worker_heartbeat_s,
+        heartbeat_grace_s=config.worker_heartbeat_grace_s,
+        maintenance_interval_s=config.worker_maintenance_s,
+        poll_timeout_s=config.worker_poll_s,
+    )
+    run_worker(config.queue, "onepose-mapping", timing=timing, allowed_modules=config.job_modules)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,6 @@ A missing binary skips the tests that need it, except under CI (CI=true), where 
 import contextlib
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -18,18 +17,13 @@ from pathlib import Path
 import pytest
 
 from services.common.storage import LocalStore, S3Store
+from tests.helpers.net import free_port
 
 _FAKE_AWS = {
     "AWS_ACCESS_KEY_ID": "testing",
     "AWS_SECRET_ACCESS_KEY": "testing",
     "AWS_DEFAULT_REGION": "us-east-1",
 }
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _find_binary(name: str, install: str) -> str:

@@ -1,10 +1,10 @@
 import threading
-import time
 
 import pytest
 
 from services.common.cache import CacheStats, LRUCache, VersionResolver
 from services.common.storage import KeyNotFound, StoreUnavailable
+from tests.helpers.wait import wait_until
 
 
 def sized_cache(max_bytes: int, sizes: dict) -> tuple[LRUCache, list]:
@@ -74,7 +74,8 @@ def test_single_flight_one_load_for_concurrent_misses():
     threads = [threading.Thread(target=lambda: results.append(cache.get("k"))) for _ in range(10)]
     for t in threads:
         t.start()
-    time.sleep(0.2)  # let all ten reach the cache while the load is blocked
+    # all ten have asked (and missed: nothing is stored while the load is blocked) before it may finish
+    wait_until(lambda: cache.stats().misses == 10, 10, "ten misses")
     release.set()
     for t in threads:
         t.join(5)
@@ -124,7 +125,7 @@ def test_failing_load_propagates_to_all_waiters_and_is_not_cached():
     threads = [threading.Thread(target=ask) for _ in range(5)]
     for t in threads:
         t.start()
-    time.sleep(0.2)
+    wait_until(lambda: cache.stats().misses == 5, 10, "five callers on the blocked load")
     release.set()
     for t in threads:
         t.join(5)
@@ -227,22 +228,32 @@ def test_version_resolver_unknown_object():
 
 
 def test_version_resolver_single_flight():
-    release, calls = threading.Event(), []
+    fetching, release, calls = threading.Event(), threading.Event(), []
 
     def fetch(object_id):
         calls.append(object_id)
+        fetching.set()
         release.wait(5)
         return 4
 
     resolver = VersionResolver(fetch, ttl_s=60)
-    results = []
-    threads = [threading.Thread(target=lambda: results.append(resolver.current("cup"))) for _ in range(8)]
+    results, asking = [], threading.Semaphore(0)
+
+    def ask():
+        asking.release()
+        results.append(resolver.current("cup"))
+
+    threads = [threading.Thread(target=ask) for _ in range(8)]
     for t in threads:
         t.start()
-    time.sleep(0.2)
+    fetching.wait(5)
+    for _ in threads:  # every caller is on its way while the fetch is blocked
+        assert asking.acquire(timeout=5)
     release.set()
     for t in threads:
         t.join(5)
+    # one fetch however the callers interleave: the ones that came during it waited for it, any later one
+    # found the version it stored
     assert calls == ["cup"] and results == [4] * 8
 
 
@@ -260,10 +271,10 @@ def test_version_resolver_refresh_does_not_block_when_a_version_is_known():
     clock.now += 3
     refresher = threading.Thread(target=resolver.current, args=("cup",))
     refresher.start()
-    time.sleep(0.1)  # the refresh is now in flight, blocked
-    start = time.monotonic()
-    assert resolver.current("cup") == 1  # known version, no waiting
-    assert time.monotonic() - start < 1
+    wait_until(lambda: len(calls) == 2, 10, "the refresh to be in flight")
+    # served the known version: had it waited for the blocked refresh, it would have got 2
+    assert resolver.current("cup") == 1
+    assert refresher.is_alive()  # and the refresh was still blocked meanwhile
     release.set()
     refresher.join(5)
     assert resolver.current("cup") == 2

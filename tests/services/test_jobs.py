@@ -13,29 +13,20 @@ from services.common.jobs import (
     JobNotFound,
     JobStatus,
     RQQueue,
-    WorkerTiming,
     check_job_func,
     queue_from_url,
 )
+from tests.helpers.wait import wait_until
 
 REPO = Path(__file__).resolve().parents[2]
-TEST_MODULES = ("services.", "tests.services.")
-F = "tests.services.jobs_for_tests"
-
-
-def wait_for(predicate, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.05)
+TEST_MODULES = ("services.", "tests.helpers.")
+F = "tests.helpers.jobs"
+# job ids are global in a Redis server (not per queue): unique per run, so runs sharing one never meet
+RUN = uuid.uuid4().hex[:8]
 
 
 def wait_state(queue, job_id: str, states: set[str], timeout_s: float = 15) -> JobStatus:
-    return wait_for(
+    return wait_until(
         lambda: (s := queue.status(job_id)).state in states and s, timeout_s, f"{job_id} in {states}"
     )
 
@@ -55,23 +46,16 @@ def test_check_job_func():
             check_job_func(bad, ["services."])
 
 
-def test_worker_timing_from_env(monkeypatch):
-    assert WorkerTiming.from_env() == WorkerTiming()
-    monkeypatch.setenv("ONEPOSE_WORKER_HEARTBEAT_S", "2")
-    monkeypatch.setenv("ONEPOSE_WORKER_POLL_S", "5")
-    assert WorkerTiming.from_env() == WorkerTiming(heartbeat_interval_s=2, poll_timeout_s=5)
-
-
 def test_queue_from_url(redis_url):
     for url in ("", "inprocess"):
-        q = queue_from_url(url)
+        q = queue_from_url(url, TEST_MODULES)
         assert isinstance(q, InProcessQueue)
         q.close()
-    q = queue_from_url(redis_url)
+    q = queue_from_url(redis_url, TEST_MODULES)
     assert isinstance(q, RQQueue)
     q.close()
     with pytest.raises(ValueError):
-        queue_from_url("amqp://x")
+        queue_from_url("amqp://x", TEST_MODULES)
 
 
 # ------------------------------------------------------------------------------------------ in-process
@@ -89,7 +73,7 @@ def test_inprocess_success_with_progress(inprocess, tmp_path):
     inprocess.submit(f"{F}:wait_for_file", {"path": str(gate)}, "a")
     inprocess.submit(f"{F}:add", {"a": 2, "b": 3}, "b")
     running = wait_state(inprocess, "a", {"running"})
-    wait_for(lambda: inprocess.status("a").stage == "waiting", 5, "progress")
+    wait_until(lambda: inprocess.status("a").stage == "waiting", 15, "progress")
     st = inprocess.status("a")
     assert (st.fraction, st.attempt, st.error, st.result) == (0.25, 1, None, None) and running.job_id == "a"
     assert st.message.startswith("pid ")
@@ -167,9 +151,10 @@ def start_worker(redis_url, rq_queue, tmp_path):
     def start() -> subprocess.Popen:
         code = (
             "from services.common.jobs import WorkerTiming, run_worker; "
-            f"run_worker({redis_url!r}, {rq_queue._queue.name!r}, timing=WorkerTiming(1, 2, 1, 1))"
+            f"run_worker({redis_url!r}, {rq_queue._queue.name!r}, timing=WorkerTiming(1, 2, 1, 1), "
+            f"allowed_modules={TEST_MODULES!r})"
         )
-        env = dict(os.environ, PYTHONPATH=str(REPO), ONEPOSE_JOB_MODULES=",".join(TEST_MODULES))
+        env = dict(os.environ, PYTHONPATH=str(REPO))
         log = open(tmp_path / f"worker-{len(procs)}.log", "wb")
         proc = subprocess.Popen(
             [sys.executable, "-c", code], cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT
@@ -192,14 +177,14 @@ def start_worker(redis_url, rq_queue, tmp_path):
 
 def test_rq_success_with_progress(rq_queue, start_worker, tmp_path):
     gate = tmp_path / "go"
-    rq_queue.submit(f"{F}:wait_for_file", {"path": str(gate)}, "job-1")
-    st = rq_queue.status("job-1")
+    rq_queue.submit(f"{F}:wait_for_file", {"path": str(gate)}, f"job-1-{RUN}")
+    st = rq_queue.status(f"job-1-{RUN}")
     assert (st.state, st.attempt, rq_queue.depth()) == ("queued", 0, 1)
     start_worker()
-    st = wait_for(lambda: (s := rq_queue.status("job-1")).stage == "waiting" and s, 15, "progress")
+    st = wait_until(lambda: (s := rq_queue.status(f"job-1-{RUN}")).stage == "waiting" and s, 15, "progress")
     assert (st.state, st.fraction, st.attempt, rq_queue.depth()) == ("running", 0.25, 1, 0)
     gate.touch()
-    st = wait_state(rq_queue, "job-1", {"succeeded", "failed"})
+    st = wait_state(rq_queue, f"job-1-{RUN}", {"succeeded", "failed"})
     assert (st.state, st.result, st.fraction, st.stage, st.error) == (
         "succeeded",
         {"waited": True},
@@ -212,12 +197,16 @@ def test_rq_success_with_progress(rq_queue, start_worker, tmp_path):
 
 
 def test_rq_retry_then_succeed_and_failure(rq_queue, start_worker, tmp_path):
-    rq_queue.submit(f"{F}:fail_first", {"counter": str(tmp_path / "a"), "failures": 1}, "flaky", retries=2)
-    rq_queue.submit(f"{F}:fail_first", {"counter": str(tmp_path / "b"), "failures": 9}, "broken", retries=1)
+    rq_queue.submit(
+        f"{F}:fail_first", {"counter": str(tmp_path / "a"), "failures": 1}, f"flaky-{RUN}", retries=2
+    )
+    rq_queue.submit(
+        f"{F}:fail_first", {"counter": str(tmp_path / "b"), "failures": 9}, f"broken-{RUN}", retries=1
+    )
     start_worker()
-    flaky = wait_state(rq_queue, "flaky", {"succeeded", "failed"})
+    flaky = wait_state(rq_queue, f"flaky-{RUN}", {"succeeded", "failed"})
     assert (flaky.state, flaky.attempt, flaky.result) == ("succeeded", 2, {"calls": 2})
-    broken = wait_state(rq_queue, "broken", {"succeeded", "failed"})
+    broken = wait_state(rq_queue, f"broken-{RUN}", {"succeeded", "failed"})
     assert (broken.state, broken.attempt, broken.error) == ("failed", 2, "RuntimeError: planned failure 2")
     assert (tmp_path / "b").read_text() == "2"
 
@@ -225,11 +214,17 @@ def test_rq_retry_then_succeed_and_failure(rq_queue, start_worker, tmp_path):
 def test_rq_submit_is_idempotent(rq_queue, start_worker, tmp_path):
     counter = str(tmp_path / "n")
     for _ in range(2):
-        assert rq_queue.submit(f"{F}:fail_first", {"counter": counter, "failures": 0}, "once") == "once"
+        assert (
+            rq_queue.submit(f"{F}:fail_first", {"counter": counter, "failures": 0}, f"once-{RUN}")
+            == f"once-{RUN}"
+        )
     assert rq_queue.depth() == 1
     start_worker()
-    wait_state(rq_queue, "once", {"succeeded"})
-    assert rq_queue.submit(f"{F}:fail_first", {"counter": counter, "failures": 0}, "once") == "once"
+    wait_state(rq_queue, f"once-{RUN}", {"succeeded"})
+    assert (
+        rq_queue.submit(f"{F}:fail_first", {"counter": counter, "failures": 0}, f"once-{RUN}")
+        == f"once-{RUN}"
+    )
     assert rq_queue.depth() == 0 and Path(counter).read_text() == "1"
 
 
@@ -241,15 +236,15 @@ def test_rq_worker_runs_only_allowed_functions(redis_url, rq_queue, start_worker
         rq_queue.submit("os:system", {"command": "true"}, "x")
     # a submitter allowed more than the worker is: the worker's own allow-list decides
     lax = RQQueue(redis_url, name=rq_queue._queue.name, allowed_modules=("json",))
-    lax.submit("json:dumps", {"obj": 1}, "outside")
+    lax.submit("json:dumps", {"obj": 1}, f"outside-{RUN}")
     lax.close()
     # a message forged straight into Redis, naming a function instead of the entry point
     raw = rq.Queue(rq_queue._queue.name, connection=rq_queue._redis, serializer=JSONSerializer)
-    raw.enqueue(f"{F}.add", a=1, b=2, job_id="forged")
+    raw.enqueue(f"{F}.add", a=1, b=2, job_id=f"forged-{RUN}")
     start_worker()
-    outside = wait_state(rq_queue, "outside", {"succeeded", "failed"})
+    outside = wait_state(rq_queue, f"outside-{RUN}", {"succeeded", "failed"})
     assert outside.state == "failed" and "not under an allowed package" in outside.error
-    forged = wait_state(rq_queue, "forged", {"succeeded", "failed"})
+    forged = wait_state(rq_queue, f"forged-{RUN}", {"succeeded", "failed"})
     assert forged.state == "failed" and forged.error.startswith("PermissionError: refusing to run")
 
 
@@ -262,17 +257,17 @@ def _alive(pid: int) -> bool:
 
 def test_rq_job_of_a_killed_worker_is_retried_by_another(rq_queue, start_worker, tmp_path):
     marker = tmp_path / "horse.pid"
-    rq_queue.submit(f"{F}:hang_first", {"marker": str(marker)}, "crash", retries=2)
+    rq_queue.submit(f"{F}:hang_first", {"marker": str(marker)}, f"crash-{RUN}", retries=2)
     first = start_worker()
-    wait_for(lambda: rq_queue.status("crash").stage == "hanging", 15, "the job to start")
+    wait_until(lambda: rq_queue.status(f"crash-{RUN}").stage == "hanging", 15, "the job to start")
     horse = int(marker.read_text())
     killed_at = time.monotonic()
     first.send_signal(signal.SIGKILL)
     first.wait(5)
-    wait_for(lambda: not _alive(horse), 5, "the work horse to die with its worker")
-    assert rq_queue.status("crash").state == "running"  # nobody has noticed yet
+    wait_until(lambda: not _alive(horse), 15, "the work horse to die with its worker")
+    assert rq_queue.status(f"crash-{RUN}").state == "running"  # nobody has noticed yet
     start_worker()
-    st = wait_state(rq_queue, "crash", {"succeeded", "failed"}, timeout_s=25)
+    st = wait_state(rq_queue, f"crash-{RUN}", {"succeeded", "failed"}, timeout_s=25)
     print(f"killed job retried and finished {time.monotonic() - killed_at:.1f} s after SIGKILL")
     assert (st.state, st.attempt, st.result["first_pid"]) == ("succeeded", 2, horse)
     assert st.result["pid"] != horse
@@ -280,11 +275,11 @@ def test_rq_job_of_a_killed_worker_is_retried_by_another(rq_queue, start_worker,
 
 def test_rq_job_whose_work_horse_is_killed_is_retried(rq_queue, start_worker, tmp_path):
     """The horse killed alone (the OOM killer's choice): its worker sees it and retries at once."""
-    rq_queue.submit(f"{F}:die_first", {"marker": str(tmp_path / "m1")}, "oom", retries=1)
-    rq_queue.submit(f"{F}:die_first", {"marker": str(tmp_path / "m2")}, "oom-final", retries=0)
+    rq_queue.submit(f"{F}:die_first", {"marker": str(tmp_path / "m1")}, f"oom-{RUN}", retries=1)
+    rq_queue.submit(f"{F}:die_first", {"marker": str(tmp_path / "m2")}, f"oom-final-{RUN}", retries=0)
     start_worker()
-    st = wait_state(rq_queue, "oom", {"succeeded", "failed"})
+    st = wait_state(rq_queue, f"oom-{RUN}", {"succeeded", "failed"})
     assert (st.state, st.attempt, st.result) == ("succeeded", 2, {"survived": True})
-    st = wait_state(rq_queue, "oom-final", {"succeeded", "failed"})
+    st = wait_state(rq_queue, f"oom-final-{RUN}", {"succeeded", "failed"})
     assert (st.state, st.attempt, st.stage) == ("failed", 1, "dying")
     assert "terminated unexpectedly" in st.error and "signal 9" in st.error

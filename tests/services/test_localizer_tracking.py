@@ -3,23 +3,16 @@
 from __future__ import annotations
 
 import json
-import sys
 import threading
 from collections import Counter
-from pathlib import Path
 
-import numpy as np
 import pytest
-from test_services import TOKEN, Services, base_config, pose_error_cm, publish_object
 
 from onepose.core.bundle import bundle_to_bytes
 from services.client.client import sequence_frames
 from services.common.api import pb
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tracking_case import tracking_case
-
-pytestmark = pytest.mark.slow
+from tests.helpers.services import TOKEN, Services, base_config, pose_error_cm, publish_object
+from tests.helpers.tracking_case import tracking_case
 
 
 @pytest.fixture
@@ -63,11 +56,17 @@ def test_stream_tracks_without_boxes(tracking_services):
         r = a.results[0]
         assert r.status == pb.POSE_STATUS_OK and r.detail in ("tracked", "estimated")
         assert pose_error_cm(r.pose, case.video.T_cam_obj[int(a.frame_id)]) < 3
-    tracked_ms = np.median(
-        [a.timings.total_ms for a, s in zip(answers, states) if s == pb.TRACK_STATE_TRACKED]
-    )
-    assert tracked_ms < answers[0].timings.total_ms / 4
-    assert answers[0].timings.detect_ms > 0 and any(a.timings.flow_ms > 0 for a in answers[1:])
+    # the first frame is found by detection and the estimator; tracked frames by optical flow, without
+    # features or detection (the stages that ran, not wall times, which a loaded machine skews)
+    assert answers[0].timings.detect_ms > 0 and answers[0].timings.features_ms > 0
+    tracked = [a.timings for a, s in zip(answers, states, strict=True) if s == pb.TRACK_STATE_TRACKED]
+    assert all(t.flow_ms > 0 and t.detect_ms == 0 for t in tracked), tracked
+    assert sum(t.features_ms == 0 for t in tracked) >= 0.8 * len(tracked), tracked
+    # the tracker's own stages reach the response (they used to be dropped): every estimated frame ran
+    # the estimator and made a keyframe
+    estimated = [a.timings for a, s in zip(answers, states, strict=True) if s == pb.TRACK_STATE_ESTIMATED]
+    assert all(t.estimate_ms > 0 and t.keyframe_ms > 0 for t in estimated), estimated
+    assert all(t.estimate_ms >= t.features_ms for t in estimated), estimated
 
 
 def test_stream_without_tracking_and_client_boxes(tracking_services):

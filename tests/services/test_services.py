@@ -25,26 +25,14 @@ from onepose.synthetic.render import render_demo
 from services.client.client import (
     OnePoseClient,
     make_frame,
-    pose_matrix,
     sequence_frames,
 )
 from services.common import catalog
 from services.common.api import pb
-from services.common.config import ServiceConfig
 from services.common.storage import LocalStore, S3Store
-from services.localizer.server import create_server as create_localizer
-from services.mapper.server import create_server as create_mapper
-
-TOKEN = "test-token"
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
+from tests.helpers.net import free_port
+from tests.helpers.services import TOKEN, Services, base_config, pose_error_cm, publish_object
+from tests.helpers.wait import wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -60,49 +48,6 @@ def scans(tmp_path_factory):
 def bundle_bytes(scans) -> bytes:
     """One bundle built by the library, published directly where a test is not about mapping."""
     return bundle_to_bytes(build_bundle(scans[0], MappingConfig(pair_matcher=PairMatcherConfig("nn"))))
-
-
-def publish_object(store, object_id: str, bundle: bytes, box, version: int = 1) -> None:
-    record = catalog.ObjectRecord(
-        object_id=object_id,
-        name=object_id,
-        feature="xfeat",
-        box_min=box.min.tolist(),
-        box_max=box.max.tolist(),
-    )
-    record.pending_version = version
-    catalog.write_record(store, record)
-    catalog.publish(store, object_id, version, bundle, {"points": 1})
-
-
-def base_config(store_url: str, **overrides) -> ServiceConfig:
-    return replace(
-        ServiceConfig(),
-        store=store_url,
-        queue="inprocess",
-        auth_tokens=(TOKEN,),
-        metrics_port=0,
-        mapping_pair_matcher="nn",
-        version_ttl_s=0.5,
-        **overrides,
-    )
-
-
-class Services:
-    def __init__(self, config: ServiceConfig):
-        self.config = config
-        self.mapper, self.mapper_service = create_mapper(config, "127.0.0.1:0")
-        self.localizer, self.localizer_service = create_localizer(config, "127.0.0.1:0")
-        self.mapper.start()
-        self.localizer.start()
-        self.client = OnePoseClient(
-            f"127.0.0.1:{self.mapper.port}", f"127.0.0.1:{self.localizer.port}", token=TOKEN
-        )
-
-    def stop(self) -> None:
-        self.client.close()
-        self.localizer.stop(grace_s=1)
-        self.mapper.stop(grace_s=1)
 
 
 @pytest.fixture
@@ -130,10 +75,6 @@ def assert_code(call, code: grpc.StatusCode, text: str):
             list(result)
     assert e.value.code() == code, (e.value.code(), e.value.details())
     assert text in e.value.details(), e.value.details()
-
-
-def pose_error_cm(response_pose, T_gt) -> float:
-    return float(np.linalg.norm(pose_matrix(response_pose)[:3, 3] - T_gt[:3, 3]) * 100)
 
 
 def test_register_map_localize_stream(services, scans):
@@ -181,10 +122,16 @@ def test_health_reflection_and_auth(ready, scans):
     anonymous = OnePoseClient(f"127.0.0.1:{ready.mapper.port}", f"127.0.0.1:{ready.localizer.port}")
     wrong = OnePoseClient(f"127.0.0.1:{ready.mapper.port}", f"127.0.0.1:{ready.localizer.port}", token="nope")
     for client in (anonymous, wrong):
-        assert_code(lambda: client.localize("obj-a", frame), grpc.StatusCode.UNAUTHENTICATED, "bearer token")
-        assert_code(lambda: client.get_object("obj-a"), grpc.StatusCode.UNAUTHENTICATED, "bearer token")
         assert_code(
-            lambda: client.stream_poses(["obj-a"], iter([frame])),
+            lambda client=client: client.localize("obj-a", frame),
+            grpc.StatusCode.UNAUTHENTICATED,
+            "bearer token",
+        )
+        assert_code(
+            lambda client=client: client.get_object("obj-a"), grpc.StatusCode.UNAUTHENTICATED, "bearer token"
+        )
+        assert_code(
+            lambda client=client: client.stream_poses(["obj-a"], iter([frame])),
             grpc.StatusCode.UNAUTHENTICATED,
             "bearer token",
         )
@@ -337,7 +284,7 @@ def test_upload_errors_leave_stored_data_intact(ready, scans):
         (frames[:2], grpc.StatusCode.INVALID_ARGUMENT, "at least 3"),
     ]
     for bad_frames, code, text in cases:
-        assert_code(lambda: upload(client, header, bad_frames), code, text)
+        assert_code(lambda bad_frames=bad_frames: upload(client, header, bad_frames), code, text)
         assert sorted(store.list("objects/")) == before  # nothing half-written, nothing lost
     no_replace = pb.ScanHeader()
     no_replace.CopyFrom(header)
@@ -403,10 +350,8 @@ def test_truncated_upload_stores_nothing(ready, scans):
         grpc.StatusCode.CANCELLED,
         grpc.StatusCode.UNKNOWN,
     )  # the client library reports its own failure as UNKNOWN
-    deadline = time.time() + 5
-    while sorted(store.list("objects/")) != before and time.time() < deadline:
-        time.sleep(0.1)
-    assert sorted(store.list("objects/")) == before
+    # whatever the aborted upload wrote is cleaned up (at once or shortly after)
+    wait_until(lambda: sorted(store.list("objects/")) == before, 10, "the store to hold what it held before")
     assert_code(lambda: ready.client.get_object("obj-cut"), grpc.StatusCode.NOT_FOUND, "obj-cut")
 
 
@@ -448,9 +393,7 @@ def test_stream_limit_and_disconnect_release(tmp_path, scans, bundle_bytes):
             "limit of 2 streams",
         )
         calls[0].cancel()  # a client disconnecting mid-stream
-        deadline = time.time() + 5
-        while s.localizer_service.active_streams > 1 and time.time() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: s.localizer_service.active_streams <= 1, 10, "the cancelled stream's release")
         assert s.localizer_service.active_streams == 1
         assert [r.status for r in s.client.stream_poses(["obj-a"], iter([frame]))] == [pb.POSE_STATUS_OK]
         stops[1].set()
@@ -484,12 +427,9 @@ def test_cache_hit_miss_new_version_and_eviction(tmp_path, scans, bundle_bytes):
         record.pending_version = 2
         catalog.write_record(store, record)
         catalog.publish(store, "obj-a", 2, bundle_bytes, {"points": 1})
-        deadline = time.time() + 5
-        version = 1
-        while version != 2 and time.time() < deadline:
-            version = s.client.localize("obj-a", frame).result.object_version
-            time.sleep(0.1)
-        assert version == 2
+        wait_until(
+            lambda: s.client.localize("obj-a", frame).result.object_version == 2, 10, "version 2 to be served"
+        )
     finally:
         s.stop()
 
@@ -510,15 +450,14 @@ def test_store_outage_cached_objects_still_localize(tmp_path, scans, bundle_byte
         ):
             monkeypatch.setenv(key, value)
         monkeypatch.setenv("ONEPOSE_S3_ENDPOINT", endpoint)
-        deadline = time.time() + 20
-        while True:
+
+        def bucket() -> S3Store | None:
             try:
-                store = S3Store("outage", endpoint_url=endpoint, create_bucket=True)
-                break
-            except Exception:
-                if time.time() > deadline:
-                    raise
-                time.sleep(0.2)
+                return S3Store("outage", endpoint_url=endpoint, create_bucket=True)
+            except Exception:  # noqa: BLE001 - not listening yet
+                return None
+
+        store = wait_until(bucket, 30, "moto_server to start")
         for object_id in ("cached", "uncached"):
             publish_object(store, object_id, bundle_bytes, scans[0].box)
         s = Services(base_config("s3://outage"))
@@ -527,7 +466,8 @@ def test_store_outage_cached_objects_still_localize(tmp_path, scans, bundle_byte
             assert s.client.localize("cached", frame).result.status == pb.POSE_STATUS_OK
             moto.send_signal(signal.SIGKILL)
             moto.wait()
-            time.sleep(0.6)  # past the version TTL: the localizer must try the store again
+            # the stimulus: let the version TTL pass, so the localizer must ask the (dead) store again
+            time.sleep(s.config.version_ttl_s + 0.1)
             assert s.client.localize("cached", frame).result.status == pb.POSE_STATUS_OK
             assert_code(lambda: s.client.localize("uncached", frame), grpc.StatusCode.UNAVAILABLE, "")
             assert_code(lambda: s.client.get_object("cached"), grpc.StatusCode.UNAVAILABLE, "")
@@ -690,23 +630,34 @@ def test_graceful_shutdown_drains_streams(tmp_path, scans, bundle_bytes):
     frames = query_frames(scans)
     release = threading.Event()
 
-    def slow():
+    def second_frame_on_release():
         yield frames[0]
         release.wait(10)
         yield frames[1]
 
-    call = s.client.stream_poses(["obj-a"], slow())
+    call = s.client.stream_poses(["obj-a"], second_frame_on_release())
     assert next(call).status == pb.POSE_STATUS_OK
     stopper = threading.Thread(target=s.localizer.stop, kwargs={"grace_s": 10})
     stopper.start()
-    time.sleep(0.3)
-    health = health_pb2_grpc.HealthStub(grpc.insecure_channel(f"127.0.0.1:{s.localizer.port}"))
+    channel = grpc.insecure_channel(f"127.0.0.1:{s.localizer.port}")
+    health = health_pb2_grpc.HealthStub(channel)
+
+    def draining() -> bool:
+        try:
+            status = health.Check(health_pb2.HealthCheckRequest(), timeout=2).status
+        except grpc.RpcError:
+            return True  # new RPCs refused
+        return status == health_pb2.HealthCheckResponse.NOT_SERVING
+
+    wait_until(draining, 10, "the localizer to start draining")  # the stream is still open here
     release.set()
     rest = list(call)  # the open stream finishes its work inside the grace period
     assert [r.frame_id for r in rest] == [frames[1].frame_id] and rest[0].status == pb.POSE_STATUS_OK
     stopper.join(timeout=15)
+    assert not stopper.is_alive()
     with pytest.raises(grpc.RpcError):
         health.Check(health_pb2.HealthCheckRequest(), timeout=2)
+    channel.close()
     s.client.close()
     s.mapper.stop(grace_s=1)
 

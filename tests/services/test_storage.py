@@ -169,12 +169,11 @@ def test_s3_hung_endpoint_times_out(s3_endpoint):
         assert time.monotonic() - start < 5
 
 
-def test_store_from_url(tmp_path, s3_endpoint, s3_bucket, monkeypatch):
+def test_store_from_url(tmp_path, s3_endpoint, s3_bucket):
     assert isinstance(store_from_url(f"file://{tmp_path}/a"), LocalStore)
     local = store_from_url(str(tmp_path / "b"))
     assert isinstance(local, LocalStore) and local.root == (tmp_path / "b").resolve()
-    monkeypatch.setenv("ONEPOSE_S3_ENDPOINT", s3_endpoint)
-    s3 = store_from_url(f"s3://{s3_bucket}/some/prefix")
+    s3 = store_from_url(f"s3://{s3_bucket}/some/prefix", s3_endpoint)
     assert isinstance(s3, S3Store) and s3.prefix == "some/prefix/"
     s3.put("k", b"v")
     assert S3Store(s3_bucket, endpoint_url=s3_endpoint).list("") == ["some/prefix/k"]

@@ -26,7 +26,8 @@ def shipped_model(path: Path) -> GATs:
 
 
 class GATsMatcher:
-    """Learned 2D-3D matching; the bundle's leaves (sampled track descriptors) are gathered once per bundle."""
+    """Learned 2D-3D matching; the bundle's leaves (sampled track descriptors)
+    are gathered once per bundle."""
 
     def __init__(self, weights: Path | str, match_threshold: float | None = None):
         self.model = shipped_model(Path(weights))

@@ -1,4 +1,5 @@
-"""K-Means + NN (the paper's ablation): each track clustered into a few centres, matched at the point level."""
+"""K-Means + NN (the paper's ablation): each track clustered into a few centres,
+matched at the point level."""
 
 from __future__ import annotations
 
@@ -11,8 +12,8 @@ from onepose.localization.matchers.base import Correspondences, PerBundleCache
 
 
 class KMeansNNMatcher:
-    """The paper's ablation: each track's descriptors clustered into up to k centres; a query keypoint matches the
-    point of its nearest centre, mutual at the point level (a point's similarity is its best centre's)."""
+    """The paper's ablation: each track's descriptors clustered into up to k centres; a query keypoint matches
+    the point of its nearest centre, mutual at the point level (a point's similarity is its best centre's)."""
 
     def __init__(self, k: int = 3, iterations: int = 10):
         self.k, self.iterations = k, iterations

@@ -34,7 +34,7 @@ class TwoDTwoDMatcher:
         )
 
     def __call__(self, query: Features, bundle: Bundle) -> Correspondences:
-        crop = bundle.meta["crop_size"]
+        crop = bundle.crop_size
         q_ids, p_ids, scores = [], [], []
         for ref in self.select_references(query, bundle):
             s = bundle.image_slice(int(ref))

@@ -1,6 +1,7 @@
 """One small rendered object (scan + ordered video) and its bundle, shared by the tracking, detection and
 service tests. Rendering and mapping take minutes on a small CPU, so the case is kept in pytest's cache
-folder (.pytest_cache/onepose-tracking), keyed by the code and settings that make it; mapped with mutual-NN pair matching to stay fast.
+folder (.pytest_cache/onepose-tracking), keyed by the code and settings that make it; mapped with mutual-NN
+pair matching to stay fast.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from onepose.synthetic.video import VideoConfig, read_video_events, render_video
 
 VIDEO = VideoConfig(frames=60, occlusion=(0.3, 0.45), cut_at=0.75)
 MAPPING = MappingConfig(features=FeatureConfig(max_keypoints=1024), pair_matcher=PairMatcherConfig("nn"))
-CACHE = Path(__file__).resolve().parents[1] / ".pytest_cache" / "onepose-tracking"  # gitignored
+CACHE = Path(__file__).resolve().parents[2] / ".pytest_cache" / "onepose-tracking"  # gitignored
 SOURCES = ("synthetic", "mapping", "features")  # packages whose code changes the cached case
 
 

@@ -1,4 +1,4 @@
-"""Job functions for the queue tests, importable by worker subprocesses (allow-listed as 'tests.services.').
+"""Job functions for the queue tests, importable by worker subprocesses (allow-listed as 'tests.helpers.').
 
 State that must survive across attempts (and processes) lives in files named by the kwargs.
 """

@@ -1,0 +1,114 @@
+"""What the bench scripts share: the LM-O protocol, the held-out synthetic objects, results headers.
+
+Scripts run as `python bench/NAME.py`, so `from common import ...` resolves through the script's folder.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+from onepose.core.sequence import PosedSequence
+from onepose.evaluation.evaluate import machine_info
+from onepose.features.matching import PairMatcherConfig
+from onepose.mapping.build import MappingConfig
+from onepose.readers import read_bop_scene
+from onepose.training.data import TrainingDataConfig, object_seed, render_object_scans
+
+REPO = Path(__file__).resolve().parents[1]
+
+# LM-O protocol: test scene 2, every 4th of its first 200 frames maps, the frames 2 later query
+LMO_SCENE = 2
+LMO_MAP_FRAMES = slice(0, 200, 4)
+LMO_QUERY_FRAMES = slice(2, 200, 4)
+NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
+
+# the ablation's held-out synthetic objects (the "test" seed range of onepose.training.data)
+ABLATION_MAPPING = MappingConfig(pair_matcher=PairMatcherConfig("nn"))  # as the GATs training data
+SYNTHETIC_QUERIES = 16
+
+
+def slice_text(s: slice) -> str:
+    return f"{s.start}:{s.stop}:{s.step}"
+
+
+LMO_PROTOCOL = f"map {slice_text(LMO_MAP_FRAMES)}, query {slice_text(LMO_QUERY_FRAMES)}"
+
+
+def default_root() -> Path:
+    """LM-O in ONEPOSE_SHARED_DATA, else in the shared/ folder beside the checkout."""
+    env = os.environ.get("ONEPOSE_SHARED_DATA")
+    base = Path(env) if env else REPO.parent / "shared" / "data"
+    return base / "bop" / "lmo"
+
+
+def lmo_sequences(root: Path, obj: int) -> tuple[PosedSequence, PosedSequence]:
+    """(map, query) sequences of one LM-O object under the protocol."""
+    return (
+        read_bop_scene(root, LMO_SCENE, obj, LMO_MAP_FRAMES),
+        read_bop_scene(root, LMO_SCENE, obj, LMO_QUERY_FRAMES),
+    )
+
+
+def lmo_dataset(obj: int) -> dict:
+    """The `dataset` entry of an LM-O object's results."""
+    return {"format": "bop", "scene": LMO_SCENE, "object": obj}
+
+
+def lmo_label(obj: int) -> str:
+    return f"{obj} {NAMES.get(obj, '')}"
+
+
+def synthetic_objects(data: Path, count: int) -> list[tuple[str, Path]]:
+    """(name, folder) of the first `count` held-out objects, rendered into data/ when missing."""
+    objects = []
+    for i in range(count):
+        folder = data / f"test_{i:03d}"
+        if not (folder / "query" / "scan.json").is_file():
+            render_object_scans(object_seed("test", i), folder, TrainingDataConfig(n_query=SYNTHETIC_QUERIES))
+        objects.append((f"test_{i:03d}", folder))
+    return objects
+
+
+def git_revision() -> str:
+    """Short commit of the checkout, '+dirty' with uncommitted changes to tracked files."""
+    env = {**os.environ, "GIT_OPTIONAL_LOCKS": "0"}  # a read: never touch the index
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", *args], cwd=REPO, env=env, capture_output=True, text=True, check=True
+        ).stdout.strip()
+
+    try:
+        commit = git("rev-parse", "--short", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return commit + ("+dirty" if dirty else "")
+
+
+def results_header(title: str, machine: dict, note: str = "", argv: list[str] | None = None) -> str:
+    """Markdown head of a results file: the command as it ran (argv), revision, date, machine."""
+    command = shlex.join(["python", *(sys.argv if argv is None else argv)])
+    date = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    lines = [
+        f"# {title}",
+        f"Command: `{command}`",
+        f"Revision: {git_revision()}, {date}",
+        f"Machine: {machine}",
+    ]
+    return "\n\n".join(lines + ([note] if note else [])) + "\n\n"
+
+
+def write_results(
+    out: Path, stem: str, title: str, body: str, data: dict, machine: dict | None = None, note: str = ""
+) -> None:
+    """OUT/STEM.md (header + body) and OUT/STEM.json (data); machine: what data records, default this one."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{stem}.md").write_text(results_header(title, machine or machine_info(), note) + body + "\n")
+    (out / f"{stem}.json").write_text(json.dumps(data, indent=1, default=float))

@@ -1,0 +1,67 @@
+"""The mapper and localizer gRPC servers in-process on 127.0.0.1, a client for them, and published objects."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from services.client.client import OnePoseClient, pose_matrix
+from services.common import catalog
+from services.common.config import ServiceConfig
+from services.localizer.server import create_server as create_localizer
+from services.mapper.server import create_server as create_mapper
+
+TOKEN = "test-token"
+
+
+def publish_object(store, object_id: str, bundle: bytes, box, version: int = 1) -> None:
+    """Writes `bundle` as the published `version` of `object_id`, as a finished mapping job leaves it."""
+    record = catalog.ObjectRecord(
+        object_id=object_id,
+        name=object_id,
+        feature="xfeat",
+        box_min=box.min.tolist(),
+        box_max=box.max.tolist(),
+    )
+    record.pending_version = version
+    catalog.write_record(store, record)
+    catalog.publish(store, object_id, version, bundle, {"points": 1})
+
+
+def base_config(store_url: str, **overrides) -> ServiceConfig:
+    """Embedded queue, one test token, no metrics server, fast mapping and a short version TTL."""
+    return replace(
+        ServiceConfig(),
+        store=store_url,
+        queue="inprocess",
+        auth_tokens=(TOKEN,),
+        metrics_port=0,
+        mapping_pair_matcher="nn",
+        version_ttl_s=0.5,
+        **overrides,
+    )
+
+
+class Services:
+    """Both servers started on free ports, and a client holding the test token."""
+
+    def __init__(self, config: ServiceConfig):
+        self.config = config
+        self.mapper, self.mapper_service = create_mapper(config, "127.0.0.1:0")
+        self.localizer, self.localizer_service = create_localizer(config, "127.0.0.1:0")
+        self.mapper.start()
+        self.localizer.start()
+        self.client = OnePoseClient(
+            f"127.0.0.1:{self.mapper.port}", f"127.0.0.1:{self.localizer.port}", token=TOKEN
+        )
+
+    def stop(self) -> None:
+        self.client.close()
+        self.localizer.stop(grace_s=1)
+        self.mapper.stop(grace_s=1)
+
+
+def pose_error_cm(response_pose, T_gt) -> float:
+    """Distance between the translation of a response's pose and of `T_gt`, in cm."""
+    return float(np.linalg.norm(pose_matrix(response_pose)[:3, 3] - T_gt[:3, 3]) * 100)

@@ -1,0 +1,78 @@
+"""bench/common.py (results header, protocol) and every bench script's command line."""
+
+import datetime
+import importlib.util
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "bench"
+SCRIPTS = sorted(p for p in BENCH.glob("*.py") if p.name != "common.py")
+
+
+@pytest.fixture(scope="module")
+def common():
+    # loaded from its file: bench/ is a folder of scripts, not a package
+    spec = importlib.util.spec_from_file_location("bench_common", BENCH / "common.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_header_carries_the_command_revision_and_date(common):
+    argv = ["bench/lmo.py", "--out", "some dir", "--objects", "5"]
+    header = common.results_header("Title", {"cpu": "x"}, note="A note.", argv=argv)
+    assert header.startswith("# Title\n\n")
+    assert "Command: `python bench/lmo.py --out 'some dir' --objects 5`" in header
+    revision = re.search(r"^Revision: (\S+), (\d{4}-\d{2}-\d{2}) ", header, re.MULTILINE)
+    assert revision, header
+    assert re.fullmatch(r"[0-9a-f]{7,}(\+dirty)?", revision[1]), revision[1]
+    assert revision[2] == datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d")
+    assert "Machine: {'cpu': 'x'}" in header and header.endswith("A note.\n\n")
+
+
+def test_write_results_writes_the_header_and_the_data(common, tmp_path, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["bench/x.py", "--flag"])
+    common.write_results(tmp_path / "out", "summary", "T", "| a |", {"rows": [1.5]}, {"cpu": "x"})
+    md = (tmp_path / "out" / "summary.md").read_text()
+    assert "Command: `python bench/x.py --flag`" in md and md.endswith("| a |\n")
+    assert json.loads((tmp_path / "out" / "summary.json").read_text()) == {"rows": [1.5]}
+
+
+def test_lmo_protocol(common):
+    assert common.LMO_PROTOCOL == "map 0:200:4, query 2:200:4"
+    assert common.lmo_dataset(5) == {"format": "bop", "scene": 2, "object": 5}
+    assert len(common.NAMES) == 8
+
+
+def test_scripts_share_through_common_only():
+    for script in SCRIPTS:
+        text = script.read_text()
+        assert "sys.path" not in text, script.name
+        others = {p.stem for p in SCRIPTS} - {script.stem}
+        imported = set(re.findall(r"^(?:from|import) (\w+)", text, re.MULTILINE))
+        assert not imported & others, f"{script.name} imports {imported & others}"
+
+
+def test_every_script_parses_help():
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # side by side: each one spends its seconds importing torch
+    runs = {
+        script.name: subprocess.Popen(
+            [sys.executable, str(script), "--help"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        for script in SCRIPTS
+    }
+    for name, run in runs.items():
+        stdout, stderr = run.communicate(timeout=120)
+        assert run.returncode == 0, f"{name}: {stderr}"
+        assert "usage:" in stdout, name
