@@ -115,7 +115,7 @@ services:
       minio-init:
         condition: service_completed_successfully
     healthcheck:
-      test: ["CMD", "python", "-m", "services.healthcheck", "127.0.0.1:50051"]
+      test: ["CMD", "python", "-m", "services.healthcheck", "127.0.0.1:50051", "readiness"]
       interval: 10s
       timeout: 5s
       retries: 5
@@ -182,7 +182,7 @@ services:
       minio-init:
         condition: service_completed_successfully
     healthcheck:
-      test: ["CMD", "python", "-m", "services.healthcheck", "127.0.0.1:50052"]
+      test: ["CMD", "python", "-m", "services.healthcheck", "127.0.0.1:50052", "readiness"]
       interval: 10s
       timeout: 5s
       retries: 5

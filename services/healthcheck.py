@@ -1,5 +1,5 @@
 """`python -m services.healthcheck HOST:PORT [SERVICE]`: exit 0 when the server reports SERVING
-(container probes)."""
+(container probes). SERVICE `""` (the default) is liveness, `readiness` also needs the store."""
 
 import sys
 

@@ -67,20 +67,24 @@ spec:
           startupProbe:
             grpc:
               port: 50051
+              service: ""
             periodSeconds: 5
             failureThreshold: 60
+          # Readiness is the health service "readiness": NOT_SERVING while the object store is unreachable,
+          # which takes the pod out of the Services. Startup and liveness ask "" (the process serves RPCs),
+          # which a store outage does not touch: only a server that stopped answering is restarted.
           readinessProbe:
             grpc:
               port: 50051
+              service: readiness
             periodSeconds: 5
             timeoutSeconds: 3
             failureThreshold: 2
-          # Health is NOT_SERVING while the object store is unreachable (readiness takes the pod out
-          # of the Services); liveness is lenient (2 min) so a short store outage does not restart pods.
           livenessProbe:
             grpc:
               port: 50051
-            periodSeconds: 20
+              service: ""
+            periodSeconds: 10
             timeoutSeconds: 5
             failureThreshold: 6
           lifecycle:

@@ -103,8 +103,79 @@ def read_image(path: Path) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
-def decode_image(data: bytes, what: str = "image") -> np.ndarray:
-    """RGB uint8 image from encoded bytes (JPEG/PNG)."""
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# JPEG start-of-frame markers (SOF0-3, 5-7, 9-11, 13-15); C4 (DHT), C8 (JPG) and CC (DAC) are not frames
+_JPEG_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
+
+
+def encoded_image_size(data: bytes, what: str = "image") -> tuple[int, int]:
+    """(width, height) that a JPEG or PNG header declares, read without decoding a pixel.
+
+    This is the size the decoder allocates, so checking it first bounds the memory and time a decode can
+    take whatever the bytes claim. The JPEG walk is strict (every segment must start where the previous
+    one's length says), so the first frame header found here is the one libjpeg uses; anything this does
+    not accept, including every other format, raises DataError.
+    """
+    data = memoryview(data)
+    if bytes(data[:8]) == _PNG_SIGNATURE:
+        # the IHDR chunk must come first: length 13, type, width, height (big-endian)
+        if len(data) < 24 or bytes(data[8:16]) != b"\x00\x00\x00\x0dIHDR":
+            raise DataError(f"{what}: bytes cannot be decoded as an image (PNG without a valid IHDR header)")
+        width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    elif bytes(data[:2]) == b"\xff\xd8":
+        width, height = _jpeg_frame_size(data, what)
+    else:
+        raise DataError(f"{what}: bytes cannot be decoded as an image (only JPEG and PNG are accepted)")
+    if not (0 < width < 2**31 and 0 < height < 2**31):
+        raise DataError(f"{what}: bytes cannot be decoded as an image (header declares {width}x{height})")
+    return width, height
+
+
+def _jpeg_frame_size(data: memoryview, what: str) -> tuple[int, int]:
+    def bad(problem: str) -> DataError:
+        return DataError(f"{what}: bytes cannot be decoded as an image (JPEG {problem})")
+
+    i, n = 2, len(data)
+    while True:
+        if i >= n or data[i] != 0xFF:
+            raise bad("truncated or corrupt before its frame header")
+        while i < n and data[i] == 0xFF:  # a marker may be preceded by any number of fill bytes
+            i += 1
+        if i >= n:
+            raise bad("truncated before its frame header")
+        marker = data[i]
+        i += 1
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # TEM, RSTn: no payload
+            continue
+        if marker in (0x00, 0xD8, 0xD9, 0xDA):  # stuffed byte, SOI again, EOI or scan data before a frame
+            raise bad("has no frame header before its image data")
+        if i + 2 > n:
+            raise bad("truncated before its frame header")
+        length = int.from_bytes(data[i : i + 2], "big")
+        if length < 2:
+            raise bad("has a segment of invalid length")
+        if marker in _JPEG_SOF:
+            if length < 8 or i + 7 > n:
+                raise bad("frame header is truncated")
+            height, width = (
+                int.from_bytes(data[i + 3 : i + 5], "big"),
+                int.from_bytes(data[i + 5 : i + 7], "big"),
+            )
+            if width == 0 or height == 0:
+                raise bad("frame header declares no size (DNL is not supported)")
+            return width, height
+        i += length
+
+
+def decode_image(data: bytes, what: str = "image", max_side: int | None = None) -> np.ndarray:
+    """RGB uint8 image from encoded JPEG or PNG bytes.
+
+    The header is read first: other formats, and with `max_side` images larger than that on a side, are
+    refused before the decoder allocates anything.
+    """
+    width, height = encoded_image_size(data, what)
+    if max_side is not None and max(width, height) > max_side:
+        raise DataError(f"{what}: image is {width}x{height}, over the {max_side} px limit per side")
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise DataError(f"{what}: bytes cannot be decoded as an image")

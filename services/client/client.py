@@ -142,10 +142,12 @@ class OnePoseClient:
             box=box3d_to_proto(box or seq.box),
             feature=feature,
             replace=replace,
+            expect_end=True,  # a stream cut short by a crash or cancel is then never taken for a whole scan
         )
 
         def requests() -> Iterator[pb.UploadScanRequest]:
             yield pb.UploadScanRequest(header=header)
+            sent = 0
             for frame in tqdm(
                 sequence_frames(seq, with_pose=True),
                 total=len(seq),
@@ -154,6 +156,8 @@ class OnePoseClient:
                 disable=not progress,
             ):
                 yield pb.UploadScanRequest(frame=frame)
+                sent += 1
+            yield pb.UploadScanRequest(end=pb.ScanEnd(frame_count=sent))
 
         return self.mapper.UploadScan(requests(), metadata=self.metadata)
 

@@ -16,12 +16,16 @@ from onepose.core.sequence import (
     check_intrinsics,
     check_pose,
     decode_image,
+    encoded_image_size,
 )
 from onepose.core.timings import StageTimings
+
+from .messages import echo
 
 __all__ = [
     "pb",
     "pb_grpc",
+    "frame_label",
     "frame_image",
     "frame_intrinsics",
     "frame_box",
@@ -42,16 +46,61 @@ def _finite(values, n: int, what: str) -> np.ndarray:
     return arr
 
 
+MAX_FRAME_ID_CHARS = 256
+# Plausible pinhole intrinsics for a frame whose larger side is S px: focal lengths from S/20 (a ~170 degree
+# field of view) to 50 S (~1 degree), at most 10x apart, and the principal point no further outside the
+# image than its own width (height). Anything else is a unit or sign mix-up, not a camera.
+FOCAL_RANGE = (0.05, 50.0)
+MAX_FOCAL_RATIO = 10.0
+PRINCIPAL_POINT_MARGIN = 1.0
+
+
+def frame_label(frame: pb.Frame) -> str:
+    """How messages name a frame: its id, shortened; DataError for ids over MAX_FRAME_ID_CHARS."""
+    if len(frame.frame_id) > MAX_FRAME_ID_CHARS:
+        raise DataError(f"frame_id {echo(frame.frame_id)} is longer than {MAX_FRAME_ID_CHARS} characters")
+    return echo(frame.frame_id) if frame.frame_id else "(no id)"
+
+
 def frame_intrinsics(frame: pb.Frame, where: str) -> np.ndarray:
+    """K of a frame, checked for plausibility against its declared size (frame_image checks that first)."""
     if not frame.HasField("intrinsics"):
         raise DataError(f"{where}: intrinsics are missing")
     i = frame.intrinsics
     fx, fy, cx, cy = _finite([i.fx, i.fy, i.cx, i.cy], 4, f"{where} intrinsics")
-    return check_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), where)
+    K = check_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), where)
+    w, h = frame.width, frame.height
+    if w == 0 or h == 0:
+        raise DataError(f"{where}: width and height must be set")
+    side = max(w, h)
+    lo, hi = FOCAL_RANGE[0] * side, FOCAL_RANGE[1] * side
+    for name, f in (("fx", fx), ("fy", fy)):
+        if not lo <= f <= hi:
+            raise DataError(
+                f"{where}: intrinsics.{name} = {f:.6g} px is implausible for a {w}x{h} image "
+                f"(expected {lo:.6g} to {hi:.6g})"
+            )
+    if max(fx, fy) > MAX_FOCAL_RATIO * min(fx, fy):
+        raise DataError(
+            f"{where}: intrinsics.fx = {fx:.6g} and intrinsics.fy = {fy:.6g} px are more than "
+            f"{MAX_FOCAL_RATIO:g}x apart"
+        )
+    for name, c, size in (("cx", cx, w), ("cy", cy, h)):
+        margin = PRINCIPAL_POINT_MARGIN * size
+        if not -margin <= c <= size + margin:
+            raise DataError(
+                f"{where}: intrinsics.{name} = {c:.6g} px lies far outside the {w}x{h} image "
+                f"(expected {-margin:.6g} to {size + margin:.6g})"
+            )
+    return K
 
 
 def frame_image(frame: pb.Frame, where: str, max_side: int) -> np.ndarray:
-    """Decoded RGB image, checked against the declared size and the size limit before decoding."""
+    """Decoded RGB image, checked against the declared size and the size limit before decoding.
+
+    The size in the image's own header is checked too before decoding, since that is what the decoder
+    allocates: a small file can declare a huge image.
+    """
     if frame.width == 0 or frame.height == 0:
         raise DataError(f"{where}: width and height must be set")
     if max(frame.width, frame.height) > max_side:
@@ -60,7 +109,15 @@ def frame_image(frame: pb.Frame, where: str, max_side: int) -> np.ndarray:
         )
     if not frame.image:
         raise DataError(f"{where}: image bytes are empty")
-    image = decode_image(frame.image, where)
+    width, height = encoded_image_size(frame.image, where)
+    if max(width, height) > max_side:
+        raise DataError(f"{where}: image is {width}x{height}, over the {max_side} px limit per side")
+    # either orientation: the decoder applies a JPEG's EXIF rotation, checked exactly below
+    if (width, height) not in ((frame.width, frame.height), (frame.height, frame.width)):
+        raise DataError(
+            f"{where}: image is {width}x{height} but the frame declares {frame.width}x{frame.height}"
+        )
+    image = decode_image(frame.image, where, max_side)
     if image.shape[1] != frame.width or image.shape[0] != frame.height:
         raise DataError(
             f"{where}: image is {image.shape[1]}x{image.shape[0]} "

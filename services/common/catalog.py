@@ -11,16 +11,23 @@ was completely written before the manifest pointed to it: no reader ever sees a 
 
 from __future__ import annotations
 
+import itertools
 import json
+import logging
+import random
 import re
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from enum import StrEnum
 from pathlib import Path
 
-from .errors import NotReady
-from .storage import KeyNotFound, ObjectStore
+from .errors import AlreadyExists, ConcurrentChange, CorruptRecord, NotReady
+from .messages import echo
+from .storage import KeyNotFound, ObjectStore, PreconditionFailed
+
+log = logging.getLogger("onepose.catalog")
 
 OBJECT_ID = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 
@@ -35,10 +42,12 @@ class ObjectStatus(StrEnum):
     FAILED = "failed"  # the latest mapping failed; an earlier version may still be published
 
 
-def validate_object_id(object_id: str) -> str:
+def validate_object_id(object_id: str, field: str = "object_id") -> str:
+    """`object_id` if valid, else ValueError naming the request field it came from."""
     if not OBJECT_ID.fullmatch(object_id or ""):
+        problem = "is empty" if not object_id else f"{echo(object_id)} is not valid"
         raise ValueError(
-            f"invalid object id {object_id!r}: "
+            f"invalid object id: {field} {problem}; "
             "use 1-64 characters [a-z0-9_-], starting with a letter or digit"
         )
     return object_id
@@ -87,14 +96,67 @@ class ObjectRecord:
         return max([self.version, self.pending_version, *self.versions]) + 1
 
 
+UPDATE_ATTEMPTS = 8
+
+
 def read_record(store: ObjectStore, object_id: str) -> ObjectRecord:
-    """KeyNotFound when the object does not exist."""
-    return ObjectRecord(**json.loads(store.get(manifest_key(object_id))))
+    """KeyNotFound when the object does not exist, CorruptRecord when its manifest is damaged."""
+    return read_record_tagged(store, object_id)[0]
 
 
-def write_record(store: ObjectStore, record: ObjectRecord) -> None:
+def read_record_tagged(store: ObjectStore, object_id: str) -> tuple[ObjectRecord, str]:
+    """The record and its store tag, for a write_record(..., if_match=tag) that fails if it changed."""
+    try:
+        data, tag = store.get_with_tag(manifest_key(object_id))
+    except KeyNotFound:
+        raise KeyNotFound(f"object {object_id!r} not found") from None  # the id, never the storage key
+    try:
+        fields = json.loads(data)
+        if not isinstance(fields, dict):
+            raise ValueError(f"a JSON {type(fields).__name__}, not an object")
+        record = ObjectRecord(**fields)
+        if record.object_id != object_id:
+            raise ValueError("it names another object")
+    except (ValueError, TypeError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise CorruptRecord(f"object {object_id!r}: its stored record is corrupt ({e})") from e
+    return record, tag
+
+
+def write_record(
+    store: ObjectStore, record: ObjectRecord, *, create: bool = False, if_match: str | None = None
+) -> str:
+    """Write the manifest; returns its new tag. `create`: only if the object does not exist yet
+    (else AlreadyExists); `if_match`: only if it is unchanged since read with that tag (else
+    ConcurrentChange). Without either (tests, tools), unconditionally."""
     record.updated = time.time()
-    store.put(manifest_key(record.object_id), json.dumps(asdict(record), sort_keys=True).encode())
+    data = json.dumps(asdict(record), sort_keys=True).encode()
+    try:
+        return store.put(manifest_key(record.object_id), data, if_none_match=create, if_match=if_match)
+    except PreconditionFailed:
+        if create:
+            raise AlreadyExists(
+                f"object {record.object_id!r} exists (created by a concurrent request); "
+                "set replace to upload a new version"
+            ) from None
+        raise ConcurrentChange(
+            f"object {record.object_id!r} was changed or deleted by another request at the same time; "
+            "this request was not applied, retry it"
+        ) from None
+
+
+def update_record(store: ObjectStore, object_id: str, change: Callable[[ObjectRecord], None]) -> ObjectRecord:
+    """Read the record, apply `change`, write it back if nobody changed it meanwhile; on a conflict read
+    and apply again (a few times, with jittered backoff), so concurrent updates all take effect."""
+    for attempt in itertools.count(1):
+        record, tag = read_record_tagged(store, object_id)
+        change(record)
+        try:
+            write_record(store, record, if_match=tag)
+            return record
+        except ConcurrentChange:
+            if attempt == UPDATE_ATTEMPTS:
+                raise
+            time.sleep(random.uniform(0, 0.01 * 2**attempt))
 
 
 def published_version(store: ObjectStore, object_id: str) -> int:
@@ -108,17 +170,24 @@ def published_version(store: ObjectStore, object_id: str) -> int:
     return version
 
 
-def list_records(store: ObjectStore, page_size: int, page_token: str = "") -> tuple[list[ObjectRecord], str]:
-    """Objects sorted by id, `page_size` at a time; the token is the last id of the previous page."""
+def list_records(
+    store: ObjectStore, page_size: int, page_token: str = ""
+) -> tuple[list[ObjectRecord], list[str], str]:
+    """Objects sorted by id, `page_size` ids at a time: (records, ids whose record is corrupt, token).
+    A corrupt record is skipped (and logged), not fatal to the listing; the token is the last id of the page.
+    """
     ids = sorted({key.split("/")[1] for key in store.list("objects/") if key.endswith("/manifest.json")})
     ids = [i for i in ids if i > page_token][: page_size + 1]
-    records = []
+    records, corrupt = [], []
     for object_id in ids[:page_size]:
         try:
             records.append(read_record(store, object_id))
         except KeyNotFound:  # deleted between list and read
             continue
-    return records, (ids[page_size - 1] if len(ids) > page_size else "")
+        except CorruptRecord as e:
+            log.warning("listing skips a corrupt record: %s", e)
+            corrupt.append(object_id)
+    return records, corrupt, (ids[page_size - 1] if len(ids) > page_size else "")
 
 
 def publish(
@@ -126,15 +195,16 @@ def publish(
 ) -> ObjectRecord:
     """Bundle first, manifest last."""
     store.put(bundle_key(object_id, version), bundle_bytes)
-    record = read_record(store, object_id)
-    record.version = max(record.version, version)
-    record.versions = sorted({*record.versions, version})
-    if record.pending_version == version:
-        record.pending_version = 0
-    record.status, record.error = ObjectStatus.READY, ""
-    record.stats = {**stats, "bundle_bytes": len(bundle_bytes)}
-    write_record(store, record)
-    return record
+
+    def published(record: ObjectRecord) -> None:
+        record.version = max(record.version, version)
+        record.versions = sorted({*record.versions, version})
+        if record.pending_version == version:
+            record.pending_version = 0
+        record.status, record.error = ObjectStatus.READY, ""
+        record.stats = {**stats, "bundle_bytes": len(bundle_bytes)}
+
+    return update_record(store, object_id, published)
 
 
 def delete_object(store: ObjectStore, object_id: str) -> None:

@@ -92,7 +92,25 @@ class ServiceConfig:
         "seconds a localizer trusts its view of an object's published version",
         float,
     )
-    workers: int = _setting("ONEPOSE_GRPC_WORKERS", "32", "gRPC server threads", int)
+    workers: int = _setting(
+        "ONEPOSE_GRPC_WORKERS",
+        "32",
+        "gRPC server threads for unary RPCs and health (open streams get threads of their own on top)",
+        int,
+    )
+    max_open_streams: int = _setting(
+        "ONEPOSE_MAX_OPEN_STREAMS",
+        "64",
+        "streaming RPCs a server holds open at once (each holds a thread); more are refused with "
+        "RESOURCE_EXHAUSTED",
+        int,
+    )
+    stream_idle_timeout_s: float = _setting(
+        "ONEPOSE_STREAM_IDLE_TIMEOUT_S",
+        "30",
+        "seconds a client stream may send nothing before the server ends it with DEADLINE_EXCEEDED",
+        float,
+    )
     grace_s: float = _setting(
         "ONEPOSE_SHUTDOWN_GRACE_S", "20", "seconds in-flight RPCs get to finish after SIGTERM", float
     )

@@ -13,7 +13,8 @@ from onepose.core.bundle import BundleError
 from onepose.core.sequence import DataError
 
 from .jobs import JobNotFound
-from .storage import KeyNotFound, StoreUnavailable
+from .messages import public_message
+from .storage import KeyNotFound, PreconditionFailed, StoreError, StoreUnavailable
 
 log = logging.getLogger("onepose.services")
 
@@ -30,13 +31,35 @@ class AlreadyExists(Exception):
     pass
 
 
+class ConcurrentChange(Exception):
+    """Another request changed the same object at the same time; this one was not applied (retry)."""
+
+
+class CorruptRecord(Exception):
+    """An object's stored record cannot be read back: the store holds damaged data for it."""
+
+
+class StreamIdle(Exception):
+    """A client stream sent nothing for the configured idle timeout."""
+
+
+class StreamEnded(Exception):
+    """The call ended (client cancel, expired deadline) while its handler was still reading requests."""
+
+
 STATUS_OF: list[tuple[type[BaseException], grpc.StatusCode]] = [
     (KeyNotFound, grpc.StatusCode.NOT_FOUND),
     (JobNotFound, grpc.StatusCode.NOT_FOUND),
     (StoreUnavailable, grpc.StatusCode.UNAVAILABLE),
+    (ConcurrentChange, grpc.StatusCode.ABORTED),
+    (PreconditionFailed, grpc.StatusCode.ABORTED),
+    (StoreError, grpc.StatusCode.UNAVAILABLE),  # any other failing write or read of the store (nothing lost)
+    (CorruptRecord, grpc.StatusCode.DATA_LOSS),
     (LimitExceeded, grpc.StatusCode.RESOURCE_EXHAUSTED),
     (NotReady, grpc.StatusCode.FAILED_PRECONDITION),
     (AlreadyExists, grpc.StatusCode.ALREADY_EXISTS),
+    (StreamIdle, grpc.StatusCode.DEADLINE_EXCEEDED),
+    (StreamEnded, grpc.StatusCode.CANCELLED),
     (BundleError, grpc.StatusCode.DATA_LOSS),
     (DataError, grpc.StatusCode.INVALID_ARGUMENT),
     (ValueError, grpc.StatusCode.INVALID_ARGUMENT),
@@ -45,6 +68,13 @@ STATUS_OF: list[tuple[type[BaseException], grpc.StatusCode]] = [
 
 def status_of(error: BaseException) -> grpc.StatusCode | None:
     return next((code for kind, code in STATUS_OF if isinstance(error, kind)), None)
+
+
+def error_message(error: BaseException) -> str:
+    """The message of `error` as a client may see it (messages.public_message: short, no path, no key)."""
+    # str() of a KeyError is the repr of its argument
+    text = str(error.args[0]) if isinstance(error, KeyError) and error.args else str(error)
+    return public_message(text)
 
 
 def grpc_errors(method: Callable) -> Callable:
@@ -56,8 +86,9 @@ def grpc_errors(method: Callable) -> Callable:
         if code is None:
             log.exception("internal error in %s", method.__name__)
             context.abort(grpc.StatusCode.INTERNAL, f"internal error: {type(error).__name__}")
-        log.info("rpc %s rejected: %s %s", method.__name__, code.name, error)
-        context.abort(code, str(error))
+        message = error_message(error)
+        log.info("rpc %s rejected: %s %s", method.__name__, code.name, message)
+        context.abort(code, message)
 
     if inspect.isgeneratorfunction(method):
 

@@ -36,6 +36,8 @@ from rq.job import JobStatus as RQState
 from rq.results import Result
 from rq.serializers import JSONSerializer
 
+from .messages import redact
+
 
 class JobState(StrEnum):
     QUEUED = "queued"
@@ -102,7 +104,8 @@ def _json_copy(value: Any, what: str) -> Any:
 
 
 def _error_text(e: BaseException) -> str:
-    return f"{type(e).__name__}: {e}"
+    """What status() reports of a failure: clients see it, so without server paths or storage keys."""
+    return redact(f"{type(e).__name__}: {e}")
 
 
 def _checked_result(result: Any) -> dict:
@@ -276,7 +279,7 @@ class RQQueue:
         error = result = None
         if state == JobState.FAILED:
             # the entry point's message, else rq's (a job abandoned by a dead worker never reached it)
-            error = meta.get("error") or _last_line(job.latest_result())
+            error = meta.get("error") or redact(_last_line(job.latest_result()))
         elif state == JobState.SUCCEEDED:
             result = job.return_value()
         return JobStatus(

@@ -8,9 +8,11 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent import futures
+from contextlib import contextmanager
 from dataclasses import asdict
+from typing import Any
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
@@ -20,8 +22,12 @@ from prometheus_client import Counter, Gauge, Histogram, start_http_server
 from onepose.core.timings import StageTimings
 
 from .config import ServiceConfig
+from .errors import StreamEnded, StreamIdle
 
 HEALTH_PREFIX = "/grpc.health.v1.Health/"
+LIVENESS = ""  # health service name: the process serves RPCs (SERVING from start until shutdown)
+READINESS = "readiness"  # ... and can serve new objects: the store is reachable (so are the service names)
+IDLE_READER_THREAD = "stream-idle-reader"
 
 RPC_TOTAL = Counter("onepose_rpc_total", "Finished RPCs", ["service", "method", "code"])
 STAGE_SECONDS = Histogram(
@@ -87,40 +93,196 @@ class BearerAuth(grpc.ServerInterceptor):
         return _denied(handler, f"missing or invalid bearer token for {details.method}")
 
 
-def _denied(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
-    def abort(request, context):
-        context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+_HANDLER_KINDS = {
+    "unary_unary": grpc.unary_unary_rpc_method_handler,
+    "unary_stream": grpc.unary_stream_rpc_method_handler,
+    "stream_unary": grpc.stream_unary_rpc_method_handler,
+    "stream_stream": grpc.stream_stream_rpc_method_handler,
+}
 
-    kinds = {
-        "unary_unary": grpc.unary_unary_rpc_method_handler,
-        "unary_stream": grpc.unary_stream_rpc_method_handler,
-        "stream_unary": grpc.stream_unary_rpc_method_handler,
-        "stream_stream": grpc.stream_stream_rpc_method_handler,
-    }
-    kind = next(k for k in kinds if getattr(handler, k) is not None)
-    return kinds[kind](
-        abort,
+
+def _behavior(handler: grpc.RpcMethodHandler) -> Callable:
+    return next(getattr(handler, k) for k in _HANDLER_KINDS if getattr(handler, k) is not None)
+
+
+def _with_behavior(handler: grpc.RpcMethodHandler, behavior: Callable) -> grpc.RpcMethodHandler:
+    """`handler` of the same kind and (de)serializers, running `behavior` instead."""
+    kind = next(k for k in _HANDLER_KINDS if getattr(handler, k) is not None)
+    return _HANDLER_KINDS[kind](
+        behavior,
         request_deserializer=handler.request_deserializer,
         response_serializer=handler.response_serializer,
     )
 
 
+def _denied(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
+    def abort(request, context):
+        context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+
+    return _with_behavior(handler, abort)
+
+
+class IdleLimitedRequests:
+    """The requests of a client stream, read ahead (one at a time) by a helper thread so that waiting for the
+    next one can time out: the sync gRPC request iterator waits without a deadline, and a client that opens a
+    stream and then sends nothing would hold its server thread for ever. `__next__` raises StreamIdle when
+    nothing arrives within `idle_timeout_s`; the end of the stream and errors (a cancelling client's
+    grpc.RpcError) pass through unchanged."""
+
+    def __init__(self, requests: Iterator, idle_timeout_s: float, context: grpc.ServicerContext):
+        self._requests = requests
+        self._idle_timeout_s = idle_timeout_s
+        self._cond = threading.Condition()
+        self._next: tuple[str, Any] | None = None  # ("request", message), ("end", None) or ("error", exc)
+        self._closed = False
+        if not context.add_callback(self._close):  # the RPC already ended
+            self._close()
+        threading.Thread(target=self._read, daemon=True, name=IDLE_READER_THREAD).start()
+
+    def _read(self) -> None:
+        try:
+            for request in self._requests:
+                if not self._hand_over(("request", request)):
+                    return
+            self._hand_over(("end", None))
+        except Exception as e:  # noqa: BLE001 - raised to the handler by __next__
+            self._hand_over(("error", e))
+
+    def _hand_over(self, item: tuple[str, Any]) -> bool:
+        """Waits until the handler took the previous request; False when the RPC ended with one untaken."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._next is None or self._closed)
+            if self._next is not None:
+                return False
+            self._next = item
+            self._cond.notify_all()
+            return True
+
+    def _close(self) -> None:
+        """The RPC ended: a reader waiting for the handler to take a request stops, and a handler waiting for
+        the next request gets StreamEnded once it has taken what was already read."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def __iter__(self) -> IdleLimitedRequests:
+        return self
+
+    def __next__(self) -> Any:
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._next is not None or self._closed, self._idle_timeout_s):
+                raise StreamIdle(
+                    f"no message from the client within the idle timeout of {self._idle_timeout_s:g} s: "
+                    "the stream is closed; open a new one to go on"
+                )
+            if self._next is None:  # the call ended and the reader, which stops then, holds nothing more
+                raise StreamEnded("the call ended (cancelled or past its deadline) before the stream did")
+            kind, value = self._next
+            if kind == "request":
+                self._next = None
+                self._cond.notify_all()
+                return value
+        if kind == "end":
+            raise StopIteration
+        raise value
+
+
+class StreamGuard(grpc.ServerInterceptor):
+    """Keeps streaming RPCs from taking the threads that unary RPCs and health need.
+
+    At most `limit` streaming RPCs (any method but health's, whose Watch holds no thread) run at once; the
+    server's thread pool has `limit` threads more than its unary workers, so beyond the limit a new stream
+    is refused with RESOURCE_EXHAUSTED instead of queueing everything behind it. A client stream that sends
+    nothing for `idle_timeout_s` ends with DEADLINE_EXCEEDED and frees its slot.
+    """
+
+    def __init__(self, limit: int, idle_timeout_s: float):
+        self.limit = limit
+        self.idle_timeout_s = idle_timeout_s
+        self._open = 0
+        self._lock = threading.Lock()
+
+    @property
+    def open_streams(self) -> int:
+        return self._open
+
+    def intercept_service(self, continuation, details):
+        handler = continuation(details)
+        if (
+            handler is None
+            or details.method.startswith(HEALTH_PREFIX)
+            or not (handler.request_streaming or handler.response_streaming)
+        ):
+            return handler
+        behavior = _behavior(handler)
+
+        def requests_of(request, context):
+            if handler.request_streaming:
+                return IdleLimitedRequests(request, self.idle_timeout_s, context)
+            return request
+
+        if handler.response_streaming:
+
+            def guarded(request, context):
+                with self._slot(context):
+                    yield from behavior(requests_of(request, context), context)
+
+        else:
+
+            def guarded(request, context):
+                with self._slot(context):
+                    return behavior(requests_of(request, context), context)
+
+        return _with_behavior(handler, guarded)
+
+    @contextmanager
+    def _slot(self, context: grpc.ServicerContext):
+        with self._lock:
+            admitted = self._open < self.limit
+            if admitted:
+                self._open += 1
+        if not admitted:
+            context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"the server is at its limit of {self.limit} open streams; retry later",
+            )
+        try:
+            yield
+        except StreamIdle as e:  # handlers without services.common.errors.grpc_errors (reflection)
+            context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(e))
+        finally:
+            with self._lock:
+                self._open -= 1
+
+
 class GrpcServer:
-    """A grpc.Server with auth, health (readiness from `ready()`), reflection and graceful shutdown."""
+    """A grpc.Server with auth, stream limits, health (liveness; readiness from `ready()`), reflection and
+    graceful shutdown."""
 
     def __init__(
         self, config: ServiceConfig, address: str, service_names: list[str], ready: Callable[[], bool]
     ):
         self.config = config
+        self.streams = StreamGuard(config.max_open_streams, config.stream_idle_timeout_s)
         self.server = grpc.server(
-            futures.ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="rpc"),
-            interceptors=[BearerAuth(config.auth_tokens)],
+            # every admitted stream holds a thread: the `workers` stay free for unary RPCs and health
+            futures.ThreadPoolExecutor(
+                max_workers=config.workers + config.max_open_streams, thread_name_prefix="rpc"
+            ),
+            # auth first: a stream refused for its token takes no stream slot
+            interceptors=[BearerAuth(config.auth_tokens), self.streams],
             options=[
                 ("grpc.max_receive_message_length", config.max_message_bytes),
                 ("grpc.max_send_message_length", config.max_message_bytes),
                 # long-lived streams pin to one server: make clients reconnect (and rebalance) now and then
                 ("grpc.max_connection_age_ms", 30 * 60 * 1000),
                 ("grpc.max_connection_age_grace_ms", int(config.grace_s * 1000)),
+                # ping every connection each minute: streams of a client that vanished without closing its
+                # connection end (and free their slots) within 20 s of a missed ping
+                ("grpc.keepalive_time_ms", 60 * 1000),
+                ("grpc.keepalive_timeout_ms", 20 * 1000),
+                # accept client keepalive pings down to every 10 s instead of closing the connection
+                ("grpc.http2.min_ping_interval_without_data_ms", 10 * 1000),
             ],
         )
         self.health = health.HealthServicer(
@@ -136,24 +298,30 @@ class GrpcServer:
         self._stop = threading.Event()
         self._monitor = threading.Thread(target=self._watch_readiness, daemon=True, name="readiness")
 
+    @property
+    def open_streams(self) -> int:
+        return self.streams.open_streams
+
     def start(self) -> GrpcServer:
         self.server.start()
-        self._set_health()
+        self.health.set(LIVENESS, health_pb2.HealthCheckResponse.SERVING)
+        self._set_readiness()
         self._monitor.start()
         return self
 
-    def _set_health(self) -> None:
+    def _set_readiness(self) -> None:
+        """Readiness follows `ready()` (the store); liveness does not: cached objects still localize."""
         try:
             ok = self.ready()
         except Exception:  # noqa: BLE001 - any failure means not ready
             ok = False
         status = health_pb2.HealthCheckResponse.SERVING if ok else health_pb2.HealthCheckResponse.NOT_SERVING
-        for name in ["", *self.service_names]:
+        for name in [READINESS, *self.service_names]:
             self.health.set(name, status)
 
     def _watch_readiness(self, period_s: float = 2.0) -> None:
         while not self._stop.wait(period_s):
-            self._set_health()
+            self._set_readiness()
 
     def stop(self, grace_s: float | None = None) -> None:
         """Report NOT_SERVING, refuse new RPCs, let running ones (streams included)

@@ -7,6 +7,8 @@ same object on a filesystem and in a bucket, and no key can reach outside a Loca
 from __future__ import annotations
 
 import contextlib
+import fcntl
+import hashlib
 import os
 import re
 import tempfile
@@ -21,8 +23,11 @@ import botocore.exceptions
 
 MAX_KEY_LEN = 512
 _KEY_CHARS = re.compile(r"[A-Za-z0-9._/-]+")
-# In-progress LocalStore writes end with '~', a character no key may contain, so list() never sees them.
+# LocalStore's own files (in-progress writes, the lock directory) end with '~', a character no key may
+# contain, so list() never sees them.
 _TMP_SUFFIX = ".tmp~"
+_LOCK_DIR = "locks~"
+_LOCK_STRIPES = 64  # conditional writes of different keys rarely share a lock; the files never multiply
 
 
 class StoreError(Exception):
@@ -37,12 +42,24 @@ class StoreUnavailable(StoreError):
     """The backend cannot be reached or is failing (connection refused, timeouts, 5xx)."""
 
 
+class PreconditionFailed(StoreError):
+    """A conditional put lost: the key existed (if_none_match) or is absent or changed (if_match)."""
+
+
 class ObjectStore(Protocol):
-    def put(self, key: str, data: bytes) -> None:
-        """Store `data` atomically: a concurrent reader sees the old or the new bytes, never a mix."""
+    def put(self, key: str, data: bytes, *, if_none_match: bool = False, if_match: str | None = None) -> str:
+        """Store `data` atomically: a concurrent reader sees the old or the new bytes, never a mix.
+
+        Conditional (compare-and-swap) forms: `if_none_match` creates the key only if it does not exist;
+        `if_match` replaces it only if its tag (from get_with_tag) is still `if_match`. Otherwise
+        PreconditionFailed, and nothing is written. Returns the new tag.
+        """
 
     def get(self, key: str) -> bytes:
         """The bytes under `key`; KeyNotFound when absent."""
+
+    def get_with_tag(self, key: str) -> tuple[bytes, str]:
+        """The bytes under `key` and their tag, an opaque string that changes when the bytes do."""
 
     def exists(self, key: str) -> bool: ...
 
@@ -96,7 +113,9 @@ class LocalStore:
     def _path(self, key: str) -> Path:
         return self.root / validate_key(key)
 
-    def put(self, key: str, data: bytes) -> None:
+    def put(self, key: str, data: bytes, *, if_none_match: bool = False, if_match: str | None = None) -> str:
+        if if_none_match and if_match is not None:
+            raise ValueError("put: if_none_match and if_match exclude each other")
         path = self._path(key)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -109,7 +128,10 @@ class LocalStore:
                     f.write(data)
                     f.flush()
                     os.fsync(f.fileno())
-                os.replace(tmp, path)  # atomic on POSIX: readers see the old or the new file
+                if if_none_match or if_match is not None:
+                    self._put_conditionally(key, tmp, path, if_none_match, if_match)
+                else:
+                    os.replace(tmp, path)  # atomic on POSIX: readers see the old or the new file
             except BaseException:
                 with contextlib.suppress(FileNotFoundError):
                     os.unlink(tmp)
@@ -118,6 +140,41 @@ class LocalStore:
         except OSError as e:
             # e.g. "a" exists as a file and "a/b" is put (allowed in S3, impossible on a filesystem)
             raise StoreError(f"cannot write {key!r} under {self.root}: {e}") from e
+        return _tag(data)
+
+    def _put_conditionally(
+        self, key: str, tmp: str, path: Path, if_none_match: bool, if_match: str | None
+    ) -> None:
+        """Move the written `tmp` to `path` if the condition holds, under the key's lock, which every
+        conditional writer of `key` takes (other processes sharing the volume included)."""
+        with self._key_lock(key):
+            if if_none_match:
+                try:
+                    os.link(tmp, path)  # atomic exclusive create, also against unconditional writers
+                except FileExistsError:
+                    raise PreconditionFailed(f"{key!r} already exists") from None
+                os.unlink(tmp)
+                return
+            try:
+                current = _tag(path.read_bytes())
+            except FileNotFoundError:
+                raise PreconditionFailed(f"{key!r} does not exist") from None
+            if current != if_match:
+                raise PreconditionFailed(f"{key!r} was changed by another writer")
+            os.replace(tmp, path)
+
+    @contextlib.contextmanager
+    def _key_lock(self, key: str) -> Iterator[None]:
+        stripe = int.from_bytes(hashlib.sha256(key.encode()).digest()[:4], "big") % _LOCK_STRIPES
+        lock_dir = self.root / _LOCK_DIR
+        lock_dir.mkdir(exist_ok=True)
+        # flock, not lockf: it is held per open file, so it excludes threads of this process too
+        with open(lock_dir / f"{stripe:02d}.lock~", "a") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
     def get(self, key: str) -> bytes:
         try:
@@ -126,6 +183,10 @@ class LocalStore:
             raise KeyNotFound(f"no such key: {key!r}") from None
         except OSError as e:
             raise StoreError(f"cannot read {key!r} under {self.root}: {e}") from e
+
+    def get_with_tag(self, key: str) -> tuple[bytes, str]:
+        data = self.get(key)
+        return data, _tag(data)
 
     def exists(self, key: str) -> bool:
         return self._path(key).is_file()
@@ -137,19 +198,24 @@ class LocalStore:
         if not base.is_dir():
             return []
         keys = []
-        for dirpath, _, filenames in os.walk(base):
+        for dirpath, dirnames, filenames in os.walk(base):
+            dirnames[:] = [d for d in dirnames if not d.endswith("~")]  # the lock directory
             rel_dir = Path(dirpath).relative_to(self.root).as_posix()
             for name in filenames:
                 key = name if rel_dir == "." else f"{rel_dir}/{name}"
-                if key.startswith(prefix) and not name.endswith(_TMP_SUFFIX):
+                if key.startswith(prefix) and not name.endswith("~"):
                     keys.append(key)
         return sorted(keys)
 
     def delete_prefix(self, prefix: str) -> int:
         keys = self.list(prefix)
         for key in keys:
-            with contextlib.suppress(FileNotFoundError):
+            try:
                 (self.root / key).unlink()
+            except FileNotFoundError:
+                continue
+            except OSError as e:  # e.g. a read-only volume
+                raise StoreError(f"cannot delete {key!r} under {self.root}: {e}") from e
         self._prune_empty_dirs({(self.root / key).parent for key in keys})
         return len(keys)
 
@@ -166,6 +232,11 @@ class LocalStore:
     def ping(self) -> None:
         if not (self.root.is_dir() and os.access(self.root, os.W_OK)):
             raise StoreUnavailable(f"store root {self.root} is missing or not writable")
+
+
+def _tag(data: bytes) -> str:
+    """LocalStore's tag: a digest of the bytes (like an S3 ETag of a single-part upload)."""
+    return hashlib.sha256(data).hexdigest()
 
 
 def _fsync_dir(path: Path) -> None:
@@ -227,15 +298,28 @@ class S3Store:
     def _key(self, key: str) -> str:
         return self.prefix + validate_key(key)
 
-    def put(self, key: str, data: bytes) -> None:
-        with _s3_errors(key):
-            self._s3.put_object(Bucket=self.bucket, Key=self._key(key), Body=data)
+    def put(self, key: str, data: bytes, *, if_none_match: bool = False, if_match: str | None = None) -> str:
+        if if_none_match and if_match is not None:
+            raise ValueError("put: if_none_match and if_match exclude each other")
+        # S3 conditional writes: the server checks the condition and writes in one step
+        condition = (
+            {"IfNoneMatch": "*"} if if_none_match else {} if if_match is None else {"IfMatch": if_match}
+        )
+        try:
+            with _s3_errors(key):
+                response = self._s3.put_object(Bucket=self.bucket, Key=self._key(key), Body=data, **condition)
+        except KeyNotFound:  # If-Match on an absent key
+            raise PreconditionFailed(f"{key!r} does not exist") from None
+        return str(response["ETag"])
 
     def get(self, key: str) -> bytes:
+        return self.get_with_tag(key)[0]
+
+    def get_with_tag(self, key: str) -> tuple[bytes, str]:
         with _s3_errors(key):
-            body = self._s3.get_object(Bucket=self.bucket, Key=self._key(key))["Body"]
-            with contextlib.closing(body):
-                return body.read()
+            response = self._s3.get_object(Bucket=self.bucket, Key=self._key(key))
+            with contextlib.closing(response["Body"]) as body:
+                return body.read(), str(response["ETag"])
 
     def exists(self, key: str) -> bool:
         try:
@@ -296,6 +380,9 @@ def _s3_errors(what: str) -> Iterator[None]:
         status = int(e.response.get("ResponseMetadata", {}).get("HTTPStatusCode") or 0)
         if code in ("NoSuchKey", "404", "NotFound"):
             raise KeyNotFound(f"no such key: {what!r}") from e
+        # 409 ConditionalRequestConflict: a concurrent conditional write of the same key is in progress
+        if code in ("PreconditionFailed", "ConditionalRequestConflict"):
+            raise PreconditionFailed(f"conditional write of {what!r} lost: {code}") from e
         if status >= 500 or code in ("SlowDown", "ServiceUnavailable", "InternalError", "RequestTimeout"):
             raise StoreUnavailable(f"S3 unavailable for {what}: {code} (HTTP {status})") from e
         raise StoreError(f"S3 error for {what}: {code} (HTTP {status}): {e}") from e

@@ -31,6 +31,7 @@ from ..common.api import (
     frame_box,
     frame_image,
     frame_intrinsics,
+    frame_label,
     matrix_to_pose,
     pb,
     pb_grpc,
@@ -39,6 +40,7 @@ from ..common.api import (
 from ..common.cache import LRUCache, VersionResolver
 from ..common.config import ServiceConfig
 from ..common.errors import LimitExceeded, grpc_errors
+from ..common.messages import echo
 from ..common.server import (
     ACTIVE_STREAMS,
     CACHE_BYTES,
@@ -48,7 +50,7 @@ from ..common.server import (
     observe_stages,
 )
 from ..common.states import LOCALIZE_POSE_STATUS, TRACK_POSE_STATUS, TRACK_STATE
-from ..common.storage import ObjectStore
+from ..common.storage import KeyNotFound, ObjectStore
 
 log = logging.getLogger("onepose.localizer")
 
@@ -112,26 +114,35 @@ class LocalizerService(pb_grpc.LocalizerServicer):
     def _load_bundle(self, key: tuple[str, int]) -> Bundle:
         object_id, version = key
         CACHE_EVENTS.labels("load").inc()
-        bundle = bundle_from_bytes(
-            self.store.get(catalog.bundle_key(object_id, version)), f"object {object_id} v{version}"
-        )
+        try:
+            data = self.store.get(catalog.bundle_key(object_id, version))
+        except KeyNotFound:  # deleted since its version was resolved; the message names no storage key
+            raise KeyNotFound(f"object {object_id!r} v{version} not found (deleted?)") from None
+        bundle = bundle_from_bytes(data, f"object {object_id} v{version}")
         log.info(
             "loaded bundle",
             extra={"fields": {"object_id": object_id, "version": version, "bytes": bundle.nbytes()}},
         )
         return bundle
 
-    def bundle(self, object_id: str) -> tuple[int, Bundle]:
-        version = self.versions.current(catalog.validate_object_id(object_id))
+    def bundle(self, object_id: str, field: str = "object_id") -> tuple[int, Bundle]:
+        version = self.versions.current(catalog.validate_object_id(object_id, field))
         CACHE_EVENTS.labels("lookup").inc()
         bundle = self.cache.get((object_id, version))
         CACHE_BYTES.set(self.cache.stats().bytes)
         return version, bundle
 
-    def _options(self, options: pb.LocalizeOptions) -> tuple[str, int]:
+    def _options(self, options: pb.LocalizeOptions, field: str = "options") -> tuple[str, int]:
         matcher = options.matcher or "avg-nn"
         if matcher not in MATCHERS:
-            raise DataError(f"unknown matcher {matcher!r}; choose one of {sorted(MATCHERS)}")
+            raise DataError(
+                f"{field}.matcher: unknown matcher {echo(matcher)}; choose one of {sorted(MATCHERS)}"
+            )
+        if options.box_source not in pb.BoxSource.values():  # proto3 enums carry any number through
+            raise DataError(
+                f"{field}.box_source: unknown value {options.box_source}; "
+                f"choose one of {', '.join(pb.BoxSource.keys())}"
+            )
         return matcher, options.box_source
 
     def _engine(self, engines: dict, object_id: str, matcher: str, kind: str):
@@ -162,7 +173,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         """One frame for every object: from the stream's trackers when tracking,
         else estimated from scratch."""
         frame = pending.frame
-        where = f"frame {frame.frame_id or '(no id)'}"
+        where = f"frame {frame_label(frame)}"
         t0 = time.perf_counter()
         image = frame_image(frame, where, self.config.max_frame_side)
         K = frame_intrinsics(frame, where)
@@ -230,11 +241,12 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             raise DataError("stream config names no object")
         if len(object_ids) > self.config.max_stream_objects:
             raise LimitExceeded(f"a stream may track at most {self.config.max_stream_objects} objects")
-        matcher, box_source = self._options(first.config.options)
         for object_id in object_ids:
-            self.bundle(
-                object_id
-            )  # fail fast: NOT_FOUND / FAILED_PRECONDITION / UNAVAILABLE before any frame
+            catalog.validate_object_id(object_id, "config.object_ids")
+        matcher, box_source = self._options(first.config.options, "config.options")
+        for object_id in object_ids:
+            # fail fast: NOT_FOUND / FAILED_PRECONDITION / UNAVAILABLE before any frame
+            self.bundle(object_id, "config.object_ids")
         with self._open_stream():
             yield from self._serve_stream(
                 request_iterator, context, object_ids, matcher, box_source, not first.config.disable_tracking

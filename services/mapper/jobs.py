@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import logging
 import shutil
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 from onepose.core.bundle import bundle_to_bytes
 from onepose.features.extractors import FeatureConfig
@@ -15,7 +17,8 @@ from onepose.readers import read_scan
 
 from ..common import catalog
 from ..common.config import ServiceConfig
-from ..common.storage import store_from_url
+from ..common.messages import redact
+from ..common.storage import KeyNotFound, store_from_url
 
 log = logging.getLogger("onepose.mapper.jobs")
 
@@ -28,21 +31,31 @@ def map_object(
     scan_version: int,
     feature: str,
     pair_matcher: str = "",
+    job_id: str = "",  # empty for jobs queued before the record named its job
 ) -> dict:
     """Build `version` of an object from the scan stored with `scan_version`, then publish it.
 
     Safe to run again after a crash: the bundle key is overwritten atomically and the manifest is
-    only updated once the bundle is complete.
+    only updated once the bundle is complete. A job whose object was deleted, or whose version now belongs
+    to another job (the id deleted and uploaded again), ends at once without a retry, touching nothing but
+    the bundle it wrote itself.
     """
     # the S3 endpoint of the process running the job (the mapper, or a worker elsewhere), not the submitter's
     store = store_from_url(store_url, ServiceConfig().s3_endpoint)
-    record = catalog.read_record(store, object_id)
-    record.status = catalog.ObjectStatus.MAPPING
-    catalog.write_record(store, record)
+
+    def mapping(record: catalog.ObjectRecord) -> None:
+        check_owner(record, version, job_id)
+        record.status = catalog.ObjectStatus.MAPPING
+
+    try:
+        catalog.update_record(store, object_id, mapping)
+    except (KeyNotFound, Superseded) as e:
+        return abandon(progress, object_id, version, str(e))
     progress("download", 0.0, f"fetching scan v{scan_version}")
-    scan_dir = catalog.download_scan(store, object_id, scan_version)
+    scan_dir = Path(tempfile.mkdtemp(prefix=f"scan-{object_id}-"))
     t0 = time.perf_counter()
     try:
+        catalog.download_scan(store, object_id, scan_version, into=scan_dir)
         seq = read_scan(scan_dir)
         config = MappingConfig(
             features=FeatureConfig(feature),
@@ -51,17 +64,47 @@ def map_object(
         bundle = build_bundle(seq, config, lambda stage, f: progress(stage, 0.05 + 0.9 * f, stage))
         stats = {**bundle.mapping_stats, "frames": len(seq), "mapping_seconds": time.perf_counter() - t0}
         progress("publishing", 0.97, f"{stats['points']} points")
-        catalog.publish(store, object_id, version, bundle_to_bytes(bundle), stats)
+        check_owner(catalog.read_record(store, object_id), version, job_id)
+        try:
+            catalog.publish(store, object_id, version, bundle_to_bytes(bundle), stats)
+        except KeyNotFound:  # deleted after the check: the bundle just written is nobody's
+            store.delete_prefix(catalog.bundle_key(object_id, version))
+            raise
     except Exception as e:
-        record = catalog.read_record(store, object_id)
-        record.status, record.error = (
-            (catalog.ObjectStatus.READY if record.version else catalog.ObjectStatus.FAILED),
-            f"mapping v{version} failed: {e}",
-        )
-        catalog.write_record(store, record)
+        if isinstance(e, Superseded) or not store.exists(catalog.manifest_key(object_id)):
+            return abandon(progress, object_id, version, str(e))
+        # the scan's own file names, not where this process downloaded it
+        error = f"mapping v{version} failed: {redact(str(e).replace(str(scan_dir), 'scan'))}"
+
+        def failed(record: catalog.ObjectRecord) -> None:
+            check_owner(record, version, job_id)
+            record.status = catalog.ObjectStatus.READY if record.version else catalog.ObjectStatus.FAILED
+            record.error = error
+
+        try:
+            catalog.update_record(store, object_id, failed)
+        except (KeyNotFound, Superseded) as gone:
+            return abandon(progress, object_id, version, str(gone))
         raise
     finally:
         shutil.rmtree(scan_dir, ignore_errors=True)
     log.info("published", extra={"fields": {"object_id": object_id, "version": version, **stats}})
     progress("done", 1.0, f"published v{version}")
     return {"object_id": object_id, "version": version, "points": stats["points"]}
+
+
+class Superseded(Exception):
+    """The object's pending version belongs to another job now."""
+
+
+def check_owner(record: catalog.ObjectRecord, version: int, job_id: str) -> None:
+    """Superseded when another job claimed `version` of this object (it was deleted and uploaded again)."""
+    if job_id and record.pending_version == version and record.job_id != job_id:
+        raise Superseded(f"version {version} of {record.object_id!r} belongs to job {record.job_id} now")
+
+
+def abandon(progress: Callable[[str, float, str], None], object_id: str, version: int, why: str) -> dict:
+    """End a job whose object is gone or taken over: nothing to publish, nothing to retry."""
+    log.info("mapping abandoned", extra={"fields": {"object_id": object_id, "version": version, "why": why}})
+    progress("abandoned", 1.0, f"object {object_id!r} was deleted or re-uploaded while mapping v{version}")
+    return {"object_id": object_id, "version": version, "abandoned": True}

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import re
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -22,22 +24,28 @@ from ..common.api import (
     frame_box,
     frame_image,
     frame_intrinsics,
+    frame_label,
     pb,
     pb_grpc,
     pose_to_matrix,
 )
 from ..common.config import ServiceConfig
-from ..common.errors import AlreadyExists, LimitExceeded, grpc_errors
-from ..common.jobs import JobQueue, JobState
+from ..common.errors import AlreadyExists, ConcurrentChange, CorruptRecord, LimitExceeded, grpc_errors
+from ..common.jobs import JobNotFound, JobQueue, JobState
+from ..common.messages import echo, redact
 from ..common.server import QUEUE_DEPTH
 from ..common.states import JOB_STATE, OBJECT_STATUS
-from ..common.storage import KeyNotFound, ObjectStore
+from ..common.storage import KeyNotFound, ObjectStore, StoreError
 
 log = logging.getLogger("onepose.mapper")
 
 MAP_JOB = "services.mapper.jobs:map_object"
 JOB_ID = re.compile(r"map-(?P<object_id>.+)-v(?P<version>\d+)-[0-9a-f]{8}")
+# what WatchJob accepts: the ids _submit makes, and any other queue-safe id of sane length
+JOB_ID_CHARS = re.compile(r"[A-Za-z0-9_-]{1,128}")
 MIN_SCAN_FRAMES = 3
+CANCEL_GRACE_S = 0.5  # wait for a cancel notice after an upload without a scan-end message
+MAX_NAME_CHARS = 256
 
 
 def object_info(record: catalog.ObjectRecord) -> pb.ObjectInfo:
@@ -48,7 +56,7 @@ def object_info(record: catalog.ObjectRecord) -> pb.ObjectInfo:
         status=OBJECT_STATUS[record.status],
         name=record.name,
         feature=record.feature,
-        error=record.error,
+        error=redact(record.error),
         pending_version=record.pending_version,
         box=pb.Box3D(min=record.box_min, max=record.box_max),
         stats=pb.ObjectStats(
@@ -60,6 +68,19 @@ def object_info(record: catalog.ObjectRecord) -> pb.ObjectInfo:
             bundle_bytes=s.get("bundle_bytes", 0),
         ),
     )
+
+
+def new_job_id(object_id: str, version: int) -> str:
+    return f"map-{object_id}-v{version}-{uuid.uuid4().hex[:8]}"  # parsed back by JOB_ID
+
+
+def check_claim(record: catalog.ObjectRecord, claim: catalog.ObjectRecord) -> None:
+    """ConcurrentChange unless `record` still holds the upload `claim` (its version and job id)."""
+    if (record.pending_version, record.job_id) != (claim.pending_version, claim.job_id):
+        raise ConcurrentChange(
+            f"object {claim.object_id!r} was taken by another upload (version {record.pending_version}) "
+            f"while version {claim.pending_version} was sent; nothing stored"
+        )
 
 
 def image_extension(data: bytes) -> str:
@@ -84,10 +105,14 @@ class MapperService(pb_grpc.MapperServicer):
         if request.WhichOneof("item") != "header":
             raise DataError("the first UploadScan message must be a header")
         header = request.header
-        catalog.validate_object_id(header.object_id)
+        catalog.validate_object_id(header.object_id, "header.object_id")
+        if len(header.name) > MAX_NAME_CHARS:
+            raise DataError(f"header.name {echo(header.name)} is longer than {MAX_NAME_CHARS} characters")
         feature = header.feature or "xfeat"
         if feature not in EXTRACTORS:
-            raise DataError(f"unknown feature {feature!r}; choose one of {sorted(EXTRACTORS)}")
+            raise DataError(
+                f"header.feature: unknown feature {echo(feature)}; choose one of {sorted(EXTRACTORS)}"
+            )
         if not header.HasField("box"):
             raise DataError("scan header: 3D box is missing")
         return header, feature
@@ -98,13 +123,30 @@ class MapperService(pb_grpc.MapperServicer):
         """Validate and store every frame, then scan.json; returns the frame count."""
         prefix = catalog.scan_prefix(object_id, version)
         names, Ks, poses, boxes = [], [], [], []
+        first_with_id: dict[str, int] = {}  # frame_id -> index of the frame that sent it
         total = 0
+        ended = False
         for request in requests:
             n = len(names)
+            if ended:
+                raise DataError(f"message {n + 3}: nothing may follow the scan end")
+            if request.WhichOneof("item") == "end":
+                if request.end.frame_count != n:
+                    raise DataError(
+                        f"scan end: frame_count is {request.end.frame_count}, but {n} frames came"
+                    )
+                ended = True
+                continue
             if request.WhichOneof("item") != "frame":
-                raise DataError(f"message {n + 1}: expected a frame after the header")
+                raise DataError(f"message {n + 2}: expected a frame or the scan end after the header")
             frame = request.frame
-            where = f"frame {n} ({frame.frame_id or 'no id'})"
+            where = f"frame {n} ({frame_label(frame)})"
+            if frame.frame_id:
+                if frame.frame_id in first_with_id:
+                    raise DataError(
+                        f"{where}: duplicate frame_id, frame {first_with_id[frame.frame_id]} has the same one"
+                    )
+                first_with_id[frame.frame_id] = n
             if n + 1 > self.config.max_scan_frames:
                 raise LimitExceeded(f"scan exceeds the limit of {self.config.max_scan_frames} frames")
             total += len(frame.image)
@@ -122,6 +164,10 @@ class MapperService(pb_grpc.MapperServicer):
             Ks.append(K)
             poses.append(T)
             boxes.append(np.full(4, np.nan) if box is None else box)
+        if header.expect_end and not ended:
+            raise DataError(
+                f"the upload stopped after {len(names)} frames without its scan end; nothing stored"
+            )
         if len(names) < MIN_SCAN_FRAMES:
             raise DataError(f"scan has {len(names)} frames; at least {MIN_SCAN_FRAMES} are needed")
         box3d = box3d_from_proto(header.box, "scan header")
@@ -132,14 +178,8 @@ class MapperService(pb_grpc.MapperServicer):
         return len(names)
 
     def _submit(self, record: catalog.ObjectRecord, version: int, scan_version: int) -> str:
-        job_id = f"map-{record.object_id}-v{version}-{uuid.uuid4().hex[:8]}"  # parsed back by JOB_ID
-        record.pending_version, record.status, record.error, record.job_id = (
-            version,
-            catalog.ObjectStatus.QUEUED,
-            "",
-            job_id,
-        )
-        catalog.write_record(self.store, record)
+        """Queue `record.job_id`, the mapping job of `version`, which the stored record already names."""
+        job_id = record.job_id
         self.queue.submit(
             MAP_JOB,
             {
@@ -149,6 +189,7 @@ class MapperService(pb_grpc.MapperServicer):
                 "scan_version": scan_version,
                 "feature": record.feature,
                 "pair_matcher": self.config.mapping_pair_matcher,
+                "job_id": job_id,  # the job checks that the record still names it before it publishes
             },
             job_id=job_id,
             retries=self.config.job_retries,
@@ -160,56 +201,194 @@ class MapperService(pb_grpc.MapperServicer):
         )
         return job_id
 
+    def resume_lost_jobs(self) -> None:
+        """At start-up: a queued or running mapping the queue no longer knows (the embedded queue dies with
+        its process) is queued again under its job id if its scan is complete in the store, else failed with
+        a reason, so that no object stays QUEUED or MAPPING for ever."""
+        token = ""
+        while True:
+            try:
+                records, _, token = catalog.list_records(self.store, 500, token)
+                for record in records:
+                    if record.status in (catalog.ObjectStatus.QUEUED, catalog.ObjectStatus.MAPPING):
+                        self._resume(record)
+            except (
+                StoreError
+            ) as e:  # the mapper starts anyway (health says NOT_SERVING) and serves what it can
+                log.warning("cannot resume lost mapping jobs: %s", e)
+                return
+            if not token:
+                return
+
+    def _resume(self, record: catalog.ObjectRecord) -> None:
+        try:
+            self.queue.status(record.job_id)
+            return  # still queued, running or finished in the queue: its job writes the outcome
+        except JobNotFound:
+            pass
+        # an upload's scan lies in its own version, a remap's in the newest earlier version holding one
+        scans = [
+            v
+            for v in range(record.pending_version, 0, -1)
+            if self.store.exists(catalog.scan_prefix(record.object_id, v) + "scan.json")
+        ]
+        if scans:
+            log.info("resuming lost mapping", extra={"fields": {"object_id": record.object_id}})
+            self._submit(record, record.pending_version, scans[0])
+            return
+
+        def failed(current: catalog.ObjectRecord) -> None:
+            if current.job_id == record.job_id:
+                current.status = (
+                    catalog.ObjectStatus.READY if current.version else catalog.ObjectStatus.FAILED
+                )
+                current.error = (
+                    f"mapping v{record.pending_version} was lost (mapper restarted) and its scan is gone"
+                )
+
+        catalog.update_record(self.store, record.object_id, failed)
+
     @grpc_errors
     def UploadScan(self, request_iterator, context):
         header, feature = self._header(next(request_iterator, pb.UploadScanRequest()))
         object_id = header.object_id
+        previous: catalog.ObjectRecord | None = None
         try:
-            record = catalog.read_record(self.store, object_id)
+            record, tag = catalog.read_record_tagged(self.store, object_id)
             if not header.replace:
                 raise AlreadyExists(f"object {object_id!r} exists; set replace to upload a new version")
+            previous = dataclasses.replace(record)
             record.feature = feature
         except KeyNotFound:
             record = catalog.ObjectRecord(object_id=object_id, name=header.name or object_id, feature=feature)
+            tag = None
         box = box3d_from_proto(header.box, "scan header")
         record.box_min, record.box_max = box.min.tolist(), box.max.tolist()
         version = record.next_version()
+        # Claim the version before storing a frame: a concurrent upload of the same id (another thread or
+        # mapper replica) loses here (ALREADY_EXISTS, ABORTED) or, if it claimed a newer version meanwhile,
+        # this one loses at its commit (ABORTED); none writes into another's scan. The job id marks the claim.
+        record.pending_version, record.status, record.error, record.job_id = (
+            version,
+            catalog.ObjectStatus.UPLOADING,
+            "",
+            new_job_id(object_id, version),
+        )
+        catalog.write_record(self.store, record, create=tag is None, if_match=tag)
+        claim = dataclasses.replace(record)
+        call_ended = threading.Event()
+        context.add_callback(call_ended.set)
         try:
             frames = self._store_frames(request_iterator, object_id, version, header)
+            log.info(
+                "stored scan",
+                extra={"fields": {"object_id": object_id, "version": version, "frames": frames}},
+            )
+            # A client's cancel or expired deadline can also end the request stream as if the scan were
+            # complete: only a call still open at the commit point publishes the upload (checked last, so that
+            # the cancellation, which gRPC reports separately from the stream's end, has had every chance to
+            # arrive).
+            # Without the scan-end message (older clients) a cancel right after the last frame can look like
+            # the stream's end: give its notice a moment to arrive.
+            grace_s = 0.0 if header.expect_end else CANCEL_GRACE_S
+            if call_ended.wait(grace_s) or not context.is_active() or context.time_remaining() <= 0:
+                self.store.delete_prefix(catalog.scan_prefix(object_id, version))
+                log.info("upload cancelled", extra={"fields": {"object_id": object_id, "version": version}})
+                context.abort(
+                    grpc.StatusCode.CANCELLED, f"upload of {object_id!r} was cancelled; nothing stored"
+                )
+            record = self._commit_claim(claim)
+            job_id = self._submit(record, version, version)
         except BaseException:
-            # a rejected or cancelled upload leaves nothing behind; earlier versions are untouched
+            # a rejected, cancelled or superseded upload leaves nothing behind; earlier versions are untouched
             self.store.delete_prefix(catalog.scan_prefix(object_id, version))
+            self._release_claim(claim, previous)
             raise
-        log.info(
-            "stored scan", extra={"fields": {"object_id": object_id, "version": version, "frames": frames}}
-        )
-        job_id = self._submit(record, version, version)
         return pb.UploadScanResponse(object=object_info(record), job_id=job_id)
+
+    def _commit_claim(self, claim: catalog.ObjectRecord) -> catalog.ObjectRecord:
+        """Mark the claimed version QUEUED, if the record still holds the claim. Other changes made during the
+        upload (an earlier version's job publishing or failing) are kept; ABORTED if another upload or a
+        delete took the object meanwhile."""
+
+        def queued(record: catalog.ObjectRecord) -> None:
+            check_claim(record, claim)
+            record.feature, record.box_min, record.box_max = claim.feature, claim.box_min, claim.box_max
+            record.status, record.error = catalog.ObjectStatus.QUEUED, ""
+
+        try:
+            return catalog.update_record(self.store, claim.object_id, queued)
+        except KeyNotFound:
+            raise ConcurrentChange(
+                f"object {claim.object_id!r} was deleted during the upload; nothing stored"
+            ) from None
+
+    def _release_claim(self, claim: catalog.ObjectRecord, previous: catalog.ObjectRecord | None) -> None:
+        """Undo an upload's claim if the record still holds it: put back the claim fields of `previous`, or
+        delete the record the upload created (`previous` None). A request that changed it since stands."""
+        manifest = catalog.manifest_key(claim.object_id)
+        try:
+            if previous is None:
+                # check, then delete (not every S3 backend has conditional deletes): an upload claiming the id
+                # in between loses nothing, its own commit then fails with ABORTED
+                check_claim(catalog.read_record(self.store, claim.object_id), claim)
+                self.store.delete_prefix(manifest)
+                return
+
+            def released(record: catalog.ObjectRecord) -> None:
+                check_claim(record, claim)
+                record.pending_version, record.status = previous.pending_version, previous.status
+                record.error, record.job_id = previous.error, previous.job_id
+
+            catalog.update_record(self.store, claim.object_id, released)
+        except ConcurrentChange:
+            pass
+        except (StoreError, CorruptRecord) as e:  # KeyNotFound included; the original error matters more
+            log.warning("could not release the upload claim of %r: %s", claim.object_id, e)
 
     @grpc_errors
     def RemapObject(self, request, context):
-        record = catalog.read_record(self.store, catalog.validate_object_id(request.object_id))
+        if request.feature and request.feature not in EXTRACTORS:
+            raise DataError(
+                f"feature: unknown feature {echo(request.feature)}; choose one of {sorted(EXTRACTORS)}"
+            )
+        record, tag = catalog.read_record_tagged(self.store, catalog.validate_object_id(request.object_id))
         scan_version = max([record.version, *record.versions])
         if scan_version == 0:
             raise DataError(f"object {record.object_id!r} has no mapped version to remap from yet")
         if request.feature:
-            if request.feature not in EXTRACTORS:
-                raise DataError(f"unknown feature {request.feature!r}; choose one of {sorted(EXTRACTORS)}")
             record.feature = request.feature
-        job_id = self._submit(record, record.next_version(), scan_version)
+        version = record.next_version()
+        record.pending_version, record.status, record.error, record.job_id = (
+            version,
+            catalog.ObjectStatus.QUEUED,
+            "",
+            new_job_id(record.object_id, version),
+        )
+        catalog.write_record(self.store, record, if_match=tag)  # ABORTED if changed since read
+        job_id = self._submit(record, version, scan_version)
         return pb.UploadScanResponse(object=object_info(record), job_id=job_id)
 
     @grpc_errors
     def WatchJob(self, request, context):
+        if not request.job_id:
+            raise DataError("job_id is empty")
+        if not JOB_ID_CHARS.fullmatch(request.job_id):
+            raise DataError(f"job_id {echo(request.job_id)} is not valid: use 1-128 characters [A-Za-z0-9_-]")
         last = None
         while context.is_active():
-            status = self.queue.status(request.job_id)
+            try:
+                status = self.queue.status(request.job_id)
+            except JobNotFound:
+                raise JobNotFound(
+                    f"no job {request.job_id!r} (never submitted, or forgotten since)"
+                ) from None
             progress = pb.JobProgress(
                 job_id=status.job_id,
                 state=JOB_STATE[status.state],
                 stage=status.stage,
                 fraction=status.fraction,
-                message=status.error or status.message,
+                message=redact(status.error or status.message),
                 attempt=status.attempt,
             )
             if progress != last:
@@ -231,14 +410,17 @@ class MapperService(pb_grpc.MapperServicer):
         if size > 500:
             raise DataError("page_size must be at most 500")
         if request.page_token:
-            catalog.validate_object_id(request.page_token)
-        records, token = catalog.list_records(self.store, size, request.page_token)
-        return pb.ListObjectsResponse(objects=[object_info(r) for r in records], next_page_token=token)
+            catalog.validate_object_id(request.page_token, "page_token")
+        records, corrupt, token = catalog.list_records(self.store, size, request.page_token)
+        return pb.ListObjectsResponse(
+            objects=[object_info(r) for r in records], next_page_token=token, corrupt_object_ids=corrupt
+        )
 
     @grpc_errors
     def DeleteObject(self, request, context):
         object_id = catalog.validate_object_id(request.object_id)
-        catalog.read_record(self.store, object_id)  # NOT_FOUND for unknown objects
+        if not self.store.exists(catalog.manifest_key(object_id)):  # a corrupt record can be deleted too
+            raise KeyNotFound(f"object {object_id!r} not found")
         catalog.delete_object(self.store, object_id)
         return pb.DeleteObjectResponse()
 
