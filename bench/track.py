@@ -1,10 +1,13 @@
-"""Tracking benchmark (`onepose eval --track` on many sequences): synthetic hand-held videos and LM-O scene 2.
+"""Tracking benchmark (`onepose eval --track` on many sequences): synthetic videos and LM-O scene 2.
 
-    python bench/track.py --out bench/results/track [--synthetic box cylinder composite] [--lmo [5 8 ...]]
+    python bench/track.py --out bench/results/track [--synthetic box cylinder composite]
+        [--still held:box held:composite turntable:cylinder] [--lmo [5 8 ...]]
         [--frames 200] [--lmo-bundles bench/results/lmo] [--method gats] [--no-baseline]
 
-Synthetic: each object gets a rendered scan (mapping) and a separate ordered video (hand-held motion,
-motion blur, an occluder, a cut), rendered under outputs/bench-track/. LM-O: map frames 0:200:4, query
+Synthetic: each object gets a rendered scan (mapping) and a separate ordered video, rendered under
+outputs/bench-track/: `--synthetic` a hand-held camera orbiting the object (motion blur, an occluder, a
+cut), `--still` a still camera and background with the object moving (held: turned and carried by a hand
+that covers part of it; turntable: turning in place). LM-O: map frames 0:200:4, query
 2:200:4 (NOT a video: ~27 deg between consecutive frames), reusing OUT_LMO/obj_XX/bundles/xfeat.safetensors
 from bench/lmo.py when present (mapped and saved there otherwise). No GT box is used anywhere.
 A finished sequence is not rerun unless --force. Summary: OUT/summary.md and OUT/summary.json.
@@ -25,24 +28,25 @@ from onepose.evaluation.viz import markdown_table
 from onepose.features.matching import PairMatcherConfig
 from onepose.mapping.build import MappingConfig
 from onepose.readers import list_bop_objects, read_scan
-from onepose.synthetic.video import VideoConfig, read_video_events, render_video_case
+from onepose.synthetic.video import VideoConfig, read_video_events, render_video_case, still_camera_config
 
 BUDGET_MS = 1000 / 30
 
 
 def run_synthetic(
-    kind: str, seed: int, frames: int, out: Path, data: Path, config: TrackEvalConfig, force: bool
+    kind: str, seed: int, video: VideoConfig, out: Path, data: Path, config: TrackEvalConfig, force: bool
 ) -> None:
     if (out / "results.json").is_file() and not force:
         return
     scan_dir, video_dir = data / "scan", data / "video"
     if not (video_dir / "video.json").is_file() or force:
-        render_video_case(data, kind, seed, VideoConfig(frames=frames))
+        render_video_case(data, kind, seed, video)
     events = read_video_events(video_dir)
     breaks = set() if events["cut"] is None else {events["cut"]}
     dataset = {
         "format": "scan",
         "kind": kind,
+        "motion": video.motion,
         "seed": seed,
         "video": {k: events[k] for k in ("cut", "occlusion", "config")},
     }
@@ -69,7 +73,7 @@ def summarize(out: Path) -> tuple[str, dict]:
     """(markdown body, summary.json data) over every finished sequence under out."""
     summary: dict = {"machine": machine_info(), "sequences": {}, "mean": {}}
     sections, tracked = [], []
-    for group in ("synthetic", "lmo"):
+    for group in ("synthetic", "still", "lmo"):
         rows = []
         for path in sorted((out / group).glob("*/results.json")):
             res = TrackResults.load(path)
@@ -112,6 +116,12 @@ def main() -> None:
     parser.add_argument(
         "--synthetic", nargs="*", default=None, help="object kinds (default: box cylinder composite)"
     )
+    parser.add_argument(
+        "--still",
+        nargs="*",
+        default=None,
+        help="still-camera videos as MOTION:KIND (default: held:box held:composite turntable:cylinder)",
+    )
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument(
         "--pair-matcher", default="nn", help="synthetic mapping pair matcher (nn | lighterglue | default)"
@@ -133,15 +143,22 @@ def main() -> None:
     )
     args = parser.parse_args()
     t0 = time.perf_counter()
+    mapping = MappingConfig(
+        pair_matcher=None if args.pair_matcher == "default" else PairMatcherConfig(args.pair_matcher)
+    )
+    config = TrackEvalConfig(method=args.method, mapping=mapping, baseline=not args.no_baseline)
     if args.synthetic is not None:
         for seed, kind in enumerate(args.synthetic or ["box", "cylinder", "composite"]):
-            mapping = MappingConfig(
-                pair_matcher=None if args.pair_matcher == "default" else PairMatcherConfig(args.pair_matcher)
-            )
-            config = TrackEvalConfig(method=args.method, mapping=mapping, baseline=not args.no_baseline)
+            video = VideoConfig(frames=args.frames)
             run_synthetic(
-                kind, seed, args.frames, args.out / "synthetic" / kind, args.data / kind, config, args.force
+                kind, seed, video, args.out / "synthetic" / kind, args.data / kind, config, args.force
             )
+    if args.still is not None:
+        for seed, case in enumerate(args.still or ["held:box", "held:composite", "turntable:cylinder"], 10):
+            motion, kind = case.split(":", 1)
+            video = still_camera_config(motion, args.frames)
+            name = f"{motion}-{kind.removeprefix('ycb:')}"
+            run_synthetic(kind, seed, video, args.out / "still" / name, args.data / name, config, args.force)
     if args.lmo is not None:
         for obj in args.lmo or list_bop_objects(args.root, LMO_SCENE):
             run_lmo(

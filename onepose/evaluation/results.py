@@ -91,11 +91,15 @@ class TrackingRun(RunSummary):
     # share of each state's frames within 5 cm, 5 deg (None: the state never occurred)
     by_state_5cm5deg: dict[str, float | None]
     errors_per_frame: dict[str, list[float]]  # t_err_cm, R_err_deg
-    timing_ms: dict[str, dict[str, float | int | None]]  # per state: p50, p95, count
+    # p50, p95, count per kind of frame: "tracked" (flow only), "keyframe" (the estimator checked the track),
+    # "estimated" (a new track), "lost"; files before "keyframe" counted keyframes in their state
+    timing_ms: dict[str, dict[str, float | int | None]]
     detections: int
     detection_success: float | None  # share of detections with IoU >= 0.5 against the GT box
     box_success: float | None
     state_per_frame: list[str]
+    # longest run of consecutive tracked frames more than 10 deg off (None in files written before it)
+    longest_wrong_tracked: int | None = None
 
     # "5cm5deg_by_state" is no identifier; the JSON keeps that key
     def to_json(self) -> dict:

@@ -68,6 +68,16 @@ def jitter(
     return out
 
 
+def longest_wrong_tracked(states: list[str], R_err_deg: np.ndarray, max_deg: float = 10.0) -> int:
+    """Longest run of consecutive tracked frames whose rotation is more than max_deg off: how long the
+    tracker can hold a wrong pose and call it tracked."""
+    longest = run = 0
+    for state, err in zip(states, R_err_deg, strict=True):
+        run = run + 1 if state == TrackState.TRACKED and err > max_deg else 0
+        longest = max(longest, run)
+    return longest
+
+
 def timing(values: list[float]) -> dict[str, float | None]:
     if not values:
         return {"p50": None, "p95": None, "count": 0}
@@ -86,12 +96,15 @@ def summarize_run(poses, query: PosedSequence, points, breaks: set[int]) -> dict
 
 
 def run_tracker(tracker: Tracker, query: PosedSequence) -> tuple[dict, list]:
-    poses, states, ms, detections, box_ious = [], [], {s: [] for s in TrackState}, [], []
+    # frame costs by the work done: flow only ("tracked"), flow + the estimator checking the track
+    # ("keyframe", whatever it decided), a new track ("estimated"), nothing found ("lost")
+    poses, states, detections, box_ious = [], [], [], []
+    ms: dict[str, list[float]] = {"tracked": [], "keyframe": [], "estimated": [], "lost": []}
     for i in tqdm(range(len(query)), desc="track", unit="frame", leave=False):
         result = tracker(query.load_image(i), query.K[i])
         poses.append(result.T_cam_obj)
         states.append(result.state)
-        ms[result.state].append(result.timings_ms.total)
+        ms["keyframe" if result.keyframe else result.state].append(result.timings_ms.total)
         if result.detection is not None:
             detections.append(
                 box_iou(result.detection.box, gt_box(query, i)) if result.detection.success else 0.0
@@ -116,6 +129,7 @@ def run_tracker(tracker: Tracker, query: PosedSequence) -> tuple[dict, list]:
         "detection_success": float(np.mean(np.array(detections) >= 0.5)) if detections else None,
         "box_success": float(np.mean(np.array(box_ious) >= 0.5)) if n else None,
         "state_per_frame": states,
+        "longest_wrong_tracked": longest_wrong_tracked(states, R_err),
     }
     return run, poses
 
@@ -238,10 +252,12 @@ def track_rows(results: TrackResults, label: str | None = None) -> list[dict]:
                 "estimated": states["estimated"],
                 "lost": states.get("lost"),
                 "tracked 5cm5deg": r.by_state_5cm5deg.get("tracked") if tracking else None,
+                "wrong tracked run": r.longest_wrong_tracked if tracking else None,
                 "detect ok": r.detection_success,
                 "detections": r.detections,
                 "ms tracked p50": t.get("tracked", {}).get("p50"),
                 "ms tracked p95": t.get("tracked", {}).get("p95"),
+                "ms keyframe p50": t.get("keyframe", {}).get("p50"),
                 "ms estimated p50": t["estimated"]["p50"],
                 "ms estimated p95": t["estimated"]["p95"],
             }

@@ -47,9 +47,12 @@ def _pyrender() -> ModuleType:
 @dataclass(frozen=True)
 class BackgroundConfig:
     """kind "room": textured floor (the object rests on it, with its shadows) and walls, consistent in 3D.
-    kind "image": a fresh photo or procedural image composited behind the object in every frame."""
+    kind "image": a fresh photo or procedural image composited behind the object in every frame.
+    kind "still": one photo behind every frame, as seen by a camera that does not move; drawn from
+    `still_seed` when given (a scan and a video taken by one camera share it), else from the scene's seed."""
 
     kind: str = "room"
+    still_seed: int | None = None
     room_half_size: tuple[float, float] = (1.5, 2.5)  # metres from the object to each wall
     floor_texels_per_metre: float = 800.0
     photo_prob: float = 0.6
@@ -68,6 +71,9 @@ class LightingConfig:
         1.3,
     )  # irradiance of the floor under the object; 1 shows textures as they are
     shadows: bool = True  # object shadows and contact occlusion on the floor
+    # lights fixed to the camera as placed for the first frame, instead of to the object: with a still
+    # camera, room lights, and a moving object's shading changes as it turns
+    follow_camera: bool = False
     roughness: tuple[float, float] = (0.35, 0.85)  # of the object's material: lower gives sharper highlights
 
 
@@ -381,7 +387,9 @@ def render_sequence(
     and composited (anti-aliased) over the background; its mask is the pixels whose centre it covers.
     """
     pyrender = _pyrender()
-    if background.kind not in ("room", "image"):
+    if lighting.follow_camera and background.kind == "room":
+        raise ValueError("lights that follow the camera would light the room's baked floor wrongly")
+    if background.kind not in ("room", "image", "still"):
         raise ValueError(f"unknown background kind {background.kind!r}")
     out_dir = Path(out_dir)
     poses = np.asarray(poses, float)
@@ -393,18 +401,33 @@ def render_sequence(
 
     ambient, lights = _random_lights(scene_rng, lighting, np.array([0.0, 0.0, obj.floor_z]))
     scene, obj_node, camera = _object_scene(obj, ambient, lights, scene_rng.uniform(*lighting.roughness))
+    light_poses = {node: node.matrix.copy() for node in scene.light_nodes}
     room = (
         _make_room(scene, scene_rng, obj, ambient, lights, background, lighting.shadows)
         if background.kind == "room"
         else None
     )
 
+    still = (
+        make_texture(
+            scene_rng if background.still_seed is None else np.random.default_rng(background.still_seed),
+            height,
+            width,
+            photo_prob=1.0,
+            text=False,
+        ).astype(np.float32)
+        if background.kind == "still"
+        else None
+    )
     names, boxes = [], []
     renderer = pyrender.OffscreenRenderer(width, height)
     try:
         for i, (T, K_i) in enumerate(zip(poses, Ks, strict=True)):
             camera.camera = _pyrender_camera(K_i)
             scene.set_pose(camera, inverse(T) @ _GL_FROM_CV)
+            if lighting.follow_camera:
+                for node, pose in light_poses.items():
+                    scene.set_pose(node, inverse(T) @ poses[0] @ pose)
             color = renderer.render(scene, pyrender.RenderFlags.RGBA)[0].astype(np.float32)
             # single-sample pass: exactly the pixels whose centre the object covers
             mask = (
@@ -417,6 +440,8 @@ def render_sequence(
                 for mesh in [obj_node.mesh, *room.meshes]:
                     mesh.is_visible = not mesh.is_visible
                 room.shade_floor(back, T, K_i)
+            elif still is not None:
+                back = still
             else:
                 back = make_texture(
                     frame_rng, height, width, background.photo_prob, text=frame_rng.random() < 0.3

@@ -1,10 +1,14 @@
-"""Synthetic ordered video sequences for tracking: hand-held motion at 30 fps, motion blur,
-an occluder, a cut.
+"""Synthetic ordered video sequences for tracking at 30 fps: motion blur, an occluder, a cut, a hand.
 
-The frames are rendered by `synthetic.render_sequence` (a consistent room, so the background moves with
-the camera as in a real video) and post-processed here: a line blur along each frame's image motion,
-and a textured occluder that slides over the object. `video.json` next to `scan.json` records the
-events, so an evaluation can tell occluded frames and the cut apart.
+Two kinds of motion. "orbit": a hand-held camera circles the static object, rendered in a consistent room
+(the background moves with the camera as in a real video). "held" and "turntable": a still camera and a
+still background (one photo), and the object moves: held in a hand that turns and carries it, or turning on
+a turntable. Optical flow then sees two motions inside the object's box, the object's and the background's,
+and with `hand` a third: a textured hand that holds the object and moves with it without turning with it.
+
+Frames are rendered by `synthetic.render_sequence` and post-processed here: a line blur along each frame's
+image motion, a textured occluder that slides over the object, the hand. `video.json` next to `scan.json`
+records the events, so an evaluation can tell occluded frames and the cut apart.
 """
 
 from __future__ import annotations
@@ -21,21 +25,38 @@ from onepose.core.sequence import PosedSequence
 from onepose.readers import read_scan
 from onepose.synthetic.cameras import camera_matrix, look_at, orbit_poses
 from onepose.synthetic.meshes import SyntheticObject, make_object
-from onepose.synthetic.render import render_sequence
+from onepose.synthetic.render import BackgroundConfig, LightingConfig, load_mask, render_sequence
 from onepose.synthetic.textures import make_texture
+
+MOTIONS = ("orbit", "held", "turntable")
 
 
 @dataclass(frozen=True)
 class VideoConfig:
     frames: int = 200
     fps: float = 30.0
-    deg_per_frame: float = 2.0  # mean orbiting speed; the hand speeds up and slows down around it
+    motion: str = "orbit"  # one of MOTIONS
+    deg_per_frame: float = 2.0  # mean orbiting (turning) speed; a hand speeds up and slows down around it
     tremor_deg: float = 0.3  # hand tremor of the viewing direction, per frame
     shutter: float = 0.5  # exposure as a share of the frame interval: blur length = shutter * image motion
     occlusion: tuple[float, float] | None = (0.25, 0.33)  # shares of the sequence; fully hidden in the middle
     cut_at: float | None = 0.6  # share of the sequence where the video jumps to another viewpoint
     image_size: tuple[int, int] = (640, 480)
     fov_deg: float = 60.0
+    hand: float = 0.0  # area of the holding hand as a share of the object's box (still camera only)
+    camera_elevation_deg: float = 30.0  # of the still camera
+
+
+def still_camera_config(motion: str, frames: int = 200, **changes) -> VideoConfig:
+    """The still-camera videos of the benchmark: a held object (turned, carried, a hand over a third of its
+    box, no cut) or a turntable (constant turn, nothing else moves)."""
+    if motion == "held":
+        base = {"deg_per_frame": 2.0, "hand": 0.3, "occlusion": None, "cut_at": None}
+    elif motion == "turntable":
+        base = {"deg_per_frame": 1.5, "tremor_deg": 0.0, "occlusion": None, "cut_at": None}
+    else:
+        raise ValueError(f"unknown still-camera motion {motion!r}")
+    return VideoConfig(frames=frames, motion=motion, **{**base, **changes})
 
 
 def _smooth_noise(rng: np.random.Generator, n: int, periods: tuple[float, ...]) -> np.ndarray:
@@ -68,6 +89,70 @@ def handheld_poses(n: int, reach: float, config: VideoConfig, seed: int = 0) -> 
     return np.stack([look_at(eyes[i], target[i], roll[i]) for i in range(n)]), cut
 
 
+def _axis_rotation(deg: np.ndarray | float, axis: int) -> np.ndarray:
+    a = np.radians(deg)
+    c, s = np.cos(a), np.sin(a)
+    i, j = [k for k in range(3) if k != axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def still_camera_poses(
+    n: int, reach: float, config: VideoConfig, seed: int = 0
+) -> tuple[np.ndarray, int | None]:
+    """(n, 4, 4) object-to-camera poses of an object that moves in front of a still camera, and the index of
+    the first frame after the cut.
+
+    The camera looks at the world origin from `camera_elevation_deg`, `reach` away. "turntable": the object
+    turns about its vertical axis at the origin at a constant speed. "held": it turns at a varying speed,
+    tilts by up to 15 deg, wanders by up to 15 % of the reach and trembles, as in a hand."""
+    rng = np.random.default_rng(seed)
+    held = config.motion == "held"
+    speed = config.deg_per_frame * (1 + 0.6 * _smooth_noise(rng, n, (90.0, 37.0)) if held else np.ones(n))
+    yaw = rng.uniform(0, 360) + np.cumsum(speed)
+    cut = None if config.cut_at is None else round(config.cut_at * n)
+    if cut is not None:  # put down and picked up again: another side faces the camera
+        yaw[cut:] += rng.uniform(100, 160)
+    tilt = np.zeros((n, 2))
+    position = np.zeros((n, 3))
+    if held:
+        tilt = np.stack(
+            [15 * _smooth_noise(rng, n, (110.0, 47.0)), 10 * _smooth_noise(rng, n, (80.0, 29.0))], 1
+        )
+        position = 0.15 * reach * np.stack([_smooth_noise(rng, n, (130.0, 53.0)) for _ in range(3)], 1)
+        step = np.tan(np.radians(config.tremor_deg)) * reach
+        tremor = np.zeros((n, 3))
+        for i in range(1, n):
+            tremor[i] = 0.8 * tremor[i - 1] + rng.normal(0, 1, 3) * step / np.sqrt(3)
+        position += tremor
+    el = np.radians(config.camera_elevation_deg)
+    T_cam_world = look_at(reach * np.array([np.cos(el), 0.0, np.sin(el)]), np.zeros(3))
+    poses = np.empty((n, 4, 4))
+    for i in range(n):
+        T_world_obj = np.eye(4)
+        T_world_obj[:3, :3] = (
+            _axis_rotation(tilt[i, 0], 0) @ _axis_rotation(tilt[i, 1], 1) @ _axis_rotation(yaw[i], 2)
+        )
+        T_world_obj[:3, 3] = position[i]
+        poses[i] = T_cam_world @ T_world_obj
+    return poses, cut
+
+
+def hand_mask(box: np.ndarray, share: float, image_size: tuple[int, int]) -> np.ndarray:
+    """(h, w) bool: an ellipse of `share` times the box's area over the lower right of the box and beyond it,
+    where a hand holds the object."""
+    w, h = image_size
+    x0, y0, x1, y1 = box
+    bw, bh = x1 - x0, y1 - y0
+    scale = np.sqrt(share / np.pi)
+    mask = np.zeros((h, w), np.uint8)
+    centre = (round(x0 + 0.8 * bw), round(y0 + 0.85 * bh))
+    axes = (max(1, round(scale * bw)), max(1, round(scale * bh)))
+    cv2.ellipse(mask, centre, axes, 30.0, 0, 360, 255, -1)
+    return mask > 0
+
+
 def motion_blur(image: np.ndarray, motion_px: np.ndarray) -> np.ndarray:
     """Line blur along the image motion (dx, dy) during the exposure."""
     length = float(np.linalg.norm(motion_px))
@@ -91,20 +176,57 @@ def occlusion_cover(i: int, start: int, stop: int) -> float:
     return float(min(1.0, (i - start + 1) / ramp, (stop - i) / ramp))
 
 
+def still_scan_poses(n: int, reach: float, config: VideoConfig) -> np.ndarray:
+    """(n, 4, 4) poses of a scan by the still camera of a still-camera video: the object turned through two
+    full turns in front of it, tilted 12 deg towards and away from the camera."""
+    el = np.radians(config.camera_elevation_deg)
+    T_cam_world = look_at(reach * np.array([np.cos(el), 0.0, np.sin(el)]), np.zeros(3))
+    poses = np.empty((n, 4, 4))
+    for k in range(n):
+        ring, turn = k % 2, k // 2 / ((n + 1) // 2)
+        T_world_obj = np.eye(4)
+        T_world_obj[:3, :3] = _axis_rotation(12 if ring else -12, 1) @ _axis_rotation(
+            360 * turn + 90 * ring, 2
+        )
+        poses[k] = T_cam_world @ T_world_obj
+    return poses
+
+
 def render_video(
-    out_dir: Path | str, obj: SyntheticObject, config: VideoConfig = VideoConfig(), seed: int = 0
+    out_dir: Path | str,
+    obj: SyntheticObject,
+    config: VideoConfig = VideoConfig(),
+    seed: int = 0,
+    background_seed: int | None = None,
 ) -> PosedSequence:
-    """Render an ordered hand-held video of `obj` into a scan folder (+ video.json with its events)."""
+    """Render an ordered video of `obj` into a scan folder (+ video.json with its events).
+    background_seed: the still camera's background photo (shared with its scan), else from `seed`."""
     out_dir = Path(out_dir)
     n = config.frames
     K = camera_matrix(config.image_size, config.fov_deg)
-    poses, cut = handheld_poses(n, max(0.3, 1.9 * obj.diameter), config, seed)
-    seq = render_sequence(out_dir, obj, poses, K, config.image_size, seed=seed)
+    reach = max(0.3, 1.9 * obj.diameter)
+    if config.motion not in MOTIONS:
+        raise ValueError(f"unknown video motion {config.motion!r}; expected one of {MOTIONS}")
+    still = config.motion != "orbit"
+    poses, cut = (still_camera_poses if still else handheld_poses)(n, reach, config, seed)
+    background = BackgroundConfig(kind="still", still_seed=background_seed) if still else BackgroundConfig()
+    lighting = LightingConfig(follow_camera=still)  # room lights: the turning object's shading changes
+    seq = render_sequence(out_dir, obj, poses, K, config.image_size, background, lighting, seed=seed)
     rng = np.random.default_rng(seed + 7919)
     w, h = config.image_size
     occluder = make_texture(rng, h, w, photo_prob=1.0, text=False)
+    # skin-toned, with the texture's corners, so that optical flow finds points on it
+    skin = 0.75 * make_texture(rng, h, w, photo_prob=1.0, text=False) + 0.25 * np.array([224.0, 172.0, 140.0])
     occ = (0, 0) if config.occlusion is None else tuple(round(f * n) for f in config.occlusion)
     centre = np.stack([geometry.project(K, T, np.zeros((1, 3)))[0][0] for T in poses])
+    # the image motion of the object's side that faces the camera: a turning object's centre stands still
+    front = [0.35 * obj.diameter * -T[:3, :3].T @ T[:3, 3] / np.linalg.norm(T[:3, 3]) for T in poses]
+    front_motion = np.zeros((n, 2))
+    for i in range(n):
+        steps = [j for j in (i - 1, i + 1) if 0 <= j < n and (cut is None or (j < cut) == (i < cut))]
+        uv = {j: geometry.project(K, poses[j], front[i][None])[0][0] for j in [i, *steps]}
+        if steps:
+            front_motion[i] = np.mean([(uv[i] - uv[j]) * (1 if j < i else -1) for j in steps], 0)
     blur_px, cover = [], []
     for i in range(n):
         image = cv2.cvtColor(cv2.imread(str(seq.image_paths[i])), cv2.COLOR_BGR2RGB)
@@ -115,7 +237,29 @@ def render_video(
             if neighbours
             else np.zeros(2)
         )
-        image = motion_blur(image, config.shutter * motion)
+        if still and config.hand > 0:  # the hand (and its texture) moves with the object's centre
+            shift = centre[i] - centre[0]
+            moved = cv2.warpAffine(
+                skin, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]), (w, h), borderMode=cv2.BORDER_REFLECT
+            )
+            mask = hand_mask(
+                geometry.box_from_projection(K, poses[i], obj.box.corners()), config.hand, (w, h)
+            )
+            image[mask] = moved[mask].astype(np.uint8)
+        if still:  # only what moves is blurred: the object (by its front's motion) and the hand
+            motion = front_motion[i]
+            moving = load_mask(seq, i).astype(np.uint8)
+            if config.hand > 0:
+                moving |= mask.astype(np.uint8)
+            reach_px = int(np.ceil(np.linalg.norm(config.shutter * motion))) | 1
+            alpha = cv2.GaussianBlur(
+                cv2.dilate(moving * 255, np.ones((reach_px, reach_px), np.uint8)), (0, 0), 1.0
+            )
+            alpha = alpha[..., None].astype(np.float32) / 255
+            blurred = motion_blur(image, config.shutter * motion)
+            image = (alpha * blurred + (1 - alpha) * image).round().astype(np.uint8)
+        else:
+            image = motion_blur(image, config.shutter * motion)
         share = occlusion_cover(i, *occ)
         if share > 0:  # a rectangle 1.4x the object's box slides in from the left
             x0, y0, x1, y1 = geometry.box_from_projection(K, poses[i], obj.box.corners())
@@ -147,19 +291,25 @@ def read_video_events(seq_dir: Path | str) -> dict | None:
 def render_video_case(
     out_root: Path | str, kind: str, seed: int = 0, config: VideoConfig = VideoConfig(), n_scan: int = 60
 ) -> tuple[Path, Path]:
-    """A mapping scan (out_root/scan, two rings as in render_demo) and a video (out_root/video)
-    of one object."""
+    """A mapping scan (out_root/scan) and a video (out_root/video) of one object.
+
+    Orbit videos: the scan circles the object in another room (two rings, as in render_demo). Still-camera
+    videos: the scan is taken by the same still camera in front of the same background, the object turned
+    in front of it (as a user scans an object on a desk): the background stands still in every scan image."""
     out_root = Path(out_root)
     obj = make_object(kind, seed)
     reach = max(0.3, 1.9 * obj.diameter)
-    scan = orbit_poses(n_scan, reach, (20, 50), rings=2, roll_deg=3, look_jitter=0.01, seed=seed)
-    render_sequence(
-        out_root / "scan",
-        obj,
-        scan,
-        camera_matrix(config.image_size, config.fov_deg),
-        config.image_size,
-        seed=2 * seed,
-    )
-    render_video(out_root / "video", obj, config, seed=2 * seed + 1)
+    K = camera_matrix(config.image_size, config.fov_deg)
+    if config.motion == "orbit":
+        scan = orbit_poses(n_scan, reach, (20, 50), rings=2, roll_deg=3, look_jitter=0.01, seed=seed)
+        render_sequence(out_root / "scan", obj, scan, K, config.image_size, seed=2 * seed)
+        render_video(out_root / "video", obj, config, seed=2 * seed + 1)
+    else:
+        background = BackgroundConfig(kind="still", still_seed=seed)
+        scan = still_scan_poses(n_scan, reach, config)
+        lighting = LightingConfig(follow_camera=True)
+        render_sequence(
+            out_root / "scan", obj, scan, K, config.image_size, background, lighting, seed=2 * seed
+        )
+        render_video(out_root / "video", obj, config, seed=2 * seed + 1, background_seed=seed)
     return out_root / "scan", out_root / "video"

@@ -1,15 +1,24 @@
 """Pose tracking of one object in one stream: estimator keyframes, optical flow in between,
-online map, window BA.
+online map, window BA, arbitration by evidence.
 
 Per frame: the previous frame's points (keyframe inliers with their bundle 3D points, plus points of
 the online map) are followed by pyramidal Lucas-Kanade (forward-backward checked) and the pose comes
 from PnP against their 3D points; this costs a few milliseconds instead of the estimator's hundred.
-Every few frames the estimator runs in the tracked pose's box; its inliers, the tracked points and
-points triangulated between the last two keyframes inside the object's 3D box go into a sliding-window
-bundle adjustment (pycolmap; bundle points fixed, so the object frame cannot drift). Sanity checks
-(inliers, reprojection error, pose jump) send the tracker back to the estimator: in the client's box when
-sent, else in the box of the constant-velocity prediction (for a few frames after the last pose), then in
-the box of the bundle-only detector. The same prediction seeds the optical flow.
+Points whose motion since the keyframe is the background's (a similarity fitted to corners outside the
+object's box) while the object moved are dropped: with a still camera and a moving object, points stuck
+on the background would otherwise hold the pose still while the object turns.
+
+Every few frames the estimator runs in the tracked pose's box. When its pose agrees with the tracked one,
+its inliers, the tracked points that still fit and points triangulated between the last two keyframes
+inside the object's 3D box go into a sliding-window bundle adjustment (pycolmap; bundle points fixed, so
+the object frame cannot drift); online points that stop fitting leave. When they disagree, both poses are
+scored on the estimator's 2D-3D matches (each refined on the matches near it, then: inliers, and the cells
+of the crop that hold one) and the better supported one stays; a second estimate that agrees with the
+first rejected one wins outright. A tracked pose that the bundle's matches no longer support (the health
+check) is dropped at once. Sanity checks on every tracked frame (inliers, reprojection error, pose jump)
+and dropped tracks send the tracker back to the estimator: in the client's box when sent, else in the box
+of the constant-velocity prediction (for a few frames after the last pose), then in the box of the
+bundle-only detector. The same prediction seeds the optical flow.
 """
 
 from __future__ import annotations
@@ -45,14 +54,28 @@ class TrackerConfig:
     localize: LocalizeConfig = field(default_factory=LocalizeConfig)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     keyframe_interval: int = 10  # tracked frames between estimator keyframes
+    refresh_below_inliers: int = 30  # ... or fewer when the flow's PnP keeps fewer inliers than this
+    min_keyframe_gap: int = 2  # tracked frames between two estimator runs at least
     min_keyframe_inliers: int = 15  # estimator poses with fewer inliers start or refresh no track
-    max_keyframe_jump_deg: float = 10.0  # an estimate this far from the tracked pose is rejected as keyframe
-    max_keyframe_jump_diameters: float = 0.3  # likewise for translation, in object diameters
+    # an estimate this close to the tracked pose is a keyframe of the track; a farther one is arbitrated
+    keyframe_agree_deg: float = 10.0
+    keyframe_agree_diameters: float = 0.3  # likewise for translation, in object diameters
+    # arbitration and health: poses scored on the estimator's matches (threshold: the estimator's own)
+    support_grid: int = 8  # cells per side of the estimator's crop box
+    switch_margin: float = 1.25  # a disagreeing estimate wins with this much more support (inliers, cells)
+    min_support_inliers: int = 10  # a tracked pose with fewer supporting matches is dropped (health check)
+    retry_after_frames: int = 3  # after an estimate lost (or failed), the next estimate comes this soon
+    confirm_deg_per_frame: float = 3.0  # two estimates this many frames apart agree within this much more
     # optical flow
     lk_window: int = 21
     lk_levels: int = 3
     max_flow_error_px: float = 1.0  # forward-backward disagreement
     max_points: int = 500
+    # background motion: corners outside the box, a similarity by RANSAC; points that follow it leave
+    background_corners: int = 100
+    min_background_points: int = 12
+    background_agree_px: float = 1.5  # a point this close to the background's motion since the keyframe
+    min_object_motion_px: float = 4.0  # ... leaves when the object moved this much against the background
     # tracked pose sanity checks
     pnp_threshold_px: float = 3.0  # full-image pixels
     min_track_inliers: int = 12
@@ -68,6 +91,7 @@ class TrackerConfig:
     max_triangulation_px: float = 2.0
     ba_window: int = 10  # keyframes
     ba_loss_scale_px: float = 2.0  # Cauchy loss: outliers in the window barely pull
+    max_ba_residual_px: float = 4.0  # online points farther from their newest observation leave the track
 
 
 @dataclass
@@ -79,6 +103,7 @@ class TrackResult:
     timings_ms: StageTimings
     detection: Detection | None = None  # when the detector ran on this frame
     num_map_points: int = 0  # online map points triangulated in this track
+    keyframe: bool = False  # the estimator ran to check a running track (whatever it decided)
 
     @property
     def success(self) -> bool:
@@ -113,6 +138,52 @@ class TrackedPoints:
 
     def __len__(self) -> int:
         return len(self.uv)
+
+
+@dataclass(frozen=True)
+class Support:
+    """How well the estimator's 2D-3D matches of one frame support a pose."""
+
+    T_cam_obj: np.ndarray  # the pose refined on the matches near it
+    inliers: int  # matches within the threshold
+    cells: int  # grid cells of the crop box that hold an inlier: how much of the object supports it
+
+
+def pose_support(
+    T_cam_obj: np.ndarray,
+    points2d: np.ndarray,
+    points3d: np.ndarray,
+    K: np.ndarray,
+    box: np.ndarray,
+    threshold_px: float,
+    grid: int,
+) -> Support:
+    """Refine the pose on the matches near it (Levenberg-Marquardt, so it stays in its basin: a wrong pose
+    does not become the right one), then count its inliers and the cells of the box's grid they fall in."""
+    T = T_cam_obj.copy()
+    p2, p3 = np.asarray(points2d, np.float64), np.asarray(points3d, np.float64)
+
+    def errors(T: np.ndarray) -> np.ndarray:
+        uv, depth = geometry.project(K, T, p3)
+        return np.where(depth > 0, np.linalg.norm(uv - p2, axis=1), np.inf)
+
+    for scale in (3.0, 1.5):
+        near = errors(T) < scale * threshold_px
+        if near.sum() >= 6:
+            rvec, tvec = cv2.solvePnPRefineLM(
+                p3[near],
+                p2[near],
+                K,
+                None,
+                cv2.Rodrigues(T[:3, :3])[0],
+                T[:3, 3].reshape(3, 1).copy(),  # (3, 1), or LM does not run
+            )
+            T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    inliers = errors(T) < threshold_px
+    x0, y0, x1, y1 = box
+    cell = (p2[inliers] - [x0, y0]) / np.maximum([(x1 - x0) / grid, (y1 - y0) / grid], 1e-9)
+    cells = np.unique(np.clip(cell.astype(int), 0, grid - 1), axis=0) if inliers.any() else cell
+    return Support(T, int(inliers.sum()), len(cells))
 
 
 def pose_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
@@ -150,6 +221,7 @@ class Tracker:
             None  # T_t @ inv(T_t-1) of the last two consecutive frames of the track
         )
         self.last_box: np.ndarray | None = None
+        self.frame_index = -1
         self._new_track()
 
     def _new_track(self) -> None:
@@ -158,6 +230,10 @@ class Tracker:
         self.keyframes: deque[Keyframe] = deque(maxlen=self.config.ba_window)
         self.online_xyz = np.zeros((0, 3))
         self.frames_since_keyframe = 0
+        self.next_keyframe = self.config.keyframe_interval  # frames_since_keyframe that asks for one
+        self.rejected: tuple[int, np.ndarray] | None = None  # (frame, pose) of the last estimate that lost
+        self.background = np.zeros((0, 2), np.float32)  # corners outside the box, in the last frame
+        self.background_motion: np.ndarray | None = None  # (2, 3) similarity since the keyframe
 
     def predicted_pose(self) -> np.ndarray | None:
         """Constant-velocity prediction for this frame; None without a motion (no two consecutive poses in
@@ -184,8 +260,9 @@ class Tracker:
         """box2d: the client's box of the object, used instead of predicted or detected boxes when given."""
         t0 = time.perf_counter()
         timings = StageTimings()
+        self.frame_index += 1
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
-        state, num_inliers, detection = TrackState.LOST, 0, None
+        state, num_inliers, detection, keyframe, restarted = TrackState.LOST, 0, None, False, False
         last_pose = self.T_cam_obj
         if (
             self.T_cam_obj is not None
@@ -197,18 +274,20 @@ class Tracker:
             if T is not None:
                 self.T_cam_obj, state = T, TrackState.TRACKED
                 self.frames_since_keyframe += 1
-                if self.frames_since_keyframe >= self.config.keyframe_interval:
-                    box = box2d if box2d is not None else object_crop_box(K, T, self.bundle.box)
-                    estimate = self._estimate(image, K, box, timings)
-                    if estimate is not None and self._agrees(estimate.T_cam_obj, T):
-                        num_inliers = self._add_keyframe(gray, K, estimate, timings)
-                        state = TrackState.ESTIMATED
-                    else:  # keep tracking; retry at the next frame
-                        self.frames_since_keyframe = self.config.keyframe_interval - 1
-        reinitialised = state == TrackState.LOST
-        if reinitialised:
+                if (
+                    self.frames_since_keyframe >= self.next_keyframe
+                    or num_inliers < self.config.refresh_below_inliers
+                ) and self.frames_since_keyframe >= self.config.min_keyframe_gap:
+                    keyframe = True
+                    state, num_inliers, restarted = self._keyframe(
+                        image, gray, K, box2d, T, num_inliers, timings
+                    )
+                    if state == TrackState.LOST:  # the health check dropped the track: no stale prediction
+                        self.velocity = None
+        if state == TrackState.LOST:
             state, num_inliers, detection = self._reinitialise(image, gray, K, box2d, timings)
-        self._update_motion(last_pose, state, reinitialised)
+            restarted = True
+        self._update_motion(last_pose, state, restarted)
         self.prev_gray = gray
         box = (
             geometry.box_from_projection(K, self.T_cam_obj, self.corners)
@@ -224,16 +303,15 @@ class Tracker:
             timings,
             detection,
             len(self.online_xyz),
+            keyframe,
         )
 
-    def _update_motion(self, last_pose: np.ndarray | None, state: TrackState, reinitialised: bool) -> None:
+    def _update_motion(self, last_pose: np.ndarray | None, state: TrackState, restarted: bool) -> None:
         if state == TrackState.LOST:  # the motion survives lost frames: the prediction extrapolates over them
             self.frames_without_pose += 1
             return
-        # a velocity only from consecutive frames of one track: a re-initialisation may follow a cut
-        self.velocity = (
-            None if reinitialised or last_pose is None else self.T_cam_obj @ np.linalg.inv(last_pose)
-        )
+        # a velocity only from consecutive frames of one track: a new track may follow a cut or a wrong pose
+        self.velocity = None if restarted or last_pose is None else self.T_cam_obj @ np.linalg.inv(last_pose)
         self.frames_without_pose = 0
 
     # ------------------------------------------------------------------------------------------
@@ -262,6 +340,7 @@ class Tracker:
             & (p1[:, 0] <= w - 1)
             & (p1[:, 1] <= h - 1)
         )
+        self._follow_background(gray)
         timings.flow = (time.perf_counter() - t0) * 1000
         points = self.points.select(good)
         points.uv = p1[good]
@@ -272,8 +351,45 @@ class Tracker:
             return None, result.num_inliers
         keep = np.ones(len(points), bool)
         keep[known[~result.inliers]] = False  # known outliers leave; candidates stay until triangulated
+        keep &= ~self._on_background(points, known[result.inliers])
         self.points = points.select(keep)
         return result.T_cam_obj, result.num_inliers
+
+    def _follow_background(self, gray: np.ndarray) -> None:
+        """Follow the background corners and compose their similarity into the motion since the keyframe;
+        None when the background has no dominant motion (too few corners, or a 3D scene seen moving)."""
+        c = self.config
+        if self.background_motion is None or len(self.background) < c.min_background_points:
+            self.background_motion = None
+            return
+        p1, status, _ = cv2.calcOpticalFlowPyrLK(
+            self.prev_gray, gray, self.background.reshape(-1, 1, 2), None, **self.flow_params
+        )
+        ok = status.ravel() == 1
+        A, inliers = (None, None)
+        if ok.sum() >= c.min_background_points:
+            A, inliers = cv2.estimateAffinePartial2D(
+                self.background[ok], p1.reshape(-1, 2)[ok], method=cv2.RANSAC, ransacReprojThreshold=1.0
+            )
+        if A is None or inliers.sum() < max(c.min_background_points, 0.5 * ok.sum()):
+            self.background_motion = None
+            return
+        self.background = p1.reshape(-1, 2)[ok][inliers.ravel() == 1]
+        self.background_motion = (np.vstack([A, [0, 0, 1]]) @ np.vstack([self.background_motion, [0, 0, 1]]))[
+            :2
+        ]
+
+    def _on_background(self, points: TrackedPoints, object_inliers: np.ndarray) -> np.ndarray:
+        """(N,) bool: points that moved with the background since the keyframe while the object (the median
+        PnP inlier) moved against it. Without such a difference nothing can be told apart."""
+        none = np.zeros(len(points), bool)
+        if self.background_motion is None or not len(object_inliers):
+            return none
+        A = self.background_motion
+        residual = np.linalg.norm(points.uv - (points.origin_uv @ A[:, :2].T + A[:, 2]), axis=1)
+        if np.median(residual[object_inliers]) < self.config.min_object_motion_px:
+            return none
+        return residual < self.config.background_agree_px
 
     def _predicted_uv(self, K: np.ndarray) -> np.ndarray | None:
         """Where the constant-velocity pose puts the tracked points: known points projected, candidate corners
@@ -300,11 +416,13 @@ class Tracker:
         rot, trans = pose_change(result.T_cam_obj, self.T_cam_obj)
         return rot <= c.max_jump_deg and trans <= c.max_jump_diameters * self.diameter
 
-    def _agrees(self, T_estimate: np.ndarray, T_tracked: np.ndarray) -> bool:
-        rot, trans = pose_change(T_estimate, T_tracked)
+    def _agrees(self, T_a: np.ndarray, T_b: np.ndarray, frames_apart: int = 0) -> bool:
+        c = self.config
+        rot, trans = pose_change(T_a, T_b)
+        slack = 1 + frames_apart * c.confirm_deg_per_frame / c.keyframe_agree_deg
         return (
-            rot <= self.config.max_keyframe_jump_deg
-            and trans <= self.config.max_keyframe_jump_diameters * self.diameter
+            rot <= c.keyframe_agree_deg * slack
+            and trans <= c.keyframe_agree_diameters * slack * self.diameter
         )
 
     # ------------------------------------------------------------------------------------------
@@ -313,14 +431,83 @@ class Tracker:
 
     def _estimate(
         self, image: np.ndarray, K: np.ndarray, box: np.ndarray, timings: StageTimings
-    ) -> LocalizationResult | None:
+    ) -> LocalizationResult:
         result = self.localizer(image, K, box)
         timings.add(result.timings_ms)
         timings.estimate = (timings.estimate or 0.0) + result.timings_ms.total
         self.last_box = box
-        if not result.success or result.num_inliers < self.config.min_keyframe_inliers:
-            return None
         return result
+
+    def _strong(self, estimate: LocalizationResult) -> bool:
+        """An estimate that may start or refresh a track."""
+        return estimate.success and estimate.num_inliers >= self.config.min_keyframe_inliers
+
+    def support(self, T_cam_obj: np.ndarray, estimate: LocalizationResult, K: np.ndarray) -> Support:
+        """The support of a pose among the estimate's matches, at the estimator's own inlier threshold."""
+        c = self.config
+        box = estimate.crop_box
+        threshold = c.localize.pnp.threshold_px * (box[2] - box[0]) / c.localize.crop_size
+        if estimate.correspondences is None or not len(estimate.correspondences):
+            return Support(T_cam_obj, 0, 0)
+        points3d = self.bundle.points3d[estimate.correspondences.point_ids]
+        return pose_support(T_cam_obj, estimate.keypoints_image, points3d, K, box, threshold, c.support_grid)
+
+    def arbitrate(self, T_tracked: np.ndarray, estimate: LocalizationResult, K: np.ndarray) -> str:
+        """Which pose the frame's evidence prefers: "agree" (the estimate is a keyframe of the track),
+        "estimate" (a new track from it), "tracker" (keep tracking), "unsupported" (drop the track)."""
+        c = self.config
+        tracked = self.support(T_tracked, estimate, K)
+        if not self._strong(estimate):
+            return "tracker" if tracked.inliers >= c.min_support_inliers else "unsupported"
+        if self._agrees(estimate.T_cam_obj, T_tracked):
+            return "agree"
+        if self._agrees(estimate.T_cam_obj, tracked.T_cam_obj):  # the matches pull the tracked pose onto it
+            far = pose_change(estimate.T_cam_obj, T_tracked)[0] > 2 * c.keyframe_agree_deg
+            return "estimate" if far else "agree"  # the track drifted a little, or was wrong (start again)
+        estimated = self.support(estimate.T_cam_obj, estimate, K)
+        better = (
+            estimated.inliers >= c.switch_margin * tracked.inliers
+            and estimated.cells >= c.switch_margin * tracked.cells
+        )
+        apart = None if self.rejected is None else self.frame_index - self.rejected[0]
+        confirmed = (
+            apart is not None
+            and apart <= 2 * c.keyframe_interval
+            and self._agrees(estimate.T_cam_obj, self.rejected[1], apart)
+        )
+        # agreeing estimates win unless the tracked pose is clearly better supported than they are
+        confirmed &= estimated.inliers * c.switch_margin >= tracked.inliers
+        if better or confirmed or tracked.inliers < c.min_support_inliers:
+            return "estimate"
+        return "tracker"
+
+    def _keyframe(
+        self,
+        image: np.ndarray,
+        gray: np.ndarray,
+        K: np.ndarray,
+        box2d: np.ndarray | None,
+        T_tracked: np.ndarray,
+        tracked_inliers: int,
+        timings: StageTimings,
+    ) -> tuple[TrackState, int, bool]:
+        """Check the running track with the estimator: (state, inliers, whether a new track started)."""
+        box = box2d if box2d is not None else object_crop_box(K, T_tracked, self.bundle.box)
+        estimate = self._estimate(image, K, np.asarray(box, float), timings)
+        decision = self.arbitrate(T_tracked, estimate, K)
+        if decision == "agree":
+            self.rejected = None
+            return TrackState.ESTIMATED, self._add_keyframe(gray, K, estimate, timings), False
+        if decision == "estimate":
+            self._new_track()
+            self.T_cam_obj = estimate.T_cam_obj
+            return TrackState.ESTIMATED, self._add_keyframe(gray, K, estimate, timings), True
+        if decision == "unsupported":
+            return TrackState.LOST, 0, False
+        if self._strong(estimate):
+            self.rejected = (self.frame_index, estimate.T_cam_obj)
+        self.next_keyframe = self.frames_since_keyframe + self.config.retry_after_frames
+        return TrackState.TRACKED, tracked_inliers, False
 
     def _reinitialise(
         self,
@@ -340,12 +527,12 @@ class Tracker:
         else:
             if prediction is not None:
                 estimate = self._estimate(image, K, object_crop_box(K, prediction, self.bundle.box), timings)
-            if estimate is None:
+            if estimate is None or not self._strong(estimate):
                 detection = self.detector(image, K)
                 timings.detect = detection.timings_ms.total
                 if detection.success:
                     estimate = self._estimate(image, K, geometry.square_box(detection.box), timings)
-        if estimate is None:
+        if estimate is None or not self._strong(estimate):
             return TrackState.LOST, 0, detection
         self.T_cam_obj = estimate.T_cam_obj
         return TrackState.ESTIMATED, self._add_keyframe(gray, K, estimate, timings), detection
@@ -360,8 +547,15 @@ class Tracker:
         uv = estimate.keypoints_image[inliers].astype(np.float32)
         ids = estimate.correspondences.point_ids[inliers].astype(np.int64)
         tracked = self.points
-        # tracked points keep their identity unless the estimator re-found the same 3D point
+        # tracked points keep their identity unless the estimator re-found the same 3D point, and stay only
+        # while they fit the estimate
         known = (tracked.point_ids >= 0) & ~np.isin(tracked.point_ids, ids)
+        if known.any():
+            uv_known, depth = geometry.project(K, estimate.T_cam_obj, self.xyz(tracked.point_ids[known]))
+            fits = (depth > 0) & (
+                np.linalg.norm(uv_known - tracked.uv[known], axis=1) < self.config.max_ba_residual_px
+            )
+            known[np.flatnonzero(known)[~fits]] = False
         keyframe = Keyframe(
             estimate.T_cam_obj.copy(),
             K.copy(),
@@ -376,16 +570,46 @@ class Tracker:
         self.T_cam_obj = keyframe.T_cam_obj
         all_uv = np.concatenate([uv, tracked.uv[known], new_uv])
         all_ids = np.concatenate([ids, tracked.point_ids[known], new_ids])
+        fitting = self._fits(K, keyframe.T_cam_obj, all_uv, all_ids)
+        all_uv, all_ids = all_uv[fitting], all_ids[fitting]
         order = np.arange(len(all_uv))[: self.config.max_points]
         candidates = self._corners(gray, K, keyframe.T_cam_obj, all_uv)
+        self.background = self._background_corners(gray, K, keyframe.T_cam_obj)
+        self.background_motion = np.eye(2, 3)
         self.points = TrackedPoints(
             np.concatenate([all_uv[order], candidates]).astype(np.float32),
             np.concatenate([all_ids[order], np.full(len(candidates), -1, np.int64)]),
             np.concatenate([all_uv[order], candidates]).astype(np.float32),
         )
         self.frames_since_keyframe = 0
+        self.next_keyframe = self.config.keyframe_interval
         timings.keyframe = (time.perf_counter() - t0) * 1000
         return len(uv)
+
+    def _fits(self, K: np.ndarray, T: np.ndarray, uv: np.ndarray, point_ids: np.ndarray) -> np.ndarray:
+        """(N,) bool: bundle points, and online points that the adjusted keyframe still explains."""
+        fits = point_ids < len(self.bundle.points3d)
+        online = ~fits
+        if online.any():
+            proj, depth = geometry.project(K, T, self.xyz(point_ids[online]))
+            residual = np.linalg.norm(proj - uv[online], axis=1)
+            fits[online] = (depth > 0) & (residual < self.config.max_ba_residual_px)
+        return fits
+
+    def _background_corners(self, gray: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
+        """Corners outside the object's projected box (grown by a quarter): the background's motion."""
+        c = self.config
+        empty = np.zeros((0, 2), np.float32)
+        if c.background_corners <= 0:
+            return empty
+        h, w = gray.shape
+        x0, y0, x1, y1 = geometry.box_from_projection(K, T, self.corners)
+        grow = 0.25 * max(x1 - x0, y1 - y0)
+        mask = np.full(gray.shape, 255, np.uint8)
+        box = np.array([x0 - grow, y0 - grow, x1 + grow, y1 + grow]).clip(0, [w, h, w, h]).round().astype(int)
+        mask[box[1] : box[3], box[0] : box[2]] = 0
+        corners = cv2.goodFeaturesToTrack(gray, c.background_corners, 0.01, 15, mask=mask)
+        return empty if corners is None else corners.reshape(-1, 2).astype(np.float32)
 
     def _corners(self, gray: np.ndarray, K: np.ndarray, T: np.ndarray, existing: np.ndarray) -> np.ndarray:
         """Corners inside the projected 3D box, away from points already tracked:

@@ -1,7 +1,8 @@
-"""One small rendered object (scan + ordered video) and its bundle, shared by the tracking, detection and
-service tests. Rendering and mapping take minutes on a small CPU, so the case is kept in pytest's cache
-folder (.pytest_cache/onepose-tracking), keyed by the code and settings that make it; mapped with mutual-NN
-pair matching to stay fast.
+"""Small rendered objects (scan + ordered video) and their bundles, shared by the tracking, detection and
+service tests: "orbit" (a hand-held camera circles the object; an occluder, a cut) and "held" (a still
+camera, the object turned and carried by a hand that covers part of it). Rendering and mapping take minutes
+on a small CPU, so each case is kept in pytest's cache folder (.pytest_cache/onepose-tracking), keyed by the
+code and settings that make it; mapped with mutual-NN pair matching to stay fast.
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import shutil
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import onepose
@@ -19,9 +20,12 @@ from onepose.features.extractors import FeatureConfig
 from onepose.features.matching import PairMatcherConfig
 from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_scan
-from onepose.synthetic.video import VideoConfig, read_video_events, render_video_case
+from onepose.synthetic.video import VideoConfig, read_video_events, render_video_case, still_camera_config
 
-VIDEO = VideoConfig(frames=60, occlusion=(0.3, 0.45), cut_at=0.75)
+VIDEOS = {
+    "orbit": (VideoConfig(frames=60, occlusion=(0.3, 0.45), cut_at=0.75), "box", 1),
+    "held": (still_camera_config("held", frames=60), "box", 2),
+}
 MAPPING = MappingConfig(features=FeatureConfig(max_keypoints=1024), pair_matcher=PairMatcherConfig("nn"))
 CACHE = Path(__file__).resolve().parents[2] / ".pytest_cache" / "onepose-tracking"  # gitignored
 SOURCES = ("synthetic", "mapping", "features")  # packages whose code changes the cached case
@@ -35,22 +39,23 @@ class TrackingCase:
     events: dict
 
 
-def case_key() -> str:
-    h = hashlib.sha256(repr((VIDEO, MAPPING)).encode())
+def case_key(motion: str) -> str:
+    h = hashlib.sha256(repr((VIDEOS[motion], MAPPING)).encode())
     for package in SOURCES:
         for path in sorted((Path(onepose.__file__).parent / package).glob("*.py")):
             h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
 
-@lru_cache(maxsize=1)
-def tracking_case() -> TrackingCase:
-    root = CACHE / f"case-{case_key()}"
+@cache
+def tracking_case(motion: str = "orbit") -> TrackingCase:
+    video, kind, seed = VIDEOS[motion]
+    root = CACHE / f"{motion}-{case_key(motion)}"
     bundle_path = root / "xfeat.safetensors"
     if not bundle_path.is_file():
         if not (root / "video" / "video.json").is_file():  # written last by render_video
             shutil.rmtree(root, ignore_errors=True)
-            render_video_case(root, "box", seed=1, config=VIDEO, n_scan=30)
+            render_video_case(root, kind, seed=seed, config=video, n_scan=30)
         save_bundle(
             build_bundle(read_scan(root / "scan"), MAPPING), bundle_path
         )  # written last: marks the case complete
