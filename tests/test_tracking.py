@@ -9,7 +9,7 @@ import pytest
 from onepose.cli import main
 from onepose.core.bundle import save_bundle
 from onepose.evaluation import metrics
-from onepose.evaluation.track import jitter
+from onepose.evaluation.track import jitter, longest_wrong_tracked
 from onepose.readers import read_scan
 from onepose.synthetic.cameras import camera_matrix, orbit_poses
 from onepose.synthetic.meshes import make_object
@@ -41,6 +41,15 @@ def test_pose_change_and_jitter_known_values():
     # a prediction that stands still while the object turns by 3 deg jitters by 3 deg; a break skips the pair
     assert jitter([T, T, None], gt)["deg_p50"] == pytest.approx(3.0, abs=1e-6)
     assert jitter([T, T, None], gt, breaks={1})["pairs"] == 0
+
+
+def test_longest_wrong_tracked_run_counts_only_consecutive_wrong_tracked_frames():
+    states = ["estimated", "tracked", "tracked", "tracked", "estimated", "tracked", "tracked", "lost"]
+    errors = np.array([30.0, 12.0, 40.0, 2.0, 50.0, 11.0, 15.0, np.nan])
+    # frames 1-2 are a run of 2; the wrong estimated frame 4 breaks nothing but counts not; 5-6 are a run of 2
+    assert longest_wrong_tracked(states, errors) == 2
+    assert longest_wrong_tracked(states, errors, max_deg=13.0) == 1
+    assert longest_wrong_tracked(["tracked"] * 3, np.array([11.0, 12.0, 13.0])) == 3
 
 
 def test_tracker_follows_video_and_reinitialises_after_occlusion_and_cut():

@@ -232,7 +232,8 @@ def test_points_that_move_with_the_still_background_leave_the_track(held):
     """Background points inside the box would stay candidates forever (optical flow follows a still
     background perfectly) and be triangulated into the object; the background's motion model removes them
     once the object has moved against it. Turned off, they stay: the test tells the two apart."""
-    kept, tracked = _track_with_background_candidates(held, TrackerConfig(), 8)
-    assert tracked >= 6 and kept <= 4, (kept, tracked)
-    kept_off, _ = _track_with_background_candidates(held, TrackerConfig(min_object_motion_px=1e9), 8)
+    no_keyframe = TrackerConfig(keyframe_interval=100, refresh_below_inliers=0)  # which would drop them too
+    kept, tracked = _track_with_background_candidates(held, no_keyframe, 8)
+    assert tracked == 8 and kept <= 4, (kept, tracked)
+    kept_off, _ = _track_with_background_candidates(held, replace(no_keyframe, min_object_motion_px=1e9), 8)
     assert kept_off >= 30, kept_off

@@ -67,10 +67,10 @@ class TrackerConfig:
     retry_after_frames: int = 3  # after an estimate lost (or failed), the next estimate comes this soon
     confirm_deg_per_frame: float = 3.0  # two estimates this many frames apart agree within this much more
     # optical flow
-    lk_window: int = 21
+    lk_window: int = 15  # 21 costs 1-2 ms more per tracked frame for no accuracy on the synthetic videos
     lk_levels: int = 3
     max_flow_error_px: float = 1.0  # forward-backward disagreement
-    max_points: int = 500
+    max_points: int = 300
     # background motion: corners outside the box, a similarity by RANSAC; points that follow it leave
     background_corners: int = 100
     min_background_points: int = 12
@@ -320,19 +320,29 @@ class Tracker:
 
     def _track(self, gray: np.ndarray, K: np.ndarray, timings: StageTimings) -> tuple[np.ndarray | None, int]:
         t0 = time.perf_counter()
-        p0 = self.points.uv.reshape(-1, 1, 2)
+        n = len(self.points)
+        # one forward flow for the object's points and the background's corners (their guess: where they were)
+        p0 = np.concatenate([self.points.uv, self.background]).reshape(-1, 1, 2)
         guess = self._predicted_uv(K)
         flow = (
             {"nextPts": None}
             if guess is None
-            else {"nextPts": guess.reshape(-1, 1, 2), "flags": cv2.OPTFLOW_USE_INITIAL_FLOW}
+            else {
+                "nextPts": np.concatenate([guess, self.background]).reshape(-1, 1, 2),
+                "flags": cv2.OPTFLOW_USE_INITIAL_FLOW,
+            }
         )
         p1, status, _ = cv2.calcOpticalFlowPyrLK(self.prev_gray, gray, p0, **flow, **self.flow_params)
-        back, status_back, _ = cv2.calcOpticalFlowPyrLK(gray, self.prev_gray, p1, None, **self.flow_params)
-        p1, back = p1.reshape(-1, 2), back.reshape(-1, 2)
+        p1, status = p1.reshape(-1, 2), status.ravel() == 1
+        self._follow_background(p1[n:], status[n:])
+        p1, status = p1[:n], status[:n]
+        back, status_back, _ = cv2.calcOpticalFlowPyrLK(
+            gray, self.prev_gray, p1.reshape(-1, 1, 2), None, **self.flow_params
+        )
+        back = back.reshape(-1, 2)
         h, w = gray.shape
         good = (
-            (status.ravel() == 1)
+            status
             & (status_back.ravel() == 1)
             & (np.linalg.norm(back - self.points.uv, axis=1) < self.config.max_flow_error_px)
             & (p1[:, 0] >= 0)
@@ -340,7 +350,6 @@ class Tracker:
             & (p1[:, 0] <= w - 1)
             & (p1[:, 1] <= h - 1)
         )
-        self._follow_background(gray)
         timings.flow = (time.perf_counter() - t0) * 1000
         points = self.points.select(good)
         points.uv = p1[good]
@@ -355,26 +364,23 @@ class Tracker:
         self.points = points.select(keep)
         return result.T_cam_obj, result.num_inliers
 
-    def _follow_background(self, gray: np.ndarray) -> None:
-        """Follow the background corners and compose their similarity into the motion since the keyframe;
-        None when the background has no dominant motion (too few corners, or a 3D scene seen moving)."""
+    def _follow_background(self, p1: np.ndarray, ok: np.ndarray) -> None:
+        """Compose the similarity of the background corners' flow (to p1, where ok) into the motion since the
+        keyframe; None when the background has no dominant motion (too few corners, or a 3D scene seen
+        moving)."""
         c = self.config
         if self.background_motion is None or len(self.background) < c.min_background_points:
-            self.background_motion = None
+            self.background_motion, self.background = None, self.background[:0]  # until the next keyframe
             return
-        p1, status, _ = cv2.calcOpticalFlowPyrLK(
-            self.prev_gray, gray, self.background.reshape(-1, 1, 2), None, **self.flow_params
-        )
-        ok = status.ravel() == 1
         A, inliers = (None, None)
         if ok.sum() >= c.min_background_points:
             A, inliers = cv2.estimateAffinePartial2D(
-                self.background[ok], p1.reshape(-1, 2)[ok], method=cv2.RANSAC, ransacReprojThreshold=1.0
+                self.background[ok], p1[ok], method=cv2.RANSAC, ransacReprojThreshold=1.0
             )
         if A is None or inliers.sum() < max(c.min_background_points, 0.5 * ok.sum()):
-            self.background_motion = None
+            self.background_motion, self.background = None, self.background[:0]
             return
-        self.background = p1.reshape(-1, 2)[ok][inliers.ravel() == 1]
+        self.background = p1[ok][inliers.ravel() == 1].astype(np.float32)
         self.background_motion = (np.vstack([A, [0, 0, 1]]) @ np.vstack([self.background_motion, [0, 0, 1]]))[
             :2
         ]
