@@ -46,7 +46,7 @@ def run(out_dir: Path, seed: int = 0, matchers: tuple[str, ...] = DEMO_MATCHERS)
         auth_tokens=(token,),
         metrics_port=0,
     )
-    mapper, _ = create_mapper(config, "127.0.0.1:0")
+    mapper, mapper_service = create_mapper(config, "127.0.0.1:0")
     localizer, _ = create_localizer(config, "127.0.0.1:0")
     mapper.start()
     localizer.start()
@@ -86,6 +86,7 @@ def run(out_dir: Path, seed: int = 0, matchers: tuple[str, ...] = DEMO_MATCHERS)
     finally:
         localizer.stop(grace_s=2)
         mapper.stop(grace_s=2)
+        mapper_service.close()
     return summaries
 
 

@@ -120,6 +120,19 @@ class ServiceConfig:
         "mapping pair matcher override (`lighterglue`, `lightglue`, `nn`); empty: the feature's default",
     )
     job_retries: int = _setting("ONEPOSE_JOB_RETRIES", "2", "retries of a failed mapping job", int)
+    reconcile_interval_s: float = _setting(
+        "ONEPOSE_RECONCILE_INTERVAL_S",
+        "60",
+        "seconds between the mapper's checks that every queued or mapping object has a live job (else it is "
+        "queued again or failed with a reason); 0: only at start-up",
+        float,
+    )
+    upload_stale_s: float = _setting(
+        "ONEPOSE_UPLOAD_STALE_S",
+        "600",
+        "seconds after which an upload that never finished (its mapper died mid-upload) is released",
+        float,
+    )
     log_level: str = _setting("ONEPOSE_LOG_LEVEL", "INFO", "log level (JSON logs)")
     # RQ worker timings (see jobs.WorkerTiming): how fast the job of a killed worker goes to another one
     worker_heartbeat_s: int = _setting(

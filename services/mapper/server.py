@@ -12,7 +12,7 @@ from .service import MapperService, add_to_server
 def create_server(config: ServiceConfig, address: str | None = None) -> tuple[GrpcServer, MapperService]:
     store = store_from_url(config.store, config.s3_endpoint)
     service = MapperService(config, store, queue_from_url(config.queue, config.job_modules))
-    service.resume_lost_jobs()
+    service.start_reconciling()
     server = GrpcServer(config, address or config.mapper_addr, ["onepose.v1.Mapper"], service.ready)
     add_to_server(service, server.server)
     return server, service
@@ -20,4 +20,4 @@ def create_server(config: ServiceConfig, address: str | None = None) -> tuple[Gr
 
 def main() -> None:
     service = serve("mapper", create_server)
-    service.queue.close()
+    service.close()

@@ -96,6 +96,7 @@ class MapperService(pb_grpc.MapperServicer):
         self.config = config
         self.store = store
         self.queue = queue
+        self._closed = threading.Event()
 
     def ready(self) -> bool:
         self.store.ping()
@@ -201,31 +202,86 @@ class MapperService(pb_grpc.MapperServicer):
         )
         return job_id
 
-    def resume_lost_jobs(self) -> None:
-        """At start-up: a queued or running mapping the queue no longer knows (the embedded queue dies with
-        its process) is queued again under its job id if its scan is complete in the store, else failed with
-        a reason, so that no object stays QUEUED or MAPPING for ever."""
+    def reconcile(self) -> None:
+        """Give every pending version a way out, at start-up and then every ONEPOSE_RECONCILE_INTERVAL_S:
+        a queued or mapping object whose job the queue no longer knows (the embedded queue dies with its
+        process) is queued again under its job id if its scan is complete, else failed with a reason; one
+        whose job failed or ended without recording it (e.g. its last write met a read-only store) gets the
+        job's outcome; an upload nobody finished within ONEPOSE_UPLOAD_STALE_S is released."""
         token = ""
         while True:
             try:
                 records, _, token = catalog.list_records(self.store, 500, token)
                 for record in records:
                     if record.status in (catalog.ObjectStatus.QUEUED, catalog.ObjectStatus.MAPPING):
-                        self._resume(record)
+                        self._reconcile_job(record)
+                    elif (
+                        record.status == catalog.ObjectStatus.UPLOADING
+                        and time.time() - record.updated > self.config.upload_stale_s
+                    ):
+                        self._release_stale_upload(record)
             except (
                 StoreError
-            ) as e:  # the mapper starts anyway (health says NOT_SERVING) and serves what it can
-                log.warning("cannot resume lost mapping jobs: %s", e)
+            ) as e:  # the mapper starts anyway (health says NOT_SERVING); the next round retries
+                log.warning("cannot reconcile pending versions: %s", e)
                 return
             if not token:
                 return
 
-    def _resume(self, record: catalog.ObjectRecord) -> None:
+    def start_reconciling(self) -> None:
+        """reconcile() now, then every ONEPOSE_RECONCILE_INTERVAL_S on a daemon thread until stopped."""
+        self.reconcile()
+        interval = self.config.reconcile_interval_s
+        if interval > 0:
+
+            def loop() -> None:
+                while not self._closed.wait(interval):
+                    try:
+                        self.reconcile()
+                    except Exception:  # a bug here must not stop the next round
+                        log.exception("reconcile failed")
+
+            threading.Thread(target=loop, name="onepose-reconcile", daemon=True).start()
+
+    def stop_reconciling(self) -> None:
+        self._closed.set()
+
+    def close(self) -> None:
+        """Stop reconciling, drop queued jobs and wait for running ones."""
+        self.stop_reconciling()
+        self.queue.close()
+
+    def _reconcile_job(self, record: catalog.ObjectRecord) -> None:
         try:
-            self.queue.status(record.job_id)
-            return  # still queued, running or finished in the queue: its job writes the outcome
+            status = self.queue.status(record.job_id)
         except JobNotFound:
-            pass
+            self._resume(record)
+            return
+        version = record.pending_version
+        if status.state == JobState.FAILED:
+            self._end_pending(record, f"mapping v{version} failed: {status.error or 'no reason given'}")
+        elif (
+            status.state == JobState.SUCCEEDED
+        ):  # a finished job publishes before it ends: its write was lost
+            self._end_pending(record, f"mapping v{version} ended but its result was not recorded; remap")
+
+    def _end_pending(self, record: catalog.ObjectRecord, error: str) -> None:
+        """A terminal state for the pending version of `record`, if its job still holds it."""
+
+        def ended(current: catalog.ObjectRecord) -> None:
+            pending = (catalog.ObjectStatus.QUEUED, catalog.ObjectStatus.MAPPING)
+            if current.job_id == record.job_id and current.status in pending:
+                current.status = (
+                    catalog.ObjectStatus.READY if current.version else catalog.ObjectStatus.FAILED
+                )
+                current.error = error
+
+        log.warning(
+            "ending a pending version", extra={"fields": {"object_id": record.object_id, "why": error}}
+        )
+        catalog.update_record(self.store, record.object_id, ended)
+
+    def _resume(self, record: catalog.ObjectRecord) -> None:
         # an upload's scan lies in its own version, a remap's in the newest earlier version holding one
         scans = [
             v
@@ -236,17 +292,25 @@ class MapperService(pb_grpc.MapperServicer):
             log.info("resuming lost mapping", extra={"fields": {"object_id": record.object_id}})
             self._submit(record, record.pending_version, scans[0])
             return
+        self._end_pending(
+            record, f"mapping v{record.pending_version} was lost (mapper restarted) and its scan is gone"
+        )
 
-        def failed(current: catalog.ObjectRecord) -> None:
-            if current.job_id == record.job_id:
-                current.status = (
-                    catalog.ObjectStatus.READY if current.version else catalog.ObjectStatus.FAILED
-                )
-                current.error = (
-                    f"mapping v{record.pending_version} was lost (mapper restarted) and its scan is gone"
-                )
+    def _release_stale_upload(self, record: catalog.ObjectRecord) -> None:
+        """An upload whose process died before its commit: its frames go, and so does the claim (a new
+        object's record too, so that the id is free again); a late commit then fails with ABORTED."""
+        version = record.pending_version
+        self.store.delete_prefix(catalog.scan_prefix(record.object_id, version))
+        if record.version == 0 and not record.versions:
+            self._release_claim(record, None)
+            return
 
-        catalog.update_record(self.store, record.object_id, failed)
+        def released(current: catalog.ObjectRecord) -> None:
+            if current.job_id == record.job_id and current.status == catalog.ObjectStatus.UPLOADING:
+                current.status, current.pending_version, current.job_id = catalog.ObjectStatus.READY, 0, ""
+                current.error = f"the upload of v{version} never finished; upload it again"
+
+        catalog.update_record(self.store, record.object_id, released)
 
     @grpc_errors
     def UploadScan(self, request_iterator, context):

@@ -58,6 +58,7 @@ class Services:
 
     def stop(self) -> None:
         self.client.close()
+        self.mapper_service.stop_reconciling()
         self.localizer.stop(grace_s=1)
         self.mapper.stop(grace_s=1)
 
