@@ -36,7 +36,9 @@ def test_committed_results_round_trip(path: Path, cls: type):
     results = cls.load(path)
     out = results.to_json()
     assert cls.from_json(json.loads(json.dumps(out))) == results
-    assert out.pop("version") == RESULTS_VERSION and "version" not in data  # written before the schema
+    assert out.pop("version") == RESULTS_VERSION
+    data = dict(data)
+    assert data.pop("version", RESULTS_VERSION) == RESULTS_VERSION  # files written before the schema lack it
     assert list(out) == list(data)
     for key in out:
         if key not in ("methods", "runs"):

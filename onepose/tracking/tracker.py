@@ -196,11 +196,20 @@ def pose_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
 class Tracker:
     """Tracks one object through the frames of one stream; all state lives in the instance."""
 
-    def __init__(self, bundle: Bundle, method: str = "avg-nn", config: TrackerConfig = TrackerConfig()):
+    def __init__(
+        self,
+        bundle: Bundle,
+        method: str = "avg-nn",
+        config: TrackerConfig = TrackerConfig(),
+        localizer: Localizer | None = None,
+        detector: Detector | None = None,
+    ):
+        """localizer, detector: shared instances for this bundle and method (a service shares them between
+        streams); built from config when not given."""
         self.bundle = bundle
         self.config = config
-        self.localizer = Localizer(bundle, method, config.localize)
-        self.detector = Detector(bundle, method, config.detector, config.localize.crop_size)
+        self.localizer = localizer or Localizer(bundle, method, config.localize)
+        self.detector = detector or Detector(bundle, method, config.detector, config.localize.crop_size)
         self.corners = bundle.box.corners()
         self.diameter = float(np.linalg.norm(bundle.box.max - bundle.box.min))
         self.flow_params = {

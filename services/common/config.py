@@ -98,6 +98,13 @@ class ServiceConfig:
         "gRPC server threads for unary RPCs and health (open streams get threads of their own on top)",
         int,
     )
+    max_engines: int = _setting(
+        "ONEPOSE_MAX_ENGINES",
+        "32",
+        "localizer: shared (object, version, matcher) localizers and detectors kept ready, least recently "
+        "used dropped first",
+        int,
+    )
     max_open_streams: int = _setting(
         "ONEPOSE_MAX_OPEN_STREAMS",
         "64",

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -53,6 +54,56 @@ from ..common.states import LOCALIZE_POSE_STATUS, TRACK_POSE_STATUS, TRACK_STATE
 from ..common.storage import KeyNotFound, ObjectStore
 
 log = logging.getLogger("onepose.localizer")
+
+
+class SharedEngines:
+    """Localizers and detectors shared by every unary call and stream of this replica: one per (object,
+    version, matcher, kind), so the matcher's view of a map (GATs' encoding, K-Means' centres, Avg + NN's
+    means) is derived once instead of per request. Both hold no per-image state, and their per-bundle caches
+    are locked, so threads share them. An engine is rebuilt when the bundle cache has loaded its bundle again
+    (the old one was evicted), dropped when a newer version of its object is used, and the least recently
+    used go beyond `max_entries` (each keeps its bundle alive)."""
+
+    def __init__(self, max_entries: int):
+        self.max_entries = max_entries
+        self._engines: OrderedDict[tuple, Localizer | Detector] = OrderedDict()
+        self._lock = threading.Lock()
+        self._building: dict[tuple, threading.Lock] = {}
+        self.builds = 0
+
+    def get(
+        self, object_id: str, version: int, bundle: Bundle, matcher: str, kind: str
+    ) -> Localizer | Detector:
+        key = (object_id, version, matcher, kind)
+        with self._lock:
+            engine = self._fresh(key, bundle)
+            if engine is not None:
+                return engine
+            building = self._building.setdefault(key, threading.Lock())
+        with building:  # one build per key; other keys go on
+            with self._lock:
+                engine = self._fresh(key, bundle)
+            if engine is None:
+                engine = Detector(bundle, matcher) if kind == "detector" else Localizer(bundle, matcher)
+                with self._lock:
+                    self.builds += 1
+                    for stale in [k for k in self._engines if k[0] == object_id and k[1] != version]:
+                        del self._engines[stale]
+                    self._engines[key] = engine
+                    while len(self._engines) > self.max_entries:
+                        self._engines.popitem(last=False)
+                    self._building.pop(key, None)
+        return engine
+
+    def _fresh(self, key: tuple, bundle: Bundle) -> Localizer | Detector | None:
+        engine = self._engines.get(key)
+        if engine is None or engine.bundle is not bundle:
+            return None
+        self._engines.move_to_end(key)
+        return engine
+
+    def __len__(self) -> int:
+        return len(self._engines)
 
 
 @dataclass
@@ -103,6 +154,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         self.versions = VersionResolver(
             lambda object_id: catalog.published_version(store, object_id), ttl_s=config.version_ttl_s
         )
+        self.engines = SharedEngines(config.max_engines)
         self._streams = 0
         self._streams_lock = threading.Lock()
         load_extractor(FeatureConfig())  # the default model is loaded before the server reports SERVING
@@ -145,21 +197,20 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             )
         return matcher, options.box_source
 
-    def _engine(self, engines: dict, object_id: str, matcher: str, kind: str):
-        """The stream's Localizer / Detector / Tracker of an object,
-        rebuilt when a new version is published."""
+    def _engine(self, trackers: dict, object_id: str, matcher: str, kind: str):
+        """(version, engine) of an object: a shared Localizer / Detector, or the stream's own Tracker (over
+        the shared ones), started over when a new version is published."""
         version, bundle = self.bundle(object_id)
-        key = (object_id, version, matcher, kind)
-        if key not in engines:
-            for stale in [k for k in engines if k[0] == object_id and k[1] != version]:
-                del engines[stale]  # a new version was published: drop the old one (a tracker starts over)
-            if kind == "tracker":
-                engines[key] = Tracker(bundle, matcher)
-            elif kind == "detector":
-                engines[key] = Detector(bundle, matcher)
-            else:
-                engines[key] = Localizer(bundle, matcher)
-        return version, engines[key]
+        if kind != "tracker":
+            return version, self.engines.get(object_id, version, bundle, matcher, kind)
+        key = (object_id, version, matcher)
+        if key not in trackers:
+            for stale in [k for k in trackers if k[0] == object_id and k[1] != version]:
+                del trackers[stale]
+            localizer = self.engines.get(object_id, version, bundle, matcher, "localizer")
+            detector = self.engines.get(object_id, version, bundle, matcher, "detector")
+            trackers[key] = Tracker(bundle, matcher, localizer=localizer, detector=detector)
+        return version, trackers[key]
 
     def _localize(
         self,
@@ -300,7 +351,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         reader = threading.Thread(target=read, daemon=True, name="stream-reader")
         context.add_callback(mailbox.close)
         reader.start()
-        engines: dict = {}  # per stream: one tracker (or localizer) per object, gone with the stream
+        engines: dict = {}  # per stream: one tracker per object, gone with the stream
         while context.is_active():
             skipped, pending, closed = mailbox.take()
             for frame_id in skipped:

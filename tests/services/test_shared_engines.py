@@ -1,0 +1,74 @@
+"""One localizer / detector per (object, version, matcher) for the whole replica: unary calls and streams
+share them, so no request re-derives the matcher's view of a map (issue: Localize built a new Localizer and
+matcher per call, re-clustering or re-encoding the map every time)."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import replace
+
+import pytest
+
+from onepose.core.bundle import bundle_to_bytes
+from services.common.storage import LocalStore
+from services.localizer.service import LocalizerService
+from tests.helpers.bundles import make_bundle
+from tests.helpers.services import base_config, publish_object
+
+
+def publish(store, object_id: str, version: int, seed: int = 0) -> None:
+    bundle = make_bundle(seed)
+    publish_object(store, object_id, bundle_to_bytes(bundle), bundle.box, version)
+
+
+@pytest.fixture
+def localizer(tmp_path) -> LocalizerService:
+    store = LocalStore(tmp_path / "store")
+    publish(store, "mug", 1)
+    publish(store, "cup", 1, seed=1)
+    config = replace(base_config("file://" + str(tmp_path / "store")), version_ttl_s=0.0)
+    return LocalizerService(config, store)
+
+
+def test_unary_calls_and_streams_share_one_engine(localizer):
+    _, first = localizer._engine({}, "mug", "kmeans-nn", "localizer")
+    _, again = localizer._engine({}, "mug", "kmeans-nn", "localizer")  # the next unary call
+    assert again is first and localizer.engines.builds == 1
+    stream_a, stream_b = {}, {}
+    _, tracker_a = localizer._engine(stream_a, "mug", "kmeans-nn", "tracker")
+    _, tracker_b = localizer._engine(stream_b, "mug", "kmeans-nn", "tracker")
+    assert tracker_a is not tracker_b  # a tracker's state is its stream's
+    assert tracker_a.localizer is first and tracker_b.localizer is first
+    assert tracker_a.detector is tracker_b.detector
+    assert localizer.engines.builds == 2  # the localizer and one detector
+    _, other = localizer._engine({}, "mug", "gats", "localizer")
+    assert other is not first  # another matcher, another engine
+
+
+def test_a_new_version_replaces_the_engine(localizer, tmp_path):
+    _, v1 = localizer._engine({}, "mug", "avg-nn", "localizer")
+    publish(localizer.store, "mug", 2, seed=3)
+    version, v2 = localizer._engine({}, "mug", "avg-nn", "localizer")
+    assert version == 2 and v2 is not v1 and v2.bundle is not v1.bundle
+    assert len(localizer.engines) == 1  # v1's engine (and so its bundle) is not kept
+
+
+def test_engines_are_bounded_and_built_once_under_concurrency(localizer):
+    localizer.engines.max_entries = 2
+    engines, errors = [], []
+
+    def call():
+        try:
+            engines.append(localizer._engine({}, "cup", "kmeans-nn", "localizer")[1])
+        except Exception as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=call) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and len({id(e) for e in engines}) == 1 and localizer.engines.builds == 1
+    for matcher in ("avg-nn", "gats", "kmeans-nn"):
+        localizer._engine({}, "mug", matcher, "localizer")
+    assert len(localizer.engines) == 2  # the least recently used went
