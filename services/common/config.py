@@ -98,6 +98,19 @@ class ServiceConfig:
         "gRPC server threads for unary RPCs and health (open streams get threads of their own on top)",
         int,
     )
+    torch_threads: int = _setting(
+        "ONEPOSE_TORCH_THREADS",
+        "0",
+        "torch intra-op threads per process; 0: the CPUs the process may use (affinity, cgroup quota)",
+        int,
+    )
+    mapping_nice: int = _setting(
+        "ONEPOSE_MAPPING_NICE",
+        "10",
+        "how much lower the priority of mapper and worker processes is (nice), so that localization "
+        "sharing their CPUs keeps its latency; 0: unchanged",
+        int,
+    )
     max_engines: int = _setting(
         "ONEPOSE_MAX_ENGINES",
         "32",

@@ -22,6 +22,7 @@ from prometheus_client import Counter, Gauge, Histogram, start_http_server
 from onepose.core.timings import StageTimings
 
 from .config import ServiceConfig
+from .cpus import configure_cpus
 from .errors import StreamEnded, StreamIdle
 
 HEALTH_PREFIX = "/grpc.health.v1.Health/"
@@ -344,6 +345,7 @@ def serve(name: str, create: Callable[[ServiceConfig], tuple[GrpcServer, object]
     returns its service."""
     config = ServiceConfig()
     setup_logging(config.log_level)
+    configure_cpus(config, name)
     start_metrics(config.metrics_port)
     server, service = create(config)
     server.start()

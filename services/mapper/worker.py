@@ -4,17 +4,20 @@
 from __future__ import annotations
 
 from ..common.config import ServiceConfig
+from ..common.cpus import configure_cpus, set_passive_waits
 from ..common.jobs import WorkerTiming, run_worker
 from ..common.server import setup_logging, start_metrics
 
 
 def main() -> None:
+    set_passive_waits()  # before a job imports torch
     config = ServiceConfig()
     if not config.queue.startswith("redis://"):
         raise SystemExit(
             "ONEPOSE_QUEUE must be a redis:// URL for separate workers (inprocess runs jobs in the mapper)"
         )
     setup_logging(config.log_level)
+    configure_cpus(config, "worker")
     start_metrics(config.metrics_port)
     timing = WorkerTiming(
         heartbeat_interval_s=config.worker_heartbeat_s,

@@ -1,0 +1,52 @@
+"""A service process sizes torch from the CPUs it may use, waits passively, and maps below localization."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from services.common.cpus import available_cpus, set_passive_waits
+
+AFFINITY = len(os.sched_getaffinity(0))
+
+
+@pytest.mark.parametrize(
+    ("cpu_max", "expected"),
+    [
+        ("max 100000\n", AFFINITY),
+        ("50000 100000\n", 1),  # half a CPU rounds up to one thread
+        ("150000 100000\n", min(AFFINITY, 2)),
+        ("100000000 100000\n", AFFINITY),  # a quota above the affinity: the affinity counts
+        ("garbage\n", AFFINITY),
+    ],
+)
+def test_available_cpus_follow_the_cgroup_quota_and_affinity(tmp_path, cpu_max, expected):
+    path = tmp_path / "cpu.max"
+    path.write_text(cpu_max)
+    assert available_cpus(path) == expected
+    assert available_cpus(tmp_path / "missing") == AFFINITY
+
+
+def test_passive_waits_unless_the_operator_chose(monkeypatch):
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    set_passive_waits()
+    assert os.environ["OMP_WAIT_POLICY"] == "PASSIVE"
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    set_passive_waits()
+    assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"
+
+
+@pytest.mark.parametrize(("role", "lowered"), [("mapper", 7), ("worker", 7), ("localizer", 0)])
+def test_mapping_processes_run_at_a_lower_priority_with_the_configured_threads(role, lowered):
+    code = (
+        "import os, torch; from services.common.config import ServiceConfig; "
+        "from services.common.cpus import configure_cpus; before = os.nice(0); "
+        f"threads = configure_cpus(ServiceConfig(), {role!r}); "
+        "print(threads, torch.get_num_threads(), os.nice(0) - before)"
+    )
+    env = {**os.environ, "ONEPOSE_TORCH_THREADS": "1", "ONEPOSE_MAPPING_NICE": "7"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["1", "1", str(lowered)], out.stderr
