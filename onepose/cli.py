@@ -37,6 +37,15 @@ def add_data_args(p: argparse.ArgumentParser, query: bool) -> None:
         p.add_argument(
             "--query-frames", type=parse_slice, default=None, help="frame positions START:STOP:STEP"
         )
+        p.add_argument(
+            "--query-roll",
+            default="0",
+            help="turn every query frame about its optical axis by DEG, or 'random' (a known change: the GT "
+            "pose turns with it)",
+        )
+        p.add_argument(
+            "--query-scale", type=float, default=1.0, help="downscale query frames by F (K scales with them)"
+        )
 
 
 def read_data(args: argparse.Namespace, which: str) -> PosedSequence:
@@ -45,12 +54,24 @@ def read_data(args: argparse.Namespace, which: str) -> PosedSequence:
         missing = [n for n in ("root", "scene", "object") if getattr(args, n) is None]
         if missing:
             raise SystemExit(f"--format bop needs --{' --'.join(missing)}")
-        return read_bop_scene(args.root, args.scene, args.object, frames, args.split)
+        seq = read_bop_scene(args.root, args.scene, args.object, frames, args.split)
+        return changed_query(args, seq) if which == "query" else seq
     seq_dir = getattr(args, f"{which}_seq")
     if seq_dir is None:
         raise SystemExit(f"--format {args.format} needs --{which}-seq")
     seq = read_onepose_sequence(seq_dir) if args.format == "onepose" else read_scan(seq_dir)
-    return seq if frames is None else seq.subset(range(len(seq))[frames])
+    seq = seq if frames is None else seq.subset(range(len(seq))[frames])
+    return changed_query(args, seq) if which == "query" else seq
+
+
+def changed_query(args: argparse.Namespace, seq: PosedSequence) -> PosedSequence:
+    from onepose.evaluation.view_change import change_view
+
+    try:
+        roll = args.query_roll if args.query_roll == "random" else float(args.query_roll)
+        return change_view(seq, roll, args.query_scale)
+    except ValueError as e:
+        raise SystemExit(f"--query-roll / --query-scale: {e}") from None
 
 
 def mapping_config(args: argparse.Namespace) -> MappingConfig:
@@ -152,7 +173,13 @@ def cmd_eval_track(args: argparse.Namespace) -> None:
         tracker=TrackerConfig(localize=localize_config(args)),
         baseline=not args.no_baseline,
     )
-    dataset = {"format": args.format, "scene": args.scene, "object": args.object}
+    dataset = {
+        "format": args.format,
+        "scene": args.scene,
+        "object": args.object,
+        "query_roll": args.query_roll,
+        "query_scale": args.query_scale,
+    }
     results = evaluate_track(
         map_seq, query, config, args.out, dataset, args.bundle, query_breaks(args, len(query))
     )
@@ -172,7 +199,13 @@ def cmd_eval(args: argparse.Namespace) -> None:
         mapping=mapping_config(args),
         localize=localize_config(args),
     )
-    dataset = {"format": args.format, "scene": args.scene, "object": args.object}
+    dataset = {
+        "format": args.format,
+        "scene": args.scene,
+        "object": args.object,
+        "query_roll": args.query_roll,
+        "query_scale": args.query_scale,
+    }
     results = evaluate(map_seq, query, config, args.out, dataset)
     print(results_table(results))
     print(f"\nwrote {args.out / 'results.json'}")
