@@ -213,13 +213,7 @@ class MapperService(pb_grpc.MapperServicer):
             try:
                 records, _, token = catalog.list_records(self.store, 500, token)
                 for record in records:
-                    if record.status in (catalog.ObjectStatus.QUEUED, catalog.ObjectStatus.MAPPING):
-                        self._reconcile_job(record)
-                    elif (
-                        record.status == catalog.ObjectStatus.UPLOADING
-                        and time.time() - record.updated > self.config.upload_stale_s
-                    ):
-                        self._release_stale_upload(record)
+                    self._reconcile_one(record)
             except (
                 StoreError
             ) as e:  # the mapper starts anyway (health says NOT_SERVING); the next round retries
@@ -227,6 +221,23 @@ class MapperService(pb_grpc.MapperServicer):
                 return
             if not token:
                 return
+
+    def _reconcile_one(self, record: catalog.ObjectRecord) -> None:
+        """One listed record. One deleted or changed meanwhile is left to the request that changed it (or to
+        the next round) instead of stopping this round; an unavailable store stops it."""
+        try:
+            if record.status in (catalog.ObjectStatus.QUEUED, catalog.ObjectStatus.MAPPING):
+                self._reconcile_job(record)
+            elif (
+                record.status == catalog.ObjectStatus.UPLOADING
+                and time.time() - record.updated > self.config.upload_stale_s
+            ):
+                self._release_stale_upload(record)
+        except (KeyNotFound, ConcurrentChange, CorruptRecord) as e:
+            log.info(
+                "reconcile skipped an object",
+                extra={"fields": {"object_id": record.object_id, "why": str(e)}},
+            )
 
     def start_reconciling(self) -> None:
         """reconcile() now, then every ONEPOSE_RECONCILE_INTERVAL_S on a daemon thread until stopped."""

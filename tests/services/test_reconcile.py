@@ -10,6 +10,7 @@ import time
 import pytest
 
 from services.common import catalog
+from services.common.errors import ConcurrentChange
 from services.common.jobs import InProcessQueue, JobState
 from services.common.storage import KeyNotFound, LocalStore
 from services.mapper.service import MapperService
@@ -125,3 +126,24 @@ def test_an_upload_that_never_finished_is_released_after_the_stale_bound(mapper)
     assert "never finished" in old.error
     assert not store.list(catalog.scan_prefix("old", 2))
     assert catalog.read_record(store, "busy").status == catalog.ObjectStatus.UPLOADING
+
+
+def test_an_object_deleted_during_a_round_does_not_stop_the_round(mapper, tmp_path, monkeypatch):
+    """Records are listed, then ended one by one: one deleted in between (KeyNotFound) or changing under
+    every retry (ConcurrentChange) is skipped, and the others still get their outcome."""
+    for job_id, object_id in (("job-x", "gone"), ("job-y", "busy"), ("job-z", "stuck")):
+        failed_job(mapper.queue, job_id, tmp_path)
+        catalog.write_record(mapper.store, record(object_id, catalog.ObjectStatus.MAPPING, job_id))
+    update = catalog.update_record
+
+    def racing(store, object_id, change):
+        if object_id == "gone":
+            store.delete_prefix(catalog.object_prefix("gone"))
+        if object_id == "busy":
+            raise ConcurrentChange("changed under every retry")
+        return update(store, object_id, change)
+
+    monkeypatch.setattr(catalog, "update_record", racing)
+    mapper.reconcile()
+    assert catalog.read_record(mapper.store, "stuck").status == catalog.ObjectStatus.FAILED
+    assert catalog.read_record(mapper.store, "busy").status == catalog.ObjectStatus.MAPPING  # next round
