@@ -64,6 +64,12 @@ def read_data(args: argparse.Namespace, which: str) -> PosedSequence:
     return changed_query(args, seq) if which == "query" else seq
 
 
+def dataset_info(args: argparse.Namespace) -> dict:
+    """What results.json records of the data: its source and the query's view change."""
+    keys = ("format", "scene", "object", "query_roll", "query_scale")
+    return {key: getattr(args, key) for key in keys}
+
+
 def changed_query(args: argparse.Namespace, seq: PosedSequence) -> PosedSequence:
     from onepose.evaluation.view_change import change_view
 
@@ -173,13 +179,7 @@ def cmd_eval_track(args: argparse.Namespace) -> None:
         tracker=TrackerConfig(localize=localize_config(args)),
         baseline=not args.no_baseline,
     )
-    dataset = {
-        "format": args.format,
-        "scene": args.scene,
-        "object": args.object,
-        "query_roll": args.query_roll,
-        "query_scale": args.query_scale,
-    }
+    dataset = dataset_info(args)
     results = evaluate_track(
         map_seq, query, config, args.out, dataset, args.bundle, query_breaks(args, len(query))
     )
@@ -199,13 +199,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
         mapping=mapping_config(args),
         localize=localize_config(args),
     )
-    dataset = {
-        "format": args.format,
-        "scene": args.scene,
-        "object": args.object,
-        "query_roll": args.query_roll,
-        "query_scale": args.query_scale,
-    }
+    dataset = dataset_info(args)
     results = evaluate(map_seq, query, config, args.out, dataset)
     print(results_table(results))
     print(f"\nwrote {args.out / 'results.json'}")

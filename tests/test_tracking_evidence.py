@@ -9,7 +9,7 @@ import pytest
 
 from onepose.core import geometry
 from onepose.core.timings import StageTimings
-from onepose.localization.localizer import LocalizationResult, LocalizeStatus
+from onepose.localization.localizer import LocalizationResult, Localizer, LocalizeStatus
 from onepose.localization.matchers import Correspondences
 from onepose.synthetic.cameras import camera_matrix
 from onepose.synthetic.render import load_mask
@@ -151,18 +151,17 @@ def test_wrong_estimates_do_not_take_over_a_right_track(orbit):
     """The estimator returns a pose 45 deg off at every keyframe (its matches are the real ones): the tracker
     keeps its own pose, and tries the estimator again sooner."""
     video = orbit.video
-    tracker = Tracker(orbit.bundle)
-    localize = tracker.localizer
     calls = []
 
-    def wrong_after_the_first(image, K, box=None):
-        result = localize(image, K, box)
-        calls.append(result.success)
-        if len(calls) > 1 and result.success:
-            result = replace(result, T_cam_obj=result.T_cam_obj @ _turn(45))
-        return result
+    class WrongAfterTheFirst(Localizer):
+        def __call__(self, image, K, box=None):
+            result = super().__call__(image, K, box)
+            calls.append(result.success)
+            if len(calls) > 1 and result.success:
+                result = replace(result, T_cam_obj=result.T_cam_obj @ _turn(45))
+            return result
 
-    tracker.localizer = wrong_after_the_first
+    tracker = Tracker(orbit.bundle, localizer=WrongAfterTheFirst(orbit.bundle))
     results = [tracker(video.load_image(i), video.K[i]) for i in range(18)]
     errors = [pose_change(r.T_cam_obj, video.T_cam_obj[i])[0] for i, r in enumerate(results)]
     assert all(r.success for r in results) and max(errors) < 5, errors

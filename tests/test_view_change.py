@@ -88,3 +88,12 @@ def test_random_rolls_are_per_frame_and_reproducible(tmp_path):
     assert change_view(seq) is seq  # no change asked: the sequence itself
     with pytest.raises(ValueError, match="scale"):
         change_view(seq, 0.0, 1.5)
+
+
+def test_a_subset_keeps_each_frame_its_own_change(tmp_path):
+    seq, _ = dots_sequence(tmp_path, n=3)
+    changed = change_view(seq, "random", 0.5, seed=1)
+    sub = changed.subset([2])
+    np.testing.assert_array_equal(sub.load_image(0), changed.load_image(2))
+    np.testing.assert_allclose(sub.T_cam_obj[0], changed.T_cam_obj[2])
+    assert sub.rolls_deg[0] == changed.rolls_deg[2]

@@ -9,7 +9,7 @@ training: it measures.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -40,6 +40,15 @@ class ChangedViewSequence(PosedSequence):
     rolls_deg: np.ndarray | None = None
     scale: float = 1.0
     sizes: list[tuple[int, int]] | None = None  # (width, height) after scaling
+
+    def subset(self, indices: list[int] | np.ndarray) -> ChangedViewSequence:
+        indices = [int(i) for i in indices]
+        return replace(
+            super().subset(indices),
+            source=self.source.subset(indices),
+            rolls_deg=self.rolls_deg[indices],
+            sizes=[self.sizes[i] for i in indices],
+        )
 
     def load_image(self, i: int) -> np.ndarray:
         image = self.source.load_image(i)

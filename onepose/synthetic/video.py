@@ -19,6 +19,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from onepose.core import geometry
 from onepose.core.sequence import PosedSequence
@@ -89,13 +90,20 @@ def handheld_poses(n: int, reach: float, config: VideoConfig, seed: int = 0) -> 
     return np.stack([look_at(eyes[i], target[i], roll[i]) for i in range(n)]), cut
 
 
-def _axis_rotation(deg: np.ndarray | float, axis: int) -> np.ndarray:
-    a = np.radians(deg)
-    c, s = np.cos(a), np.sin(a)
-    i, j = [k for k in range(3) if k != axis]
-    R = np.eye(3)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
+def still_camera(reach: float, config: VideoConfig) -> np.ndarray:
+    """World-to-camera pose of the still camera: looking at the origin from camera_elevation_deg."""
+    el = np.radians(config.camera_elevation_deg)
+    return look_at(reach * np.array([np.cos(el), 0.0, np.sin(el)]), np.zeros(3))
+
+
+def object_in_front(T_cam_world: np.ndarray, tilt_deg: np.ndarray, yaw_deg: np.ndarray, position: np.ndarray):
+    """(n, 4, 4) object-to-camera poses of an object tilted about world x and y, turned about its vertical
+    axis and placed at `position` in the world."""
+    T_world_obj = np.tile(np.eye(4), (len(yaw_deg), 1, 1))
+    angles = np.column_stack([tilt_deg[:, 0], -tilt_deg[:, 1], yaw_deg])  # a positive y tilt leans back
+    T_world_obj[:, :3, :3] = Rotation.from_euler("XYZ", angles, degrees=True).as_matrix()
+    T_world_obj[:, :3, 3] = position
+    return T_cam_world @ T_world_obj
 
 
 def still_camera_poses(
@@ -126,17 +134,7 @@ def still_camera_poses(
         for i in range(1, n):
             tremor[i] = 0.8 * tremor[i - 1] + rng.normal(0, 1, 3) * step / np.sqrt(3)
         position += tremor
-    el = np.radians(config.camera_elevation_deg)
-    T_cam_world = look_at(reach * np.array([np.cos(el), 0.0, np.sin(el)]), np.zeros(3))
-    poses = np.empty((n, 4, 4))
-    for i in range(n):
-        T_world_obj = np.eye(4)
-        T_world_obj[:3, :3] = (
-            _axis_rotation(tilt[i, 0], 0) @ _axis_rotation(tilt[i, 1], 1) @ _axis_rotation(yaw[i], 2)
-        )
-        T_world_obj[:3, 3] = position[i]
-        poses[i] = T_cam_world @ T_world_obj
-    return poses, cut
+    return object_in_front(still_camera(reach, config), tilt, yaw, position), cut
 
 
 def hand_mask(box: np.ndarray, share: float, image_size: tuple[int, int]) -> np.ndarray:
@@ -179,17 +177,10 @@ def occlusion_cover(i: int, start: int, stop: int) -> float:
 def still_scan_poses(n: int, reach: float, config: VideoConfig) -> np.ndarray:
     """(n, 4, 4) poses of a scan by the still camera of a still-camera video: the object turned through two
     full turns in front of it, tilted 12 deg towards and away from the camera."""
-    el = np.radians(config.camera_elevation_deg)
-    T_cam_world = look_at(reach * np.array([np.cos(el), 0.0, np.sin(el)]), np.zeros(3))
-    poses = np.empty((n, 4, 4))
-    for k in range(n):
-        ring, turn = k % 2, k // 2 / ((n + 1) // 2)
-        T_world_obj = np.eye(4)
-        T_world_obj[:3, :3] = _axis_rotation(12 if ring else -12, 1) @ _axis_rotation(
-            360 * turn + 90 * ring, 2
-        )
-        poses[k] = T_cam_world @ T_world_obj
-    return poses
+    ring = np.arange(n) % 2
+    yaw = 360 * (np.arange(n) // 2) / ((n + 1) // 2) + 90 * ring
+    tilt = np.column_stack([np.zeros(n), np.where(ring, 12.0, -12.0)])
+    return object_in_front(still_camera(reach, config), tilt, yaw, np.zeros((n, 3)))
 
 
 def render_video(

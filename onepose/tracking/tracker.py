@@ -8,17 +8,17 @@ Points whose motion since the keyframe is the background's (a similarity fitted 
 object's box) while the object moved are dropped: with a still camera and a moving object, points stuck
 on the background would otherwise hold the pose still while the object turns.
 
-Every few frames the estimator runs in the tracked pose's box. When its pose agrees with the tracked one,
-its inliers, the tracked points that still fit and points triangulated between the last two keyframes
-inside the object's 3D box go into a sliding-window bundle adjustment (pycolmap; bundle points fixed, so
-the object frame cannot drift); online points that stop fitting leave. When they disagree, both poses are
-scored on the estimator's 2D-3D matches (each refined on the matches near it, then: inliers, and the cells
-of the crop that hold one) and the better supported one stays; a second estimate that agrees with the
-first rejected one wins outright. A tracked pose that the bundle's matches no longer support (the health
-check) is dropped at once. Sanity checks on every tracked frame (inliers, reprojection error, pose jump)
-and dropped tracks send the tracker back to the estimator: in the client's box when sent, else in the box
-of the constant-velocity prediction (for a few frames after the last pose), then in the box of the
-bundle-only detector. The same prediction seeds the optical flow.
+Every few frames the estimator runs in the tracked pose's box. When its pose agrees with the tracked one, its
+inliers, the tracked points that still fit and points triangulated between the last two keyframes inside the
+object's 3D box go into a sliding-window bundle adjustment (pycolmap; bundle points fixed, so the object frame
+cannot drift); online points that stop fitting leave. When they disagree, both poses are scored on the
+estimator's 2D-3D matches (each refined on the matches near it, then: inliers, and the cells of the crop that
+hold one) and the better supported one stays; a second estimate that agrees with the first rejected one wins
+unless the tracked pose is clearly better supported. A tracked pose that the bundle's matches no longer
+support (the health check) is dropped at once. Sanity checks on every tracked frame (inliers, reprojection
+error, pose jump) and dropped tracks send the tracker back to the estimator: in the client's box when sent,
+else in the box of the constant-velocity prediction (for a few frames after the last pose), then in the box of
+the bundle-only detector. The same prediction seeds the optical flow.
 """
 
 from __future__ import annotations
@@ -182,8 +182,8 @@ def pose_support(
     inliers = errors(T) < threshold_px
     x0, y0, x1, y1 = box
     cell = (p2[inliers] - [x0, y0]) / np.maximum([(x1 - x0) / grid, (y1 - y0) / grid], 1e-9)
-    cells = np.unique(np.clip(cell.astype(int), 0, grid - 1), axis=0) if inliers.any() else cell
-    return Support(T, int(inliers.sum()), len(cells))
+    cells = len(np.unique(np.clip(cell.astype(int), 0, grid - 1), axis=0)) if inliers.any() else 0
+    return Support(T, int(inliers.sum()), cells)
 
 
 def pose_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
@@ -453,29 +453,35 @@ class Tracker:
         self.last_box = box
         return result
 
-    def _strong(self, estimate: LocalizationResult) -> bool:
+    def _strong(self, estimate: LocalizationResult | None) -> bool:
         """An estimate that may start or refresh a track."""
-        return estimate.success and estimate.num_inliers >= self.config.min_keyframe_inliers
+        return (
+            estimate is not None
+            and estimate.success
+            and estimate.num_inliers >= self.config.min_keyframe_inliers
+        )
 
     def support(self, T_cam_obj: np.ndarray, estimate: LocalizationResult, K: np.ndarray) -> Support:
-        """The support of a pose among the estimate's matches, at the estimator's own inlier threshold."""
-        c = self.config
+        """The support of a pose among the estimate's matches, at the estimator's own inlier threshold (of the
+        localizer that made them: a shared one may have its own config)."""
+        localize = self.localizer.config
         box = estimate.crop_box
-        threshold = c.localize.pnp.threshold_px * (box[2] - box[0]) / c.localize.crop_size
+        threshold = localize.pnp.threshold_px * (box[2] - box[0]) / localize.crop_size
         if estimate.correspondences is None or not len(estimate.correspondences):
             return Support(T_cam_obj, 0, 0)
         points3d = self.bundle.points3d[estimate.correspondences.point_ids]
-        return pose_support(T_cam_obj, estimate.keypoints_image, points3d, K, box, threshold, c.support_grid)
+        grid = self.config.support_grid
+        return pose_support(T_cam_obj, estimate.keypoints_image, points3d, K, box, threshold, grid)
 
     def arbitrate(self, T_tracked: np.ndarray, estimate: LocalizationResult, K: np.ndarray) -> str:
         """Which pose the frame's evidence prefers: "agree" (the estimate is a keyframe of the track),
         "estimate" (a new track from it), "tracker" (keep tracking), "unsupported" (drop the track)."""
         c = self.config
+        if self._strong(estimate) and self._agrees(estimate.T_cam_obj, T_tracked):
+            return "agree"  # the common case: no scoring needed
         tracked = self.support(T_tracked, estimate, K)
         if not self._strong(estimate):
             return "tracker" if tracked.inliers >= c.min_support_inliers else "unsupported"
-        if self._agrees(estimate.T_cam_obj, T_tracked):
-            return "agree"
         if self._agrees(estimate.T_cam_obj, tracked.T_cam_obj):  # the matches pull the tracked pose onto it
             far = pose_change(estimate.T_cam_obj, T_tracked)[0] > 2 * c.keyframe_agree_deg
             return "estimate" if far else "agree"  # the track drifted a little, or was wrong (start again)
@@ -515,7 +521,6 @@ class Tracker:
             return TrackState.ESTIMATED, self._add_keyframe(gray, K, estimate, timings), False
         if decision == "estimate":
             self._new_track()
-            self.T_cam_obj = estimate.T_cam_obj
             return TrackState.ESTIMATED, self._add_keyframe(gray, K, estimate, timings), True
         if decision == "unsupported":
             return TrackState.LOST, 0, False
@@ -542,12 +547,12 @@ class Tracker:
         else:
             if prediction is not None:
                 estimate = self._estimate(image, K, object_crop_box(K, prediction, self.bundle.box), timings)
-            if estimate is None or not self._strong(estimate):
+            if not self._strong(estimate):
                 detection = self.detector(image, K)
                 timings.detect = detection.timings_ms.total
                 if detection.success:
                     estimate = self._estimate(image, K, geometry.square_box(detection.box), timings)
-        if estimate is None or not self._strong(estimate):
+        if not self._strong(estimate):
             return TrackState.LOST, 0, detection
         self.T_cam_obj = estimate.T_cam_obj
         return TrackState.ESTIMATED, self._add_keyframe(gray, K, estimate, timings), detection
@@ -564,13 +569,8 @@ class Tracker:
         tracked = self.points
         # tracked points keep their identity unless the estimator re-found the same 3D point, and stay only
         # while they fit the estimate
-        known = (tracked.point_ids >= 0) & ~np.isin(tracked.point_ids, ids)
-        if known.any():
-            uv_known, depth = geometry.project(K, estimate.T_cam_obj, self.xyz(tracked.point_ids[known]))
-            fits = (depth > 0) & (
-                np.linalg.norm(uv_known - tracked.uv[known], axis=1) < self.config.max_ba_residual_px
-            )
-            known[np.flatnonzero(known)[~fits]] = False
+        known = np.flatnonzero((tracked.point_ids >= 0) & ~np.isin(tracked.point_ids, ids))
+        known = known[self._fits(K, estimate.T_cam_obj, tracked.uv[known], tracked.point_ids[known])]
         keyframe = Keyframe(
             estimate.T_cam_obj.copy(),
             K.copy(),
@@ -585,7 +585,10 @@ class Tracker:
         self.T_cam_obj = keyframe.T_cam_obj
         all_uv = np.concatenate([uv, tracked.uv[known], new_uv])
         all_ids = np.concatenate([ids, tracked.point_ids[known], new_ids])
-        fitting = self._fits(K, keyframe.T_cam_obj, all_uv, all_ids)
+        # after BA, online points the adjusted keyframe no longer explains leave (bundle points are fixed)
+        online = all_ids >= len(self.bundle.points3d)
+        fitting = ~online
+        fitting[online] = self._fits(K, keyframe.T_cam_obj, all_uv[online], all_ids[online])
         all_uv, all_ids = all_uv[fitting], all_ids[fitting]
         order = np.arange(len(all_uv))[: self.config.max_points]
         candidates = self._corners(gray, K, keyframe.T_cam_obj, all_uv)
@@ -602,14 +605,11 @@ class Tracker:
         return len(uv)
 
     def _fits(self, K: np.ndarray, T: np.ndarray, uv: np.ndarray, point_ids: np.ndarray) -> np.ndarray:
-        """(N,) bool: bundle points, and online points that the adjusted keyframe still explains."""
-        fits = point_ids < len(self.bundle.points3d)
-        online = ~fits
-        if online.any():
-            proj, depth = geometry.project(K, T, self.xyz(point_ids[online]))
-            residual = np.linalg.norm(proj - uv[online], axis=1)
-            fits[online] = (depth > 0) & (residual < self.config.max_ba_residual_px)
-        return fits
+        """(N,) bool: the points whose 3D point pose T projects within max_ba_residual_px of uv."""
+        if not len(point_ids):
+            return np.zeros(0, bool)
+        proj, depth = geometry.project(K, T, self.xyz(point_ids))
+        return (depth > 0) & (np.linalg.norm(proj - uv, axis=1) < self.config.max_ba_residual_px)
 
     def _background_corners(self, gray: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
         """Corners outside the object's projected box (grown by a quarter): the background's motion."""

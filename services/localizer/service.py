@@ -83,16 +83,20 @@ class SharedEngines:
         with building:  # one build per key; other keys go on
             with self._lock:
                 engine = self._fresh(key, bundle)
-            if engine is None:
+            if engine is not None:
+                return engine
+            try:
                 engine = Detector(bundle, matcher) if kind == "detector" else Localizer(bundle, matcher)
+            finally:
                 with self._lock:
-                    self.builds += 1
-                    for stale in [k for k in self._engines if k[0] == object_id and k[1] != version]:
-                        del self._engines[stale]
-                    self._engines[key] = engine
-                    while len(self._engines) > self.max_entries:
-                        self._engines.popitem(last=False)
                     self._building.pop(key, None)
+            with self._lock:
+                self.builds += 1
+                for stale in [k for k in self._engines if k[0] == object_id and k[1] != version]:
+                    del self._engines[stale]
+                self._engines[key] = engine
+                while len(self._engines) > self.max_entries:
+                    self._engines.popitem(last=False)
         return engine
 
     def _fresh(self, key: tuple, bundle: Bundle) -> Localizer | Detector | None:

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
@@ -66,3 +70,25 @@ class Services:
 def pose_error_cm(response_pose, T_gt) -> float:
     """Distance between the translation of a response's pose and of `T_gt`, in cm."""
     return float(np.linalg.norm(pose_matrix(response_pose)[:3, 3] - T_gt[:3, 3]) * 100)
+
+
+def start_mapper_process(store_url: str, port: int, **env: str) -> subprocess.Popen:
+    """`python -m services.mapper` in its own process group (as a replica is deployed) on the embedded queue,
+    serving `store_url` on 127.0.0.1:port; `env` adds or overrides ONEPOSE_* variables."""
+    settings = {
+        "ONEPOSE_STORE": store_url,
+        "ONEPOSE_QUEUE": "inprocess",
+        "ONEPOSE_MAPPER_ADDR": f"127.0.0.1:{port}",
+        "ONEPOSE_AUTH_TOKENS": TOKEN,
+        "ONEPOSE_MAPPING_PAIR_MATCHER": "nn",
+        "TQDM_DISABLE": "1",
+        **env,
+    }
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.mapper"],
+        cwd=Path(__file__).resolve().parents[2],
+        env={**os.environ, **settings},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )

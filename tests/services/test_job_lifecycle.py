@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import threading
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from services.common import catalog
 from services.common.api import pb
 from services.common.storage import KeyNotFound, LocalStore
 from tests.helpers.net import free_port
-from tests.helpers.services import TOKEN, Services, base_config
+from tests.helpers.services import TOKEN, Services, base_config, start_mapper_process
 from tests.helpers.wait import wait_until
 
 REPO = Path(__file__).resolve().parents[2]
@@ -172,23 +171,7 @@ def serving(port: int) -> bool:
 
 
 def start_mapper(store_url: str, port: int) -> subprocess.Popen:
-    env = {
-        **os.environ,
-        "ONEPOSE_STORE": store_url,
-        "ONEPOSE_QUEUE": "inprocess",
-        "ONEPOSE_MAPPER_ADDR": f"127.0.0.1:{port}",
-        "ONEPOSE_AUTH_TOKENS": TOKEN,
-        "ONEPOSE_MAPPING_PAIR_MATCHER": "nn",
-        "TQDM_DISABLE": "1",
-    }
-    return subprocess.Popen(
-        [sys.executable, "-m", "services.mapper"],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
+    return start_mapper_process(store_url, port)
 
 
 def test_mapper_killed_mid_job_resumes_it_on_restart(tmp_path, scan):

@@ -11,7 +11,6 @@ import contextlib
 import os
 import shutil
 import subprocess
-import sys
 import threading
 from collections.abc import Iterator
 from dataclasses import replace
@@ -27,7 +26,7 @@ from services.common import catalog
 from services.common.api import pb, pb_grpc
 from services.common.storage import LocalStore, PreconditionFailed
 from tests.helpers.net import free_port
-from tests.helpers.services import TOKEN, Services, base_config, publish_object
+from tests.helpers.services import TOKEN, Services, base_config, publish_object, start_mapper_process
 from tests.helpers.wait import wait_until
 
 REPO = Path(__file__).resolve().parents[2]
@@ -206,25 +205,7 @@ def test_concurrent_replacing_uploads_have_one_winner(services):
 def mapper_process(store_url: str) -> Iterator[pb_grpc.MapperStub]:
     """A mapper server in its own process (as a second replica is deployed), on a free port."""
     port = free_port()
-    env = {
-        **os.environ,
-        "ONEPOSE_STORE": store_url,
-        "ONEPOSE_QUEUE": "inprocess",
-        "ONEPOSE_AUTH_TOKENS": TOKEN,
-        "ONEPOSE_MAPPER_ADDR": f"127.0.0.1:{port}",
-        "ONEPOSE_METRICS_PORT": "0",
-        "ONEPOSE_JOB_RETRIES": "0",
-        "ONEPOSE_MAPPING_PAIR_MATCHER": "nn",
-        "TQDM_DISABLE": "1",
-    }
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "services.mapper"],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
+    proc = start_mapper_process(store_url, port, ONEPOSE_METRICS_PORT="0", ONEPOSE_JOB_RETRIES="0")
     channel = grpc.insecure_channel(f"127.0.0.1:{port}")
     try:
         grpc.channel_ready_future(channel).result(timeout=120)
