@@ -45,6 +45,7 @@ def random_bundle(num_points: int, rng: np.random.Generator, dim: int = 64) -> B
         track_images=np.zeros(len(track), np.int32),
         track_keypoints=np.zeros(len(track), np.int32),
         track_descriptors=track,
+        view_track_descriptors=np.zeros((0, len(track), dim), np.float16),
         image_offsets=np.zeros(1, np.int64),
         keypoints=np.zeros((0, 2), np.float32),
         descriptors=np.zeros((0, dim), np.float16),

@@ -8,7 +8,9 @@ exactly known effect on the pose or intrinsics, then localized with GT boxes:
 - rotation: the image turned about the principal point by 0-180 deg, i.e. the camera rolled (pose R_z T);
 - scale: the image downscaled by a factor (the object seen from farther away: fewer pixels on it);
 - occlusion: a random photo patch covering a share of the object's box.
-Rotation also runs with test-time rotation search (quarter turns of the crop, LocalizeConfig.rotations).
+Rotation and scale run each matcher with the map's augmented views (the default, onepose.mapping.views)
+and without them; rotation also with test-time rotation search and no views (quarter turns of the crop,
+LocalizeConfig.rotations: the answer before views, at 4x the cost).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import cv2
 import numpy as np
 from common import ABLATION_MAPPING, machine_info, synthetic_objects, write_results
 
-from onepose.core.bundle import load_bundle, save_bundle
+from onepose.core.bundle import BundleError, load_bundle, save_bundle
 from onepose.core.geometry import object_crop_box
 from onepose.evaluation import metrics, viz
 from onepose.localization.localizer import LocalizeConfig, Localizer
@@ -108,16 +110,19 @@ def main() -> None:
     base, searching, queries = {}, {}, []
     for name, folder in objects:
         bundle_path = args.ablation / "synthetic" / name / "bundles" / "xfeat.safetensors"
-        if bundle_path.is_file():
+        try:
             bundle = load_bundle(bundle_path)
-        else:
+        except BundleError:  # missing, or of an older format: map again
             bundle = build_bundle(read_scan(folder / "scan"), ABLATION_MAPPING)
             save_bundle(bundle, bundle_path)
         for m in args.methods:
             base.setdefault(m, {})[name] = Localizer(bundle, m)
+            base.setdefault(f"{m} without views", {})[name] = Localizer(
+                bundle, m, LocalizeConfig(use_views=False)
+            )
         for m in args.search_methods:
             searching.setdefault(f"{m} + rotation search", {})[name] = Localizer(
-                bundle, m, LocalizeConfig(rotations=SEARCH)
+                bundle, m, LocalizeConfig(rotations=SEARCH, use_views=False)
             )
         query = read_scan(folder / "query")
         for i in np.linspace(0, len(query) - 1, args.queries).round().astype(int):

@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -8,8 +9,6 @@ from onepose.features.matching import PairMatcher, PairMatcherConfig, mutual_nn
 def textured_image(seed: int = 0, size: int = 256) -> np.ndarray:
     rng = np.random.default_rng(seed)
     small = rng.integers(0, 255, (size // 8, size // 8, 3), dtype=np.uint8)
-    import cv2
-
     return cv2.resize(small, (size, size), interpolation=cv2.INTER_CUBIC)
 
 
@@ -81,3 +80,15 @@ def test_mutual_nn_equals_brute_force_and_breaks_ties():
 def test_unknown_feature_rejected():
     with pytest.raises(ValueError, match="unknown feature type"):
         load_extractor(FeatureConfig("superpoint"))
+
+
+@pytest.mark.parametrize("shape", [(512, 512), (470, 600)])  # a crop, and sides XFeat must resample
+def test_xfeat_extractor_equals_detect_and_compute(shape):
+    """The CPU post-processing (peaks by cv2.dilate, no resampling of 32-multiples) changes nothing."""
+    extractor = load_extractor(FeatureConfig(max_keypoints=1024))
+    image = cv2.resize(textured_image(3, 256), shape[::-1], interpolation=cv2.INTER_LINEAR)
+    reference = extractor.model.detectAndCompute(image, top_k=1024)[0]
+    features = extractor(image)
+    np.testing.assert_allclose(features.keypoints, reference["keypoints"].numpy(), atol=1e-4)
+    np.testing.assert_allclose(features.scores, reference["scores"].numpy(), atol=1e-6)
+    np.testing.assert_allclose(features.descriptors, reference["descriptors"].numpy(), atol=1e-4)

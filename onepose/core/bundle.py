@@ -15,7 +15,7 @@ from safetensors.numpy import load, save
 from onepose.core.sequence import Box3D
 
 BUNDLE_FORMAT = "onepose-bundle"
-BUNDLE_VERSION = 1
+BUNDLE_VERSION = 2  # 2: view-augmented track descriptors (onepose.mapping.views)
 
 
 class BundleError(ValueError):
@@ -36,6 +36,9 @@ class Bundle:
     track_images: np.ndarray  # (T,) int32, mapping-image index
     track_keypoints: np.ndarray  # (T,) int32, keypoint index within that image
     track_descriptors: np.ndarray  # (T, D) float32
+    # (V, T, D) float16: the track observations described again in each augmented view (turned, smaller)
+    # listed in meta["views"]; zero where a view turns the observation out of the crop. V may be 0.
+    view_track_descriptors: np.ndarray
     image_offsets: np.ndarray  # (I + 1,) int64
     keypoints: np.ndarray  # (Kp, 2) float32, crop pixels
     descriptors: np.ndarray  # (Kp, D) float16
@@ -73,6 +76,11 @@ class Bundle:
     def mapping_stats(self) -> dict[str, Any]:
         """JSON-ready counts of the mapping (images, pairs, points, mean track length...)."""
         return self.meta["stats"]
+
+    @property
+    def views(self) -> list[dict[str, float]]:
+        """The augmented views, in the order of view_track_descriptors: {"roll_deg", "scale"} each."""
+        return self.meta.get("views", [])
 
     @property
     def num_images(self) -> int:
@@ -124,7 +132,7 @@ def bundle_from_bytes(data: bytes, source: str = "bundle") -> Bundle:
     if header.get("version") != str(BUNDLE_VERSION):
         raise BundleError(
             f"{source}: unsupported bundle version {header.get('version')!r}, "
-            f"this build reads {BUNDLE_VERSION}"
+            f"this build reads {BUNDLE_VERSION}; map the object again (RemapObject, or onepose map)"
         )
     expected = {f.name for f in fields(Bundle)} - {"meta"}
     if set(arrays) != expected:

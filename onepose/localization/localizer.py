@@ -12,8 +12,10 @@ from onepose.core import geometry
 from onepose.core.bundle import Bundle
 from onepose.core.timings import StageTimings
 from onepose.features.extractors import FeatureConfig, Features, load_extractor
+from onepose.localization.guided import GuidedConfig, guided_resolve
 from onepose.localization.matchers import Correspondences, load_matcher
 from onepose.localization.pnp import PnPConfig, solve_pnp
+from onepose.localization.views import BundleViews
 
 
 @dataclass(frozen=True)
@@ -26,6 +28,11 @@ class LocalizeConfig:
     # XFeat descriptors are not rotation invariant; (0, 1, 2, 3) covers objects turned in the image at 4x the
     # feature and matching cost.
     rotations: tuple[int, ...] = (0,)
+    # match against the bundle's augmented view (turned, smaller) that the query resembles most, when the
+    # bundle has views; False matches the scan's own descriptors only (the ablation)
+    use_views: bool = True
+    # guided re-matching once a pose is found (onepose.localization.guided); None: the first pose stands
+    guided: GuidedConfig | None = None
 
 
 def unrotate_keypoints(keypoints: np.ndarray, turns: int, size: int) -> np.ndarray:
@@ -60,6 +67,7 @@ class LocalizationResult:
         None  # (M, 2) matched keypoints in original-image pixels, as correspondences
     )
     inliers: np.ndarray | None = None  # (M,) bool PnP inlier mask over correspondences
+    view: int = 0  # the bundle view matched against: 0 the scan itself, v > 0 bundle.views[v - 1]
 
     @property
     def success(self) -> bool:
@@ -80,6 +88,7 @@ class Localizer:
         self.config = config
         self.extractor = load_extractor(FeatureConfig(**bundle.feature_settings))
         self.matcher = load_matcher(method, bundle.feature_name)
+        self.views = BundleViews(bundle) if config.use_views and len(bundle.views) else None
         if not config.rotations:
             raise ValueError("LocalizeConfig.rotations needs at least one quarter-turn count, e.g. (0,)")
 
@@ -94,7 +103,7 @@ class Localizer:
         timings = StageTimings(crop=(time.perf_counter() - t0) * 1000, features=0.0, matching=0.0, pnp=0.0)
         best: tuple | None = None
         for turns in self.config.rotations:
-            features, corr = self.match(crop, turns, timings)
+            features, corr, view = self.match(crop, turns, timings)
             tick = time.perf_counter()
             status, T, inliers, error = LocalizeStatus.TOO_FEW_MATCHES, None, np.zeros(len(corr), bool), None
             if len(corr) >= self.config.min_matches:
@@ -112,8 +121,25 @@ class Localizer:
             # for matchers that always return many (mostly wrong) mutual neighbours, such as Avg + NN
             rank = (T is not None, int(inliers.sum()), len(corr))
             if best is None or rank > best[0]:
-                best = (rank, features, corr, status, T, inliers, error)
-        _, features, corr, status, T, inliers, error = best  # type: ignore[misc]  # rotations is non-empty (checked in __init__)
+                best = (rank, features, corr, status, T, inliers, error, view)
+        _, features, corr, status, T, inliers, error, view = best  # type: ignore[misc]  # rotations is non-empty (checked in __init__)
+        if T is not None and self.config.guided is not None:
+            tick = time.perf_counter()
+            guided = guided_resolve(
+                features.keypoints,
+                features.descriptors,
+                self.bundle.points3d,
+                (self.views.view(view) if view else self.bundle).point_descriptors,
+                K_crop,
+                T,
+                (size, size),
+                self.config.guided,
+                int(inliers.sum()),
+            )
+            if guided is not None:
+                corr, pnp = guided
+                T, inliers, error = pnp.T_cam_obj, pnp.inliers, pnp.reprojection_error
+            timings.pnp += (time.perf_counter() - tick) * 1000
         # crop pixels -> image pixels (the crop is an axis-aligned scale + shift), e.g. for optical flow
         keypoints_image = (features.keypoints[corr.keypoint_ids] - A[:2, 2]) / np.diag(A)[:2]
         timings.total = (time.perf_counter() - t0) * 1000
@@ -129,11 +155,14 @@ class Localizer:
             corr,
             keypoints_image,
             inliers,
+            view,
         )
 
-    def match(self, crop: np.ndarray, turns: int, timings: StageTimings) -> tuple[Features, Correspondences]:
+    def match(
+        self, crop: np.ndarray, turns: int, timings: StageTimings
+    ) -> tuple[Features, Correspondences, int]:
         """Features of the crop turned by `turns` quarter turns
-        (keypoints in unturned crop pixels), matched."""
+        (keypoints in unturned crop pixels), matched against the bundle view they resemble most."""
         t0 = time.perf_counter()
         features = self.extractor(np.ascontiguousarray(np.rot90(crop, turns)) if turns % 4 else crop)
         if turns % 4:
@@ -142,7 +171,8 @@ class Localizer:
                 keypoints=unrotate_keypoints(features.keypoints, turns, crop.shape[0]).astype(np.float32),
             )
         t1 = time.perf_counter()
-        corr = self.matcher(features, self.bundle)
+        view = self.views.select(features) if self.views is not None else 0
+        corr = self.matcher(features, self.views.view(view) if view else self.bundle)
         timings.features += (t1 - t0) * 1000
         timings.matching += (time.perf_counter() - t1) * 1000
-        return features, corr
+        return features, corr, view

@@ -28,12 +28,13 @@ from onepose.mapping.triangulation import (
     fundamental_from_poses,
     triangulate_tracks,
 )
+from onepose.mapping.views import ViewAugmentation, describe_views, rotation_views
 
 
 @dataclass(frozen=True)
 class MappingConfig:
     features: FeatureConfig = FeatureConfig()
-    pair_matcher: PairMatcherConfig | None = None  # None: the feature's default (LighterGlue for XFeat)
+    pair_matcher: PairMatcherConfig | None = None  # None: mapping_pair_matcher(feature)
     crop_size: int = 512
     num_neighbors: int = 10
     min_rotation_deg: float = 10.0
@@ -46,17 +47,42 @@ class MappingConfig:
     max_points: int = 2500
     merge_distance_m: float = 0.001
     retrieval_clusters: int = 32
+    # every track also described turned in the image (and smaller): queries seen that way match with one
+    # extraction. None: the feature's default (DEFAULT_VIEWS where the extractor can describe given
+    # positions, none otherwise); () maps without views.
+    views: tuple[ViewAugmentation, ...] | None = None
 
 
 Progress = Callable[[str, float], None]  # (stage, fraction of the whole mapping in [0, 1])
 # share of the total time each stage takes, to turn per-stage progress into one fraction
-_STAGES = {"features": (0.0, 0.3), "matching": (0.3, 0.85), "triangulation": (0.85, 1.0)}
+_STAGES = {
+    "features": (0.0, 0.25),
+    "matching": (0.25, 0.75),
+    "triangulation": (0.75, 0.85),
+    "views": (0.85, 1.0),
+}
 
 
 def _report(progress: Progress | None, stage: str, done: int, total: int) -> None:
     if progress is not None:
         lo, hi = _STAGES[stage]
         progress(stage, lo + (hi - lo) * done / max(total, 1))
+
+
+DEFAULT_VIEWS = rotation_views(45.0)
+
+
+def mapping_pair_matcher(feature_name: str) -> PairMatcherConfig:
+    """Mutual nearest neighbours for XFeat: on LM-O it maps better than LighterGlue (5cm5deg 0.265 vs 0.230,
+    bench/results/lmo-nn-mapping vs lmo) at half the time, since the known epipolar geometry already
+    rejects what LighterGlue's context would; the feature's own pairing otherwise."""
+    return PairMatcherConfig("nn") if feature_name == "xfeat" else default_pair_matcher(feature_name)
+
+
+def mapping_views(config: MappingConfig) -> tuple[ViewAugmentation, ...]:
+    if config.views is not None:
+        return config.views
+    return DEFAULT_VIEWS if hasattr(load_extractor(config.features), "describe") else ()
 
 
 @dataclass
@@ -67,6 +93,12 @@ class MappingImage:
     features: Features
 
 
+def mapping_crop(seq: PosedSequence, i: int, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(crop, its K, crop-from-image affine) of mapping image i: the square around the projected box."""
+    box2d = object_crop_box(seq.K[i], seq.T_cam_obj[i], seq.box)
+    return geometry.crop(seq.load_image(i), seq.K[i], box2d, (size, size))
+
+
 def extract_mapping_images(
     seq: PosedSequence, config: MappingConfig, progress: Progress | None = None
 ) -> list[MappingImage]:
@@ -74,12 +106,33 @@ def extract_mapping_images(
     images = []
     for i in tqdm(range(len(seq)), desc="features", unit="img", leave=False):
         _report(progress, "features", i, len(seq))
-        box2d = object_crop_box(seq.K[i], seq.T_cam_obj[i], seq.box)
-        crop, K_crop, A = geometry.crop(
-            seq.load_image(i), seq.K[i], box2d, (config.crop_size, config.crop_size)
-        )
+        crop, K_crop, A = mapping_crop(seq, i, config.crop_size)
         images.append(MappingImage(K_crop, seq.T_cam_obj[i], float(A[0, 0]), extractor(crop)))
     return images
+
+
+def describe_track_views(
+    seq: PosedSequence,
+    observations: tuple[np.ndarray, np.ndarray],
+    config: MappingConfig,
+    progress: Progress | None = None,
+) -> np.ndarray:
+    """(V, T, D) descriptors of the track observations in config.views (see onepose.mapping.views)."""
+    extractor = load_extractor(config.features)
+    views = mapping_views(config)
+    if not views:
+        return np.zeros((0, len(observations[0]), extractor.descriptor_dim), np.float16)
+    if not hasattr(extractor, "describe"):
+        raise ValueError(
+            f"view augmentation needs an extractor that describes given positions; {config.features.name} "
+            "does not: map it with views=()"
+        )
+
+    def crop(i: int) -> np.ndarray:
+        _report(progress, "views", i, len(seq))
+        return mapping_crop(seq, i, config.crop_size)[0]
+
+    return describe_views(crop, len(seq), observations, views, extractor)
 
 
 def match_pairs(
@@ -90,7 +143,7 @@ def match_pairs(
 ) -> dict[tuple[int, int], np.ndarray]:
     """Matches of each pair that agree with the known epipolar geometry."""
     matcher = PairMatcher(
-        config.pair_matcher or default_pair_matcher(config.features.name), config.features.name
+        config.pair_matcher or mapping_pair_matcher(config.features.name), config.features.name
     )
     verified = {}
     for n, (i, j) in enumerate(tqdm(pairs, desc="matching", unit="pair", leave=False)):
@@ -179,6 +232,10 @@ def build_bundle(
         else np.zeros((0, all_desc.shape[1]), np.float32)
     )
     mean_desc /= np.maximum(np.linalg.norm(mean_desc, axis=1, keepdims=True), 1e-12)
+    all_keypoints = np.concatenate(keypoints).astype(np.float32)
+    view_desc = describe_track_views(
+        seq, (track_images, all_keypoints[image_offsets[track_images] + track_keypoints]), config, progress
+    )
 
     codebook = vlad_codebook(all_desc, config.retrieval_clusters)
     image_global = np.stack([vlad(im.features.descriptors, codebook) for im in images])
@@ -198,6 +255,7 @@ def build_bundle(
         "name": seq.name,
         "features": asdict(config.features),
         "crop_size": config.crop_size,
+        "views": [asdict(v) for v in mapping_views(config)],
         "frame_ids": list(seq.frame_ids),
         "diameter": seq.diameter,
         "stats": stats,
@@ -209,8 +267,9 @@ def build_bundle(
         track_images=track_images,
         track_keypoints=track_keypoints,
         track_descriptors=track_desc.astype(np.float32),
+        view_track_descriptors=view_desc,
         image_offsets=image_offsets,
-        keypoints=np.concatenate(keypoints).astype(np.float32),
+        keypoints=all_keypoints,
         descriptors=all_desc.astype(np.float16),
         keypoint_point3d=keypoint_point3d,
         image_K=K,

@@ -137,7 +137,8 @@ class ServiceConfig:
     mapping_pair_matcher: str = _setting(
         "ONEPOSE_MAPPING_PAIR_MATCHER",
         "",
-        "mapping pair matcher override (`lighterglue`, `lightglue`, `nn`); empty: the feature's default",
+        "mapping pair matcher override (`lighterglue`, `lightglue`, `nn`); empty: mutual NN for XFeat, "
+        "the feature's own otherwise",
     )
     job_retries: int = _setting("ONEPOSE_JOB_RETRIES", "2", "retries of a failed mapping job", int)
     reconcile_interval_s: float = _setting(

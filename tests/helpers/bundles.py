@@ -18,6 +18,7 @@ def make_bundle(seed: int = 0) -> Bundle:
         track_images=rng.integers(0, n_images, T).astype(np.int32),
         track_keypoints=rng.integers(0, per_image, T).astype(np.int32),
         track_descriptors=rng.normal(size=(T, D)).astype(np.float32),
+        view_track_descriptors=rng.normal(size=(2, T, D)).astype(np.float16),
         image_offsets=np.arange(0, (n_images + 1) * per_image, per_image).astype(np.int64),
         keypoints=rng.uniform(0, 512, (n_images * per_image, 2)).astype(np.float32),
         descriptors=rng.normal(size=(n_images * per_image, D)).astype(np.float16),
@@ -32,5 +33,6 @@ def make_bundle(seed: int = 0) -> Bundle:
             "name": "test",
             "features": {"name": "xfeat", "max_keypoints": 2048, "detection_threshold": None},
             "crop_size": 512,
+            "views": [{"roll_deg": 90.0, "scale": 1.0}, {"roll_deg": 180.0, "scale": 1.0}],
         },
     )

@@ -28,7 +28,7 @@ VIDEOS = {
 }
 MAPPING = MappingConfig(features=FeatureConfig(max_keypoints=1024), pair_matcher=PairMatcherConfig("nn"))
 CACHE = Path(__file__).resolve().parents[2] / ".pytest_cache" / "onepose-tracking"  # gitignored
-SOURCES = ("synthetic", "mapping", "features")  # packages whose code changes the cached case
+SOURCES = ("synthetic", "mapping", "features", "core")  # packages whose code changes the cached case
 
 
 @dataclass
