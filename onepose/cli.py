@@ -13,6 +13,7 @@ from onepose.core.bundle import BundleError, load_bundle, save_bundle
 from onepose.core.sequence import DataError, PosedSequence, check_intrinsics, read_image
 from onepose.features.extractors import FeatureConfig
 from onepose.features.matching import PairMatcherConfig
+from onepose.localization.guided import GuidedConfig
 from onepose.localization.localizer import LocalizeConfig, Localizer
 from onepose.localization.pnp import PnPConfig
 from onepose.mapping.build import MappingConfig, build_bundle
@@ -102,6 +103,8 @@ def localize_config(args: argparse.Namespace) -> LocalizeConfig:
     return LocalizeConfig(
         pnp=PnPConfig(threshold_px=args.pnp_threshold),
         rotations=(0, 1, 2, 3) if args.rotation_search else (0,),
+        use_views=not args.no_views,
+        guided=GuidedConfig() if args.guided else None,
     )
 
 
@@ -111,6 +114,16 @@ def add_localize_args(p: argparse.ArgumentParser) -> None:
         "--rotation-search",
         action="store_true",
         help="try the crop in 4 quarter turns (objects rotated in the image), 4x the cost",
+    )
+    p.add_argument(
+        "--no-views",
+        action="store_true",
+        help="match the scan's own descriptors only, not the bundle's turned view the query resembles",
+    )
+    p.add_argument(
+        "--guided",
+        action="store_true",
+        help="once a pose is found, re-match near the projected points and re-solve (guided matching)",
     )
 
 

@@ -94,8 +94,9 @@ def test_the_view_whose_descriptors_the_query_shares_is_chosen():
     assert views.select(scan) == 0 and views.view(0) is bundle
 
 
-def test_a_quarter_turned_view_localizes_with_the_maps_views_and_not_without():
-    """np.rot90 of a rendered frame = the camera rolled by 90 deg: x' = y, y' = w - 1 - x."""
+def test_a_quarter_turned_view_matches_the_turned_map_view():
+    """np.rot90 of a rendered frame = the camera rolled by 90 deg: x' = y, y' = w - 1 - x. The map's 90 deg
+    view is chosen, and its pose explains far more matches than the scan's own descriptors do."""
     case = tracking_case()
     assert len(case.bundle.views) == 7
     video = case.video
@@ -114,7 +115,7 @@ def test_a_quarter_turned_view_localizes_with_the_maps_views_and_not_without():
             result.view,
             result.num_inliers,
         )
-    (t_err, R_err), view, _ = errors[True]
+    (t_err, R_err), view, inliers = errors[True]
     assert t_err < 2.0 and R_err < 3.0 and case.bundle.views[view - 1]["roll_deg"] == 90.0, errors
-    (t_plain, R_plain), view_plain, _ = errors[False]
-    assert view_plain == 0 and not (t_plain < 2.0 and R_plain < 3.0), errors
+    _, view_plain, inliers_plain = errors[False]
+    assert view_plain == 0 and inliers > 1.5 * inliers_plain, errors

@@ -23,3 +23,4 @@ data:
   ONEPOSE_MAX_SCAN_BYTES: "2147483648"  # 2 GiB per uploaded scan
   ONEPOSE_VERSION_TTL_S: "2"            # how long a localizer trusts its view of an object's published version
   ONEPOSE_JOB_RETRIES: "2"
+  ONEPOSE_JOB_TIMEOUT_S: "3600"

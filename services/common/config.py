@@ -141,6 +141,13 @@ class ServiceConfig:
         "the feature's own otherwise",
     )
     job_retries: int = _setting("ONEPOSE_JOB_RETRIES", "2", "retries of a failed mapping job", int)
+    job_timeout_s: int = _setting(
+        "ONEPOSE_JOB_TIMEOUT_S",
+        "3600",
+        "seconds a mapping attempt may run before it fails (the object keeps its published version and "
+        "records why)",
+        int,
+    )
     reconcile_interval_s: float = _setting(
         "ONEPOSE_RECONCILE_INTERVAL_S",
         "60",

@@ -21,6 +21,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -117,20 +118,38 @@ def _checked_result(result: Any) -> dict:
 # --------------------------------------------------------------------------------------------- in-process
 
 
+class JobTimedOut(RuntimeError):
+    """An attempt ran longer than the queue's job timeout."""
+
+
 class InProcessQueue:
     """Jobs run on a thread pool in this process (single-node deployments, tests). Lost on exit.
 
     Statuses of finished jobs are kept for the `keep_finished` most recent ones, so a long-running
     embedded mapper does not grow without bound.
+
+    An attempt that runs past `job_timeout_s` fails without a retry, as RQ's job timeout does: a thread
+    cannot be killed, so the job's next progress report raises JobTimedOut (mapping reports per image and
+    per pair), and status() reports it failed from then on even if it never reports again (a hung native
+    call); whatever the thread does afterwards no longer changes its status.
     """
 
-    def __init__(self, workers: int = 1, *, allowed_modules: Sequence[str], keep_finished: int = 1000):
+    def __init__(
+        self,
+        workers: int = 1,
+        *,
+        allowed_modules: Sequence[str],
+        keep_finished: int = 1000,
+        job_timeout_s: float = 3600.0,
+    ):
         self._allowed = tuple(allowed_modules)
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="onepose-job")
         self._lock = threading.Lock()
         self._jobs: dict[str, JobStatus] = {}
+        self._started: dict[str, float] = {}  # monotonic start of the running attempt
         self._finished: collections.deque[str] = collections.deque()
         self._keep_finished = keep_finished
+        self.job_timeout_s = job_timeout_s
 
     def submit(self, func: str, kwargs: dict, job_id: str, retries: int = 2) -> str:
         fn = resolve_job_func(func, self._allowed)
@@ -144,20 +163,45 @@ class InProcessQueue:
 
     def _update(self, job_id: str, **changes: Any) -> None:
         with self._lock:
-            self._jobs[job_id] = dataclasses.replace(self._jobs[job_id], **changes)
-            if changes.get("state") in (JobState.SUCCEEDED, JobState.FAILED):
-                self._finished.append(job_id)
-                while len(self._finished) > self._keep_finished:
-                    self._jobs.pop(self._finished.popleft(), None)
+            self._update_locked(job_id, **changes)
+
+    def _update_locked(self, job_id: str, **changes: Any) -> None:
+        current = self._jobs.get(job_id)
+        if current is None or current.state in (JobState.SUCCEEDED, JobState.FAILED):
+            return  # forgotten, or ended (a timed-out job's thread may still be running)
+        self._jobs[job_id] = dataclasses.replace(current, **changes)
+        if changes.get("state") in (JobState.SUCCEEDED, JobState.FAILED):
+            self._started.pop(job_id, None)
+            self._finished.append(job_id)
+            while len(self._finished) > self._keep_finished:
+                self._jobs.pop(self._finished.popleft(), None)
+
+    def _check_deadline_locked(self, job_id: str) -> None:
+        started = self._started.get(job_id)
+        if started is not None and time.monotonic() - started > self.job_timeout_s:
+            error = f"JobTimedOut: the attempt ran longer than the job timeout of {self.job_timeout_s:g} s"
+            self._update_locked(job_id, state=JobState.FAILED, error=error)
 
     def _run(self, job_id: str, fn: Callable[..., dict], kwargs: dict, retries: int) -> None:
         def progress(stage: str, fraction: float, message: str = "") -> None:
-            self._update(job_id, stage=stage, fraction=_clamp(fraction), message=message)
+            with self._lock:
+                self._check_deadline_locked(job_id)
+                if self._jobs.get(job_id, None) is None or self._jobs[job_id].state == JobState.FAILED:
+                    raise JobTimedOut(
+                        f"the attempt ran longer than the job timeout of {self.job_timeout_s:g} s"
+                    )
+                self._update_locked(job_id, stage=stage, fraction=_clamp(fraction), message=message)
 
         for attempt in range(1, retries + 2):
-            self._update(job_id, state=JobState.RUNNING, attempt=attempt, stage="", fraction=0.0, message="")
+            with self._lock:
+                self._started[job_id] = time.monotonic()
+                self._update_locked(
+                    job_id, state=JobState.RUNNING, attempt=attempt, stage="", fraction=0.0, message=""
+                )
             try:
                 result = _checked_result(fn(progress, **kwargs))
+            except JobTimedOut:
+                return  # already failed; a retry would time out alike
             except Exception as e:
                 if attempt > retries:
                     self._update(job_id, state=JobState.FAILED, error=_error_text(e))
@@ -169,6 +213,7 @@ class InProcessQueue:
         with self._lock:
             if job_id not in self._jobs:
                 raise JobNotFound(job_id)
+            self._check_deadline_locked(job_id)
             return dataclasses.replace(self._jobs[job_id])
 
     def depth(self) -> int:
@@ -394,11 +439,11 @@ def run_worker(
     return worker.work(burst=burst, logging_level=logging_level)
 
 
-def queue_from_url(url: str, allowed_modules: Sequence[str]) -> JobQueue:
+def queue_from_url(url: str, allowed_modules: Sequence[str], job_timeout_s: int = 3600) -> JobQueue:
     """'' or 'inprocess' -> InProcessQueue; 'redis://...' / 'rediss://...' -> RQQueue; both accept only jobs
-    under `allowed_modules`."""
+    under `allowed_modules` and fail an attempt that runs past job_timeout_s."""
     if url in ("", "inprocess"):
-        return InProcessQueue(allowed_modules=allowed_modules)
+        return InProcessQueue(allowed_modules=allowed_modules, job_timeout_s=job_timeout_s)
     if url.startswith(("redis://", "rediss://", "unix://")):
-        return RQQueue(url, allowed_modules=allowed_modules)
+        return RQQueue(url, job_timeout_s=job_timeout_s, allowed_modules=allowed_modules)
     raise ValueError(f"unsupported job queue URL {url!r} (use 'inprocess' or redis://host:port/db)")

@@ -11,7 +11,9 @@ from .service import MapperService, add_to_server
 
 def create_server(config: ServiceConfig, address: str | None = None) -> tuple[GrpcServer, MapperService]:
     store = store_from_url(config.store, config.s3_endpoint)
-    service = MapperService(config, store, queue_from_url(config.queue, config.job_modules))
+    service = MapperService(
+        config, store, queue_from_url(config.queue, config.job_modules, config.job_timeout_s)
+    )
     service.start_reconciling()
     server = GrpcServer(config, address or config.mapper_addr, ["onepose.v1.Mapper"], service.ready)
     add_to_server(service, server.server)

@@ -56,3 +56,19 @@ def die_first(progress, marker: str) -> dict:
         progress("dying", 0.5, "")
         os.kill(os.getpid(), signal.SIGKILL)
     return {"survived": True}
+
+
+def report_forever(progress, seconds: float) -> dict:
+    """Report progress every 20 ms for `seconds` (a mapping that never ends, but keeps reporting)."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        progress("working", 0.5, "")
+        time.sleep(0.02)
+    return {"finished": True}
+
+
+def silent_sleep(progress, seconds: float) -> dict:
+    """Report once, then block without reporting (a hung native call)."""
+    progress("sleeping", 0.1, "")
+    time.sleep(seconds)
+    return {"slept": True}

@@ -283,3 +283,28 @@ def test_rq_job_whose_work_horse_is_killed_is_retried(rq_queue, start_worker, tm
     st = wait_state(rq_queue, f"oom-final-{RUN}", {"succeeded", "failed"})
     assert (st.state, st.attempt, st.stage) == ("failed", 1, "dying")
     assert "terminated unexpectedly" in st.error and "signal 9" in st.error
+
+
+def test_inprocess_attempt_past_the_timeout_fails_without_retry_and_frees_the_worker():
+    """A job that keeps reporting ends at its next report; the worker takes the next job."""
+    q = InProcessQueue(workers=1, allowed_modules=TEST_MODULES, job_timeout_s=0.3)
+    try:
+        q.submit(f"{F}:report_forever", {"seconds": 30}, "long", retries=2)
+        q.submit(f"{F}:add", {"a": 1, "b": 2}, "next")
+        st = wait_state(q, "long", {"failed", "succeeded"})
+        assert st.state == "failed" and st.attempt == 1 and "job timeout of 0.3 s" in st.error
+        assert wait_state(q, "next", {"succeeded", "failed"}).result == {"sum": 3}
+    finally:
+        q.close()
+
+
+def test_inprocess_silent_job_is_reported_failed_at_the_timeout_and_stays_failed():
+    q = InProcessQueue(workers=1, allowed_modules=TEST_MODULES, job_timeout_s=0.3)
+    try:
+        q.submit(f"{F}:silent_sleep", {"seconds": 1.0}, "hung")
+        st = wait_state(q, "hung", {"failed", "succeeded"})
+        assert st.state == "failed" and "job timeout" in st.error
+        time.sleep(1.2)  # the thread returns now: its result must not revive the job
+        assert q.status("hung").state == "failed" and q.status("hung").result is None
+    finally:
+        q.close()
