@@ -2,7 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
-from onepose.features.extractors import FeatureConfig, load_extractor
+from onepose.features.extractors import FeatureConfig, XFeatExtractor, load_extractor, set_xfeat_runtime
 from onepose.features.matching import PairMatcher, PairMatcherConfig, mutual_nn
 
 
@@ -92,3 +92,31 @@ def test_xfeat_extractor_equals_detect_and_compute(shape):
     np.testing.assert_allclose(features.keypoints, reference["keypoints"].numpy(), atol=1e-4)
     np.testing.assert_allclose(features.scores, reference["scores"].numpy(), atol=1e-6)
     np.testing.assert_allclose(features.descriptors, reference["descriptors"].numpy(), atol=1e-4)
+
+
+@pytest.fixture
+def onnx_runtime():
+    pytest.importorskip("onnxruntime")
+    set_xfeat_runtime("onnxruntime")
+    yield
+    set_xfeat_runtime("torch")
+
+
+def test_xfeat_under_onnxruntime_agrees_with_torch(onnx_runtime):
+    """ONNX Runtime's network output differs from torch's by ~3e-5: a few near-tied keypoints may swap
+    places in the ranking, nothing more."""
+    image = cv2.resize(textured_image(5, 256), (512, 512), interpolation=cv2.INTER_LINEAR)
+    extractor = load_extractor(FeatureConfig(max_keypoints=1024))
+    assert extractor.runtime == "onnxruntime"
+    onnx_features = extractor(image)
+    torch_features = XFeatExtractor(FeatureConfig(max_keypoints=1024))
+    torch_features.network = torch_features.model.net
+    torch_features = torch_features(image)
+    same = np.all(np.abs(onnx_features.keypoints - torch_features.keypoints) < 1e-3, axis=1)
+    assert same.mean() > 0.95
+    np.testing.assert_allclose(onnx_features.descriptors[same], torch_features.descriptors[same], atol=1e-3)
+
+
+def test_unknown_xfeat_runtime_is_refused():
+    with pytest.raises(ValueError, match="unknown XFeat runtime 'tensorrt'"):
+        set_xfeat_runtime("tensorrt")

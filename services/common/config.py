@@ -104,6 +104,11 @@ class ServiceConfig:
         "torch intra-op threads per process; 0: the CPUs the process may use (affinity, cgroup quota)",
         int,
     )
+    xfeat_runtime: str = _setting(
+        "ONEPOSE_XFEAT_RUNTIME",
+        "torch",
+        "what runs XFeat's network: `torch` or `onnxruntime` (the `onnx` extra; outputs within 3e-5 of torch's)",
+    )
     mapping_nice: int = _setting(
         "ONEPOSE_MAPPING_NICE",
         "10",

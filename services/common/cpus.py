@@ -43,8 +43,11 @@ def configure_cpus(config: ServiceConfig, role: str) -> int:
     the same CPUs keeps its latency. Returns the thread count."""
     import torch
 
+    from onepose.features.extractors import set_xfeat_runtime
+
     threads = config.torch_threads or available_cpus()
     torch.set_num_threads(threads)
+    set_xfeat_runtime(config.xfeat_runtime)
     nice = config.mapping_nice if role in ("mapper", "worker") else 0
     if nice:
         os.nice(nice)
@@ -54,6 +57,7 @@ def configure_cpus(config: ServiceConfig, role: str) -> int:
             "fields": {
                 "role": role,
                 "torch_threads": threads,
+                "xfeat_runtime": config.xfeat_runtime,
                 "nice": os.nice(0),
                 "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
             }
