@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
-from scipy.spatial import cKDTree
 from common import LMO_MAP_FRAMES, LMO_SCENE, REPO, default_root, machine_info, write_results
+from scipy.spatial import cKDTree
 
 from onepose.core.bundle import Bundle, BundleError, load_bundle, save_bundle
 from onepose.core.sequence import PosedSequence

@@ -29,9 +29,14 @@ from onepose.evaluation.viz import markdown_table
 from onepose.features.matching import PairMatcherConfig
 from onepose.localization.localizer import LocalizeConfig
 from onepose.mapping.build import MappingConfig, build_bundle
+from onepose.mapping.views import rotation_views
 from onepose.readers import list_bop_objects
 
-MAPPING = MappingConfig(pair_matcher=PairMatcherConfig("nn"))
+
+def mapping(view_scales: list[float]) -> MappingConfig:
+    """The default mapping, with turned views at every scale in view_scales (default: full size only)."""
+    views = None if view_scales == [1.0] else rotation_views(45.0, scales=view_scales)
+    return MappingConfig(pair_matcher=PairMatcherConfig("nn"), views=views)
 
 
 def conditions(rolls: list[float], scales: list[float]) -> list[tuple[float, float]]:
@@ -40,7 +45,13 @@ def conditions(rolls: list[float], scales: list[float]) -> list[tuple[float, flo
 
 
 def run_object(
-    root: Path, obj: int, out: Path, bundles: Path, methods: list[str], grid: list[tuple[float, float]]
+    root: Path,
+    obj: int,
+    out: Path,
+    bundles: Path,
+    methods: list[str],
+    grid: list[tuple[float, float]],
+    config: MappingConfig,
 ) -> dict:
     path = out / f"obj_{obj:02d}.json"
     runs = json.loads(path.read_text()) if path.is_file() else {}
@@ -50,7 +61,7 @@ def run_object(
         bundle = load_bundle(bundle_path)
     else:
         t0 = time.perf_counter()
-        bundle = build_bundle(map_seq, MAPPING)
+        bundle = build_bundle(map_seq, config)
         save_bundle(bundle, bundle_path)
         runs["mapping_s"] = time.perf_counter() - t0
     runs["mapping"] = bundle.mapping_stats
@@ -64,7 +75,7 @@ def run_object(
                 config = EvalConfig(
                     methods=[method],
                     localize=replace(LocalizeConfig(), use_views=use_views),
-                    mapping=MAPPING,
+                    mapping=config,
                     num_overlays=0,
                 )
                 work = bundles / "runs" / f"obj_{obj:02d}"
@@ -115,6 +126,13 @@ def main() -> None:
     parser.add_argument("--method", action="append")
     parser.add_argument("--rolls", type=float, nargs="*", default=[0, 45, 90, 180])
     parser.add_argument("--scales", type=float, nargs="*", default=[0.5])
+    parser.add_argument(
+        "--view-scales",
+        type=float,
+        nargs="*",
+        default=[1.0],
+        help="map turned views at these scales too (e.g. 1 0.5); keep --bundles apart per setting",
+    )
     args = parser.parse_args()
     if not (args.root / "test" / f"{LMO_SCENE:06d}").is_dir():
         sys.exit(
@@ -124,7 +142,10 @@ def main() -> None:
     grid = conditions(args.rolls, args.scales)
     objects = args.objects or list_bop_objects(args.root, LMO_SCENE)
     args.out.mkdir(parents=True, exist_ok=True)
-    per_object = {obj: run_object(args.root, obj, args.out, args.bundles, methods, grid) for obj in objects}
+    config = mapping(args.view_scales)
+    per_object = {
+        obj: run_object(args.root, obj, args.out, args.bundles, methods, grid, config) for obj in objects
+    }
     table, data = summarize(per_object, methods, grid)
     title = (
         f"LM-O scene {LMO_SCENE}, GT boxes, {LMO_PROTOCOL}, queries turned / downscaled: "
