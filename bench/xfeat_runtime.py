@@ -63,6 +63,7 @@ def runtimes(net: torch.nn.Module, size: int, folder: Path, threads: int) -> tup
 
         options = onnxruntime.SessionOptions()
         options.intra_op_num_threads = threads
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         session = onnxruntime.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
         found["onnxruntime"] = lambda x: session.run(None, {"image": x})
     except ImportError:
@@ -128,7 +129,7 @@ def main() -> None:
                         "runtime": name,
                         "p50 ms": float(np.median(ms)),
                         "p90 ms": float(np.percentile(ms, 90)),
-                        "max deviation from torch": deviation.get(name),
+                        "max deviation from torch": f"{deviation[name]:.1e}" if name in deviation else None,
                     }
                 )
     table = markdown_table(rows, list(rows[0]))

@@ -7,6 +7,7 @@ import pytest
 from safetensors.numpy import load, save
 
 from onepose.core.bundle import BundleError, bundle_from_bytes, bundle_to_bytes
+from onepose.core.timings import StageTimings
 from onepose.evaluation import metrics
 from onepose.features.extractors import FeatureConfig, Features, load_extractor
 from onepose.localization.localizer import LocalizeConfig, Localizer
@@ -87,11 +88,11 @@ def test_the_view_whose_descriptors_the_query_shares_is_chosen():
         query = Features(
             np.zeros((len(means), 2), np.float32), means, np.ones(len(means), np.float32), (8, 8)
         )
-        assert views.select(query) == v
+        assert views.select(query)[0] == v
         assert views.view(v) is views.view(v)  # one object per view: matchers cache per bundle
         np.testing.assert_allclose(views.view(v).point_descriptors, means, atol=1e-6)
     scan = Features(np.zeros((30, 2), np.float32), bundle.point_descriptors, np.ones(30, np.float32), (8, 8))
-    assert views.select(scan) == 0 and views.view(0) is bundle
+    assert views.select(scan)[0] == 0 and views.view(0) is bundle
 
 
 def test_a_quarter_turned_view_matches_the_turned_map_view():
@@ -119,3 +120,19 @@ def test_a_quarter_turned_view_matches_the_turned_map_view():
     assert t_err < 2.0 and R_err < 3.0 and case.bundle.views[view - 1]["roll_deg"] == 90.0, errors
     _, view_plain, inliers_plain = errors[False]
     assert view_plain == 0 and inliers > 1.5 * inliers_plain, errors
+
+
+def test_a_turned_view_on_little_evidence_is_checked_against_the_scan_itself():
+    bundle = make_bundle()
+    bundle.point_descriptors /= np.linalg.norm(bundle.point_descriptors, axis=1, keepdims=True)
+    localizer = Localizer(bundle, config=LocalizeConfig(weak_view_evidence=8))
+    means = localizer.views.view(1).point_descriptors
+
+    def query(n: int) -> Features:
+        return Features(np.zeros((n, 2), np.float32), means[:n], np.ones(n, np.float32), (8, 8))
+
+    timings = StageTimings(crop=0.0, features=0.0, matching=0.0, pnp=0.0)
+    assert localizer.candidate_views(query(30), timings) == [1]  # 30 confident matches
+    assert localizer.candidate_views(query(3), timings) == [1, 0]  # 3: weak, the scan is tried too
+    no_views = Localizer(bundle, config=LocalizeConfig(use_views=False))
+    assert no_views.candidate_views(query(30), timings) == [0]

@@ -83,7 +83,8 @@ def set_xfeat_runtime(runtime: str) -> None:
 class OnnxNetwork:
     """XFeat's network under ONNX Runtime: exported from the loaded torch module once per input size (the
     export needs fixed sides: XFeat's unfold does not export with dynamic ones), in memory, with as many
-    threads as torch uses. Outputs agree with torch's within 3e-5 (bench/results/xfeat_runtime)."""
+    threads as torch uses and no spinning. Outputs agree with torch's within 3e-5
+    (bench/results/xfeat_runtime)."""
 
     def __init__(self, net: torch.nn.Module):
         self.net = net
@@ -106,6 +107,8 @@ class OnnxNetwork:
                 )
                 options = onnxruntime.SessionOptions()
                 options.intra_op_num_threads = torch.get_num_threads()
+                # idle threads that spin take the CPU from torch's matching and PnP right after
+                options.add_session_config_entry("session.intra_op.allow_spinning", "0")
                 self.sessions[(height, width)] = onnxruntime.InferenceSession(
                     buffer.getvalue(), options, providers=["CPUExecutionProvider"]
                 )

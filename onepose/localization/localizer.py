@@ -31,6 +31,10 @@ class LocalizeConfig:
     # match against the bundle's augmented view (turned, smaller) that the query resembles most, when the
     # bundle has views; False matches the scan's own descriptors only (the ablation)
     use_views: bool = True
+    # when a turned view wins on fewer confident matches than this, the scan's own descriptors are tried
+    # too and the pose with more inliers is kept: weak evidence (an occluded or tiny object) picks a wrong
+    # view often enough to cost more than the second PnP
+    weak_view_evidence: int = 8
     # guided re-matching once a pose is found (onepose.localization.guided); None: the first pose stands
     guided: GuidedConfig | None = None
 
@@ -83,14 +87,14 @@ class Localizer:
     """Localizes images against one bundle with one matcher; holds no per-image state."""
 
     def __init__(self, bundle: Bundle, method: str = "avg-nn", config: LocalizeConfig = LocalizeConfig()):
+        if not config.rotations:
+            raise ValueError("LocalizeConfig.rotations needs at least one quarter-turn count, e.g. (0,)")
         self.bundle = bundle
         self.method = method
         self.config = config
         self.extractor = load_extractor(FeatureConfig(**bundle.feature_settings))
         self.matcher = load_matcher(method, bundle.feature_name)
         self.views = BundleViews(bundle) if config.use_views and len(bundle.views) else None
-        if not config.rotations:
-            raise ValueError("LocalizeConfig.rotations needs at least one quarter-turn count, e.g. (0,)")
 
     def __call__(
         self, image: np.ndarray, K: np.ndarray, box2d: np.ndarray | None = None
@@ -103,25 +107,34 @@ class Localizer:
         timings = StageTimings(crop=(time.perf_counter() - t0) * 1000, features=0.0, matching=0.0, pnp=0.0)
         best: tuple | None = None
         for turns in self.config.rotations:
-            features, corr, view = self.match(crop, turns, timings)
-            tick = time.perf_counter()
-            status, T, inliers, error = LocalizeStatus.TOO_FEW_MATCHES, None, np.zeros(len(corr), bool), None
-            if len(corr) >= self.config.min_matches:
-                result = solve_pnp(
-                    features.keypoints[corr.keypoint_ids],
-                    self.bundle.points3d[corr.point_ids],
-                    K_crop,
-                    (size, size),
-                    self.config.pnp,
+            features = self.describe(crop, turns, timings)
+            for view in self.candidate_views(features, timings):
+                tick = time.perf_counter()
+                corr = self.matcher(features, self.views.view(view) if view else self.bundle)
+                timings.matching += (time.perf_counter() - tick) * 1000
+                tick = time.perf_counter()
+                status, T, inliers, error = (
+                    LocalizeStatus.TOO_FEW_MATCHES,
+                    None,
+                    np.zeros(len(corr), bool),
+                    None,
                 )
-                T, inliers, error = result.T_cam_obj, result.inliers, result.reprojection_error
-                status = LocalizeStatus.OK if T is not None else LocalizeStatus.PNP_FAILED
-            timings.pnp += (time.perf_counter() - tick) * 1000
-            # the turn whose pose explains the most matches: the match count alone favours wrong turns
-            # for matchers that always return many (mostly wrong) mutual neighbours, such as Avg + NN
-            rank = (T is not None, int(inliers.sum()), len(corr))
-            if best is None or rank > best[0]:
-                best = (rank, features, corr, status, T, inliers, error, view)
+                if len(corr) >= self.config.min_matches:
+                    result = solve_pnp(
+                        features.keypoints[corr.keypoint_ids],
+                        self.bundle.points3d[corr.point_ids],
+                        K_crop,
+                        (size, size),
+                        self.config.pnp,
+                    )
+                    T, inliers, error = result.T_cam_obj, result.inliers, result.reprojection_error
+                    status = LocalizeStatus.OK if T is not None else LocalizeStatus.PNP_FAILED
+                timings.pnp += (time.perf_counter() - tick) * 1000
+                # the turn and view whose pose explains the most matches: the match count alone favours
+                # wrong turns for matchers that always return many (mostly wrong) mutual neighbours (Avg + NN)
+                rank = (T is not None, int(inliers.sum()), len(corr))
+                if best is None or rank > best[0]:
+                    best = (rank, features, corr, status, T, inliers, error, view)
         _, features, corr, status, T, inliers, error, view = best  # type: ignore[misc]  # rotations is non-empty (checked in __init__)
         if T is not None and self.config.guided is not None:
             tick = time.perf_counter()
@@ -158,11 +171,8 @@ class Localizer:
             view,
         )
 
-    def match(
-        self, crop: np.ndarray, turns: int, timings: StageTimings
-    ) -> tuple[Features, Correspondences, int]:
-        """Features of the crop turned by `turns` quarter turns
-        (keypoints in unturned crop pixels), matched against the bundle view they resemble most."""
+    def describe(self, crop: np.ndarray, turns: int, timings: StageTimings) -> Features:
+        """Features of the crop turned by `turns` quarter turns, keypoints in unturned crop pixels."""
         t0 = time.perf_counter()
         features = self.extractor(np.ascontiguousarray(np.rot90(crop, turns)) if turns % 4 else crop)
         if turns % 4:
@@ -170,9 +180,15 @@ class Localizer:
                 features,
                 keypoints=unrotate_keypoints(features.keypoints, turns, crop.shape[0]).astype(np.float32),
             )
-        t1 = time.perf_counter()
-        view = self.views.select(features) if self.views is not None else 0
-        corr = self.matcher(features, self.views.view(view) if view else self.bundle)
-        timings.features += (t1 - t0) * 1000
-        timings.matching += (time.perf_counter() - t1) * 1000
-        return features, corr, view
+        timings.features += (time.perf_counter() - t0) * 1000
+        return features
+
+    def candidate_views(self, features: Features, timings: StageTimings) -> list[int]:
+        """The bundle views to match against: the one the query resembles most, and the scan itself too
+        when that resemblance rests on little evidence (0: the scan itself)."""
+        if self.views is None:
+            return [0]
+        t0 = time.perf_counter()
+        view, evidence = self.views.select(features)
+        timings.matching += (time.perf_counter() - t0) * 1000
+        return [view, 0] if view and evidence < self.config.weak_view_evidence else [view]

@@ -56,11 +56,11 @@ class BundleViews:
         """Number of augmented views (not counting the scan itself)."""
         return len(self.bundle.view_track_descriptors)
 
-    def select(self, query: Features) -> int:
+    def select(self, query: Features) -> tuple[int, int]:
         """The view with the most confident mutual matches of the query's strongest keypoints
-        (0: the scan itself)."""
+        (0: the scan itself), and that count."""
         if not len(self) or not len(query) or not self.vote_descriptors.shape[1]:
-            return 0
+            return 0, 0
         strongest = np.argsort(-query.scores, kind="stable")[: self.vote_keypoints]
         q = torch.from_numpy(query.descriptors[strongest]).float()
         similarity = torch.einsum("qd,vpd->vqp", q, self.vote_descriptors)  # (V + 1, Q, Pv)
@@ -68,7 +68,8 @@ class BundleViews:
         best_query = similarity.argmax(1)
         mutual = torch.gather(best_query, 1, best_point) == torch.arange(len(q))[None]
         confident = (mutual & (best > self.min_similarity)).sum(1)
-        return int(confident.argmax())
+        view = int(confident.argmax())
+        return view, int(confident[view])
 
     def view(self, v: int) -> Bundle:
         """The bundle with view v's descriptors; the same object on every call (matchers cache per bundle)."""
