@@ -83,7 +83,7 @@ def set_xfeat_runtime(runtime: str) -> None:
 class OnnxNetwork:
     """XFeat's network under ONNX Runtime: exported from the loaded torch module once per input size (the
     export needs fixed sides: XFeat's unfold does not export with dynamic ones), in memory, with as many
-    threads as torch uses and no spinning. Outputs agree with torch's within 3e-5
+    threads as torch uses and no spinning. Outputs agree with torch's within 2e-4
     (bench/results/xfeat_runtime)."""
 
     def __init__(self, net: torch.nn.Module):

@@ -35,6 +35,9 @@ class LocalizeConfig:
     # too and the pose with more inliers is kept: weak evidence (an occluded or tiny object) picks a wrong
     # view often enough to cost more than the second PnP
     weak_view_evidence: int = 8
+    # RANSAC trials of that second PnP: it only has to show whether the scan explains more matches, and a
+    # full one doubled the PnP time of turned frames, where the evidence is often weak
+    hedge_iterations: int = 1000
     # guided re-matching once a pose is found (onepose.localization.guided); None: the first pose stands
     guided: GuidedConfig | None = None
 
@@ -108,7 +111,12 @@ class Localizer:
         best: tuple | None = None
         for turns in self.config.rotations:
             features = self.describe(crop, turns, timings)
-            for view in self.candidate_views(features, timings):
+            for n, view in enumerate(self.candidate_views(features, timings)):
+                pnp = (
+                    self.config.pnp
+                    if n == 0
+                    else replace(self.config.pnp, max_iterations=self.config.hedge_iterations)
+                )
                 tick = time.perf_counter()
                 corr = self.matcher(features, self.views.view(view) if view else self.bundle)
                 timings.matching += (time.perf_counter() - tick) * 1000
@@ -125,7 +133,7 @@ class Localizer:
                         self.bundle.points3d[corr.point_ids],
                         K_crop,
                         (size, size),
-                        self.config.pnp,
+                        pnp,
                     )
                     T, inliers, error = result.T_cam_obj, result.inliers, result.reprojection_error
                     status = LocalizeStatus.OK if T is not None else LocalizeStatus.PNP_FAILED

@@ -107,7 +107,8 @@ class ServiceConfig:
     xfeat_runtime: str = _setting(
         "ONEPOSE_XFEAT_RUNTIME",
         "torch",
-        "what runs XFeat's network: `torch` or `onnxruntime` (the `onnx` extra; outputs within 3e-5 of torch's)",
+        "what runs XFeat's network: `torch` or `onnxruntime` (the `onnx` extra; outputs within 2e-4 of "
+        "torch's, LM-O frames 16 % faster)",
     )
     mapping_nice: int = _setting(
         "ONEPOSE_MAPPING_NICE",
