@@ -6,7 +6,7 @@ import pytest
 
 from onepose.evaluation import metrics
 from onepose.localization.localizer import LocalizeConfig, Localizer, unrotate_keypoints
-from tests.helpers.tracking_case import tracking_case
+from tests.helpers.tracking_case import quarter_turned_frame, tracking_case
 
 
 @pytest.mark.parametrize("turns", [0, 1, 2, 3, 5])
@@ -30,19 +30,12 @@ class _TinyBundle:
 
 
 def test_search_localizes_a_quarter_turned_view_and_keeps_an_upright_one():
-    """np.rot90 of a rendered frame = the camera rolled by 90 deg: x' = y, y' = w - 1 - x."""
     case = tracking_case()
     video = case.video
-    image, K, T, (x0, y0, x1, y1) = video.load_image(0), video.K[0], video.T_cam_obj[0], video.boxes2d[0]
-    w = image.shape[1]
-    turned = np.ascontiguousarray(np.rot90(image))
-    K_turned = np.array([[K[1, 1], 0, K[1, 2]], [0, K[0, 0], w - 1 - K[0, 2]], [0, 0, 1]])
-    roll = np.eye(4)
-    roll[:3, :3] = [[0, 1, 0], [-1, 0, 0], [0, 0, 1]]
-    search = Localizer(case.bundle, config=LocalizeConfig(rotations=(0, 1, 2, 3)))
+    search = Localizer(case.bundle, config=LocalizeConfig(rotations=(0, 1, 2, 3), use_views=False))
     for view, view_K, view_T, box in (
-        (turned, K_turned, roll @ T, np.array([y0, w - 1 - x1, y1, w - 1 - x0])),
-        (image, K, T, np.array([x0, y0, x1, y1])),
+        quarter_turned_frame(video),
+        (video.load_image(0), video.K[0], video.T_cam_obj[0], video.boxes2d[0]),
     ):
         result = search(view, view_K, box)
         t_err, R_err = metrics.pose_errors(result.T_cam_obj, view_T)

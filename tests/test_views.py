@@ -14,7 +14,7 @@ from onepose.localization.localizer import LocalizeConfig, Localizer
 from onepose.localization.views import BundleViews, mean_descriptors
 from onepose.mapping.views import ViewAugmentation, describe_views, rotation_views, view_image
 from tests.helpers.bundles import make_bundle
-from tests.helpers.tracking_case import tracking_case
+from tests.helpers.tracking_case import quarter_turned_frame, tracking_case
 
 
 def test_rotation_views_cover_the_circle_except_the_scan_itself():
@@ -96,23 +96,16 @@ def test_the_view_whose_descriptors_the_query_shares_is_chosen():
 
 
 def test_a_quarter_turned_view_matches_the_turned_map_view():
-    """np.rot90 of a rendered frame = the camera rolled by 90 deg: x' = y, y' = w - 1 - x. The map's 90 deg
-    view is chosen, and its pose explains far more matches than the scan's own descriptors do."""
+    """The map's 90 deg view is chosen for a frame turned by 90 deg, and its pose explains far more matches
+    than the scan's own descriptors do."""
     case = tracking_case()
     assert len(case.bundle.views) == 7
-    video = case.video
-    image, K, T, (x0, y0, x1, y1) = video.load_image(0), video.K[0], video.T_cam_obj[0], video.boxes2d[0]
-    w = image.shape[1]
-    turned = np.ascontiguousarray(np.rot90(image))
-    K_turned = np.array([[K[1, 1], 0, K[1, 2]], [0, K[0, 0], w - 1 - K[0, 2]], [0, 0, 1]])
-    roll = np.eye(4)
-    roll[:3, :3] = [[0, 1, 0], [-1, 0, 0], [0, 0, 1]]
-    box = np.array([y0, w - 1 - x1, y1, w - 1 - x0])
+    turned, K_turned, T_turned, box = quarter_turned_frame(case.video)
     errors = {}
     for use_views in (True, False):
         result = Localizer(case.bundle, config=LocalizeConfig(use_views=use_views))(turned, K_turned, box)
         errors[use_views] = (
-            metrics.pose_errors(result.T_cam_obj, roll @ T) if result.success else (np.inf, np.inf),
+            metrics.pose_errors(result.T_cam_obj, T_turned) if result.success else (np.inf, np.inf),
             result.view,
             result.num_inliers,
         )

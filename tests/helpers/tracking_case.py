@@ -13,6 +13,8 @@ from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
+import numpy as np
+
 import onepose
 from onepose.core.bundle import Bundle, load_bundle, save_bundle
 from onepose.core.sequence import PosedSequence
@@ -62,3 +64,17 @@ def tracking_case(motion: str = "orbit") -> TrackingCase:
     return TrackingCase(
         root, load_bundle(bundle_path), read_scan(root / "video"), read_video_events(root / "video")
     )
+
+
+def quarter_turned_frame(
+    video: PosedSequence, i: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(image, K, T_cam_obj, box) of frame i turned by np.rot90, which is the camera rolled by 90 deg:
+    x' = y, y' = w - 1 - x."""
+    image, K, T, (x0, y0, x1, y1) = video.load_image(i), video.K[i], video.T_cam_obj[i], video.boxes2d[i]
+    w = image.shape[1]
+    K_turned = np.array([[K[1, 1], 0, K[1, 2]], [0, K[0, 0], w - 1 - K[0, 2]], [0, 0, 1]])
+    roll = np.eye(4)
+    roll[:3, :3] = [[0, 1, 0], [-1, 0, 0], [0, 0, 1]]
+    box = np.array([y0, w - 1 - x1, y1, w - 1 - x0])
+    return np.ascontiguousarray(np.rot90(image)), K_turned, roll @ T, box
