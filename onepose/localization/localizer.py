@@ -118,7 +118,7 @@ class Localizer:
                     else replace(self.config.pnp, max_iterations=self.config.hedge_iterations)
                 )
                 tick = time.perf_counter()
-                corr = self.matcher(features, self.views.view(view) if view else self.bundle)
+                corr = self.matcher(features, self.view_bundle(view))
                 timings.matching += (time.perf_counter() - tick) * 1000
                 tick = time.perf_counter()
                 status, T, inliers, error = (
@@ -150,7 +150,7 @@ class Localizer:
                 features.keypoints,
                 features.descriptors,
                 self.bundle.points3d,
-                (self.views.view(view) if view else self.bundle).point_descriptors,
+                self.view_bundle(view).point_descriptors,
                 K_crop,
                 T,
                 (size, size),
@@ -190,6 +190,10 @@ class Localizer:
             )
         timings.features += (time.perf_counter() - t0) * 1000
         return features
+
+    def view_bundle(self, view: int) -> Bundle:
+        """The bundle as seen in `view` (0: the scan itself)."""
+        return self.views.view(view) if self.views is not None else self.bundle
 
     def candidate_views(self, features: Features, timings: StageTimings) -> list[int]:
         """The bundle views to match against: the one the query resembles most, and the scan itself too
