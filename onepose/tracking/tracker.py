@@ -315,6 +315,26 @@ class Tracker:
             keyframe,
         )
 
+    def start(self, image: np.ndarray, K: np.ndarray, estimate: LocalizationResult) -> TrackResult:
+        """Start a new track on this frame from an estimate made by the caller (of this tracker's localizer,
+        on this image): what the first frame of a track does, without running the estimator again."""
+        t0 = time.perf_counter()
+        timings = StageTimings()
+        self.reset()
+        self.frame_index = 0
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+        state, num_inliers = TrackState.LOST, 0
+        if self.strong(estimate):
+            self.T_cam_obj, state = estimate.T_cam_obj, TrackState.ESTIMATED
+            num_inliers = self._add_keyframe(gray, K, estimate, timings)
+        self._update_motion(None, state, restarted=True)
+        self.prev_gray = gray
+        self.last_box = estimate.crop_box
+        pose = self.T_cam_obj if state != TrackState.LOST else None
+        box = geometry.box_from_projection(K, pose, self.corners) if pose is not None else self.last_box
+        timings.total = (time.perf_counter() - t0) * 1000
+        return TrackResult(pose, state, box, num_inliers, timings, None, len(self.online_xyz))
+
     def _update_motion(self, last_pose: np.ndarray | None, state: TrackState, restarted: bool) -> None:
         if state == TrackState.LOST:  # the motion survives lost frames: the prediction extrapolates over them
             self.frames_without_pose += 1
@@ -453,7 +473,7 @@ class Tracker:
         self.last_box = box
         return result
 
-    def _strong(self, estimate: LocalizationResult | None) -> bool:
+    def strong(self, estimate: LocalizationResult | None) -> bool:
         """An estimate that may start or refresh a track."""
         return (
             estimate is not None
@@ -477,10 +497,10 @@ class Tracker:
         """Which pose the frame's evidence prefers: "agree" (the estimate is a keyframe of the track),
         "estimate" (a new track from it), "tracker" (keep tracking), "unsupported" (drop the track)."""
         c = self.config
-        if self._strong(estimate) and self._agrees(estimate.T_cam_obj, T_tracked):
+        if self.strong(estimate) and self._agrees(estimate.T_cam_obj, T_tracked):
             return "agree"  # the common case: no scoring needed
         tracked = self.support(T_tracked, estimate, K)
-        if not self._strong(estimate):
+        if not self.strong(estimate):
             return "tracker" if tracked.inliers >= c.min_support_inliers else "unsupported"
         if self._agrees(estimate.T_cam_obj, tracked.T_cam_obj):  # the matches pull the tracked pose onto it
             far = pose_change(estimate.T_cam_obj, T_tracked)[0] > 2 * c.keyframe_agree_deg
@@ -524,7 +544,7 @@ class Tracker:
             return TrackState.ESTIMATED, self._add_keyframe(gray, K, estimate, timings), True
         if decision == "unsupported":
             return TrackState.LOST, 0, False
-        if self._strong(estimate):
+        if self.strong(estimate):
             self.rejected = (self.frame_index, estimate.T_cam_obj)
         self.next_keyframe = self.frames_since_keyframe + self.config.retry_after_frames
         return TrackState.TRACKED, tracked_inliers, False
@@ -547,12 +567,12 @@ class Tracker:
         else:
             if prediction is not None:
                 estimate = self._estimate(image, K, object_crop_box(K, prediction, self.bundle.box), timings)
-            if not self._strong(estimate):
+            if not self.strong(estimate):
                 detection = self.detector(image, K)
                 timings.detect = detection.timings_ms.total
                 if detection.success:
                     estimate = self._estimate(image, K, geometry.square_box(detection.box), timings)
-        if not self._strong(estimate):
+        if not self.strong(estimate):
             return TrackState.LOST, 0, detection
         self.T_cam_obj = estimate.T_cam_obj
         return TrackState.ESTIMATED, self._add_keyframe(gray, K, estimate, timings), detection

@@ -188,6 +188,55 @@ class IdleLimitedRequests:
         raise value
 
 
+def _final_code(context: grpc.ServicerContext, failed: bool) -> grpc.StatusCode:
+    """The status an RPC ended with: the one the handler set or aborted with; CANCELLED when the client went
+    away first; UNKNOWN when the handler raised without one (that is what gRPC answers)."""
+    code = context.code()
+    if code is not None:
+        return code
+    if not context.is_active():
+        return grpc.StatusCode.CANCELLED
+    return grpc.StatusCode.UNKNOWN if failed else grpc.StatusCode.OK
+
+
+class RpcMetrics(grpc.ServerInterceptor):
+    """Counts every finished RPC by service, method and status code (`onepose_rpc_total`), the refused ones
+    (auth, stream limit) included: it runs outside the other interceptors."""
+
+    def intercept_service(self, continuation, details):
+        handler = continuation(details)
+        if handler is None:
+            return None
+        service, _, method = details.method.lstrip("/").partition("/")
+        behavior = _behavior(handler)
+
+        def count(context: grpc.ServicerContext, failed: bool) -> None:
+            RPC_TOTAL.labels(service, method, _final_code(context, failed).name).inc()
+
+        if handler.response_streaming:
+
+            def counted(request, context):
+                failed = True
+                try:
+                    yield from behavior(request, context)
+                    failed = False
+                finally:
+                    count(context, failed)
+
+        else:
+
+            def counted(request, context):
+                failed = True
+                try:
+                    response = behavior(request, context)
+                    failed = False
+                    return response
+                finally:
+                    count(context, failed)
+
+        return _with_behavior(handler, counted)
+
+
 class StreamGuard(grpc.ServerInterceptor):
     """Keeps streaming RPCs from taking the threads that unary RPCs and health need.
 
@@ -270,8 +319,8 @@ class GrpcServer:
             futures.ThreadPoolExecutor(
                 max_workers=config.workers + config.max_open_streams, thread_name_prefix="rpc"
             ),
-            # auth first: a stream refused for its token takes no stream slot
-            interceptors=[BearerAuth(config.auth_tokens), self.streams],
+            # auth before the stream guard: a stream refused for its token takes no stream slot
+            interceptors=[RpcMetrics(), BearerAuth(config.auth_tokens), self.streams],
             options=[
                 ("grpc.max_receive_message_length", config.max_message_bytes),
                 ("grpc.max_send_message_length", config.max_message_bytes),

@@ -13,6 +13,7 @@ import numpy as np
 from services.client.client import OnePoseClient, pose_matrix
 from services.common import catalog
 from services.common.config import ServiceConfig
+from services.common.server import RPC_TOTAL
 from services.localizer.server import create_server as create_localizer
 from services.mapper.server import create_server as create_mapper
 
@@ -92,3 +93,17 @@ def start_mapper_process(store_url: str, port: int, **env: str) -> subprocess.Po
         stderr=subprocess.DEVNULL,
         start_new_session=True,
     )
+
+
+def finished_rpcs(method: str) -> dict[str, float]:
+    """{status code name: count} of the RPCs `method` ("Service/Method", without the package) that servers
+    in this process have finished, from the `onepose_rpc_total` metric."""
+    service, name = method.split("/")
+    counts: dict[str, float] = {}
+    for metric in RPC_TOTAL.collect():
+        for sample in metric.samples:
+            labels = sample.labels
+            ours = labels["method"] == name and labels["service"].endswith(service)
+            if sample.name.endswith("_total") and ours:
+                counts[labels["code"]] = counts.get(labels["code"], 0) + sample.value
+    return counts

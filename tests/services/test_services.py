@@ -31,7 +31,14 @@ from services.common import catalog
 from services.common.api import pb
 from services.common.storage import LocalStore, S3Store
 from tests.helpers.net import free_port
-from tests.helpers.services import TOKEN, Services, base_config, pose_error_cm, publish_object
+from tests.helpers.services import (
+    TOKEN,
+    Services,
+    base_config,
+    finished_rpcs,
+    pose_error_cm,
+    publish_object,
+)
 from tests.helpers.wait import wait_until
 
 REPO = Path(__file__).resolve().parents[2]
@@ -146,6 +153,28 @@ def test_health_reflection_and_auth(ready, scans):
     assert "onepose.v1.Localizer" in {s.name for s in reply.list_services_response.service}
     assert ready.client.localize("obj-a", frame).result.status == pb.POSE_STATUS_OK
     channel.close()
+
+
+def test_rpc_metrics_count_every_finished_call_by_code(ready, scans):
+    frame = query_frames(scans)[0]
+    methods = ("Mapper/GetObject", "Localizer/Localize", "Localizer/StreamPoses")
+    before = {m: finished_rpcs(m) for m in methods}
+    anonymous = OnePoseClient(f"127.0.0.1:{ready.mapper.port}", f"127.0.0.1:{ready.localizer.port}")
+    assert_code(lambda: anonymous.get_object("obj-a"), grpc.StatusCode.UNAUTHENTICATED, "bearer token")
+    assert_code(lambda: ready.client.get_object("nope"), grpc.StatusCode.NOT_FOUND, "nope")
+    ready.client.get_object("obj-a")
+    ready.client.localize("obj-a", frame)
+    assert_code(lambda: ready.client.localize("nope", frame), grpc.StatusCode.NOT_FOUND, "nope")
+    list(ready.client.stream_poses(["obj-a"], iter([frame])))
+
+    def added(method: str) -> dict[str, float]:
+        now = finished_rpcs(method)
+        return {c: n - before[method].get(c, 0) for c, n in now.items() if n > before[method].get(c, 0)}
+
+    wait_until(lambda: added("Localizer/StreamPoses"), 10, "the stream to be counted")  # ends after the reply
+    assert added("Mapper/GetObject") == {"UNAUTHENTICATED": 1, "NOT_FOUND": 1, "OK": 1}
+    assert added("Localizer/Localize") == {"OK": 1, "NOT_FOUND": 1}
+    assert added("Localizer/StreamPoses") == {"OK": 1}
 
 
 def corrupt(frame: pb.Frame, **changes) -> pb.Frame:
@@ -337,6 +366,8 @@ def test_truncated_upload_stores_nothing(ready, scans):
         object_id="obj-cut", box=pb.Box3D(min=scans[0].box.min.tolist(), max=scans[0].box.max.tolist())
     )
     frames = scan_frames(scans)
+    uploads_before = sum(finished_rpcs("Mapper/UploadScan").values())
+    ok_before = finished_rpcs("Mapper/UploadScan").get("OK", 0)
 
     def requests():
         yield pb.UploadScanRequest(header=header)
@@ -350,8 +381,13 @@ def test_truncated_upload_stores_nothing(ready, scans):
         grpc.StatusCode.CANCELLED,
         grpc.StatusCode.UNKNOWN,
     )  # the client library reports its own failure as UNKNOWN
-    # whatever the aborted upload wrote is cleaned up (at once or shortly after)
-    wait_until(lambda: sorted(store.list("objects/")) == before, 10, "the store to hold what it held before")
+    # The client gives up at once, the server only once the cancel reaches it: until its handler has ended
+    # the claim record may show (UPLOADING). Once it has, whatever the aborted upload wrote is gone.
+    wait_until(
+        lambda: sum(finished_rpcs("Mapper/UploadScan").values()) > uploads_before, 10, "the upload to end"
+    )
+    assert finished_rpcs("Mapper/UploadScan").get("OK", 0) == ok_before  # the server did not accept it
+    assert sorted(store.list("objects/")) == before
     assert_code(lambda: ready.client.get_object("obj-cut"), grpc.StatusCode.NOT_FOUND, "obj-cut")
 
 

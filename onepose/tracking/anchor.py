@@ -1,0 +1,340 @@
+"""World-anchored tracking for AR sessions: the device's own camera poses carry the object between checks.
+
+A phone running ARKit or ARCore knows its camera-to-world pose on every frame (visual-inertial odometry).
+Once the object has been located and has stood still for a few frames, its world pose is held (the anchor)
+and every frame's object-to-camera pose is the device pose composed with it: no image work at all. The
+anchor is verified by the estimator now and then (every `verify_interval_s`, at once when the device pose
+jumps, e.g. a VIO relocalization, and when the object comes back into view), in the anchored pose's box:
+
+- the estimate agrees closely: the anchor follows it a little (a first-order filter), so VIO drift is
+  corrected without the box jumping;
+- the evidence prefers a pose far from the anchor (scored as the tracker arbitrates its keyframes): the object
+  was moved, or the device's world jumped. The optical-flow tracker takes over from that estimate and the
+  object is anchored again once its world pose has settled;
+- the estimate is weak and the anchored pose has no support among its matches: after
+  `max_failed_verifications` of these in a row the anchor is dropped and the tracker searches again.
+
+Frames without a device pose, and streams whose object is not anchored yet, run the `Tracker` as usual.
+Verification may run in the background (`submit`): the frames keep their anchored pose while the estimator
+works, so a frame's latency never includes it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from onepose.core import geometry
+from onepose.core.geometry import object_crop_box
+from onepose.core.timings import StageTimings
+from onepose.localization.localizer import LocalizationResult
+from onepose.tracking.tracker import Tracker, TrackResult, TrackState, pose_change
+
+
+class PoseSource(StrEnum):
+    """Where a frame's pose came from."""
+
+    ESTIMATED = "estimated"  # the estimator ran on this frame
+    TRACKED = "tracked"  # optical flow from the previous frame + PnP
+    ANCHORED = "anchored"  # device pose x the object's world pose, verified within 2 verify intervals
+    PREDICTED = "predicted"  # device pose x a world pose not verified lately (out of view, checks failing)
+    LOST = "lost"  # no pose
+
+
+@dataclass(frozen=True)
+class AnchorConfig:
+    verify_interval_s: float = 0.5
+    min_anchor_inliers: int = 20  # tracked frames with fewer inliers do not anchor the object
+    settle_frames: int = 3  # consecutive tracked frames whose world poses agree before anchoring
+    settle_deg: float = 2.0  # ... within this much rotation
+    settle_diameters: float = 0.05  # ... and translation, in object diameters
+    # a verification this close to the anchor refines it; a farther one that the evidence prefers means the
+    # object moved (or the device's world jumped): the tracker follows it until it settles again
+    follow_deg: float = 5.0
+    follow_diameters: float = 0.1
+    smoothing: float = 0.5  # weight of an agreeing verification in the anchor's world pose
+    max_failed_verifications: int = 2  # in a row, with the object in view, before the anchor is dropped
+    # a device pose change between two frames beyond these asks for a verification at once
+    jump_deg: float = 10.0
+    jump_m: float = 0.1
+    min_visible: float = 0.3  # share of the projected box inside the image for a verification
+    confidence_half_life_s: float = 2.0  # an anchored pose's confidence halves this long after its check
+
+
+@dataclass(frozen=True)
+class DeviceFrame:
+    """One frame of an AR session. `load_image` is called only when the frame needs image work."""
+
+    timestamp: float  # seconds
+    K: np.ndarray
+    image_size: tuple[int, int]  # (width, height)
+    T_world_cam: np.ndarray  # camera-to-world, OpenCV camera axes, metres
+    load_image: Callable[[], np.ndarray]
+    box2d: np.ndarray | None = None  # the client's box of the object, if any
+
+
+@dataclass
+class Anchor:
+    T_world_obj: np.ndarray
+    verified_at: float  # timestamp of the frame of the last verification that supported it
+    inliers: int  # of the pose it was set or last refined from
+    failures: int = 0  # verifications in a row that found nothing supporting it
+
+
+@dataclass
+class Verification:
+    """The estimator's check of the anchored pose on one frame (computed off the anchor's thread)."""
+
+    timestamp: float
+    T_world_cam: np.ndarray
+    K: np.ndarray
+    image: np.ndarray
+    estimate: LocalizationResult
+    decision: str  # Tracker.arbitrate's: agree | estimate | tracker | unsupported
+    timings_ms: StageTimings
+
+
+@dataclass
+class AnchorResult:
+    T_cam_obj: np.ndarray | None
+    T_world_obj: np.ndarray | None
+    source: PoseSource
+    confidence: float  # 0..1
+    num_inliers: int  # of this frame's tracking or estimate; of the anchor's last check when anchored
+    box: np.ndarray | None  # tight box of the projected 3D box of the pose
+    timings_ms: StageTimings
+    # what a verification applied on this frame concluded: refined | kept | moved | failed | dropped
+    verification: str | None = None
+    track: TrackResult | None = field(default=None, repr=False)  # when the tracker ran on this frame
+
+    @property
+    def success(self) -> bool:
+        return self.T_cam_obj is not None
+
+
+def blend_pose(T_a: np.ndarray, T_b: np.ndarray, weight: float) -> np.ndarray:
+    """The rigid transform `weight` of the way from T_a to T_b (rotation along the geodesic)."""
+    out = np.eye(4)
+    delta = Rotation.from_matrix(T_a[:3, :3].T @ T_b[:3, :3]).as_rotvec()
+    out[:3, :3] = T_a[:3, :3] @ Rotation.from_rotvec(weight * delta).as_matrix()
+    out[:3, 3] = (1 - weight) * T_a[:3, 3] + weight * T_b[:3, 3]
+    return out
+
+
+def visible_share(K: np.ndarray, T_cam_obj: np.ndarray, corners: np.ndarray, image_size: tuple[int, int]):
+    """Share of the projected 3D box's 2D box inside the image; 0 when a corner is behind the camera."""
+    uv, depth = geometry.project(K, T_cam_obj, corners)
+    if depth.min() <= 0:
+        return 0.0
+    x0, y0 = uv.min(0)
+    x1, y1 = uv.max(0)
+    w, h = image_size
+    area = max(x1 - x0, 1e-9) * max(y1 - y0, 1e-9)
+    inside = max(0.0, min(x1, w) - max(x0, 0.0)) * max(0.0, min(y1, h) - max(y0, 0.0))
+    return float(inside / area)
+
+
+class AnchoredTracker:
+    """Tracks one object through the frames of one AR stream; all state lives in the instance.
+
+    submit: runs a verification in the background and returns its Future, or None when no worker is free
+    (the verification is tried again on the next frame). Without it verifications run on the frame."""
+
+    def __init__(
+        self,
+        tracker: Tracker,
+        config: AnchorConfig = AnchorConfig(),
+        submit: Callable[[Callable[[], Verification]], Future | None] | None = None,
+    ):
+        self.tracker = tracker
+        self.config = config
+        self.submit = submit
+        self.corners = tracker.corners
+        self.diameter = tracker.diameter
+        self.anchor: Anchor | None = None
+        self.pending: Future | None = None
+        self.settling: deque[np.ndarray] = deque(maxlen=config.settle_frames)
+        self.tracker_in_step = False  # the tracker saw the previous frame (else it starts afresh)
+        self.last_T_world_cam: np.ndarray | None = None
+        self.was_visible = True
+
+    def __call__(self, frame: DeviceFrame) -> AnchorResult:
+        t0 = time.perf_counter()
+        jumped = self._device_jumped(frame.T_world_cam)
+        self.last_T_world_cam = frame.T_world_cam
+        if self.pending is not None and self.pending.done():
+            verification, self.pending = self.pending.result(), None
+            outcome, track = self._apply(verification)
+            if track is not None:  # moved: the tracker started on the verified frame and follows from there
+                return self._track(frame, t0, outcome)
+            result = self._anchored(frame, t0, jumped) if self.anchor else self._track(frame, t0)
+            result.verification = outcome
+            return result
+        return self._anchored(frame, t0, jumped) if self.anchor else self._track(frame, t0)
+
+    # ------------------------------------------------------------------------------------------
+
+    def _device_jumped(self, T_world_cam: np.ndarray) -> bool:
+        if self.last_T_world_cam is None:
+            return False
+        rot, trans = pose_change(T_world_cam, self.last_T_world_cam)
+        return rot > self.config.jump_deg or trans > self.config.jump_m
+
+    def _anchored(self, frame: DeviceFrame, t0: float, jumped: bool) -> AnchorResult:
+        c, anchor = self.config, self.anchor
+        T_cam_obj = np.linalg.inv(frame.T_world_cam) @ anchor.T_world_obj
+        visible = visible_share(frame.K, T_cam_obj, self.corners, frame.image_size) >= c.min_visible
+        age = frame.timestamp - anchor.verified_at
+        due = visible and (
+            jumped or not self.was_visible or anchor.failures > 0 or age >= c.verify_interval_s
+        )
+        self.was_visible = visible
+        timings = StageTimings()
+        outcome = None
+        if due and self.pending is None:
+            job = self._verification_job(frame, T_cam_obj)
+            if self.submit is None:
+                verification = job()
+                timings.add(verification.timings_ms)
+                outcome, track = self._apply(verification)
+                if track is not None:
+                    return self._result_of_track(frame, track, t0, timings, outcome)
+                if self.anchor is None:  # dropped: the tracker searches from the next frame on
+                    timings.total = (time.perf_counter() - t0) * 1000
+                    return AnchorResult(None, None, PoseSource.LOST, 0.0, 0, None, timings, outcome)
+                anchor = self.anchor
+                T_cam_obj = np.linalg.inv(frame.T_world_cam) @ anchor.T_world_obj
+                age = frame.timestamp - anchor.verified_at
+            else:
+                self.pending = self.submit(job)
+        recent = anchor.failures == 0 and age <= 2 * c.verify_interval_s
+        confidence = self._confidence(anchor.inliers) * 0.5 ** (max(age, 0.0) / c.confidence_half_life_s)
+        timings.total = (time.perf_counter() - t0) * 1000
+        return AnchorResult(
+            T_cam_obj,
+            anchor.T_world_obj.copy(),
+            PoseSource.ANCHORED if recent else PoseSource.PREDICTED,
+            confidence,
+            anchor.inliers,
+            geometry.box_from_projection(frame.K, T_cam_obj, self.corners),
+            timings,
+            outcome,
+        )
+
+    def _verification_job(self, frame: DeviceFrame, T_cam_obj: np.ndarray) -> Callable[[], Verification]:
+        """The check of the anchored pose T_cam_obj on `frame`: reads the tracker, changes nothing."""
+        box = (
+            frame.box2d
+            if frame.box2d is not None
+            else object_crop_box(frame.K, T_cam_obj, self.tracker.bundle.box)
+        )
+
+        def verify() -> Verification:
+            t0 = time.perf_counter()
+            image = frame.load_image()
+            timings = StageTimings(decode=(time.perf_counter() - t0) * 1000)
+            estimate = self.tracker.localizer(image, frame.K, np.asarray(box, float))
+            timings.add(estimate.timings_ms)
+            timings.estimate = estimate.timings_ms.total
+            decision = self.tracker.arbitrate(T_cam_obj, estimate, frame.K)
+            return Verification(
+                frame.timestamp, frame.T_world_cam, frame.K, image, estimate, decision, timings
+            )
+
+        return verify
+
+    def _apply(self, verification: Verification) -> tuple[str, TrackResult | None]:
+        """Update the anchor from a verification: (outcome, the new track's first result when it moved)."""
+        c, anchor, estimate = self.config, self.anchor, verification.estimate
+        decision = verification.decision
+        if decision == "agree" and self.tracker.strong(estimate):
+            T_world_est = verification.T_world_cam @ estimate.T_cam_obj
+            rot, trans = pose_change(T_world_est, anchor.T_world_obj)
+            if rot > c.follow_deg or trans > c.follow_diameters * self.diameter:
+                decision = "estimate"
+            else:
+                anchor.T_world_obj = blend_pose(anchor.T_world_obj, T_world_est, c.smoothing)
+                anchor.verified_at, anchor.inliers, anchor.failures = (
+                    verification.timestamp,
+                    estimate.num_inliers,
+                    0,
+                )
+                return "refined", None
+        if decision in ("agree", "tracker"):  # the anchored pose is supported; the estimate adds nothing
+            anchor.verified_at, anchor.failures = verification.timestamp, 0
+            return "kept", None
+        if decision == "estimate":
+            self.anchor = None
+            self.settling.clear()
+            track = self.tracker.start(verification.image, verification.K, estimate)
+            self.tracker_in_step = track.success
+            if track.success:
+                self.settling.append(verification.T_world_cam @ track.T_cam_obj)
+            return "moved", track
+        anchor.failures += 1
+        if anchor.failures < c.max_failed_verifications:
+            return "failed", None
+        self.anchor, self.tracker_in_step = None, False
+        self.settling.clear()
+        return "dropped", None
+
+    def _track(self, frame: DeviceFrame, t0: float, outcome: str | None = None) -> AnchorResult:
+        if not self.tracker_in_step:
+            self.tracker.reset()
+        t_decode = time.perf_counter()
+        image = frame.load_image()
+        decode_ms = (time.perf_counter() - t_decode) * 1000
+        track = self.tracker(image, frame.K, frame.box2d)
+        self.tracker_in_step = True
+        timings = StageTimings(decode=decode_ms)
+        self._settle(frame, track)
+        return self._result_of_track(frame, track, t0, timings, outcome)
+
+    def _settle(self, frame: DeviceFrame, track: TrackResult) -> None:
+        """Anchor the object once `settle_frames` tracked poses in a row agree in the world."""
+        c = self.config
+        if not track.success or track.num_inliers < c.min_anchor_inliers:
+            self.settling.clear()
+            return
+        T_world_obj = frame.T_world_cam @ track.T_cam_obj
+        self.settling.append(T_world_obj)
+        still = all(
+            rot <= c.settle_deg and trans <= c.settle_diameters * self.diameter
+            for rot, trans in (pose_change(T, T_world_obj) for T in self.settling)
+        )
+        if len(self.settling) == c.settle_frames and still:
+            self.anchor = Anchor(T_world_obj.copy(), frame.timestamp, track.num_inliers)
+            self.tracker.reset()  # anchored frames skip the tracker: it starts afresh when needed again
+            self.tracker_in_step = False
+            self.was_visible = True
+            self.settling.clear()
+
+    def _result_of_track(
+        self, frame: DeviceFrame, track: TrackResult, t0: float, timings: StageTimings, outcome: str | None
+    ) -> AnchorResult:
+        timings.add(track.timings_ms)
+        timings.total = (time.perf_counter() - t0) * 1000
+        if not track.success:
+            return AnchorResult(None, None, PoseSource.LOST, 0.0, 0, track.box, timings, outcome, track)
+        source = PoseSource.ESTIMATED if track.state == TrackState.ESTIMATED else PoseSource.TRACKED
+        return AnchorResult(
+            track.T_cam_obj,
+            frame.T_world_cam @ track.T_cam_obj,
+            source,
+            self._confidence(track.num_inliers),
+            track.num_inliers,
+            track.box,
+            timings,
+            outcome,
+            track,
+        )
+
+    def _confidence(self, inliers: int) -> float:
+        return float(min(1.0, inliers / (2 * self.config.min_anchor_inliers)))

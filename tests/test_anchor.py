@@ -1,0 +1,261 @@
+"""World-anchored tracking (onepose.tracking.anchor) on known poses.
+
+The tracker and estimator are stand-ins that see the true pose in the "image" (or nothing, when the scene
+says so): what is tested is the anchor's arithmetic and decisions, not the vision. The real tracker runs on
+rendered AR sessions in tests/test_ar_stream.py and bench/ar_session.py.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from onepose.core.sequence import Box3D
+from onepose.core.timings import StageTimings
+from onepose.synthetic.cameras import look_at
+from onepose.tracking.anchor import AnchorConfig, AnchoredTracker, DeviceFrame, PoseSource, blend_pose
+from onepose.tracking.tracker import TrackResult, TrackState, pose_change
+
+FPS = 30.0
+K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+SIZE = (640, 480)
+BOX = Box3D(np.array([-0.05, -0.05, 0.0]), np.array([0.05, 0.05, 0.12]))
+
+
+@dataclass
+class Scene:
+    """What a frame shows: the true object-to-camera pose, or nothing the estimator can use."""
+
+    T_cam_obj: np.ndarray
+    recognisable: bool = True
+
+
+@dataclass
+class Estimate:
+    T_cam_obj: np.ndarray | None
+    num_inliers: int
+    timings_ms: StageTimings
+    crop_box: np.ndarray
+
+    @property
+    def success(self) -> bool:
+        return self.T_cam_obj is not None
+
+
+class StandInLocalizer:
+    def __init__(self):
+        self.calls = 0
+
+    def __call__(self, scene: Scene, K: np.ndarray, box: np.ndarray) -> Estimate:
+        self.calls += 1
+        pose = scene.T_cam_obj.copy() if scene.recognisable else None
+        return Estimate(pose, 80 if pose is not None else 0, StageTimings(total=100.0), np.asarray(box))
+
+
+class StandInTracker:
+    """The interface AnchoredTracker uses, answering from the scene's true pose."""
+
+    def __init__(self):
+        self.bundle = type("B", (), {"box": BOX})()
+        self.corners = BOX.corners()
+        self.diameter = float(np.linalg.norm(BOX.max - BOX.min))
+        self.localizer = StandInLocalizer()
+        self.frames = 0  # frames the flow tracker processed
+        self.fresh = True  # the next frame starts a track (estimated), as after Tracker.reset
+
+    def strong(self, estimate: Estimate) -> bool:
+        return estimate.success and estimate.num_inliers >= 15
+
+    def arbitrate(self, T_tracked: np.ndarray, estimate: Estimate, K: np.ndarray) -> str:
+        if not self.strong(estimate):
+            return "unsupported"
+        rot, trans = pose_change(estimate.T_cam_obj, T_tracked)
+        return "agree" if rot <= 10 and trans <= 0.3 * self.diameter else "estimate"
+
+    def reset(self) -> None:
+        self.fresh = True
+
+    def _result(self, scene: Scene, state: TrackState) -> TrackResult:
+        if not scene.recognisable:
+            return TrackResult(None, TrackState.LOST, None, 0, StageTimings(total=1.0))
+        return TrackResult(
+            scene.T_cam_obj.copy(), state, np.array([0, 0, 10, 10.0]), 60, StageTimings(total=1.0)
+        )
+
+    def start(self, scene: Scene, K: np.ndarray, estimate: Estimate) -> TrackResult:
+        self.fresh = False
+        return self._result(scene, TrackState.ESTIMATED)
+
+    def __call__(self, scene: Scene, K: np.ndarray, box2d=None) -> TrackResult:
+        self.frames += 1
+        state = TrackState.ESTIMATED if self.fresh else TrackState.TRACKED
+        self.fresh = not scene.recognisable
+        return self._result(scene, state)
+
+
+def yaw_pose(yaw_deg: float, t: tuple[float, float, float]) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def camera_path(n: int, T_world_obj: np.ndarray, deg_per_frame: float = 0.5) -> np.ndarray:
+    """(n, 4, 4) camera-to-world poses circling the object's first position at 0.5 m, looking at it."""
+    centre = T_world_obj[:3, 3]
+    out = []
+    for i in range(n):
+        a = np.radians(30 + deg_per_frame * i)
+        eye = centre + 0.5 * np.array([np.cos(a), np.sin(a), 0.4])
+        out.append(np.linalg.inv(look_at(eye, centre)))
+    return np.stack(out)
+
+
+class Session:
+    """A stream of DeviceFrames over a scene; counts the frames whose image was loaded."""
+
+    def __init__(self, anchored: AnchoredTracker):
+        self.anchored = anchored
+        self.loaded: list[int] = []
+
+    def frame(self, i: int, T_world_cam: np.ndarray, T_world_obj: np.ndarray, recognisable: bool = True):
+        scene = Scene(np.linalg.inv(T_world_cam) @ T_world_obj, recognisable)
+
+        def load():
+            self.loaded.append(i)
+            return scene
+
+        return self.anchored(DeviceFrame(i / FPS, K, SIZE, T_world_cam, load))
+
+
+W0 = yaw_pose(25.0, (0.8, -0.3, 0.7))
+
+
+def test_blend_pose_goes_along_the_geodesic():
+    A, B = yaw_pose(0, (0, 0, 0)), yaw_pose(40, (1.0, 2.0, 0))
+    np.testing.assert_allclose(blend_pose(A, B, 0.0), A, atol=1e-12)
+    np.testing.assert_allclose(blend_pose(A, B, 1.0), B, atol=1e-12)
+    np.testing.assert_allclose(blend_pose(A, B, 0.5), yaw_pose(20, (0.5, 1.0, 0)), atol=1e-12)
+
+
+def test_anchored_frames_compose_the_device_pose_and_load_no_image():
+    tracker = StandInTracker()
+    session = Session(AnchoredTracker(tracker))
+    cams = camera_path(90, W0)
+    results = [session.frame(i, cams[i], W0) for i in range(90)]
+    config = AnchorConfig()
+    sources = [r.source for r in results]
+    assert sources[: config.settle_frames] == [PoseSource.ESTIMATED] + [PoseSource.TRACKED] * 2
+    assert all(s == PoseSource.ANCHORED for s in sources[config.settle_frames :])
+    for i, r in enumerate(results):
+        np.testing.assert_allclose(r.T_cam_obj, np.linalg.inv(cams[i]) @ W0, atol=1e-9)
+        np.testing.assert_allclose(r.T_world_obj, W0, atol=1e-9)
+    # only the settling frames and the verifications (every 0.5 s = 15 frames) need the image
+    verified = [i for i in session.loaded if i >= config.settle_frames]
+    assert verified == [i for i in range(90) if i >= 17 and (i - 2) % 15 == 0], verified
+    assert tracker.localizer.calls == len(verified)
+    assert all(r.verification == "refined" for i, r in enumerate(results) if i in verified)
+
+
+def test_a_moved_object_is_followed_and_anchored_again():
+    tracker = StandInTracker()
+    session = Session(AnchoredTracker(tracker))
+    cams = camera_path(150, W0)
+    W1 = yaw_pose(70.0, (0.95, -0.2, 0.7))  # put down 16 cm away, turned by 45 deg
+    moved_at = 40
+    results = [session.frame(i, cams[i], W0 if i < moved_at else W1) for i in range(150)]
+    moved = next(i for i, r in enumerate(results) if r.verification == "moved")
+    assert moved_at <= moved <= moved_at + 15  # found by the next verification (every 0.5 s)
+    assert results[moved].source == PoseSource.ESTIMATED
+    np.testing.assert_allclose(results[moved].T_world_obj, W1, atol=1e-9)
+    # between the move and its detection the anchored pose is the stale one; after it every pose is right
+    assert all(pose_change(r.T_world_obj, W0)[1] < 1e-9 for r in results[moved_at:moved])
+    for r in results[moved:]:
+        np.testing.assert_allclose(r.T_world_obj, W1, atol=1e-9)
+    sources = [r.source for r in results[moved + 1 :]]
+    settle = AnchorConfig().settle_frames
+    assert sources[: settle - 1] == [PoseSource.TRACKED] * (settle - 1)
+    assert set(sources[settle - 1 :]) == {PoseSource.ANCHORED}
+
+
+def test_verification_follows_drift_smoothly():
+    """The device's world drifts 2 mm between checks (24 cm/min, far more than VIO): the anchor follows it
+    half the way at each check, so it lags by one step after a check and two before the next, no more."""
+    step = 0.002
+    tracker = StandInTracker()
+    session = Session(AnchoredTracker(tracker))
+    cams = camera_path(150, W0)
+    results = []
+    for i in range(150):
+        drift = np.eye(4)
+        drift[0, 3] = step * (i // 15)
+        # the device reports drifted camera poses: in that world the object seems to shift
+        results.append(session.frame(i, drift @ cams[i], drift @ W0))
+    errors = np.array([abs(r.T_world_obj[0, 3] - W0[0, 3] - step * (i // 15)) for i, r in enumerate(results)])
+    refined = [i for i, r in enumerate(results) if r.verification == "refined"]
+    assert len(refined) >= 8
+    assert errors[refined[2:]].max() <= 1.01 * step
+    assert errors[refined[2] :].max() <= 2.01 * step
+
+
+def test_a_device_jump_is_verified_at_once():
+    tracker = StandInTracker()
+    session = Session(AnchoredTracker(tracker))
+    cams = camera_path(60, W0)
+    jump = yaw_pose(3.0, (0.2, 0.0, 0.0))  # a VIO relocalization: the reported world jumps by 20 cm
+    results = [
+        session.frame(i, cams[i] if i < 25 else jump @ cams[i], W0 if i < 25 else jump @ W0)
+        for i in range(60)
+    ]
+    assert 25 in session.loaded  # checked on the jump's frame, not at the next interval
+    assert results[25].verification == "moved"
+    np.testing.assert_allclose(results[25].T_world_obj, jump @ W0, atol=1e-9)
+
+
+def test_out_of_view_predicts_and_checks_again_when_back():
+    tracker = StandInTracker()
+    session = Session(AnchoredTracker(tracker))
+    cams = camera_path(100, W0)
+    away = cams.copy()
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_euler("y", 120, degrees=True).as_matrix()
+    away[20:80] = cams[20:80] @ turn  # the camera looks elsewhere for 2 s (turning back costs a jump)
+    results = [session.frame(i, away[i], W0) for i in range(100)]
+    assert not any(20 <= i < 80 for i in session.loaded)  # nothing to check while out of view
+    assert results[79].source == PoseSource.PREDICTED
+    assert results[79].confidence < results[19].confidence
+    assert 80 in session.loaded and results[80].source == PoseSource.ANCHORED
+
+
+def test_an_anchor_that_nothing_supports_is_dropped():
+    tracker = StandInTracker()
+    session = Session(AnchoredTracker(tracker))
+    cams = camera_path(60, W0)
+    results = [session.frame(i, cams[i], W0, recognisable=i < 10) for i in range(60)]
+    checks = [(i, r.verification) for i, r in enumerate(results) if r.verification]
+    assert [v for _, v in checks[:2]] == ["failed", "dropped"]
+    first_fail = checks[0][0]
+    assert results[first_fail].source == PoseSource.PREDICTED  # not trusted while unverified
+    assert checks[1][0] == first_fail + 1  # a failed check is retried on the next frame
+    assert all(r.source == PoseSource.LOST for r in results[checks[1][0] :])
+
+
+def test_background_verification_never_loads_the_image_on_the_frame():
+    with ThreadPoolExecutor(1) as pool:
+        tracker = StandInTracker()
+        session = Session(AnchoredTracker(tracker, submit=pool.submit))
+        cams = camera_path(120, W0)
+        W1 = yaw_pose(70.0, (0.95, -0.2, 0.7))
+        results = []
+        for i in range(120):
+            results.append(session.frame(i, cams[i], W0 if i < 60 else W1))
+            if i % 15 == 3:
+                pool.submit(lambda: None).result()  # let a pending check finish before the next frame
+    assert tracker.localizer.calls >= 6
+    moved = next(i for i, r in enumerate(results) if r.verification == "moved")
+    assert 60 <= moved <= 80
+    np.testing.assert_allclose(results[-1].T_world_obj, W1, atol=1e-9)
+    assert results[-1].source == PoseSource.ANCHORED
