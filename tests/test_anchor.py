@@ -240,7 +240,7 @@ def test_an_anchor_that_nothing_supports_is_dropped():
     first_fail = checks[0][0]
     assert results[first_fail].source == PoseSource.PREDICTED  # not trusted while unverified
     assert checks[1][0] == first_fail + 1  # a failed check is retried on the next frame
-    assert all(r.source == PoseSource.LOST for r in results[checks[1][0] :])
+    assert all(r.source is None for r in results[checks[1][0] :])
 
 
 def test_background_verification_never_loads_the_image_on_the_frame():

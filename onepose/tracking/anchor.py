@@ -45,7 +45,6 @@ class PoseSource(StrEnum):
     TRACKED = "tracked"  # optical flow from the previous frame + PnP
     ANCHORED = "anchored"  # device pose x the object's world pose, verified within 2 verify intervals
     PREDICTED = "predicted"  # device pose x a world pose not verified lately (out of view, checks failing)
-    LOST = "lost"  # no pose
 
 
 @dataclass(frozen=True)
@@ -75,7 +74,7 @@ class DeviceFrame:
     timestamp: float  # seconds
     K: np.ndarray
     image_size: tuple[int, int]  # (width, height)
-    T_world_cam: np.ndarray  # camera-to-world, OpenCV camera axes, metres
+    T_world_cam: np.ndarray | None  # camera-to-world, OpenCV camera axes, metres; None: not known
     load_image: Callable[[], np.ndarray]
     box2d: np.ndarray | None = None  # the client's box of the object, if any
 
@@ -105,7 +104,7 @@ class Verification:
 class AnchorResult:
     T_cam_obj: np.ndarray | None
     T_world_obj: np.ndarray | None
-    source: PoseSource
+    source: PoseSource | None  # None: no pose
     confidence: float  # 0..1
     num_inliers: int  # of this frame's tracking or estimate; of the anchor's last check when anchored
     box: np.ndarray | None  # tight box of the projected 3D box of the pose
@@ -167,6 +166,10 @@ class AnchoredTracker:
 
     def __call__(self, frame: DeviceFrame) -> AnchorResult:
         t0 = time.perf_counter()
+        if frame.T_world_cam is None:  # nothing to compose an anchor with: the image tracker alone
+            self.anchor, self.pending, self.last_T_world_cam = None, None, None
+            self.settling.clear()
+            return self._track(frame, t0)
         jumped = self._device_jumped(frame.T_world_cam)
         self.last_T_world_cam = frame.T_world_cam
         if self.pending is not None and self.pending.done():
@@ -208,7 +211,7 @@ class AnchoredTracker:
                     return self._result_of_track(frame, track, t0, timings, outcome)
                 if self.anchor is None:  # dropped: the tracker searches from the next frame on
                     timings.total = (time.perf_counter() - t0) * 1000
-                    return AnchorResult(None, None, PoseSource.LOST, 0.0, 0, None, timings, outcome)
+                    return AnchorResult(None, None, None, 0.0, 0, None, timings, outcome)
                 anchor = self.anchor
                 T_cam_obj = np.linalg.inv(frame.T_world_cam) @ anchor.T_world_obj
                 age = frame.timestamp - anchor.verified_at
@@ -300,7 +303,7 @@ class AnchoredTracker:
     def _settle(self, frame: DeviceFrame, track: TrackResult) -> None:
         """Anchor the object once `settle_frames` tracked poses in a row agree in the world."""
         c = self.config
-        if not track.success or track.num_inliers < c.min_anchor_inliers:
+        if not track.success or track.num_inliers < c.min_anchor_inliers or frame.T_world_cam is None:
             self.settling.clear()
             return
         T_world_obj = frame.T_world_cam @ track.T_cam_obj
@@ -322,11 +325,11 @@ class AnchoredTracker:
         timings.add(track.timings_ms)
         timings.total = (time.perf_counter() - t0) * 1000
         if not track.success:
-            return AnchorResult(None, None, PoseSource.LOST, 0.0, 0, track.box, timings, outcome, track)
+            return AnchorResult(None, None, None, 0.0, 0, track.box, timings, outcome, track)
         source = PoseSource.ESTIMATED if track.state == TrackState.ESTIMATED else PoseSource.TRACKED
         return AnchorResult(
             track.T_cam_obj,
-            frame.T_world_cam @ track.T_cam_obj,
+            None if frame.T_world_cam is None else frame.T_world_cam @ track.T_cam_obj,
             source,
             self._confidence(track.num_inliers),
             track.num_inliers,

@@ -20,6 +20,7 @@ from ..common.api import pb
 from ..common.config import ClientConfig
 from .client import (
     OnePoseClient,
+    ar_session_frames,
     make_frame,
     pose_matrix,
     read_sequence_dir,
@@ -29,6 +30,7 @@ from .loadtest import loadtest
 
 # auto: the frame's box when sent, else the tracked pose's box, else the server's detector;
 # detect: never a frame box
+ANCHORING = {"auto": pb.ANCHORING_MODE_UNSPECIFIED, "off": pb.ANCHORING_MODE_OFF}
 BOX_SOURCES = {
     "auto": pb.BOX_SOURCE_UNSPECIFIED,
     "frame": pb.BOX_SOURCE_FRAME,
@@ -80,7 +82,15 @@ def cmd_objects(client: OnePoseClient, args) -> None:
 
 def cmd_stream(client: OnePoseClient, args) -> None:
     """Stream a sequence directory or a video; writes poses.json and an overlay video of the predicted box."""
-    if args.video:
+    session = None
+    if args.ar_session:
+        from onepose.synthetic.ar_session import read_ar_session
+
+        session = read_ar_session(args.ar_session)
+        seq = session.sequence
+        frames = list(ar_session_frames(args.ar_session))
+        views = {fid: (seq.load_image(i), seq.K[i]) for i, fid in enumerate(seq.frame_ids)}
+    elif args.video:
         fx, fy, cx, cy = (float(v) for v in args.intrinsics.split(","))
         K = check_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), "--intrinsics")
         pairs = list(video_frames(args.video, K))
@@ -94,16 +104,17 @@ def cmd_stream(client: OnePoseClient, args) -> None:
     box = Box3D(np.array(info.box.min), np.array(info.box.max))
     args.out.mkdir(parents=True, exist_ok=True)
     poses, writer = [], None
-    if args.lockstep:
+    options = {"anchoring": ANCHORING[args.anchoring], "verify_interval_s": args.verify_interval}
+    if args.lockstep or session is not None:  # a recorded session: every frame answered, none dropped
         responses = (
             response
             for response, _ in client.stream_poses_lockstep(
-                [args.object_id], frames, args.matcher, BOX_SOURCES[args.box]
+                [args.object_id], frames, args.matcher, BOX_SOURCES[args.box], **options
             )
         )
     else:
         responses = client.stream_poses(
-            [args.object_id], frames, matcher=args.matcher, box_source=BOX_SOURCES[args.box]
+            [args.object_id], frames, matcher=args.matcher, box_source=BOX_SOURCES[args.box], **options
         )
     for response in responses:
         entry = {"frame_id": response.frame_id, "status": pb.PoseStatus.Name(response.status)}
@@ -113,6 +124,8 @@ def cmd_stream(client: OnePoseClient, args) -> None:
             entry.update(
                 pose_status=pb.PoseStatus.Name(r.status),
                 track_state=pb.TrackState.Name(r.track_state),
+                source=source_name(r),
+                confidence=r.confidence,
                 inliers=r.num_inliers,
                 total_ms=response.timings.total_ms,
                 T_cam_obj=None if T is None else T.tolist(),
@@ -139,6 +152,38 @@ def cmd_stream(client: OnePoseClient, args) -> None:
         f"{len(poses)} responses, {found} poses "
         f"({', '.join(f'{n} {s}' for s, n in sorted(states.items()))}); "
         f"wrote {args.out / 'poses.json'} and {args.out / 'overlay.mp4'}"
+    )
+    if session is not None:
+        print_ar_accuracy(poses, session, args.out)
+
+
+def source_name(result: pb.PoseResult) -> str:
+    if result.status != pb.POSE_STATUS_OK:
+        return "lost"
+    return pb.PoseSource.Name(result.source).removeprefix("POSE_SOURCE_").lower()
+
+
+def print_ar_accuracy(poses: list[dict], session, out: Path) -> None:
+    """Accuracy against the session's ground truth, by pose source (a synthetic or annotated session)."""
+    from onepose.evaluation.ar_stream import StreamFrame, source_line, summarize_ar_stream
+
+    frames = [
+        StreamFrame(
+            None if p.get("T_cam_obj") is None else np.array(p["T_cam_obj"]),
+            p.get("source", "lost"),
+            p.get("total_ms"),
+        )
+        for p in poses
+    ]
+    summary = summarize_ar_stream(frames, session)
+    (out / "accuracy.json").write_text(json.dumps(summary, indent=1))
+    moves = ", ".join(
+        "never" if m["from_end_s"] is None else f"{m['from_end_s']:.2f} s" for m in summary["reacquisition"]
+    )
+    print(
+        f"5cm5deg {summary['metrics']['5cm5deg']:.3f} over {summary['frames']} frames; by source: "
+        f"{source_line(summary)}; server ms p50 {summary['server_ms']['p50']:.1f}; "
+        f"moved object found again after: {moves or 'no move'}; wrote {out / 'accuracy.json'}"
     )
 
 
@@ -213,6 +258,18 @@ def main(argv: list[str] | None = None) -> None:
         p.set_defaults(func=func)
         if name == "stream":
             p.add_argument("--video", type=Path)
+            p.add_argument(
+                "--ar-session",
+                type=Path,
+                help="an AR session folder (device poses, gravity): prints accuracy by pose source",
+            )
+            p.add_argument(
+                "--anchoring",
+                choices=sorted(ANCHORING),
+                default="auto",
+                help="frames with device poses: anchor located objects in the world (auto) or track by image",
+            )
+            p.add_argument("--verify-interval", type=float, default=0.0, help="seconds between anchor checks")
             p.add_argument("--intrinsics", help="fx,fy,cx,cy of the video")
             p.add_argument("--video-fps", type=float, default=10.0)
             p.add_argument(

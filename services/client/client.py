@@ -38,9 +38,13 @@ def make_frame(
     box: np.ndarray | None = None,
     pose: np.ndarray | None = None,
     timestamp: float | None = None,
+    device_pose: np.ndarray | None = None,
+    gravity: np.ndarray | None = None,
 ) -> pb.Frame:
     """A Frame message; `image` is an RGB array (JPEG-encoded here)
-    or already-encoded JPEG/PNG bytes with `size`."""
+    or already-encoded JPEG/PNG bytes with `size`. AR sessions add `device_pose` (4x4 camera-to-world,
+    OpenCV camera axes, metres) and `gravity` (unit, down, in the camera frame); services/client/ar.py
+    converts ARKit's and ARCore's."""
     if isinstance(image, np.ndarray):
         size = (image.shape[1], image.shape[0])
         image = encode_image(image)
@@ -58,6 +62,10 @@ def make_frame(
         frame.box.CopyFrom(pb.Box2D(x0=box[0], y0=box[1], x1=box[2], y1=box[3]))
     if pose is not None:
         frame.camera_pose.CopyFrom(matrix_to_pose(pose))
+    if device_pose is not None:
+        frame.device_pose.CopyFrom(matrix_to_pose(np.asarray(device_pose, float)))
+    if gravity is not None:
+        frame.gravity[:] = np.asarray(gravity, float).tolist()
     return frame
 
 
@@ -224,6 +232,8 @@ class OnePoseClient:
         frames: Iterable[pb.Frame],
         matcher: str = "avg-nn",
         box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
+        anchoring: int = pb.ANCHORING_MODE_UNSPECIFIED,
+        verify_interval_s: float = 0.0,
     ) -> Iterator[pb.StreamPosesResponse]:
         """Responses as they come: one per processed frame,
         plus SKIPPED ones for frames dropped by latest-frame-wins."""
@@ -231,7 +241,10 @@ class OnePoseClient:
         def requests() -> Iterator[pb.StreamPosesRequest]:
             yield pb.StreamPosesRequest(
                 config=pb.StreamConfig(
-                    object_ids=object_ids, options=pb.LocalizeOptions(matcher=matcher, box_source=box_source)
+                    object_ids=object_ids,
+                    options=pb.LocalizeOptions(matcher=matcher, box_source=box_source),
+                    anchoring=anchoring,
+                    verify_interval_s=verify_interval_s,
                 )
             )
             for frame in frames:
@@ -245,6 +258,7 @@ class OnePoseClient:
         frames: Iterable[pb.Frame],
         matcher: str = "avg-nn",
         box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
+        **stream_options,
     ) -> Iterator[tuple[pb.StreamPosesResponse, float]]:
         """(response, round trip ms) for every frame: the next frame goes when the previous answer arrived, so
         none is dropped (a recorded video processed offline; a live camera uses `stream_poses`)."""
@@ -260,12 +274,31 @@ class OnePoseClient:
                 yield frame
 
         try:
-            for response in self.stream_poses(object_ids, paced(), matcher, box_source):
+            for response in self.stream_poses(object_ids, paced(), matcher, box_source, **stream_options):
                 yield response, (time.perf_counter() - sent[response.frame_id]) * 1000
                 turn.release()
         finally:  # an error or an early stop: wake the request thread, which would otherwise wait forever
             ended.set()
             turn.release()
+
+
+def ar_session_frames(session_dir: Path | str) -> Iterator[pb.Frame]:
+    """Frames of a recorded (or synthetic) AR session folder, with its device poses, gravity and timestamps
+    (`onepose.synthetic.ar_session` layout)."""
+    from onepose.synthetic.ar_session import read_ar_session
+
+    session = read_ar_session(session_dir)
+    for frame, T_world_cam, gravity, t in zip(
+        sequence_frames(session.sequence, with_pose=False, with_box=False),
+        session.T_world_cam,
+        session.gravity,
+        session.timestamps,
+        strict=True,
+    ):
+        frame.device_pose.CopyFrom(matrix_to_pose(T_world_cam))
+        frame.gravity[:] = gravity.tolist()
+        frame.timestamp = float(t)
+        yield frame
 
 
 def pose_matrix(pose: pb.Pose) -> np.ndarray:

@@ -96,10 +96,22 @@ def frame_intrinsics(frame: pb.Frame, where: str) -> np.ndarray:
 
 
 def frame_image(frame: pb.Frame, where: str, max_side: int) -> np.ndarray:
-    """Decoded RGB image, checked against the declared size and the size limit before decoding.
+    """Decoded RGB image, checked against the declared size and the size limit before decoding."""
+    checked_frame_size(frame, where, max_side)
+    image = decode_image(frame.image, where, max_side)
+    if image.shape[1] != frame.width or image.shape[0] != frame.height:
+        raise DataError(
+            f"{where}: image is {image.shape[1]}x{image.shape[0]} "
+            f"but the frame declares {frame.width}x{frame.height}"
+        )
+    return image
 
-    The size in the image's own header is checked too before decoding, since that is what the decoder
-    allocates: a small file can declare a huge image.
+
+def checked_frame_size(frame: pb.Frame, where: str, max_side: int) -> tuple[int, int]:
+    """(width, height) of a frame, checked against its image's header and the size limit, without decoding.
+
+    The size in the image's own header is what the decoder allocates (a small file can declare a huge
+    image), and what anchored frames, whose image may never be decoded, are checked by.
     """
     if frame.width == 0 or frame.height == 0:
         raise DataError(f"{where}: width and height must be set")
@@ -117,13 +129,26 @@ def frame_image(frame: pb.Frame, where: str, max_side: int) -> np.ndarray:
         raise DataError(
             f"{where}: image is {width}x{height} but the frame declares {frame.width}x{frame.height}"
         )
-    image = decode_image(frame.image, where, max_side)
-    if image.shape[1] != frame.width or image.shape[0] != frame.height:
-        raise DataError(
-            f"{where}: image is {image.shape[1]}x{image.shape[0]} "
-            f"but the frame declares {frame.width}x{frame.height}"
-        )
-    return image
+    return frame.width, frame.height
+
+
+def frame_device_pose(frame: pb.Frame, where: str) -> np.ndarray | None:
+    """The frame's camera-to-world device pose (AR sessions), None when unset."""
+    if not frame.HasField("device_pose"):
+        return None
+    return pose_to_matrix(frame.device_pose, f"{where} device_pose")
+
+
+def frame_gravity(frame: pb.Frame, where: str) -> np.ndarray | None:
+    """The frame's unit gravity direction in the camera frame, None when unset; a vector far from unit
+    length is a unit mix-up (m/s^2), not a direction."""
+    if not len(frame.gravity):
+        return None
+    g = _finite(frame.gravity, 3, f"{where} gravity")
+    norm = float(np.linalg.norm(g))
+    if not 0.9 <= norm <= 1.1:
+        raise DataError(f"{where}: gravity must be a unit vector (got length {norm:.3g})")
+    return g / norm
 
 
 def frame_box(frame: pb.Frame, where: str) -> np.ndarray | None:

@@ -124,6 +124,13 @@ class ServiceConfig:
         "used dropped first",
         int,
     )
+    verify_workers: int = _setting(
+        "ONEPOSE_VERIFY_WORKERS",
+        "1",
+        "localizer: background checks of anchored objects (AR streams) that run at once; a stream whose "
+        "check finds them busy tries again on its next frame, so under load objects are checked less often",
+        int,
+    )
     max_open_streams: int = _setting(
         "ONEPOSE_MAX_OPEN_STREAMS",
         "64",

@@ -7,6 +7,7 @@ the client does not need. tests/services/test_states.py checks both directions a
 from __future__ import annotations
 
 from onepose.localization.localizer import LocalizeStatus
+from onepose.tracking.anchor import PoseSource
 from onepose.tracking.tracker import TrackState
 
 from .api import pb
@@ -30,6 +31,12 @@ TRACK_STATE: dict[TrackState, int] = {
     TrackState.TRACKED: pb.TRACK_STATE_TRACKED,
     TrackState.ESTIMATED: pb.TRACK_STATE_ESTIMATED,
     TrackState.LOST: pb.TRACK_STATE_LOST,
+}
+POSE_SOURCE: dict[PoseSource, int] = {
+    PoseSource.ESTIMATED: pb.POSE_SOURCE_ESTIMATED,
+    PoseSource.TRACKED: pb.POSE_SOURCE_TRACKED,
+    PoseSource.ANCHORED: pb.POSE_SOURCE_ANCHORED,
+    PoseSource.PREDICTED: pb.POSE_SOURCE_PREDICTED,
 }
 # PoseResult.status of one object; PoseResult.detail carries the library's value itself
 LOCALIZE_POSE_STATUS: dict[LocalizeStatus, int] = {

@@ -3,15 +3,19 @@
 Nothing about a client survives its stream: per-stream state (the objects, their trackers or localizers,
 the pending frame) lives in the stream's handler. Any replica can serve any stream. Streams track by
 default (one `onepose.tracking.Tracker` per object); `StreamConfig.disable_tracking` estimates every frame.
+Frames with a device pose (AR sessions) are tracked by `onepose.tracking.anchor.AnchoredTracker`: a located,
+still object is held in the session's world and checked now and then, in the background (`Verifier`).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -25,11 +29,15 @@ from onepose.features.extractors import FeatureConfig, load_extractor
 from onepose.localization.detection import Detector, localize_without_box
 from onepose.localization.localizer import LocalizationResult, Localizer, LocalizeStatus, full_frame_box
 from onepose.localization.matchers import MATCHERS
-from onepose.tracking.tracker import Tracker, TrackResult
+from onepose.tracking.anchor import AnchorConfig, AnchoredTracker, AnchorResult, DeviceFrame, PoseSource
+from onepose.tracking.tracker import Tracker, TrackResult, TrackState
 
 from ..common import catalog
 from ..common.api import (
+    checked_frame_size,
     frame_box,
+    frame_device_pose,
+    frame_gravity,
     frame_image,
     frame_intrinsics,
     frame_label,
@@ -50,7 +58,7 @@ from ..common.server import (
     elapsed_ms,
     observe_stages,
 )
-from ..common.states import LOCALIZE_POSE_STATUS, TRACK_POSE_STATUS, TRACK_STATE
+from ..common.states import LOCALIZE_POSE_STATUS, POSE_SOURCE, TRACK_POSE_STATUS, TRACK_STATE
 from ..common.storage import KeyNotFound, ObjectStore
 
 log = logging.getLogger("onepose.localizer")
@@ -110,6 +118,50 @@ class SharedEngines:
         return len(self._engines)
 
 
+class Verifier:
+    """Background checks of anchored objects, shared by the replica's streams. At most `workers` run at once
+    and none waits in line: a stream whose check finds every worker busy tries again on its next frame (its
+    anchored poses go on meanwhile), so checks never delay a frame and never pile up under load."""
+
+    def __init__(self, workers: int):
+        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="verify")
+        self._free = threading.BoundedSemaphore(workers)
+        self.busy = 0  # checks refused because every worker was busy
+
+    def submit(self, job: Callable) -> Future | None:
+        if not self._free.acquire(blocking=False):
+            self.busy += 1
+            return None
+        future = self._pool.submit(job)
+        future.add_done_callback(lambda _: self._free.release())
+        return future
+
+
+@dataclass(frozen=True)
+class StreamMode:
+    """How a stream turns frames into poses."""
+
+    tracking: bool = False  # else every frame is estimated from scratch
+    anchoring: bool = False  # frames with a device pose anchor located objects in the world (tracking only)
+    verify_interval_s: float = AnchorConfig.verify_interval_s
+
+
+class LazyImage:
+    """A frame's image, decoded when first needed (anchored frames mostly never need it) and then shared by
+    every object of the frame."""
+
+    def __init__(self, frame: pb.Frame, where: str, max_side: int):
+        self._frame, self._where, self._max_side = frame, where, max_side
+        self._image: np.ndarray | None = None
+        self._lock = threading.Lock()  # a background check may decode it while the stream reads it
+
+    def get(self) -> np.ndarray:
+        with self._lock:
+            if self._image is None:
+                self._image = frame_image(self._frame, self._where, self._max_side)
+            return self._image
+
+
 @dataclass
 class PendingFrame:
     frame: pb.Frame
@@ -159,6 +211,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             lambda object_id: catalog.published_version(store, object_id), ttl_s=config.version_ttl_s
         )
         self.engines = SharedEngines(config.max_engines)
+        self.verifier = Verifier(config.verify_workers)
         self._streams = 0
         self._streams_lock = threading.Lock()
         load_extractor(FeatureConfig())  # the default model is loaded before the server reports SERVING
@@ -201,19 +254,25 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             )
         return matcher, options.box_source
 
-    def _engine(self, trackers: dict, object_id: str, matcher: str, kind: str):
-        """(version, engine) of an object: a shared Localizer / Detector, or the stream's own Tracker (over
-        the shared ones), started over when a new version is published."""
+    def _engine(
+        self, trackers: dict, object_id: str, matcher: str, kind: str, mode: StreamMode = StreamMode()
+    ):
+        """(version, engine) of an object: a shared Localizer / Detector, or the stream's own Tracker or
+        AnchoredTracker (over the shared ones), started over when a new version is published."""
         version, bundle = self.bundle(object_id)
-        if kind != "tracker":
+        if kind not in ("tracker", "anchored"):
             return version, self.engines.get(object_id, version, bundle, matcher, kind)
-        key = (object_id, version, matcher)
+        key = (object_id, version, matcher, kind)
         if key not in trackers:
             for stale in [k for k in trackers if k[0] == object_id and k[1] != version]:
                 del trackers[stale]
             localizer = self.engines.get(object_id, version, bundle, matcher, "localizer")
             detector = self.engines.get(object_id, version, bundle, matcher, "detector")
-            trackers[key] = Tracker(bundle, matcher, localizer=localizer, detector=detector)
+            tracker = Tracker(bundle, matcher, localizer=localizer, detector=detector)
+            if kind == "anchored":
+                config = AnchorConfig(verify_interval_s=mode.verify_interval_s)
+                tracker = AnchoredTracker(tracker, config, submit=self.verifier.submit)
+            trackers[key] = tracker
         return version, trackers[key]
 
     def _localize(
@@ -223,35 +282,49 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         matcher: str,
         box_source: int,
         pending: PendingFrame,
-        tracking: bool = False,
+        mode: StreamMode = StreamMode(),
     ) -> pb.StreamPosesResponse:
-        """One frame for every object: from the stream's trackers when tracking,
-        else estimated from scratch."""
+        """One frame for every object: from the stream's trackers when tracking (anchored ones for frames
+        with a device pose), else estimated from scratch."""
         frame = pending.frame
         where = f"frame {frame_label(frame)}"
         t0 = time.perf_counter()
-        image = frame_image(frame, where, self.config.max_frame_side)
+        size = checked_frame_size(frame, where, self.config.max_frame_side)
         K = frame_intrinsics(frame, where)
         box = frame_box(frame, where)
+        T_world_cam = frame_device_pose(frame, where)
+        frame_gravity(frame, where)  # checked, so that a client's unit mix-up is found; not used yet
         if box_source == pb.BOX_SOURCE_FRAME and box is None:
             raise DataError(f"{where}: the stream asks for frame boxes but this frame has none")
         if box_source == pb.BOX_SOURCE_DETECT:
             box = None
         if box_source == pb.BOX_SOURCE_FULL:
-            box = full_frame_box(image.shape) if tracking else None
-        timings = StageTimings(decode=elapsed_ms(t0))
+            box = full_frame_box(size[::-1]) if mode.tracking else None
+        image = LazyImage(frame, where, self.config.max_frame_side)
+        timings = StageTimings()
+        if not (mode.anchoring and T_world_cam is not None):
+            image.get()  # every object needs it; decoded here, so that its time is the decode stage's
+            timings.decode = elapsed_ms(t0)
         results = []
         for object_id in object_ids:
-            if tracking:
+            if mode.anchoring:
+                version, anchored = self._engine(engines, object_id, matcher, "anchored", mode)
+                # the client's clock orders an AR session's frames; the server's when it sends none
+                timestamp = frame.timestamp or pending.received
+                anchor: AnchorResult = anchored(DeviceFrame(timestamp, K, size, T_world_cam, image.get, box))
+                timings.add(anchor.timings_ms)
+                results.append(anchor_pose_result(object_id, version, anchor))
+                continue
+            if mode.tracking:
                 version, tracker = self._engine(engines, object_id, matcher, "tracker")
-                track: TrackResult = tracker(image, K, box)
+                track: TrackResult = tracker(image.get(), K, box)
                 timings.add(track.timings_ms)
-                results.append(track_pose_result(object_id, version, track))
+                results.append(track_pose_result(object_id, version, track, T_world_cam))
                 continue
             version, localizer = self._engine(engines, object_id, matcher, "localizer")
             if box_source == pb.BOX_SOURCE_DETECT:
                 _, detector = self._engine(engines, object_id, matcher, "detector")
-                detection, result = localize_without_box(detector, localizer, image, K)
+                detection, result = localize_without_box(detector, localizer, image.get(), K)
                 timings.detect = (timings.detect or 0.0) + detection.timings_ms.total
                 if result is None:
                     results.append(
@@ -264,9 +337,9 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                     )
                     continue
             else:
-                result = localizer(image, K, box)
+                result = localizer(image.get(), K, box)
             timings.add(result.timings_ms)
-            results.append(pose_result(object_id, version, result))
+            results.append(pose_result(object_id, version, result, T_world_cam))
         timings.total = elapsed_ms(pending.received)
         observe_stages(timings)
         return pb.StreamPosesResponse(
@@ -299,13 +372,12 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         for object_id in object_ids:
             catalog.validate_object_id(object_id, "config.object_ids")
         matcher, box_source = self._options(first.config.options, "config.options")
+        mode = stream_mode(first.config)
         for object_id in object_ids:
             # fail fast: NOT_FOUND / FAILED_PRECONDITION / UNAVAILABLE before any frame
             self.bundle(object_id, "config.object_ids")
         with self._open_stream():
-            yield from self._serve_stream(
-                request_iterator, context, object_ids, matcher, box_source, not first.config.disable_tracking
-            )
+            yield from self._serve_stream(request_iterator, context, object_ids, matcher, box_source, mode)
 
     @contextmanager
     def _open_stream(self):
@@ -334,7 +406,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         object_ids,
         matcher,
         box_source,
-        tracking: bool,
+        mode: StreamMode,
     ):
         mailbox = LatestFrame()
         errors: list[Exception] = []
@@ -364,19 +436,51 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             if errors:
                 raise errors[0]
             if pending is not None:
-                yield self._localize(engines, object_ids, matcher, box_source, pending, tracking)
+                yield self._localize(engines, object_ids, matcher, box_source, pending, mode)
             elif closed:
                 break
         reader.join(timeout=1.0)
 
 
-def with_pose(out: pb.PoseResult, T_cam_obj: np.ndarray | None) -> pb.PoseResult:
+MAX_VERIFY_INTERVAL_S = 60.0
+
+
+def stream_mode(config: pb.StreamConfig) -> StreamMode:
+    if config.anchoring not in pb.AnchoringMode.values():
+        raise DataError(
+            f"config.anchoring: unknown value {config.anchoring}; "
+            f"choose one of {', '.join(pb.AnchoringMode.keys())}"
+        )
+    interval = config.verify_interval_s or AnchorConfig.verify_interval_s
+    if not (math.isfinite(interval) and 0 < interval <= MAX_VERIFY_INTERVAL_S):
+        raise DataError(
+            f"config.verify_interval_s: {interval:g} s is out of range; "
+            f"give more than 0 and at most {MAX_VERIFY_INTERVAL_S:g} (0: the default)"
+        )
+    tracking = not config.disable_tracking
+    anchoring = tracking and config.anchoring != pb.ANCHORING_MODE_OFF
+    return StreamMode(tracking, anchoring, interval)
+
+
+def with_pose(
+    out: pb.PoseResult, T_cam_obj: np.ndarray | None, T_world_cam: np.ndarray | None, source: PoseSource
+) -> pb.PoseResult:
     if T_cam_obj is not None:
         out.pose.CopyFrom(matrix_to_pose(T_cam_obj))
+        out.source = POSE_SOURCE[source]
+        if T_world_cam is not None:
+            out.world_pose.CopyFrom(matrix_to_pose(T_world_cam @ T_cam_obj))
     return out
 
 
-def pose_result(object_id: str, version: int, result: LocalizationResult) -> pb.PoseResult:
+def inlier_confidence(inliers: int) -> float:
+    """The confidence of a pose with this many inliers (as anchored tracking rates its tracked frames)."""
+    return float(min(1.0, inliers / (2 * AnchorConfig.min_anchor_inliers)))
+
+
+def pose_result(
+    object_id: str, version: int, result: LocalizationResult, T_world_cam: np.ndarray | None = None
+) -> pb.PoseResult:
     out = pb.PoseResult(
         object_id=object_id,
         object_version=version,
@@ -385,11 +489,14 @@ def pose_result(object_id: str, version: int, result: LocalizationResult) -> pb.
         num_inliers=result.num_inliers,
         reprojection_error=result.reprojection_error or 0.0,
         detail=result.status,
+        confidence=inlier_confidence(result.num_inliers) if result.success else 0.0,
     )
-    return with_pose(out, result.T_cam_obj)
+    return with_pose(out, result.T_cam_obj, T_world_cam, PoseSource.ESTIMATED)
 
 
-def track_pose_result(object_id: str, version: int, track: TrackResult) -> pb.PoseResult:
+def track_pose_result(
+    object_id: str, version: int, track: TrackResult, T_world_cam: np.ndarray | None = None
+) -> pb.PoseResult:
     out = pb.PoseResult(
         object_id=object_id,
         object_version=version,
@@ -397,8 +504,35 @@ def track_pose_result(object_id: str, version: int, track: TrackResult) -> pb.Po
         num_inliers=track.num_inliers,
         detail=track.state,
         track_state=TRACK_STATE[track.state],
+        confidence=inlier_confidence(track.num_inliers) if track.success else 0.0,
     )
-    return with_pose(out, track.T_cam_obj)
+    source = PoseSource.ESTIMATED if track.state == TrackState.ESTIMATED else PoseSource.TRACKED
+    return with_pose(out, track.T_cam_obj, T_world_cam, source)
+
+
+def anchor_pose_result(object_id: str, version: int, anchor: AnchorResult) -> pb.PoseResult:
+    """An anchored stream's result; track_state keeps its meaning for clients that only read it (anchored
+    and predicted poses count as tracked)."""
+    state = {PoseSource.ESTIMATED: TrackState.ESTIMATED, None: TrackState.LOST}.get(
+        anchor.source, TrackState.TRACKED
+    )
+    out = pb.PoseResult(
+        object_id=object_id,
+        object_version=version,
+        status=TRACK_POSE_STATUS[state],
+        num_inliers=anchor.num_inliers,
+        detail=" ".join(
+            filter(None, [anchor.source or "lost", anchor.verification and f"(check: {anchor.verification})"])
+        ),
+        track_state=TRACK_STATE[state],
+        confidence=anchor.confidence,
+    )
+    if anchor.T_cam_obj is not None:
+        out.pose.CopyFrom(matrix_to_pose(anchor.T_cam_obj))
+        out.source = POSE_SOURCE[anchor.source]
+        if anchor.T_world_obj is not None:
+            out.world_pose.CopyFrom(matrix_to_pose(anchor.T_world_obj))
+    return out
 
 
 def add_to_server(service: LocalizerService, server: grpc.Server) -> None:

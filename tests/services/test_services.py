@@ -25,10 +25,11 @@ from onepose.synthetic.render import render_demo
 from services.client.client import (
     OnePoseClient,
     make_frame,
+    pose_matrix,
     sequence_frames,
 )
 from services.common import catalog
-from services.common.api import pb
+from services.common.api import matrix_to_pose, pb
 from services.common.storage import LocalStore, S3Store
 from tests.helpers.net import free_port
 from tests.helpers.services import (
@@ -717,3 +718,102 @@ def test_client_cli_stream_writes_poses_and_video(ready, scans, tmp_path, capsys
     assert (tmp_path / "overlay.mp4").stat().st_size > 1000
     main([*address, "objects"])
     assert "obj-a\tv1\tOBJECT_STATUS_READY" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# AR-session streams: device poses, world anchoring
+# ---------------------------------------------------------------------------------------------------------
+
+W_OBJ = np.array(  # the object's pose in the AR session's world: turned about z, 0.8 m away
+    [[0.0, -1.0, 0.0, 0.8], [1.0, 0.0, 0.0, -0.2], [0.0, 0.0, 1.0, 0.1], [0.0, 0.0, 0.0, 1.0]]
+)
+
+
+def ar_frames(scans, n: int, with_device_pose: bool = True) -> list[pb.Frame]:
+    """A still phone over the query's first view for n frames at 30 fps, with device poses that put the
+    object at W_OBJ in the world."""
+    base = query_frames(scans, with_box=False)[0]
+    T_world_cam = W_OBJ @ np.linalg.inv(scans[1].T_cam_obj[0])
+    frames = []
+    for i in range(n):
+        f = corrupt(base, frame_id=f"ar{i:03d}", timestamp=i / 30)
+        if with_device_pose:
+            f.device_pose.CopyFrom(matrix_to_pose(T_world_cam))
+            f.gravity[:] = (T_world_cam[:3, :3].T @ [0, 0, -1.0]).tolist()
+        frames.append(f)
+    return frames
+
+
+def test_ar_stream_anchors_the_object_in_the_world(ready, scans):
+    frames = ar_frames(scans, 24)
+    answers = [a for a, _ in ready.client.stream_poses_lockstep(["obj-a"], iter(frames))]
+    results = [a.results[0] for a in answers]
+    sources = [r.source for r in results]
+    assert sources[0] == pb.POSE_SOURCE_ESTIMATED
+    assert pb.POSE_SOURCE_ANCHORED in sources[3:5]  # once three tracked frames agreed in the world
+    first_anchored = sources.index(pb.POSE_SOURCE_ANCHORED)
+    assert all(s == pb.POSE_SOURCE_ANCHORED for s in sources[first_anchored:])
+    T_world_cam = W_OBJ @ np.linalg.inv(scans[1].T_cam_obj[0])
+    for r in results:
+        assert r.status == pb.POSE_STATUS_OK and 0 < r.confidence <= 1
+        world = pose_matrix(r.world_pose)
+        assert np.linalg.norm(world[:3, 3] - W_OBJ[:3, 3]) < 0.02  # the estimate's error, not more
+        np.testing.assert_allclose(T_world_cam @ pose_matrix(r.pose), world, atol=1e-6)
+    # anchored frames do no image work: a fraction of a millisecond of server time against an estimate's tens
+    anchored_ms = [a.timings.total_ms for a in answers[first_anchored + 1 :]]
+    assert np.median(anchored_ms) < 0.2 * answers[0].timings.total_ms
+    assert all(a.timings.features_ms == 0 for a in answers[first_anchored + 1 :])
+
+
+def test_stream_without_device_poses_is_unchanged(ready, scans):
+    """Old clients send no device pose: tracking as before, no world pose; track_state as before."""
+    frames = ar_frames(scans, 6, with_device_pose=False)
+    results = [a.results[0] for a, _ in ready.client.stream_poses_lockstep(["obj-a"], iter(frames))]
+    assert [r.track_state for r in results] == [pb.TRACK_STATE_ESTIMATED] + [pb.TRACK_STATE_TRACKED] * 5
+    assert [r.source for r in results] == [pb.POSE_SOURCE_ESTIMATED] + [pb.POSE_SOURCE_TRACKED] * 5
+    assert not any(r.HasField("world_pose") for r in results)
+
+
+def test_anchoring_off_tracks_by_image_and_reports_the_world_pose(ready, scans):
+    frames = ar_frames(scans, 6)
+    answers = ready.client.stream_poses_lockstep(["obj-a"], iter(frames), anchoring=pb.ANCHORING_MODE_OFF)
+    results = [a.results[0] for a, _ in answers]
+    assert [r.source for r in results] == [pb.POSE_SOURCE_ESTIMATED] + [pb.POSE_SOURCE_TRACKED] * 5
+    assert all(np.linalg.norm(pose_matrix(r.world_pose)[:3, 3] - W_OBJ[:3, 3]) < 0.02 for r in results)
+
+
+@pytest.mark.parametrize(
+    ("change", "text"),
+    [
+        (lambda f: f.device_pose.rotation.__setitem__(0, float("nan")), "device_pose"),
+        (lambda f: f.device_pose.translation.__delitem__(0), "device_pose"),
+        (lambda f: f.device_pose.rotation.__setitem__(0, 3.0), "device_pose"),
+        (lambda f: f.gravity.__setitem__(slice(None), [0.0, 9.81, 0.0]), "unit vector"),
+        (lambda f: f.gravity.__setitem__(slice(None), [0.0, 1.0]), "gravity"),
+    ],
+    ids=["nan-pose", "short-translation", "not-a-rotation", "gravity-in-m/s2", "gravity-2-values"],
+)
+def test_bad_ar_frames_are_invalid_argument(ready, scans, change, text):
+    frame = ar_frames(scans, 1)[0]
+    change(frame)
+    assert_code(
+        lambda: ready.client.stream_poses(["obj-a"], iter([frame])), grpc.StatusCode.INVALID_ARGUMENT, text
+    )
+    assert [r.status for r in ready.client.stream_poses(["obj-a"], iter(ar_frames(scans, 1)))] == [
+        pb.POSE_STATUS_OK
+    ]
+
+
+def test_bad_anchoring_config_is_invalid_argument(ready, scans):
+    frames = ar_frames(scans, 1)
+    for options, text in (
+        ({"anchoring": 7}, "config.anchoring"),
+        ({"verify_interval_s": -1.0}, "verify_interval_s"),
+        ({"verify_interval_s": float("nan")}, "verify_interval_s"),
+        ({"verify_interval_s": 1e6}, "verify_interval_s"),
+    ):
+        assert_code(
+            lambda options=options: ready.client.stream_poses(["obj-a"], iter(frames), **options),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            text,
+        )

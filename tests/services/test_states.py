@@ -8,6 +8,7 @@ import pytest
 
 from onepose.core.timings import StageTimings
 from onepose.localization.localizer import LocalizeStatus
+from onepose.tracking.anchor import PoseSource
 from onepose.tracking.tracker import TrackState
 from services.common import states
 from services.common.api import pb, stage_timings_to_proto
@@ -20,6 +21,7 @@ MAPPINGS = [
     (TrackState, states.TRACK_STATE, pb.TrackState),
     (LocalizeStatus, states.LOCALIZE_POSE_STATUS, pb.PoseStatus),
     (TrackState, states.TRACK_POSE_STATUS, pb.PoseStatus),
+    (PoseSource, states.POSE_SOURCE, pb.PoseSource),
 ]
 
 
@@ -29,7 +31,7 @@ def test_every_member_maps_to_a_proto_value(enum, mapping, proto):
     assert set(mapping.values()) <= set(proto.values()) - {0}  # 0 is *_UNSPECIFIED
 
 
-@pytest.mark.parametrize("proto", [pb.ObjectStatus, pb.JobState, pb.TrackState, pb.PoseStatus])
+@pytest.mark.parametrize("proto", [pb.ObjectStatus, pb.JobState, pb.TrackState, pb.PoseStatus, pb.PoseSource])
 def test_every_proto_value_is_covered(proto):
     covered = {proto.Name(value) for _, mapping, p in MAPPINGS if p is proto for value in mapping.values()}
     assert set(proto.keys()) - {proto.Name(0)} - set(states.UNMAPPED) == covered
