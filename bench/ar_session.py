@@ -11,7 +11,7 @@ Per session, the same frames through:
 
 - anchored: AnchoredTracker, checks on the frame (their cost lands on the frame that asks);
 - anchored-background: the same with checks on one background worker, as the localizer service runs
-  them: the frame's own cost, what a client waits for;
+  them, frames at the session's 30 fps: the frame's own cost, what a client waits for;
 - tracked: the flow Tracker alone (what a stream without device poses gets);
 - estimated: the estimator on every 3rd frame, in the box of the ground-truth pose (an upper bound of
   per-frame estimation: no detector misses).
@@ -24,6 +24,7 @@ next to another heavy job.
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
@@ -71,10 +72,11 @@ def run_anchored(bundle, session: ARSession, pool: ThreadPoolExecutor | None) ->
     seq = session.sequence
     w, h = seq.load_image(0).shape[1::-1]
     out = []
+    start = time.perf_counter()
     for i in range(len(seq)):
-        image = seq.load_image(
-            i
-        )  # read before the clock: a client's frame arrives decoded-able, not from disk
+        if pool is not None:  # background checks take wall time: frames come at the session's pace
+            time.sleep(max(0.0, start + session.timestamps[i] - time.perf_counter()))
+        image = seq.load_image(i)  # read before the clock: a client sends a frame, not a file
         frame = DeviceFrame(
             session.timestamps[i], seq.K[i], (w, h), session.T_world_cam[i], lambda im=image: im
         )
@@ -147,14 +149,17 @@ def row(label: str, run: str, summary: dict) -> dict:
         "session": label,
         "run": run,
         "5cm5deg": summary["metrics"]["5cm5deg"],
+        "5cm5deg before the move": summary["5cm5deg_before_move"],
         "median cm": summary["median_t_err_cm"],
         "median deg": summary["median_R_err_deg"],
         "jitter deg p50": summary["jitter"]["deg_p50"],
         "jitter cm p50": summary["jitter"]["cm_p50"],
         "ms p50": ms["p50"],
         "ms p99": ms["p99"],
-        "moved: found after s": ", ".join(
-            "never" if m["from_end_s"] is None else f"{m['from_end_s']:.2f}" for m in moves
+        # a move takes 1 s; the pose is right again this long after its start (after its end)
+        "moved: right again after s": ", ".join(
+            "never" if m["from_end_s"] is None else f"{m['from_start_s']:.2f} ({m['from_end_s']:.2f})"
+            for m in moves
         ),
         "frames by source (5cm5deg)": source_line(summary),
     }
@@ -170,7 +175,17 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--root", type=Path, default=Path("outputs/bench-ar-session"))
     parser.add_argument("--out", type=Path, default=Path("bench/results/ar_session"))
+    parser.add_argument("--table-only", action="store_true", help="rewrite OUT/results.md from its JSON")
     args = parser.parse_args()
+    if args.table_only:
+        data = json.loads((args.out / "results.json").read_text())
+        rows = [
+            row(label, run, summary)
+            for label, s in data["sessions"].items()
+            for run, summary in s["runs"].items()
+        ]
+        write_table(args.out, rows, data)
+        return
     cases = [(kind, args.seconds) for kind in args.kinds]
     if args.long_seconds:
         cases.append((args.kinds[0], args.long_seconds))
@@ -195,16 +210,14 @@ def main() -> None:
             "jump_frames": session.jump_frames,
             "runs": summaries,
         }
+    write_table(args.out, rows, data)
+
+
+def write_table(out: Path, rows: list[dict], data: dict) -> None:
     body = markdown_table(rows, list(rows[0]))
     print(body)
-    write_results(
-        args.out,
-        "results",
-        "AR-session streams: anchored vs tracked vs estimated",
-        body,
-        data,
-        machine_info(),
-    )
+    machine = data.setdefault("machine", machine_info())
+    write_results(out, "results", "AR-session streams: anchored vs tracked vs estimated", body, data, machine)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,11 @@
 """Load test of a local localizer on 127.0.0.1: streams x fps held, latency percentiles, per-frame cost split.
 
     python bench/loadtest.py --out bench/results/loadtest [--configs 1x5 2x5 4x5 ...] [--duration 20]
+    python bench/loadtest.py --ar --out bench/results/loadtest_ar --configs 8x30 16x30 32x30 48x30
+
+--ar: AR-session streams, each a still phone (one JPEG frame, quality 90, with its device pose, stamped
+with the send time): after three frames the object is anchored and frames need no image work, and checks
+run on the localizer's background verifier (ONEPOSE_VERIFY_WORKERS).
 
 Renders and maps the demo object once (library), publishes it into a local store, starts the localizer
 as a separate process (`python -m services.localizer`), then runs `services.client.loadtest` for each
@@ -18,6 +23,7 @@ import time
 from pathlib import Path
 
 import grpc
+import numpy as np
 from common import REPO, machine_info, write_results
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
@@ -26,7 +32,7 @@ from onepose.evaluation.viz import markdown_table
 from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_scan
 from onepose.synthetic.render import render_demo
-from services.client.client import OnePoseClient, sequence_frames
+from services.client.client import OnePoseClient, make_frame, sequence_frames
 from services.client.loadtest import loadtest
 from services.common import catalog
 from services.common.api import pb
@@ -60,6 +66,7 @@ def main() -> None:
     )
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--port", type=int, default=50952)
+    parser.add_argument("--ar", action="store_true", help="anchored AR-session streams (a still phone)")
     args = parser.parse_args()
 
     work = Path(tempfile.mkdtemp(prefix="onepose-loadtest-"))
@@ -90,6 +97,15 @@ def main() -> None:
     try:
         wait_serving(address)
         frames = list(sequence_frames(query, with_pose=False))
+        if args.ar:
+            T_world_cam = np.linalg.inv(
+                query.T_cam_obj[0]
+            )  # the world: the object's frame at its first place
+            frames = [
+                make_frame(
+                    query.load_image(0), query.K[0], "ar", box=query.boxes2d[0], device_pose=T_world_cam
+                )
+            ]
         with OnePoseClient(None, address, token="bench") as client:
             loadtest(
                 client, "demo-object", frames, 1, 2, 3, box_source=pb.BOX_SOURCE_FRAME
@@ -115,6 +131,9 @@ def main() -> None:
                         "p95 ms": r["latency_ms"]["p95"],
                         "p99 ms": r["latency_ms"]["p99"],
                         "skipped": r["skipped"],
+                        "server p50 ms": r["server_total_ms"]["p50"],
+                        "server p99 ms": r["server_total_ms"]["p99"],
+                        "sources": ", ".join(f"{k} {v}" for k, v in sorted(r["sources"].items())),
                         "errors": sum(r["errors"].values()),
                         "decode": s["decode"],
                         "features": s["features"],
@@ -132,7 +151,12 @@ def main() -> None:
     write_results(
         args.out,
         "results",
-        "Localizer load test (loopback, avg-nn, 640x480 PNG frames with the renderer's 2D boxes)",
+        "Localizer load test (loopback, avg-nn, "
+        + (
+            "AR-session streams: one 640x480 JPEG frame with its device pose, a still phone)"
+            if args.ar
+            else "640x480 PNG frames with the renderer's 2D boxes)"
+        ),
         table,
         {"machine": machine, "duration_s": args.duration, "runs": results},
         machine,

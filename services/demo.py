@@ -3,8 +3,10 @@
 Starts a mapper and a localizer on 127.0.0.1 (local-filesystem store, in-process job queue, bearer token),
 renders a textured object, registers its scan through the mapping API, waits on the job, streams a
 separate hand-held test video (motion blur, an occluder, a cut) through StreamPoses WITHOUT boxes (the
-localizer detects and tracks), prints accuracy, tracked/estimated/lost counts and latency, and shuts
-everything down.
+localizer detects and tracks), prints accuracy, tracked/estimated/lost counts and latency. Then an AR
+session of the same object (a phone's device poses with drift, a relocalization jump, the object picked up
+and put down elsewhere) streams twice: with its device poses (anchored in the world) and without (image
+tracking, as a plain stream). Shuts everything down.
 """
 
 from __future__ import annotations
@@ -17,10 +19,12 @@ from dataclasses import replace
 from pathlib import Path
 
 from onepose.evaluation import metrics, viz
+from onepose.evaluation.ar_stream import StreamFrame, source_line, summarize_ar_stream
 from onepose.readers import read_scan
+from onepose.synthetic.ar_session import ARSessionConfig, ar_video_config, read_ar_session, render_ar_session
 from onepose.synthetic.video import VideoConfig, render_video_case
 
-from .client.client import OnePoseClient, pose_matrix, sequence_frames
+from .client.client import OnePoseClient, ar_session_frames, pose_matrix, pose_source_name, sequence_frames
 from .common.api import pb
 from .common.config import ServiceConfig
 from .common.states import TRACK_STATE
@@ -29,6 +33,7 @@ from .mapper.server import create_server as create_mapper
 
 OBJECT_ID = "demo-object"
 VIDEO = VideoConfig(frames=90)
+AR_SESSION = ARSessionConfig(video=ar_video_config(frames=210))  # 7 s: moved at 5.2 s, jump at 3.9 s
 TRACK_STATE_OF_PROTO = {proto: state for state, proto in TRACK_STATE.items()}
 
 
@@ -80,7 +85,8 @@ def run(out_dir: Path, seed: int = 0, matchers: tuple[str, ...] = DEMO_MATCHERS)
                 )
                 summaries[matcher], row = report(query, results, out_dir / matcher, matcher)
                 rows.append(row)
-        print(viz.markdown_table(rows, list(rows[0])))
+            print(viz.markdown_table(rows, list(rows[0])))
+            summaries["ar_session"] = ar_streams(client, out_dir, seed)
         (out_dir / "results.json").write_text(json.dumps(summaries, indent=1))
         print(f"\nresults: {out_dir / 'results.json'}  overlays: {out_dir}/<matcher>/overlays")
     finally:
@@ -88,6 +94,51 @@ def run(out_dir: Path, seed: int = 0, matchers: tuple[str, ...] = DEMO_MATCHERS)
         mapper.stop(grace_s=2)
         mapper_service.close()
     return summaries
+
+
+def ar_streams(client: OnePoseClient, out_dir: Path, seed: int) -> dict:
+    """The AR session streamed with its device poses and without: accuracy by pose source, server time."""
+    t0 = time.perf_counter()
+    _, session_dir = render_ar_session(out_dir / "data", "box", seed, AR_SESSION, with_scan=False)
+    session = read_ar_session(session_dir)
+    print(f"\nrendered an AR session of {len(session.timestamps)} frames in {time.perf_counter() - t0:.1f} s")
+    summaries, rows = {}, []
+    for label, with_device_poses in (("with device poses (anchored)", True), ("plain stream", False)):
+        frames = ar_session_frames(session_dir)
+        if not with_device_poses:
+            frames = (strip_device_pose(f) for f in frames)
+        answers = [a for a, _ in client.stream_poses_lockstep([OBJECT_ID], frames)]
+        stream = [
+            StreamFrame(
+                pose_matrix(a.results[0].pose) if a.results[0].status == pb.POSE_STATUS_OK else None,
+                pose_source_name(a.results[0]),
+                a.timings.total_ms,
+            )
+            for a in answers
+        ]
+        summary = summarize_ar_stream(stream, session)
+        summaries[label] = summary
+        found = [m["from_end_s"] for m in summary["reacquisition"]]
+        rows.append(
+            {
+                "AR session": label,
+                "5cm5deg": summary["metrics"]["5cm5deg"],
+                "server ms p50": summary["server_ms"]["p50"],
+                "server ms p99": summary["server_ms"]["p99"],
+                "moved object right again after s": ", ".join(
+                    "never" if f is None else f"{f:.2f}" for f in found
+                ),
+                "frames by source (5cm5deg)": source_line(summary),
+            }
+        )
+    print(viz.markdown_table(rows, list(rows[0])))
+    return summaries
+
+
+def strip_device_pose(frame: pb.Frame) -> pb.Frame:
+    frame.ClearField("device_pose")
+    del frame.gravity[:]
+    return frame
 
 
 def report(query, results, out_dir: Path, matcher: str) -> tuple[dict, dict]:

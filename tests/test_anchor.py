@@ -49,7 +49,7 @@ class StandInLocalizer:
     def __init__(self):
         self.calls = 0
 
-    def __call__(self, scene: Scene, K: np.ndarray, box: np.ndarray) -> Estimate:
+    def __call__(self, scene: Scene, K: np.ndarray, box: np.ndarray, gravity=None) -> Estimate:
         self.calls += 1
         pose = scene.T_cam_obj.copy() if scene.recognisable else None
         return Estimate(pose, 80 if pose is not None else 0, StageTimings(total=100.0), np.asarray(box))
@@ -89,7 +89,7 @@ class StandInTracker:
         self.fresh = False
         return self._result(scene, TrackState.ESTIMATED)
 
-    def __call__(self, scene: Scene, K: np.ndarray, box2d=None) -> TrackResult:
+    def __call__(self, scene: Scene, K: np.ndarray, box2d=None, gravity=None) -> TrackResult:
         self.frames += 1
         state = TrackState.ESTIMATED if self.fresh else TrackState.TRACKED
         self.fresh = not scene.recognisable
@@ -230,17 +230,26 @@ def test_out_of_view_predicts_and_checks_again_when_back():
     assert 80 in session.loaded and results[80].source == PoseSource.ANCHORED
 
 
-def test_an_anchor_that_nothing_supports_is_dropped():
+def test_an_occluded_object_stays_predicted_and_a_vanished_one_is_dropped():
     tracker = StandInTracker()
     session = Session(AnchoredTracker(tracker))
-    cams = camera_path(60, W0)
-    results = [session.frame(i, cams[i], W0, recognisable=i < 10) for i in range(60)]
+    cams = camera_path(150, W0)
+    hidden = range(30, 70)  # 1.3 s behind a hand: three checks fail, the fourth (at frame 77) finds it
+    results = [session.frame(i, cams[i], W0, recognisable=i not in hidden) for i in range(150)]
     checks = [(i, r.verification) for i, r in enumerate(results) if r.verification]
-    assert [v for _, v in checks[:2]] == ["failed", "dropped"]
-    first_fail = checks[0][0]
-    assert results[first_fail].source == PoseSource.PREDICTED  # not trusted while unverified
-    assert checks[1][0] == first_fail + 1  # a failed check is retried on the next frame
-    assert all(r.source is None for r in results[checks[1][0] :])
+    assert [v for i, v in checks if 30 <= i < 80] == ["failed", "failed", "failed", "refined"]
+    first_fail = next(i for i, v in checks if v == "failed")
+    assert all(results[i].source == PoseSource.PREDICTED for i in range(first_fail, 77))
+    assert all(pose_change(results[i].T_world_obj, W0)[1] < 1e-9 for i in range(first_fail, 77))
+    assert results[77].source == PoseSource.ANCHORED
+    # gone for good: four failed checks, one interval apart, then the tracker searches (and finds nothing)
+    tracker = StandInTracker()
+    session = Session(AnchoredTracker(tracker))
+    results = [session.frame(i, cams[i], W0, recognisable=i < 10) for i in range(150)]
+    checks = [(i, r.verification) for i, r in enumerate(results) if r.verification]
+    assert [v for _, v in checks] == ["failed", "failed", "failed", "dropped"]
+    assert [i for i, _ in checks] == [17, 32, 47, 62]
+    assert all(r.source is None for r in results[62:])
 
 
 def test_background_verification_never_loads_the_image_on_the_frame():

@@ -72,6 +72,9 @@ def summarize_ar_stream(frames: list[StreamFrame], session: ARSession) -> dict:
     ms = [f.server_ms for f in frames if f.server_ms is not None]
     summary["server_ms"] = metrics.percentiles(ms) | {"p99": float(np.percentile(ms, 99)) if ms else None}
     summary["reacquisition"] = reacquisition(frames, session)
+    # the object still: the frames before the first move (drift, the jump and the occluder included)
+    still = session.move_frames[0][0] if session.move_frames else len(frames)
+    summary["5cm5deg_before_move"] = float(np.mean([correct(poses[i], gt[i]) for i in range(still)]))
     # drift over the session: the share of right poses in each 10 s window
     window = int(round(10 * session.fps))
     summary["5cm5deg_per_10s"] = [

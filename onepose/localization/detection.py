@@ -181,8 +181,14 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def localize_without_box(
-    detector: Detector, localizer: Localizer, image: np.ndarray, K: np.ndarray
+    detector: Detector,
+    localizer: Localizer,
+    image: np.ndarray,
+    K: np.ndarray,
+    gravity: np.ndarray | None = None,
 ) -> tuple[Detection, LocalizationResult | None]:
     """Box-free estimation of one frame: the detector's box, then the estimator in it."""
     detection = detector(image, K)
-    return detection, localizer(image, K, geometry.square_box(detection.box)) if detection.success else None
+    if not detection.success:
+        return detection, None
+    return detection, localizer(image, K, geometry.square_box(detection.box), gravity)

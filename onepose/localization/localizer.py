@@ -15,6 +15,7 @@ from onepose.features.extractors import FeatureConfig, Features, load_extractor
 from onepose.localization.guided import GuidedConfig, guided_resolve
 from onepose.localization.matchers import Correspondences, load_matcher
 from onepose.localization.pnp import PnPConfig, solve_pnp
+from onepose.localization.upright import MAX_MAP_ROLL_SPREAD_DEG, map_up_roll, upright_turns
 from onepose.localization.views import BundleViews
 
 
@@ -40,6 +41,9 @@ class LocalizeConfig:
     hedge_iterations: int = 1000
     # guided re-matching once a pose is found (onepose.localization.guided); None: the first pose stands
     guided: GuidedConfig | None = None
+    # frames with gravity: turn the crop by the quarter turns that put the world's up where the scan's was
+    # (onepose.localization.upright) instead of `rotations`, when the map has such an up
+    gravity_upright: bool = True
 
 
 def unrotate_keypoints(keypoints: np.ndarray, turns: int, size: int) -> np.ndarray:
@@ -98,18 +102,28 @@ class Localizer:
         self.extractor = load_extractor(FeatureConfig(**bundle.feature_settings))
         self.matcher = load_matcher(method, bundle.feature_name)
         self.views = BundleViews(bundle) if config.use_views and len(bundle.views) else None
+        roll, spread = map_up_roll(bundle)
+        self.map_up_roll: float | None = roll if spread <= MAX_MAP_ROLL_SPREAD_DEG else None
 
     def __call__(
-        self, image: np.ndarray, K: np.ndarray, box2d: np.ndarray | None = None
+        self,
+        image: np.ndarray,
+        K: np.ndarray,
+        box2d: np.ndarray | None = None,
+        gravity: np.ndarray | None = None,
     ) -> LocalizationResult:
-        """box2d: [x0, y0, x1, y1] of the object in `image`; None localizes in the full frame."""
+        """box2d: [x0, y0, x1, y1] of the object in `image`; None localizes in the full frame.
+        gravity: the unit down direction in the camera frame, when the device knows it."""
         t0 = time.perf_counter()
         size = self.config.crop_size
         box = full_frame_box(image.shape) if box2d is None else geometry.square_box(np.asarray(box2d, float))
         crop, K_crop, A = geometry.crop(image, K, box, (size, size))
         timings = StageTimings(crop=(time.perf_counter() - t0) * 1000, features=0.0, matching=0.0, pnp=0.0)
         best: tuple | None = None
-        for turns in self.config.rotations:
+        rotations = self.config.rotations
+        if gravity is not None and self.config.gravity_upright and self.map_up_roll is not None:
+            rotations = (upright_turns(K, box, gravity, self.map_up_roll),)
+        for turns in rotations:
             features = self.describe(crop, turns, timings)
             for n, view in enumerate(self.candidate_views(features, timings)):
                 pnp = (

@@ -322,18 +322,21 @@ def render_ar_session(
     seed: int = 0,
     config: ARSessionConfig = ARSessionConfig(),
     n_scan: int = 60,
+    with_scan: bool = True,
 ) -> tuple[Path, Path]:
     """A mapping scan (out_root/scan) and an AR session (out_root/session) of one object of `kind`.
 
     The scan and the video are rendered as `render_video_case` renders an orbit case with the same seed
-    (same object, scan and video); the AR simulation draws from (seed, config.seed)."""
+    (same object, scan and video); the AR simulation draws from (seed, config.seed). with_scan=False: the
+    session only (its object mapped already from `render_video_case`'s scan)."""
     out_root = Path(out_root)
     video = replace(config.video, cut_at=None)
     obj = make_object(kind, seed)
     reach = max(0.3, 1.9 * obj.diameter)
     K = camera_matrix(video.image_size, video.fov_deg)
     scan = orbit_poses(n_scan, reach, (20, 50), rings=2, roll_deg=3, look_jitter=0.01, seed=seed)
-    render_sequence(out_root / "scan", obj, scan, K, video.image_size, seed=2 * seed)
+    if with_scan:
+        render_sequence(out_root / "scan", obj, scan, K, video.image_size, seed=2 * seed)
     seq = render_video(out_root / "session", obj, video, seed=2 * seed + 1)
     poses = session_poses(seq.T_cam_obj, video.fps, config, np.random.default_rng([seed, config.seed]))
     write_ar_session(out_root / "session", poses, video.fps, config)

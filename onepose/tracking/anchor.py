@@ -11,7 +11,8 @@ jumps, e.g. a VIO relocalization, and when the object comes back into view), in 
 - the evidence prefers a pose far from the anchor (scored as the tracker arbitrates its keyframes): the object
   was moved, or the device's world jumped. The optical-flow tracker takes over from that estimate and the
   object is anchored again once its world pose has settled;
-- the estimate is weak and the anchored pose has no support among its matches: after
+- the estimate is weak and the anchored pose has no support among its matches (the object occluded, or
+  gone): the pose goes on from the anchor, as predicted, and is checked again an interval later; after
   `max_failed_verifications` of these in a row the anchor is dropped and the tracker searches again.
 
 Frames without a device pose, and streams whose object is not anchored yet, run the `Tracker` as usual.
@@ -59,7 +60,9 @@ class AnchorConfig:
     follow_deg: float = 5.0
     follow_diameters: float = 0.1
     smoothing: float = 0.5  # weight of an agreeing verification in the anchor's world pose
-    max_failed_verifications: int = 2  # in a row, with the object in view, before the anchor is dropped
+    # in a row, one interval apart, before the anchor is dropped: an occluder passing over the object (a hand,
+    # for a second or two) leaves the anchor alone
+    max_failed_verifications: int = 4
     # a device pose change between two frames beyond these asks for a verification at once
     jump_deg: float = 10.0
     jump_m: float = 0.1
@@ -77,6 +80,7 @@ class DeviceFrame:
     T_world_cam: np.ndarray | None  # camera-to-world, OpenCV camera axes, metres; None: not known
     load_image: Callable[[], np.ndarray]
     box2d: np.ndarray | None = None  # the client's box of the object, if any
+    gravity: np.ndarray | None = None  # unit, down, in the camera frame
 
 
 @dataclass
@@ -85,6 +89,7 @@ class Anchor:
     verified_at: float  # timestamp of the frame of the last verification that supported it
     inliers: int  # of the pose it was set or last refined from
     failures: int = 0  # verifications in a row that found nothing supporting it
+    checked_at: float | None = None  # timestamp of the last verification, whatever it found
 
 
 @dataclass
@@ -195,9 +200,10 @@ class AnchoredTracker:
         T_cam_obj = np.linalg.inv(frame.T_world_cam) @ anchor.T_world_obj
         visible = visible_share(frame.K, T_cam_obj, self.corners, frame.image_size) >= c.min_visible
         age = frame.timestamp - anchor.verified_at
-        due = visible and (
-            jumped or not self.was_visible or anchor.failures > 0 or age >= c.verify_interval_s
+        since_check = frame.timestamp - (
+            anchor.verified_at if anchor.checked_at is None else anchor.checked_at
         )
+        due = visible and (jumped or not self.was_visible or since_check >= c.verify_interval_s)
         self.was_visible = visible
         timings = StageTimings()
         outcome = None
@@ -243,7 +249,7 @@ class AnchoredTracker:
             t0 = time.perf_counter()
             image = frame.load_image()
             timings = StageTimings(decode=(time.perf_counter() - t0) * 1000)
-            estimate = self.tracker.localizer(image, frame.K, np.asarray(box, float))
+            estimate = self.tracker.localizer(image, frame.K, np.asarray(box, float), frame.gravity)
             timings.add(estimate.timings_ms)
             timings.estimate = estimate.timings_ms.total
             decision = self.tracker.arbitrate(T_cam_obj, estimate, frame.K)
@@ -269,9 +275,14 @@ class AnchoredTracker:
                     estimate.num_inliers,
                     0,
                 )
+                anchor.checked_at = verification.timestamp
                 return "refined", None
         if decision in ("agree", "tracker"):  # the anchored pose is supported; the estimate adds nothing
-            anchor.verified_at, anchor.failures = verification.timestamp, 0
+            anchor.verified_at, anchor.checked_at, anchor.failures = (
+                verification.timestamp,
+                verification.timestamp,
+                0,
+            )
             return "kept", None
         if decision == "estimate":
             self.anchor = None
@@ -282,6 +293,7 @@ class AnchoredTracker:
                 self.settling.append(verification.T_world_cam @ track.T_cam_obj)
             return "moved", track
         anchor.failures += 1
+        anchor.checked_at = verification.timestamp
         if anchor.failures < c.max_failed_verifications:
             return "failed", None
         self.anchor, self.tracker_in_step = None, False
@@ -294,7 +306,7 @@ class AnchoredTracker:
         t_decode = time.perf_counter()
         image = frame.load_image()
         decode_ms = (time.perf_counter() - t_decode) * 1000
-        track = self.tracker(image, frame.K, frame.box2d)
+        track = self.tracker(image, frame.K, frame.box2d, frame.gravity)
         self.tracker_in_step = True
         timings = StageTimings(decode=decode_ms)
         self._settle(frame, track)

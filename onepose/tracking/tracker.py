@@ -230,6 +230,7 @@ class Tracker:
             None  # T_t @ inv(T_t-1) of the last two consecutive frames of the track
         )
         self.last_box: np.ndarray | None = None
+        self.gravity: np.ndarray | None = None  # of the frame being tracked
         self.frame_index = -1
         self._new_track()
 
@@ -265,9 +266,17 @@ class Tracker:
         out[~bundle_ids] = self.online_xyz[point_ids[~bundle_ids] - P]
         return out
 
-    def __call__(self, image: np.ndarray, K: np.ndarray, box2d: np.ndarray | None = None) -> TrackResult:
-        """box2d: the client's box of the object, used instead of predicted or detected boxes when given."""
+    def __call__(
+        self,
+        image: np.ndarray,
+        K: np.ndarray,
+        box2d: np.ndarray | None = None,
+        gravity: np.ndarray | None = None,
+    ) -> TrackResult:
+        """box2d: the client's box of the object, used instead of predicted or detected boxes when given.
+        gravity: the frame's unit down direction in the camera frame, for the estimator's crops."""
         t0 = time.perf_counter()
+        self.gravity = gravity
         timings = StageTimings()
         self.frame_index += 1
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
@@ -467,7 +476,7 @@ class Tracker:
     def _estimate(
         self, image: np.ndarray, K: np.ndarray, box: np.ndarray, timings: StageTimings
     ) -> LocalizationResult:
-        result = self.localizer(image, K, box)
+        result = self.localizer(image, K, box, self.gravity)
         timings.add(result.timings_ms)
         timings.estimate = (timings.estimate or 0.0) + result.timings_ms.total
         self.last_box = box

@@ -23,6 +23,7 @@ from .client import (
     ar_session_frames,
     make_frame,
     pose_matrix,
+    pose_source_name,
     read_sequence_dir,
     sequence_frames,
 )
@@ -124,7 +125,7 @@ def cmd_stream(client: OnePoseClient, args) -> None:
             entry.update(
                 pose_status=pb.PoseStatus.Name(r.status),
                 track_state=pb.TrackState.Name(r.track_state),
-                source=source_name(r),
+                source=pose_source_name(r),
                 confidence=r.confidence,
                 inliers=r.num_inliers,
                 total_ms=response.timings.total_ms,
@@ -155,12 +156,6 @@ def cmd_stream(client: OnePoseClient, args) -> None:
     )
     if session is not None:
         print_ar_accuracy(poses, session, args.out)
-
-
-def source_name(result: pb.PoseResult) -> str:
-    if result.status != pb.POSE_STATUS_OK:
-        return "lost"
-    return pb.PoseSource.Name(result.source).removeprefix("POSE_SOURCE_").lower()
 
 
 def print_ar_accuracy(poses: list[dict], session, out: Path) -> None:

@@ -301,6 +301,13 @@ def ar_session_frames(session_dir: Path | str) -> Iterator[pb.Frame]:
         yield frame
 
 
+def pose_source_name(result: pb.PoseResult) -> str:
+    """estimated | tracked | anchored | predicted, or lost when the result has no pose."""
+    if result.status != pb.POSE_STATUS_OK:
+        return "lost"
+    return pb.PoseSource.Name(result.source).removeprefix("POSE_SOURCE_").lower()
+
+
 def pose_matrix(pose: pb.Pose) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = np.asarray(pose.rotation).reshape(3, 3)

@@ -26,6 +26,7 @@ class StreamStats:
         default_factory=lambda: {k: [] for k in ("decode", "features", "matching", "pnp", "total")}
     )
     errors: Counter = field(default_factory=Counter)
+    sources: Counter = field(default_factory=Counter)  # pose source of each answered frame
 
 
 def run_stream(
@@ -49,6 +50,7 @@ def run_stream(
             frame = pb.Frame()
             frame.CopyFrom(frames[n % len(frames)])
             frame.frame_id = f"{name}-{n}"
+            frame.timestamp = time.time()  # as a live camera stamps its frames (anchored checks go by it)
             with lock:
                 sent_at[frame.frame_id] = time.perf_counter()
                 stats.sent += 1
@@ -68,6 +70,7 @@ def run_stream(
             result = response.results[0]
             stats.ok += result.status == pb.POSE_STATUS_OK
             stats.not_found += result.status == pb.POSE_STATUS_NOT_FOUND
+            stats.sources[pb.PoseSource.Name(result.source).removeprefix("POSE_SOURCE_").lower()] += 1
             t = response.timings
             for key, value in (
                 ("decode", t.decode_ms),
@@ -114,6 +117,7 @@ def loadtest(
         k: pct([v for r in results for v in r.server_ms[k]], 50)
         for k in ("decode", "features", "matching", "pnp", "total")
     }
+    totals = [v for r in results for v in r.server_ms["total"]]
     return {
         "streams": streams,
         "target_fps": fps,
@@ -124,10 +128,12 @@ def loadtest(
         "poses": sum(r.ok for r in results),
         "skipped": sum(r.skipped for r in results),
         "errors": dict(sum((r.errors for r in results), Counter())),
+        "sources": dict(sum((r.sources for r in results), Counter())),
         "achieved_fps_per_stream": processed / streams / duration_s if streams else 0.0,
         "achieved_fps_total": processed / duration_s,
         "latency_ms": {"p50": pct(latencies, 50), "p95": pct(latencies, 95), "p99": pct(latencies, 99)},
         "server_stage_ms_p50": server,
+        "server_total_ms": {"p50": pct(totals, 50), "p99": pct(totals, 99)},
         "transport_ms_p50": None
         if server["total"] is None or not len(latencies)
         else pct(latencies, 50) - server["total"],

@@ -293,7 +293,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         K = frame_intrinsics(frame, where)
         box = frame_box(frame, where)
         T_world_cam = frame_device_pose(frame, where)
-        frame_gravity(frame, where)  # checked, so that a client's unit mix-up is found; not used yet
+        gravity = frame_gravity(frame, where)
         if box_source == pb.BOX_SOURCE_FRAME and box is None:
             raise DataError(f"{where}: the stream asks for frame boxes but this frame has none")
         if box_source == pb.BOX_SOURCE_DETECT:
@@ -311,20 +311,22 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 version, anchored = self._engine(engines, object_id, matcher, "anchored", mode)
                 # the client's clock orders an AR session's frames; the server's when it sends none
                 timestamp = frame.timestamp or pending.received
-                anchor: AnchorResult = anchored(DeviceFrame(timestamp, K, size, T_world_cam, image.get, box))
+                anchor: AnchorResult = anchored(
+                    DeviceFrame(timestamp, K, size, T_world_cam, image.get, box, gravity)
+                )
                 timings.add(anchor.timings_ms)
                 results.append(anchor_pose_result(object_id, version, anchor))
                 continue
             if mode.tracking:
                 version, tracker = self._engine(engines, object_id, matcher, "tracker")
-                track: TrackResult = tracker(image.get(), K, box)
+                track: TrackResult = tracker(image.get(), K, box, gravity)
                 timings.add(track.timings_ms)
                 results.append(track_pose_result(object_id, version, track, T_world_cam))
                 continue
             version, localizer = self._engine(engines, object_id, matcher, "localizer")
             if box_source == pb.BOX_SOURCE_DETECT:
                 _, detector = self._engine(engines, object_id, matcher, "detector")
-                detection, result = localize_without_box(detector, localizer, image.get(), K)
+                detection, result = localize_without_box(detector, localizer, image.get(), K, gravity)
                 timings.detect = (timings.detect or 0.0) + detection.timings_ms.total
                 if result is None:
                     results.append(
@@ -337,7 +339,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                     )
                     continue
             else:
-                result = localizer(image.get(), K, box)
+                result = localizer(image.get(), K, box, gravity)
             timings.add(result.timings_ms)
             results.append(pose_result(object_id, version, result, T_world_cam))
         timings.total = elapsed_ms(pending.received)

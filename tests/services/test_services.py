@@ -817,3 +817,46 @@ def test_bad_anchoring_config_is_invalid_argument(ready, scans):
             grpc.StatusCode.INVALID_ARGUMENT,
             text,
         )
+
+
+def test_client_cli_streams_an_ar_session_and_reports_accuracy_by_source(services, tmp_path, capsys):
+    """`stream --ar-session`: a rendered session of an object mapped from its own scan, with device poses."""
+    from onepose.synthetic.ar_session import ARSessionConfig, ObjectMove, ar_video_config, render_ar_session
+    from services.client.__main__ import main
+
+    config = ARSessionConfig(
+        video=ar_video_config(60, image_size=(320, 240), occlusion=None), moves=(ObjectMove(0.3),), jumps=()
+    )
+    scan_dir, session_dir = render_ar_session(tmp_path / "ar", "box", seed=2, config=config, n_scan=16)
+    scan = read_scan(scan_dir)
+    bundle = build_bundle(scan, MappingConfig(pair_matcher=PairMatcherConfig("nn")))
+    publish_object(services.mapper_service.store, "obj-ar", bundle_to_bytes(bundle), scan.box)
+    address = [
+        "--mapper",
+        f"127.0.0.1:{services.mapper.port}",
+        "--localizer",
+        f"127.0.0.1:{services.localizer.port}",
+    ]
+    out = tmp_path / "out"
+    main(
+        [
+            *address,
+            "--token",
+            TOKEN,
+            "stream",
+            "--ar-session",
+            str(session_dir),
+            "--object-id",
+            "obj-ar",
+            "--out",
+            str(out),
+        ]
+    )
+    printed = capsys.readouterr().out
+    assert "by source:" in printed and "moved object found again after" in printed
+    accuracy = json.loads((out / "accuracy.json").read_text())
+    assert accuracy["frames"] == 60  # every frame answered (a recorded session streams in lockstep)
+    assert {"estimated", "anchored"} <= set(accuracy["by_source"])
+    assert accuracy["by_source"]["anchored"]["5cm5deg"] > 0.5
+    poses = json.loads((out / "poses.json").read_text())
+    assert all("source" in p and "confidence" in p for p in poses)
