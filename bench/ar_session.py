@@ -78,7 +78,12 @@ def run_anchored(bundle, session: ARSession, pool: ThreadPoolExecutor | None) ->
             time.sleep(max(0.0, start + session.timestamps[i] - time.perf_counter()))
         image = seq.load_image(i)  # read before the clock: a client sends a frame, not a file
         frame = DeviceFrame(
-            session.timestamps[i], seq.K[i], (w, h), session.T_world_cam[i], lambda im=image: im
+            session.timestamps[i],
+            seq.K[i],
+            (w, h),
+            session.T_world_cam[i],
+            lambda im=image: im,
+            gravity=session.gravity[i],
         )
         t0 = time.perf_counter()
         r = anchored(frame)
@@ -156,9 +161,10 @@ def row(label: str, run: str, summary: dict) -> dict:
         "jitter cm p50": summary["jitter"]["cm_p50"],
         "ms p50": ms["p50"],
         "ms p99": ms["p99"],
-        # a move takes 1 s; the pose is right again this long after its start (after its end)
-        "moved: right again after s": ", ".join(
-            "never" if m["from_end_s"] is None else f"{m['from_start_s']:.2f} ({m['from_end_s']:.2f})"
+        # a move carries the object for 1 s: seconds from its start until every pose is right again
+        "moved: right again after s (wrong frames)": ", ".join(
+            ("never" if m["right_again_s"] is None else f"{m['right_again_s']:.2f}")
+            + f" ({m['wrong_frames']})"
             for m in moves
         ),
         "frames by source (5cm5deg)": source_line(summary),

@@ -1,11 +1,15 @@
 """Load test of a local localizer on 127.0.0.1: streams x fps held, latency percentiles, per-frame cost split.
 
     python bench/loadtest.py --out bench/results/loadtest [--configs 1x5 2x5 4x5 ...] [--duration 20]
-    python bench/loadtest.py --ar --out bench/results/loadtest_ar --configs 8x30 16x30 32x30 48x30
+    python bench/loadtest.py --frames video --out bench/results/loadtest_video --configs 4x15 8x15 12x15
+    python bench/loadtest.py --frames ar --out bench/results/loadtest_ar --configs 8x30 16x30 32x30 48x30
 
---ar: AR-session streams, each a still phone (one JPEG frame, quality 90, with its device pose, stamped
-with the send time): after three frames the object is anchored and frames need no image work, and checks
-run on the localizer's background verifier (ONEPOSE_VERIFY_WORKERS).
+--frames demo (default): the demo object's query frames (PNG, with the renderer's 2D boxes: every frame a
+  different viewpoint, so most are estimated). video: tracked streams of a rendered hand-held video
+  (JPEG, quality 90, no boxes: the localizer detects, then tracks; each stream loops over the video).
+  ar: AR-session streams, each a still phone (one JPEG frame with its device pose, stamped with the send
+  time): after three frames the object is anchored and frames need no image work, and checks run on the
+  localizer's background verifier (ONEPOSE_VERIFY_WORKERS).
 
 Renders and maps the demo object once (library), publishes it into a local store, starts the localizer
 as a separate process (`python -m services.localizer`), then runs `services.client.loadtest` for each
@@ -32,6 +36,7 @@ from onepose.evaluation.viz import markdown_table
 from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_scan
 from onepose.synthetic.render import render_demo
+from onepose.synthetic.video import VideoConfig, render_video_case
 from services.client.client import OnePoseClient, make_frame, sequence_frames
 from services.client.loadtest import loadtest
 from services.common import catalog
@@ -66,11 +71,15 @@ def main() -> None:
     )
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--port", type=int, default=50952)
-    parser.add_argument("--ar", action="store_true", help="anchored AR-session streams (a still phone)")
+    parser.add_argument("--frames", choices=["demo", "video", "ar"], default="demo")
     args = parser.parse_args()
 
     work = Path(tempfile.mkdtemp(prefix="onepose-loadtest-"))
-    scan_dir, query_dir = render_demo(work / "data", seed=0)
+    if args.frames == "video":
+        video = VideoConfig(frames=150, cut_at=None)
+        scan_dir, query_dir = render_video_case(work / "data", "box", 0, video)
+    else:
+        scan_dir, query_dir = render_demo(work / "data", seed=0)
     scan, query = read_scan(scan_dir), read_scan(query_dir)
     store = LocalStore(work / "store")
     record = catalog.ObjectRecord(
@@ -96,11 +105,13 @@ def main() -> None:
     rows, results = [], []
     try:
         wait_serving(address)
+        box_source = pb.BOX_SOURCE_FRAME
         frames = list(sequence_frames(query, with_pose=False))
-        if args.ar:
-            T_world_cam = np.linalg.inv(
-                query.T_cam_obj[0]
-            )  # the world: the object's frame at its first place
+        if args.frames == "video":
+            box_source = pb.BOX_SOURCE_UNSPECIFIED
+            frames = [make_frame(query.load_image(i), query.K[i], f"v{i}") for i in range(len(query))]
+        if args.frames == "ar":
+            T_world_cam = np.linalg.inv(query.T_cam_obj[0])  # the world: the object's frame
             frames = [
                 make_frame(
                     query.load_image(0), query.K[0], "ar", box=query.boxes2d[0], device_pose=T_world_cam
@@ -108,7 +119,7 @@ def main() -> None:
             ]
         with OnePoseClient(None, address, token="bench") as client:
             loadtest(
-                client, "demo-object", frames, 1, 2, 3, box_source=pb.BOX_SOURCE_FRAME
+                client, "demo-object", frames, 1, 2, 3, box_source=box_source
             )  # warm-up: cache load, allocator
             for spec in args.configs:
                 streams, fps = (float(v) for v in spec.split("x"))
@@ -119,7 +130,7 @@ def main() -> None:
                     int(streams),
                     fps,
                     args.duration,
-                    box_source=pb.BOX_SOURCE_FRAME,
+                    box_source=box_source,
                 )
                 results.append(r)
                 s = r["server_stage_ms_p50"]
@@ -152,11 +163,11 @@ def main() -> None:
         args.out,
         "results",
         "Localizer load test (loopback, avg-nn, "
-        + (
-            "AR-session streams: one 640x480 JPEG frame with its device pose, a still phone)"
-            if args.ar
-            else "640x480 PNG frames with the renderer's 2D boxes)"
-        ),
+        + {
+            "demo": "640x480 PNG frames with the renderer's 2D boxes)",
+            "video": "tracked streams of a 150-frame hand-held video, 640x480 JPEG, no boxes)",
+            "ar": "AR-session streams: one 640x480 JPEG frame with its device pose, a still phone)",
+        }[args.frames],
         table,
         {"machine": machine, "duration_s": args.duration, "runs": results},
         machine,

@@ -118,16 +118,14 @@ def ar_streams(client: OnePoseClient, out_dir: Path, seed: int) -> dict:
         ]
         summary = summarize_ar_stream(stream, session)
         summaries[label] = summary
-        found = [m["from_end_s"] for m in summary["reacquisition"]]
+        found = [m["right_again_s"] for m in summary["reacquisition"]]
         rows.append(
             {
                 "AR session": label,
                 "5cm5deg": summary["metrics"]["5cm5deg"],
                 "server ms p50": summary["server_ms"]["p50"],
                 "server ms p99": summary["server_ms"]["p99"],
-                "moved object right again after s": ", ".join(
-                    "never" if f is None else f"{f:.2f}" for f in found
-                ),
+                "moved: right again after s": ", ".join("never" if f is None else f"{f:.2f}" for f in found),
                 "frames by source (5cm5deg)": source_line(summary),
             }
         )

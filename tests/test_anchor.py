@@ -7,7 +7,7 @@ rendered AR sessions in tests/test_ar_stream.py and bench/ar_session.py.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -250,6 +250,43 @@ def test_an_occluded_object_stays_predicted_and_a_vanished_one_is_dropped():
     assert [v for _, v in checks] == ["failed", "failed", "failed", "dropped"]
     assert [i for i, _ in checks] == [17, 32, 47, 62]
     assert all(r.source is None for r in results[62:])
+
+
+class ManualPool:
+    """Runs submitted checks only when told: a check that is still running when something happens."""
+
+    def __init__(self):
+        self.jobs: list[tuple] = []
+
+    def submit(self, job) -> Future:
+        future = Future()
+        self.jobs.append((job, future))
+        return future
+
+    def run(self) -> None:
+        for job, future in self.jobs:
+            future.set_result(job())
+        self.jobs.clear()
+
+
+def test_a_check_overtaken_by_a_device_jump_is_discarded_and_made_again():
+    pool = ManualPool()
+    session = Session(AnchoredTracker(StandInTracker(), submit=pool.submit))
+    cams = camera_path(40, W0)
+    jump = yaw_pose(3.0, (0.2, 0.0, 0.0))
+    results = []
+    for i in range(40):
+        after = i >= 19
+        results.append(session.frame(i, jump @ cams[i] if after else cams[i], jump @ W0 if after else W0))
+        if i == 20:  # the check submitted at frame 17, before the jump, ends only now
+            pool.run()
+        elif i > 20:
+            pool.run()
+    assert 17 in session.loaded and 21 in session.loaded  # the stale check's answer is void: checked again
+    moved = next(i for i, r in enumerate(results) if r.verification == "moved")
+    assert moved == 22  # the new check's answer arrives with the next frame
+    assert not any(r.verification == "refined" for r in results[19:moved])
+    np.testing.assert_allclose(results[-1].T_world_obj, jump @ W0, atol=1e-9)
 
 
 def test_background_verification_never_loads_the_image_on_the_frame():

@@ -31,22 +31,22 @@ def correct(T: np.ndarray | None, T_gt: np.ndarray, k: float = 5.0) -> bool:
 
 
 def reacquisition(frames: list[StreamFrame], session: ARSession) -> list[dict]:
-    """Per move: seconds from its start and from its end (the object put down) to the first of
-    REACQUIRED_FRAMES frames in a row at 5cm5deg; None when that never happens before the next move."""
+    """Per move (the object picked up, carried for about a second, put down): how long the stream's poses are
+    wrong. `wrong_frames`: frames off by 5cm5deg from the move's start to REACQUIRED_FRAMES frames after its
+    end; `right_again_s`: seconds from the move's start to the frame from which every pose is right up to
+    that point (0: followed throughout; None: not right again by then)."""
     out = []
     gt, t = session.sequence.T_cam_obj, session.timestamps
     ok = [correct(f.T_cam_obj, gt[i]) for i, f in enumerate(frames)]
-    for n, (first, after) in enumerate(session.move_frames):
-        stop = session.move_frames[n + 1][0] if n + 1 < len(session.move_frames) else len(frames)
-        found = next(
-            (i for i in range(after, stop - REACQUIRED_FRAMES + 1) if all(ok[i : i + REACQUIRED_FRAMES])),
-            None,
-        )
+    for first, after in session.move_frames:
+        stop = min(after + REACQUIRED_FRAMES, len(frames))
+        wrong = [i for i in range(first, stop) if not ok[i]]
+        right_from = first if not wrong else wrong[-1] + 1
         out.append(
             {
                 "move_frames": [first, after],
-                "from_start_s": None if found is None else float(t[found] - t[first]),
-                "from_end_s": None if found is None else float(t[found] - t[after]),
+                "wrong_frames": len(wrong),
+                "right_again_s": None if right_from >= stop else float(t[right_from] - t[first]),
             }
         )
     return out

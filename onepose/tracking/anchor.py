@@ -168,6 +168,10 @@ class AnchoredTracker:
         self.tracker_in_step = False  # the tracker saw the previous frame (else it starts afresh)
         self.last_T_world_cam: np.ndarray | None = None
         self.was_visible = True
+        self.check_now = False  # the device pose jumped: check on this frame (or the next one possible)
+        self.pending_before_jump = (
+            False  # the pending check saw the world before the jump: its answer is void
+        )
 
     def __call__(self, frame: DeviceFrame) -> AnchorResult:
         t0 = time.perf_counter()
@@ -175,17 +179,21 @@ class AnchoredTracker:
             self.anchor, self.pending, self.last_T_world_cam = None, None, None
             self.settling.clear()
             return self._track(frame, t0)
-        jumped = self._device_jumped(frame.T_world_cam)
+        if self._device_jumped(frame.T_world_cam):
+            self.check_now = True
+            self.pending_before_jump = self.pending is not None
         self.last_T_world_cam = frame.T_world_cam
+        if self.pending is not None and self.pending.done() and self.pending_before_jump:
+            self.pending, self.pending_before_jump = None, False
         if self.pending is not None and self.pending.done():
             verification, self.pending = self.pending.result(), None
             outcome, track = self._apply(verification)
             if track is not None:  # moved: the tracker started on the verified frame and follows from there
                 return self._track(frame, t0, outcome)
-            result = self._anchored(frame, t0, jumped) if self.anchor else self._track(frame, t0)
+            result = self._anchored(frame, t0) if self.anchor else self._track(frame, t0)
             result.verification = outcome
             return result
-        return self._anchored(frame, t0, jumped) if self.anchor else self._track(frame, t0)
+        return self._anchored(frame, t0) if self.anchor else self._track(frame, t0)
 
     # ------------------------------------------------------------------------------------------
 
@@ -195,7 +203,7 @@ class AnchoredTracker:
         rot, trans = pose_change(T_world_cam, self.last_T_world_cam)
         return rot > self.config.jump_deg or trans > self.config.jump_m
 
-    def _anchored(self, frame: DeviceFrame, t0: float, jumped: bool) -> AnchorResult:
+    def _anchored(self, frame: DeviceFrame, t0: float) -> AnchorResult:
         c, anchor = self.config, self.anchor
         T_cam_obj = np.linalg.inv(frame.T_world_cam) @ anchor.T_world_obj
         visible = visible_share(frame.K, T_cam_obj, self.corners, frame.image_size) >= c.min_visible
@@ -203,11 +211,12 @@ class AnchoredTracker:
         since_check = frame.timestamp - (
             anchor.verified_at if anchor.checked_at is None else anchor.checked_at
         )
-        due = visible and (jumped or not self.was_visible or since_check >= c.verify_interval_s)
+        due = visible and (self.check_now or not self.was_visible or since_check >= c.verify_interval_s)
         self.was_visible = visible
         timings = StageTimings()
         outcome = None
         if due and self.pending is None:
+            self.check_now = False
             job = self._verification_job(frame, T_cam_obj)
             if self.submit is None:
                 verification = job()
@@ -223,6 +232,7 @@ class AnchoredTracker:
                 age = frame.timestamp - anchor.verified_at
             else:
                 self.pending = self.submit(job)
+                self.check_now = self.check_now or self.pending is None  # every worker busy: next frame
         recent = anchor.failures == 0 and age <= 2 * c.verify_interval_s
         confidence = self._confidence(anchor.inliers) * 0.5 ** (max(age, 0.0) / c.confidence_half_life_s)
         timings.total = (time.perf_counter() - t0) * 1000
@@ -327,7 +337,7 @@ class AnchoredTracker:
         if len(self.settling) == c.settle_frames and still:
             self.anchor = Anchor(T_world_obj.copy(), frame.timestamp, track.num_inliers)
             self.tracker.reset()  # anchored frames skip the tracker: it starts afresh when needed again
-            self.tracker_in_step = False
+            self.tracker_in_step, self.check_now = False, False
             self.was_visible = True
             self.settling.clear()
 

@@ -173,12 +173,13 @@ def print_ar_accuracy(poses: list[dict], session, out: Path) -> None:
     summary = summarize_ar_stream(frames, session)
     (out / "accuracy.json").write_text(json.dumps(summary, indent=1))
     moves = ", ".join(
-        "never" if m["from_end_s"] is None else f"{m['from_end_s']:.2f} s" for m in summary["reacquisition"]
+        "never" if m["right_again_s"] is None else f"{m['right_again_s']:.2f} s"
+        for m in summary["reacquisition"]
     )
     print(
         f"5cm5deg {summary['metrics']['5cm5deg']:.3f} over {summary['frames']} frames; by source: "
         f"{source_line(summary)}; server ms p50 {summary['server_ms']['p50']:.1f}; "
-        f"moved object found again after: {moves or 'no move'}; wrote {out / 'accuracy.json'}"
+        f"poses right again after the object was moved: {moves or 'no move'}; wrote {out / 'accuracy.json'}"
     )
 
 

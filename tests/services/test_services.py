@@ -853,7 +853,7 @@ def test_client_cli_streams_an_ar_session_and_reports_accuracy_by_source(service
         ]
     )
     printed = capsys.readouterr().out
-    assert "by source:" in printed and "moved object found again after" in printed
+    assert "by source:" in printed and "right again after the object was moved" in printed
     accuracy = json.loads((out / "accuracy.json").read_text())
     assert accuracy["frames"] == 60  # every frame answered (a recorded session streams in lockstep)
     assert {"estimated", "anchored"} <= set(accuracy["by_source"])
