@@ -24,7 +24,6 @@ next to another heavy job.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
@@ -181,17 +180,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--root", type=Path, default=Path("outputs/bench-ar-session"))
     parser.add_argument("--out", type=Path, default=Path("bench/results/ar_session"))
-    parser.add_argument("--table-only", action="store_true", help="rewrite OUT/results.md from its JSON")
     args = parser.parse_args()
-    if args.table_only:
-        data = json.loads((args.out / "results.json").read_text())
-        rows = [
-            row(label, run, summary)
-            for label, s in data["sessions"].items()
-            for run, summary in s["runs"].items()
-        ]
-        write_table(args.out, rows, data)
-        return
     cases = [(kind, args.seconds) for kind in args.kinds]
     if args.long_seconds:
         cases.append((args.kinds[0], args.long_seconds))

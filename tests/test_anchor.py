@@ -11,6 +11,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from onepose.core.sequence import Box3D
@@ -201,18 +202,23 @@ def test_verification_follows_drift_smoothly():
     assert errors[refined[2] :].max() <= 2.01 * step
 
 
-def test_a_device_jump_is_verified_at_once():
+@pytest.mark.parametrize(
+    "jump", [yaw_pose(3.0, (0.2, 0.0, 0.0)), yaw_pose(2.0, (0.0, 0.04, 0.0))], ids=["20cm", "4cm"]
+)
+def test_a_device_jump_is_verified_at_once(jump):
+    """A VIO relocalization: the reported world jumps (by less than the camera moves in a frame, for the
+    4 cm one). The object seems to jump with it and is checked on that frame, not at the next interval."""
     tracker = StandInTracker()
     session = Session(AnchoredTracker(tracker))
-    cams = camera_path(60, W0)
-    jump = yaw_pose(3.0, (0.2, 0.0, 0.0))  # a VIO relocalization: the reported world jumps by 20 cm
+    cams = camera_path(60, W0, deg_per_frame=3.0)  # a fast sweep: 90 deg/s, 2.6 cm per frame
     results = [
         session.frame(i, cams[i] if i < 25 else jump @ cams[i], W0 if i < 25 else jump @ W0)
         for i in range(60)
     ]
-    assert 25 in session.loaded  # checked on the jump's frame, not at the next interval
+    assert 25 in session.loaded
     assert results[25].verification == "moved"
     np.testing.assert_allclose(results[25].T_world_obj, jump @ W0, atol=1e-9)
+    assert [i for i in session.loaded if 3 <= i < 25] == [17]  # the fast but smooth sweep is no jump
 
 
 def test_out_of_view_predicts_and_checks_again_when_back():

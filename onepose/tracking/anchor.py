@@ -63,9 +63,14 @@ class AnchorConfig:
     # in a row, one interval apart, before the anchor is dropped: an occluder passing over the object (a hand,
     # for a second or two) leaves the anchor alone
     max_failed_verifications: int = 4
-    # a device pose change between two frames beyond these asks for a verification at once
-    jump_deg: float = 10.0
-    jump_m: float = 0.1
+    # a device pose this far from its constant-velocity prediction asks for a verification at once (a hand's
+    # acceleration moves a phone by a few mm from that prediction between frames at 30 fps)
+    jump_deg: float = 1.5
+    jump_m: float = 0.02
+    # an agreeing verification that moves the anchor by more than this asks for another one at once: the
+    # object may be being picked up (VIO drift corrects by far less between two checks)
+    recheck_deg: float = 1.5
+    recheck_diameters: float = 0.03
     min_visible: float = 0.3  # share of the projected box inside the image for a verification
     confidence_half_life_s: float = 2.0  # an anchored pose's confidence halves this long after its check
 
@@ -167,6 +172,7 @@ class AnchoredTracker:
         self.settling: deque[np.ndarray] = deque(maxlen=config.settle_frames)
         self.tracker_in_step = False  # the tracker saw the previous frame (else it starts afresh)
         self.last_T_world_cam: np.ndarray | None = None
+        self.previous_T_world_cam: np.ndarray | None = None  # of the frame before the last
         self.was_visible = True
         self.check_now = False  # the device pose jumped: check on this frame (or the next one possible)
         self.pending_before_jump = (
@@ -176,13 +182,14 @@ class AnchoredTracker:
     def __call__(self, frame: DeviceFrame) -> AnchorResult:
         t0 = time.perf_counter()
         if frame.T_world_cam is None:  # nothing to compose an anchor with: the image tracker alone
-            self.anchor, self.pending, self.last_T_world_cam = None, None, None
+            self.anchor, self.pending = None, None
+            self.last_T_world_cam = self.previous_T_world_cam = None
             self.settling.clear()
             return self._track(frame, t0)
         if self._device_jumped(frame.T_world_cam):
             self.check_now = True
             self.pending_before_jump = self.pending is not None
-        self.last_T_world_cam = frame.T_world_cam
+        self.previous_T_world_cam, self.last_T_world_cam = self.last_T_world_cam, frame.T_world_cam
         if self.pending is not None and self.pending.done() and self.pending_before_jump:
             self.pending, self.pending_before_jump = None, False
         if self.pending is not None and self.pending.done():
@@ -198,9 +205,12 @@ class AnchoredTracker:
     # ------------------------------------------------------------------------------------------
 
     def _device_jumped(self, T_world_cam: np.ndarray) -> bool:
-        if self.last_T_world_cam is None:
+        """The device pose left its constant-velocity course by more than a hand can in one frame: a VIO
+        relocalization (or a fast, jerky move, where VIO slips)."""
+        if self.last_T_world_cam is None or self.previous_T_world_cam is None:
             return False
-        rot, trans = pose_change(T_world_cam, self.last_T_world_cam)
+        step = np.linalg.inv(self.previous_T_world_cam) @ self.last_T_world_cam
+        rot, trans = pose_change(T_world_cam, self.last_T_world_cam @ step)
         return rot > self.config.jump_deg or trans > self.config.jump_m
 
     def _anchored(self, frame: DeviceFrame, t0: float) -> AnchorResult:
@@ -279,6 +289,8 @@ class AnchoredTracker:
             if rot > c.follow_deg or trans > c.follow_diameters * self.diameter:
                 decision = "estimate"
             else:
+                if rot > c.recheck_deg or trans > c.recheck_diameters * self.diameter:
+                    self.check_now = True
                 anchor.T_world_obj = blend_pose(anchor.T_world_obj, T_world_est, c.smoothing)
                 anchor.verified_at, anchor.inliers, anchor.failures = (
                     verification.timestamp,
