@@ -94,12 +94,16 @@ def main() -> None:
     catalog.publish(store, "demo-object", 1, bundle_to_bytes(build_bundle(scan, MappingConfig())), {})
 
     address = f"127.0.0.1:{args.port}"
+    max_streams = max(16, *(int(spec.split("x")[0]) for spec in args.configs))
     env = {
         **os.environ,
         "ONEPOSE_STORE": f"file://{work / 'store'}",
         "ONEPOSE_LOCALIZER_ADDR": address,
         "ONEPOSE_AUTH_TOKENS": "bench",
         "ONEPOSE_LOG_LEVEL": "WARNING",
+        # every configured stream is admitted: the limits are what is measured, not the stream caps
+        "ONEPOSE_MAX_STREAMS": str(max_streams),
+        "ONEPOSE_MAX_OPEN_STREAMS": str(max_streams),
     }
     server = subprocess.Popen([sys.executable, "-m", "services.localizer"], cwd=REPO, env=env)
     rows, results = [], []

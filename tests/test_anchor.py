@@ -202,6 +202,19 @@ def test_verification_follows_drift_smoothly():
     assert errors[refined[2] :].max() <= 2.01 * step
 
 
+def test_a_nudged_object_is_checked_again_at_once():
+    """Pushed by 1 cm: more than drift or noise move it between checks, less than a move. The check follows
+    it half way and asks for another check on the next frame, which follows on."""
+    session = Session(AnchoredTracker(StandInTracker()))
+    cams = camera_path(60, W0)
+    W1 = W0.copy()
+    W1[0, 3] += 0.01
+    results = [session.frame(i, cams[i], W0 if i < 40 else W1) for i in range(60)]
+    assert results[47].verification == "refined" and results[48].verification == "refined"
+    assert abs(results[47].T_world_obj[0, 3] - W0[0, 3] - 0.005) < 1e-9  # half way
+    assert abs(results[48].T_world_obj[0, 3] - W0[0, 3] - 0.0075) < 1e-9
+
+
 @pytest.mark.parametrize(
     "jump", [yaw_pose(3.0, (0.2, 0.0, 0.0)), yaw_pose(2.0, (0.0, 0.04, 0.0))], ids=["20cm", "4cm"]
 )

@@ -68,7 +68,8 @@ class AnchorConfig:
     jump_deg: float = 1.5
     jump_m: float = 0.02
     # an agreeing verification that moves the anchor by more than this asks for another one at once: the
-    # object may be being picked up (VIO drift corrects by far less between two checks)
+    # object may be being picked up (VIO drift corrects by far less between two checks). Taking such a
+    # correction whole instead of smoothing it measured worse (single estimates are noisier than the anchor)
     recheck_deg: float = 1.5
     recheck_diameters: float = 0.03
     min_visible: float = 0.3  # share of the projected box inside the image for a verification
