@@ -9,7 +9,18 @@ from onepose.evaluation.results import RESULTS_VERSION, EvalResults, TrackResult
 
 RESULTS = Path(__file__).resolve().parents[1] / "bench" / "results"
 # results.json files the bench scripts write themselves (machine, rows, ...), not `onepose eval` output
-BENCH_OWN = {"loadtest", "matcher_speed", "robustness", "map_hygiene", "mapping_time", "xfeat_runtime"}
+BENCH_OWN = {
+    "loadtest",
+    "loadtest_ar",
+    "loadtest_video",
+    "matcher_speed",
+    "robustness",
+    "map_hygiene",
+    "mapping_time",
+    "xfeat_runtime",
+    "ar_session",
+    "gravity_upright",
+}
 
 
 def eval_results_files() -> list[tuple[Path, type]]:

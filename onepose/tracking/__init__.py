@@ -1,5 +1,4 @@
-"""Pose tracking in streams: estimator keyframes, optical flow and an online map in between; world
-anchoring with a device's own camera poses (AR sessions)."""
+"""Pose tracking in streams: keyframes, optical flow, an online map; world anchoring in AR sessions."""
 
 from onepose.tracking.anchor import AnchorConfig, AnchoredTracker, AnchorResult, DeviceFrame, PoseSource
 from onepose.tracking.tracker import Tracker, TrackerConfig, TrackResult
