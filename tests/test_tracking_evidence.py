@@ -154,8 +154,8 @@ def test_wrong_estimates_do_not_take_over_a_right_track(orbit):
     calls = []
 
     class WrongAfterTheFirst(Localizer):
-        def __call__(self, image, K, box=None):
-            result = super().__call__(image, K, box)
+        def __call__(self, image, K, box=None, gravity=None):
+            result = super().__call__(image, K, box, gravity)
             calls.append(result.success)
             if len(calls) > 1 and result.success:
                 result = replace(result, T_cam_obj=result.T_cam_obj @ _turn(45))
