@@ -24,7 +24,14 @@ from onepose.readers import read_scan
 from onepose.synthetic.ar_session import ARSessionConfig, ar_video_config, read_ar_session, render_ar_session
 from onepose.synthetic.video import VideoConfig, render_video_case
 
-from .client.client import OnePoseClient, ar_session_frames, pose_matrix, pose_source_name, sequence_frames
+from .client.client import (
+    OnePoseClient,
+    ar_session_frames,
+    at_their_timestamps,
+    pose_matrix,
+    pose_source_name,
+    sequence_frames,
+)
 from .common.api import pb
 from .common.config import ServiceConfig
 from .common.states import TRACK_STATE
@@ -104,7 +111,7 @@ def ar_streams(client: OnePoseClient, out_dir: Path, seed: int) -> dict:
     print(f"\nrendered an AR session of {len(session.timestamps)} frames in {time.perf_counter() - t0:.1f} s")
     summaries, rows = {}, []
     for label, with_device_poses in (("with device poses (anchored)", True), ("plain stream", False)):
-        frames = ar_session_frames(session_dir)
+        frames = at_their_timestamps(ar_session_frames(session_dir))  # as recorded: checks run in real time
         if not with_device_poses:
             frames = (strip_device_pose(f) for f in frames)
         answers = [a for a, _ in client.stream_poses_lockstep([OBJECT_ID], frames)]

@@ -21,6 +21,7 @@ from ..common.config import ClientConfig
 from .client import (
     OnePoseClient,
     ar_session_frames,
+    at_their_timestamps,
     make_frame,
     pose_matrix,
     pose_source_name,
@@ -89,7 +90,7 @@ def cmd_stream(client: OnePoseClient, args) -> None:
 
         session = read_ar_session(args.ar_session)
         seq = session.sequence
-        frames = list(ar_session_frames(args.ar_session))
+        frames = at_their_timestamps(list(ar_session_frames(args.ar_session)))
         views = {fid: (seq.load_image(i), seq.K[i]) for i, fid in enumerate(seq.frame_ids)}
     elif args.video:
         fx, fy, cx, cy = (float(v) for v in args.intrinsics.split(","))
@@ -106,7 +107,8 @@ def cmd_stream(client: OnePoseClient, args) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     poses, writer = [], None
     options = {"anchoring": ANCHORING[args.anchoring], "verify_interval_s": args.verify_interval}
-    if args.lockstep or session is not None:  # a recorded session: every frame answered, none dropped
+    # a recorded AR session: every frame answered, none dropped, at the pace it was recorded
+    if args.lockstep or session is not None:
         responses = (
             response
             for response, _ in client.stream_poses_lockstep(

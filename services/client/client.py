@@ -301,6 +301,16 @@ def ar_session_frames(session_dir: Path | str) -> Iterator[pb.Frame]:
         yield frame
 
 
+def at_their_timestamps(frames: Iterable[pb.Frame]) -> Iterator[pb.Frame]:
+    """Frames released at the pace of their timestamps, as the camera took them: a recorded AR session
+    replayed faster than real time would let the server's background checks fall behind in stream time."""
+    start, first = time.perf_counter(), None
+    for frame in frames:
+        first = frame.timestamp if first is None else first
+        time.sleep(max(0.0, start + frame.timestamp - first - time.perf_counter()))
+        yield frame
+
+
 def pose_source_name(result: pb.PoseResult) -> str:
     """estimated | tracked | anchored | predicted, or lost when the result has no pose."""
     if result.status != pb.POSE_STATUS_OK:
