@@ -129,6 +129,11 @@ class AnchorResult:
         return self.T_cam_obj is not None
 
 
+def inlier_confidence(inliers: int, min_anchor_inliers: int = AnchorConfig.min_anchor_inliers) -> float:
+    """0..1: how well a pose is supported, saturating at twice the inliers an anchor needs."""
+    return float(min(1.0, inliers / (2 * min_anchor_inliers)))
+
+
 def blend_pose(T_a: np.ndarray, T_b: np.ndarray, weight: float) -> np.ndarray:
     """The rigid transform `weight` of the way from T_a to T_b (rotation along the geodesic)."""
     out = np.eye(4)
@@ -245,7 +250,9 @@ class AnchoredTracker:
                 self.pending = self.submit(job)
                 self.check_now = self.check_now or self.pending is None  # every worker busy: next frame
         recent = anchor.failures == 0 and age <= 2 * c.verify_interval_s
-        confidence = self._confidence(anchor.inliers) * 0.5 ** (max(age, 0.0) / c.confidence_half_life_s)
+        confidence = inlier_confidence(anchor.inliers, c.min_anchor_inliers) * 0.5 ** (
+            max(age, 0.0) / c.confidence_half_life_s
+        )
         timings.total = (time.perf_counter() - t0) * 1000
         return AnchorResult(
             T_cam_obj,
@@ -366,13 +373,10 @@ class AnchoredTracker:
             track.T_cam_obj,
             None if frame.T_world_cam is None else frame.T_world_cam @ track.T_cam_obj,
             source,
-            self._confidence(track.num_inliers),
+            inlier_confidence(track.num_inliers, self.config.min_anchor_inliers),
             track.num_inliers,
             track.box,
             timings,
             outcome,
             track,
         )
-
-    def _confidence(self, inliers: int) -> float:
-        return float(min(1.0, inliers / (2 * self.config.min_anchor_inliers)))

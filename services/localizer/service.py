@@ -29,7 +29,14 @@ from onepose.features.extractors import FeatureConfig, load_extractor
 from onepose.localization.detection import Detector, localize_without_box
 from onepose.localization.localizer import LocalizationResult, Localizer, LocalizeStatus, full_frame_box
 from onepose.localization.matchers import MATCHERS
-from onepose.tracking.anchor import AnchorConfig, AnchoredTracker, AnchorResult, DeviceFrame, PoseSource
+from onepose.tracking.anchor import (
+    AnchorConfig,
+    AnchoredTracker,
+    AnchorResult,
+    DeviceFrame,
+    PoseSource,
+    inlier_confidence,
+)
 from onepose.tracking.tracker import Tracker, TrackResult, TrackState
 
 from ..common import catalog
@@ -126,11 +133,9 @@ class Verifier:
     def __init__(self, workers: int):
         self._pool = ThreadPoolExecutor(workers, thread_name_prefix="verify")
         self._free = threading.BoundedSemaphore(workers)
-        self.busy = 0  # checks refused because every worker was busy
 
     def submit(self, job: Callable) -> Future | None:
         if not self._free.acquire(blocking=False):
-            self.busy += 1
             return None
         future = self._pool.submit(job)
         future.add_done_callback(lambda _: self._free.release())
@@ -473,11 +478,6 @@ def with_pose(
         if T_world_cam is not None:
             out.world_pose.CopyFrom(matrix_to_pose(T_world_cam @ T_cam_obj))
     return out
-
-
-def inlier_confidence(inliers: int) -> float:
-    """The confidence of a pose with this many inliers (as anchored tracking rates its tracked frames)."""
-    return float(min(1.0, inliers / (2 * AnchorConfig.min_anchor_inliers)))
 
 
 def pose_result(
