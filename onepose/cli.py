@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from onepose.core.bundle import BundleError, load_bundle, save_bundle
+from onepose.core.scan import ScanInput, ScanKind, parse_scale
 from onepose.core.sequence import DataError, PosedSequence, check_intrinsics, read_image
 from onepose.features.extractors import FeatureConfig
 from onepose.features.matching import PairMatcherConfig
@@ -23,10 +24,15 @@ from onepose.readers import (
     read_onepose_sequence,
     read_scan,
 )
+from onepose.readers.scan import REGISTERED, write_scan_manifest
+from onepose.registration.register import register_scan
+from onepose.registration.video import select_frames, video_frames, write_frames
 
 
 def add_data_args(p: argparse.ArgumentParser, query: bool) -> None:
-    p.add_argument("--format", choices=["bop", "onepose", "scan"], required=True)
+    p.add_argument(
+        "--format", choices=["bop", "onepose", "scan"] + ([] if query else ["video"]), required=True
+    )
     p.add_argument("--root", type=Path, help="bop: dataset root holding models/ and test/<scene>/")
     p.add_argument("--scene", type=int, help="bop: scene id")
     p.add_argument("--object", type=int, help="bop: object id")
@@ -128,10 +134,48 @@ def add_localize_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_map(args: argparse.Namespace) -> None:
-    seq = read_data(args, "map")
+    if args.format == "video":
+        seq, report = register_video(args)
+    else:
+        seq, report = read_data(args, "map"), None
     bundle = build_bundle(seq, mapping_config(args))
     save_bundle(bundle, args.out)
-    print(json.dumps({"bundle": str(args.out), **bundle.mapping_stats}, indent=1))
+    registration = {} if report is None else {"registration": report}
+    print(
+        json.dumps({"bundle": str(args.out), **bundle.mapping_stats, **registration}, indent=1, default=float)
+    )
+
+
+def register_video(args: argparse.Namespace) -> tuple[PosedSequence, dict]:
+    """Frames of a plain video (or image folder) kept by motion, registered: poses, box, scale. The frames
+    and the registered scan (registered.json, the scan layout) are written to --work."""
+    if args.video is None:
+        raise SystemExit("--format video needs --video FILE_OR_FOLDER")
+    work = args.work or args.out.with_suffix("")
+    paths = write_frames(select_frames(video_frames(args.video)), work / "images")
+    K = None
+    if args.intrinsics:
+        fx, fy, cx, cy = (float(v) for v in args.intrinsics.split(","))
+        K = np.tile(
+            check_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), "--intrinsics"),
+            (len(paths), 1, 1),
+        )
+    scale = parse_scale(args.board, args.known_dimension)
+    scan = ScanInput(ScanKind.UNPOSED, args.video.stem, paths, [p.stem for p in paths], K, None, scale=scale)
+    registration = register_scan(scan)
+    seq = registration.sequence
+    names = [str(p.relative_to(work)) for p in seq.image_paths]
+    write_scan_manifest(
+        work,
+        seq.name,
+        seq.box,
+        names,
+        seq.K,
+        seq.T_cam_obj,
+        frame_ids=seq.frame_ids,
+        manifest_name=REGISTERED,
+    )
+    return seq, registration.report
 
 
 def cmd_localize(args: argparse.Namespace) -> None:
@@ -237,8 +281,21 @@ def main(argv: list[str] | None = None) -> None:
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("map", help="build a bundle from a posed scan")
+    p = sub.add_parser("map", help="build a bundle from a posed scan, or from a plain video (--format video)")
     add_data_args(p, query=False)
+    p.add_argument(
+        "--video", type=Path, help="--format video: a video file or image folder, no poses, no box"
+    )
+    p.add_argument("--intrinsics", help="--format video: fx,fy,cx,cy of its frames; default: estimated")
+    p.add_argument(
+        "--board", help="--format video: scale from a ChArUco board, SXxSY:SQUARE_M:MARKER_M[:DICT]"
+    )
+    p.add_argument("--known-dimension", help="--format video: scale from one box side, AXIS=METRES")
+    p.add_argument(
+        "--work",
+        type=Path,
+        help="--format video: where frames and registered.json go (default: beside --out)",
+    )
     add_mapping_args(p)
     p.add_argument("--out", type=Path, required=True, help="bundle file (.safetensors)")
     p.set_defaults(func=cmd_map)

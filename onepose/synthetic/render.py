@@ -22,6 +22,7 @@ import numpy as np
 import trimesh
 
 from onepose.core.geometry import inverse
+from onepose.core.scan import BoardSpec
 from onepose.core.sequence import DataError, PosedSequence
 from onepose.readers.scan import read_scan, write_scan_manifest
 from onepose.synthetic.cameras import camera_matrix, orbit_poses
@@ -45,6 +46,16 @@ def _pyrender() -> ModuleType:
 
 
 @dataclass(frozen=True)
+class FloorBoard:
+    """A printed ChArUco board lying on the room's floor (for metric scale), with a white paper margin."""
+
+    spec: BoardSpec
+    centre: tuple[float, float]  # object frame x, y, metres
+    yaw_deg: float = 0.0
+    margin_squares: float = 0.5
+
+
+@dataclass(frozen=True)
 class BackgroundConfig:
     """kind "room": textured floor (the object rests on it, with its shadows) and walls, consistent in 3D.
     kind "image": a fresh photo or procedural image composited behind the object in every frame.
@@ -56,6 +67,7 @@ class BackgroundConfig:
     room_half_size: tuple[float, float] = (1.5, 2.5)  # metres from the object to each wall
     floor_texels_per_metre: float = 800.0
     photo_prob: float = 0.6
+    floor_board: FloorBoard | None = None  # room only
 
 
 @dataclass(frozen=True)
@@ -352,11 +364,38 @@ def _make_room(
         mesh.is_visible = False
         scene.add(mesh)
         meshes.append(mesh)
+    if config.floor_board is not None:
+        meshes.append(_board_mesh(config.floor_board, floor_z))
+        scene.add(meshes[-1])
     floor_light = ambient + _irradiance(directional, np.zeros((1, 3)), up)[0]
     loss, origin, res = _floor_loss(obj, lights, ambient, rng) if shadows else (None, np.zeros(2), 1.0)
     return _Room(
         meshes, floor_z, half, lights, floor_light.astype(np.float32), loss, origin.astype(np.float32), res
     )
+
+
+def _board_mesh(board: FloorBoard, floor_z: float, texels_per_square: int = 64) -> pyrender.Mesh:
+    """The board as a (hidden) textured quad just above the floor, lit with the floor."""
+    spec = board.spec
+    margin = board.margin_squares * spec.square_length_m
+    size = np.array([spec.squares_x, spec.squares_y]) * spec.square_length_m + 2 * margin
+    pixels = np.round(size / spec.square_length_m * texels_per_square).astype(int)
+    inner = np.array([spec.squares_x, spec.squares_y]) * texels_per_square
+    image = spec.board().generateImage(tuple(int(v) for v in inner))
+    pad = (pixels - inner) // 2
+    image = cv2.copyMakeBorder(image, pad[1], pad[1], pad[0], pad[0], cv2.BORDER_CONSTANT, value=255)
+    yaw = np.radians(board.yaw_deg)
+    a = size[0] * np.array([np.cos(yaw), np.sin(yaw), 0.0])  # along the board's x (its image columns)
+    b = size[1] * np.array([np.sin(yaw), -np.cos(yaw), 0.0])  # along its image rows, so that it faces up
+    origin = np.array([*board.centre, floor_z + 2e-4]) - (a + b) / 2
+    part = quad_part(origin, a, b)
+    part_normals = np.tile([0.0, 0.0, 1.0], (4, 1))
+    faces = part.faces if np.cross(a, b)[2] > 0 else part.faces[:, ::-1]
+    uv = np.column_stack([part.uv[:, 0], 1 - part.uv[:, 1]])  # texture v = 0 is the image's bottom
+    rgb = np.repeat(image[..., None], 3, -1)
+    mesh = _pyrender_mesh(part.vertices, part_normals, faces, uv, rgb, 1.0)
+    mesh.is_visible = False
+    return mesh
 
 
 def mask_box(mask: np.ndarray) -> np.ndarray:

@@ -26,7 +26,7 @@ from onepose.core.sequence import PosedSequence
 from onepose.readers import read_scan
 from onepose.synthetic.cameras import camera_matrix, look_at, orbit_poses
 from onepose.synthetic.meshes import SyntheticObject, make_object
-from onepose.synthetic.render import BackgroundConfig, LightingConfig, load_mask, render_sequence
+from onepose.synthetic.render import BackgroundConfig, FloorBoard, LightingConfig, load_mask, render_sequence
 from onepose.synthetic.textures import make_texture
 
 MOTIONS = ("orbit", "held", "turntable")
@@ -189,9 +189,11 @@ def render_video(
     config: VideoConfig = VideoConfig(),
     seed: int = 0,
     background_seed: int | None = None,
+    floor_board: FloorBoard | None = None,
 ) -> PosedSequence:
     """Render an ordered video of `obj` into a scan folder (+ video.json with its events).
-    background_seed: the still camera's background photo (shared with its scan), else from `seed`."""
+    background_seed: the still camera's background photo (shared with its scan), else from `seed`.
+    floor_board: a marker board on the room's floor (orbit videos)."""
     out_dir = Path(out_dir)
     n = config.frames
     K = camera_matrix(config.image_size, config.fov_deg)
@@ -200,7 +202,13 @@ def render_video(
         raise ValueError(f"unknown video motion {config.motion!r}; expected one of {MOTIONS}")
     still = config.motion != "orbit"
     poses, cut = (still_camera_poses if still else handheld_poses)(n, reach, config, seed)
-    background = BackgroundConfig(kind="still", still_seed=background_seed) if still else BackgroundConfig()
+    if still and floor_board is not None:
+        raise ValueError("a floor board needs the room of an orbit video")
+    background = (
+        BackgroundConfig(kind="still", still_seed=background_seed)
+        if still
+        else BackgroundConfig(floor_board=floor_board)
+    )
     lighting = LightingConfig(follow_camera=still)  # room lights: the turning object's shading changes
     seq = render_sequence(out_dir, obj, poses, K, config.image_size, background, lighting, seed=seed)
     rng = np.random.default_rng(seed + 7919)

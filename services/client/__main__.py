@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 from collections import Counter
 from pathlib import Path
 
@@ -12,9 +13,12 @@ import cv2
 import grpc
 import numpy as np
 
+from onepose.core.scan import ScanInput, ScanKind, parse_scale
 from onepose.core.sequence import Box3D, DataError, check_intrinsics
 from onepose.evaluation import viz
 from onepose.readers import read_bop_scene
+from onepose.registration.video import select_frames, write_frames
+from onepose.registration.video import video_frames as video_frames_of
 
 from ..common.api import pb
 from ..common.config import ClientConfig
@@ -64,14 +68,55 @@ def video_frames(path: Path, K: np.ndarray):
 
 
 def cmd_register(client: OnePoseClient, args) -> None:
-    seq = load_sequence(args)
-    upload = client.register_scan(seq, args.object_id, feature=args.feature, replace=args.replace)
-    print(f"uploaded {len(seq)} frames as {args.object_id} (job {upload.job_id})")
+    with tempfile.TemporaryDirectory(prefix="onepose-frames-") as tmp:
+        if args.video:
+            scan = video_scan(args, Path(tmp))
+            upload = client.register_scan_input(
+                scan, args.object_id, feature=args.feature, replace=args.replace
+            )
+            count = len(scan.image_paths)
+        else:
+            seq = load_sequence(args)
+            upload = client.register_scan(seq, args.object_id, feature=args.feature, replace=args.replace)
+            count = len(seq)
+    print(f"uploaded {count} frames as {args.object_id} (job {upload.job_id})")
     if not args.no_wait:
         final = client.wait_for_job(upload.job_id)
         print(f"job {final.job_id}: {pb.JobState.Name(final.state)} {final.message}")
         if final.state != pb.JOB_STATE_SUCCEEDED:
             sys.exit(1)
+        info = client.get_object(args.object_id)
+        if info.HasField("registration"):
+            r = info.registration
+            units = "m" if r.metric else "object units"
+            print(
+                f"registered {r.registered_frames}/{r.frames} frames ({r.models} models), scale from "
+                f"{pb.ScaleSourceKind.Name(r.scale_source)} (spread {100 * r.scale_spread:.1f} %), box "
+                f"{np.round(np.subtract(info.box.max, info.box.min), 4).tolist()} {units}"
+            )
+
+
+def video_scan(args, frames_dir: Path) -> ScanInput:
+    """An unposed scan of the frames a video (or image folder) keeps by motion, written under frames_dir."""
+    kept = select_frames(video_frames_of(args.video))
+    paths = write_frames(kept, frames_dir)
+    K = None
+    if args.intrinsics:
+        fx, fy, cx, cy = (float(v) for v in args.intrinsics.split(","))
+        K = np.tile(
+            check_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), "--intrinsics"),
+            (len(paths), 1, 1),
+        )
+    print(f"kept {len(paths)} frames of {args.video} by motion")
+    return ScanInput(
+        ScanKind.UNPOSED,
+        args.object_id,
+        paths,
+        [p.stem for p in paths],
+        K,
+        None,
+        scale=parse_scale(args.board, args.known_dimension),
+    )
 
 
 def cmd_objects(client: OnePoseClient, args) -> None:
@@ -239,6 +284,17 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--bop-root", type=Path)
     p.add_argument("--scene", type=int)
     p.add_argument("--object", type=int)
+    p.add_argument(
+        "--video", type=Path, help="a plain video file or image folder (no poses, no box): registered by SfM"
+    )
+    p.add_argument("--intrinsics", help="--video: fx,fy,cx,cy of its frames; default: estimated")
+    p.add_argument(
+        "--board", help="--video: metric scale from a ChArUco board in view, SXxSY:SQUARE_M:MARKER_M[:DICT]"
+    )
+    p.add_argument(
+        "--known-dimension",
+        help="--video: metric scale from one side of the box, AXIS=METRES (length, width or height)",
+    )
     p.set_defaults(func=cmd_register)
 
     p = sub.add_parser("objects", help="list registered objects")

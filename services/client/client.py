@@ -12,7 +12,8 @@ import grpc
 import numpy as np
 from tqdm import tqdm
 
-from onepose.core.sequence import Box3D, DataError, PosedSequence
+from onepose.core.scan import ScaleSource, ScanInput, ScanKind
+from onepose.core.sequence import Box3D, DataError, PosedSequence, read_image
 from onepose.readers import read_onepose_sequence, read_scan
 
 from ..common.api import box3d_to_proto, matrix_to_pose, pb, pb_grpc
@@ -32,7 +33,7 @@ def encode_image(image: np.ndarray, quality: int = 90) -> bytes:
 
 def make_frame(
     image: np.ndarray | bytes,
-    K: np.ndarray,
+    K: np.ndarray | None,
     frame_id: str,
     size: tuple[int, int] | None = None,
     box: np.ndarray | None = None,
@@ -44,7 +45,7 @@ def make_frame(
     """A Frame message; `image` is an RGB array (JPEG-encoded here)
     or already-encoded JPEG/PNG bytes with `size`. AR sessions add `device_pose` (4x4 camera-to-world,
     OpenCV camera axes, metres) and `gravity` (unit, down, in the camera frame); services/client/ar.py
-    converts ARKit's and ARCore's."""
+    converts ARKit's and ARCore's. K None: no intrinsics (unposed scans that have them estimated)."""
     if isinstance(image, np.ndarray):
         size = (image.shape[1], image.shape[0])
         image = encode_image(image)
@@ -56,8 +57,9 @@ def make_frame(
         height=size[1],
         frame_id=frame_id,
         timestamp=time.time() if timestamp is None else timestamp,
-        intrinsics=pb.Intrinsics(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2]),
     )
+    if K is not None:
+        frame.intrinsics.CopyFrom(pb.Intrinsics(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2]))
     if box is not None and not np.isnan(box).any():
         frame.box.CopyFrom(pb.Box2D(x0=box[0], y0=box[1], x1=box[2], y1=box[3]))
     if pose is not None:
@@ -69,21 +71,66 @@ def make_frame(
     return frame
 
 
+def file_image(path: Path) -> tuple[np.ndarray | bytes, tuple[int, int] | None]:
+    """An image file's own bytes and size when it is JPEG or PNG (sent as they are), else its pixels."""
+    data = Path(path).read_bytes()
+    if data.startswith(b"\x89PNG") or data.startswith(b"\xff\xd8"):
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise DataError(f"{path}: image cannot be decoded")
+        return data, (image.shape[1], image.shape[0])
+    return read_image(path), None
+
+
 def sequence_frames(seq: PosedSequence, with_pose: bool, with_box: bool = True) -> Iterator[pb.Frame]:
     """Frames of a sequence, sending the image files' own bytes when they are JPEG or PNG."""
     for i, path in enumerate(seq.image_paths):
-        data = Path(path).read_bytes()
-        if data.startswith(b"\x89PNG") or data.startswith(b"\xff\xd8"):
-            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-            if image is None:
-                raise DataError(f"{path}: image cannot be decoded")
-            image_or_bytes, size = data, (image.shape[1], image.shape[0])
-        else:
-            image_or_bytes, size = seq.load_image(i), None
+        image_or_bytes, size = file_image(path)
         box = seq.boxes2d[i] if with_box and seq.boxes2d is not None else None
         yield make_frame(
             image_or_bytes, seq.K[i], seq.frame_ids[i], size, box, seq.T_cam_obj[i] if with_pose else None
         )
+
+
+def scan_input_frames(scan: ScanInput) -> Iterator[pb.Frame]:
+    """Frames of a scan without a box: intrinsics when known, world-to-camera poses when posed."""
+    for i, path in enumerate(scan.image_paths):
+        image_or_bytes, size = file_image(path)
+        yield make_frame(
+            image_or_bytes,
+            None if scan.K is None else scan.K[i],
+            scan.frame_ids[i],
+            size,
+            pose=None if scan.T_cam_world is None else scan.T_cam_world[i],
+        )
+
+
+def scale_source_to_proto(scale: ScaleSource) -> pb.ScaleSource:
+    if scale.kind == "board":
+        b = scale.board
+        board = pb.MarkerBoard(
+            squares_x=b.squares_x,
+            squares_y=b.squares_y,
+            square_length_m=b.square_length_m,
+            marker_length_m=b.marker_length_m,
+            dictionary=b.dictionary,
+        )
+        return pb.ScaleSource(kind=pb.SCALE_SOURCE_MARKER_BOARD, board=board)
+    if scale.kind == "dimension":
+        dimension = {
+            "length": pb.BOX_DIMENSION_LENGTH,
+            "width": pb.BOX_DIMENSION_WIDTH,
+            "height": pb.BOX_DIMENSION_HEIGHT,
+        }
+        return pb.ScaleSource(
+            kind=pb.SCALE_SOURCE_KNOWN_DIMENSION,
+            dimension=dimension[scale.dimension_axis],
+            dimension_m=scale.dimension_m,
+        )
+    return pb.ScaleSource(kind=pb.SCALE_SOURCE_NONE)
+
+
+SCAN_KIND_PB = {ScanKind.POSED_NO_BOX: pb.SCAN_KIND_POSED_NO_BOX, ScanKind.UNPOSED: pb.SCAN_KIND_UNPOSED}
 
 
 def read_sequence_dir(path: Path | str) -> PosedSequence:
@@ -169,6 +216,41 @@ class OnePoseClient:
 
         return self.mapper.UploadScan(requests(), metadata=self.metadata)
 
+    def register_scan_input(
+        self,
+        scan: ScanInput,
+        object_id: str,
+        feature: str = "xfeat",
+        replace: bool = False,
+        progress: bool = True,
+    ) -> pb.UploadScanResponse:
+        """Upload a scan without a box (posed, no box) or without poses (unposed): the mapper registers it."""
+        if scan.kind not in SCAN_KIND_PB:
+            raise ValueError("a posed scan with a box goes through register_scan")
+        header = pb.ScanHeader(
+            object_id=object_id,
+            name=scan.name,
+            feature=feature,
+            replace=replace,
+            expect_end=True,
+            kind=SCAN_KIND_PB[scan.kind],
+        )
+        if scan.kind == ScanKind.UNPOSED:
+            header.scale.CopyFrom(scale_source_to_proto(scan.scale))
+
+        def requests() -> Iterator[pb.UploadScanRequest]:
+            yield pb.UploadScanRequest(header=header)
+            sent = 0
+            frames = scan_input_frames(scan)
+            for frame in tqdm(
+                frames, total=len(scan.image_paths), desc=f"upload {object_id}", disable=not progress
+            ):
+                yield pb.UploadScanRequest(frame=frame)
+                sent += 1
+            yield pb.UploadScanRequest(end=pb.ScanEnd(frame_count=sent))
+
+        return self.mapper.UploadScan(requests(), metadata=self.metadata)
+
     def watch_job(self, job_id: str, timeout: float | None = None) -> Iterator[pb.JobProgress]:
         return self.mapper.WatchJob(
             pb.WatchJobRequest(job_id=job_id), metadata=self.metadata, timeout=timeout
@@ -204,10 +286,14 @@ class OnePoseClient:
     def delete_object(self, object_id: str) -> None:
         self.mapper.DeleteObject(pb.DeleteObjectRequest(object_id=object_id), metadata=self.metadata)
 
-    def remap_object(self, object_id: str, feature: str = "") -> pb.UploadScanResponse:
-        return self.mapper.RemapObject(
-            pb.RemapObjectRequest(object_id=object_id, feature=feature), metadata=self.metadata
-        )
+    def remap_object(
+        self, object_id: str, feature: str = "", box: Box3D | None = None
+    ) -> pb.UploadScanResponse:
+        """A new version from the stored scan; `box` corrects the object's box (in its object frame)."""
+        request = pb.RemapObjectRequest(object_id=object_id, feature=feature)
+        if box is not None:
+            request.box.CopyFrom(box3d_to_proto(box))
+        return self.mapper.RemapObject(request, metadata=self.metadata)
 
     # --- localization -------------------------------------------------------------------------
 

@@ -2,6 +2,7 @@
 
     objects/<id>/manifest.json                  the object's record; written LAST when publishing
     objects/<id>/v000001/scan/scan.json         the uploaded scan in the library's scan layout
+    objects/<id>/v000001/scan/registered.json   what registration made of a scan without a box or poses
     objects/<id>/v000001/scan/images/<n>.jpg
     objects/<id>/v000001/bundle.safetensors     the built bundle
 
@@ -22,6 +23,8 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from enum import StrEnum
 from pathlib import Path
+
+from onepose.core.sequence import Box3D
 
 from .errors import AlreadyExists, ConcurrentChange, CorruptRecord, NotReady
 from .messages import echo
@@ -191,9 +194,14 @@ def list_records(
 
 
 def publish(
-    store: ObjectStore, object_id: str, version: int, bundle_bytes: bytes, stats: dict
+    store: ObjectStore,
+    object_id: str,
+    version: int,
+    bundle_bytes: bytes,
+    stats: dict,
+    box: Box3D | None = None,
 ) -> ObjectRecord:
-    """Bundle first, manifest last."""
+    """Bundle first, manifest last. box: the version's box (a found one, for scans registered without one)."""
     store.put(bundle_key(object_id, version), bundle_bytes)
 
     def published(record: ObjectRecord) -> None:
@@ -203,6 +211,8 @@ def publish(
             record.pending_version = 0
         record.status, record.error = ObjectStatus.READY, ""
         record.stats = {**stats, "bundle_bytes": len(bundle_bytes)}
+        if box is not None:
+            record.box_min, record.box_max = box.min.tolist(), box.max.tolist()
 
     return update_record(store, object_id, published)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
 import shutil
 import tempfile
@@ -9,11 +11,17 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from onepose.core.bundle import bundle_to_bytes
+from onepose.core.scan import ScanKind
+from onepose.core.sequence import Box3D, PosedSequence
 from onepose.features.extractors import FeatureConfig
 from onepose.features.matching import PairMatcherConfig
 from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_scan
+from onepose.readers.scan import REGISTERED, read_scan_input, scan_kind, scan_manifest
+from onepose.registration.register import register_scan
 
 from ..common import catalog
 from ..common.config import ServiceConfig
@@ -32,6 +40,7 @@ def map_object(
     feature: str,
     pair_matcher: str = "",
     job_id: str = "",  # empty for jobs queued before the record named its job
+    box: list[float] | None = None,  # min then max: replaces the scan's (or the found) box
 ) -> dict:
     """Build `version` of an object from the scan stored with `scan_version`, then publish it.
 
@@ -56,17 +65,26 @@ def map_object(
     t0 = time.perf_counter()
     try:
         catalog.download_scan(store, object_id, scan_version, into=scan_dir)
-        seq = read_scan(scan_dir)
+        seq, registration, start = registered_scan(store, object_id, scan_version, scan_dir, progress)
+        if box is not None:
+            seq = dataclasses.replace(seq, box=Box3D(np.asarray(box[:3], float), np.asarray(box[3:], float)))
         config = MappingConfig(
             features=FeatureConfig(feature),
             pair_matcher=PairMatcherConfig(pair_matcher) if pair_matcher else None,
         )
-        bundle = build_bundle(seq, config, lambda stage, f: progress(stage, 0.05 + 0.9 * f, stage))
-        stats = {**bundle.mapping_stats, "frames": len(seq), "mapping_seconds": time.perf_counter() - t0}
+        span = 0.95 - start
+        bundle = build_bundle(seq, config, lambda stage, f: progress(stage, start + span * f, stage))
+        stats = {
+            **bundle.mapping_stats,
+            "frames": len(seq) if registration is None else registration["frames"],
+            "mapping_seconds": time.perf_counter() - t0,
+        }
+        if registration is not None:
+            stats["registration"] = registration
         progress("publishing", 0.97, f"{stats['points']} points")
         check_owner(catalog.read_record(store, object_id), version, job_id)
         try:
-            catalog.publish(store, object_id, version, bundle_to_bytes(bundle), stats)
+            catalog.publish(store, object_id, version, bundle_to_bytes(bundle), stats, seq.box)
         except KeyNotFound:  # deleted after the check: the bundle just written is nobody's
             store.delete_prefix(catalog.bundle_key(object_id, version))
             raise
@@ -91,6 +109,38 @@ def map_object(
     log.info("published", extra={"fields": {"object_id": object_id, "version": version, **stats}})
     progress("done", 1.0, f"published v{version}")
     return {"object_id": object_id, "version": version, "points": stats["points"]}
+
+
+def registered_scan(
+    store, object_id: str, scan_version: int, scan_dir: Path, progress: Callable[[str, float, str], None]
+) -> tuple[PosedSequence, dict | None, float]:
+    """(posed scan, registration report or None, job fraction done) of a downloaded scan. A scan without a
+    box or poses is registered once: its result is stored beside it (registered.json), and later attempts and
+    remaps of the same scan reuse it, so the object frame a corrected box refers to stays the same."""
+    if (scan_dir / REGISTERED).is_file():
+        return (
+            read_scan(scan_dir, REGISTERED),
+            json.loads((scan_dir / REGISTERED).read_text())["registration"],
+            0.05,
+        )
+    if scan_kind(scan_dir) == ScanKind.POSED:
+        return read_scan(scan_dir), None, 0.05
+    messages = {"sfm": "structure from motion", "box": "finding the box", "scale": "scale"}
+    registration = register_scan(
+        read_scan_input(scan_dir), progress=lambda stage, f: progress(stage, 0.05 + 0.4 * f, messages[stage])
+    )
+    seq, report = registration.sequence, registration.report
+    manifest = scan_manifest(
+        seq.name,
+        seq.box,
+        [str(p.relative_to(scan_dir)) for p in seq.image_paths],
+        seq.K,
+        seq.T_cam_obj,
+        frame_ids=seq.frame_ids,
+    )
+    manifest["registration"] = report
+    store.put(catalog.scan_prefix(object_id, scan_version) + REGISTERED, json.dumps(manifest).encode())
+    return seq, report, 0.45
 
 
 class Superseded(Exception):

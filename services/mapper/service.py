@@ -14,6 +14,7 @@ from collections.abc import Iterator
 import grpc
 import numpy as np
 
+from onepose.core.scan import BoardSpec, ScaleSource, ScanKind
 from onepose.core.sequence import DataError
 from onepose.features.extractors import EXTRACTORS
 from onepose.readers.scan import scan_manifest
@@ -44,13 +45,86 @@ JOB_ID = re.compile(r"map-(?P<object_id>.+)-v(?P<version>\d+)-[0-9a-f]{8}")
 # what WatchJob accepts: the ids _submit makes, and any other queue-safe id of sane length
 JOB_ID_CHARS = re.compile(r"[A-Za-z0-9_-]{1,128}")
 MIN_SCAN_FRAMES = 3
+MIN_REGISTRATION_FRAMES = 8  # scans without a box or poses (onepose.registration.register.MIN_FRAMES)
+SCAN_KINDS = {
+    pb.SCAN_KIND_UNSPECIFIED: ScanKind.POSED,
+    pb.SCAN_KIND_POSED: ScanKind.POSED,
+    pb.SCAN_KIND_POSED_NO_BOX: ScanKind.POSED_NO_BOX,
+    pb.SCAN_KIND_UNPOSED: ScanKind.UNPOSED,
+}
+SCAN_KIND_PB = {
+    ScanKind.POSED_NO_BOX.value: pb.SCAN_KIND_POSED_NO_BOX,
+    ScanKind.UNPOSED.value: pb.SCAN_KIND_UNPOSED,
+}
+SCALE_SOURCE_PB = {
+    "none": pb.SCALE_SOURCE_NONE,
+    "board": pb.SCALE_SOURCE_MARKER_BOARD,
+    "dimension": pb.SCALE_SOURCE_KNOWN_DIMENSION,
+    "metric": pb.SCALE_SOURCE_METRIC_POSES,
+}
+DIMENSIONS = {
+    pb.BOX_DIMENSION_LENGTH: "length",
+    pb.BOX_DIMENSION_WIDTH: "width",
+    pb.BOX_DIMENSION_HEIGHT: "height",
+}
 CANCEL_GRACE_S = 0.5  # wait for a cancel notice after an upload without a scan-end message
 MAX_NAME_CHARS = 256
+
+
+def registration_info(report: dict | None) -> pb.Registration | None:
+    if not report:
+        return None
+    return pb.Registration(
+        kind=SCAN_KIND_PB[report["kind"]],
+        frames=report["frames"],
+        registered_frames=report["registered_frames"],
+        models=report["models"],
+        scale_source=SCALE_SOURCE_PB[report["scale_source"]],
+        metres_per_unit=report["metres_per_unit"],
+        scale_spread=0.0 if not np.isfinite(report["scale_spread"]) else report["scale_spread"],
+        metric=report["units"] == "metres",
+        box_points=report["box_points"],
+    )
+
+
+def scale_source(header: pb.ScanHeader, kind: ScanKind) -> ScaleSource:
+    """The header's scale source, checked: for unposed scans only."""
+    if not header.HasField("scale") or header.scale.kind == pb.SCALE_SOURCE_UNSPECIFIED:
+        return ScaleSource()
+    if kind != ScanKind.UNPOSED:
+        raise DataError(
+            f"header.scale: a scale source is for unposed scans; a {kind.value} scan is metric already"
+        )
+    scale = header.scale
+    if scale.kind == pb.SCALE_SOURCE_NONE:
+        return ScaleSource()
+    if scale.kind == pb.SCALE_SOURCE_MARKER_BOARD:
+        if not scale.HasField("board"):
+            raise DataError("header.scale: a marker-board scale needs the board's layout (scale.board)")
+        b = scale.board
+        return ScaleSource(
+            "board",
+            BoardSpec(
+                b.squares_x, b.squares_y, b.square_length_m, b.marker_length_m, b.dictionary or "DICT_4X4_50"
+            ),
+        )
+    if scale.kind == pb.SCALE_SOURCE_KNOWN_DIMENSION:
+        if scale.dimension not in DIMENSIONS:
+            raise DataError(
+                "header.scale: a known-dimension scale needs scale.dimension (length, width or height)"
+            )
+        return ScaleSource(
+            "dimension", dimension_axis=DIMENSIONS[scale.dimension], dimension_m=scale.dimension_m
+        )
+    raise DataError(
+        f"header.scale.kind {scale.kind} cannot be asked for (METRIC_POSES is what posed scans report)"
+    )
 
 
 def object_info(record: catalog.ObjectRecord) -> pb.ObjectInfo:
     s = record.stats
     return pb.ObjectInfo(
+        registration=registration_info(s.get("registration")),
         object_id=record.object_id,
         version=record.version,
         status=OBJECT_STATUS[record.status],
@@ -102,7 +176,7 @@ class MapperService(pb_grpc.MapperServicer):
         self.store.ping()
         return True
 
-    def _header(self, request: pb.UploadScanRequest) -> tuple[pb.ScanHeader, str]:
+    def _header(self, request: pb.UploadScanRequest) -> tuple[pb.ScanHeader, str, ScanKind, ScaleSource]:
         if request.WhichOneof("item") != "header":
             raise DataError("the first UploadScan message must be a header")
         header = request.header
@@ -114,16 +188,30 @@ class MapperService(pb_grpc.MapperServicer):
             raise DataError(
                 f"header.feature: unknown feature {echo(feature)}; choose one of {sorted(EXTRACTORS)}"
             )
-        if not header.HasField("box"):
-            raise DataError("scan header: 3D box is missing")
-        return header, feature
+        if header.kind not in SCAN_KINDS:
+            raise DataError(f"header.kind: unknown scan kind {header.kind}")
+        kind = SCAN_KINDS[header.kind]
+        if kind == ScanKind.POSED and not header.HasField("box"):
+            raise DataError("scan header: 3D box is missing (send kind POSED_NO_BOX to have it found)")
+        if kind != ScanKind.POSED and header.HasField("box"):
+            raise DataError(
+                f"scan header: a {kind.value} scan has its box found; send no box (or kind POSED)"
+            )
+        return header, feature, kind, scale_source(header, kind)
 
     def _store_frames(
-        self, requests: Iterator[pb.UploadScanRequest], object_id: str, version: int, header: pb.ScanHeader
+        self,
+        requests: Iterator[pb.UploadScanRequest],
+        object_id: str,
+        version: int,
+        header: pb.ScanHeader,
+        kind: ScanKind,
+        scale: ScaleSource,
     ) -> int:
         """Validate and store every frame, then scan.json; returns the frame count."""
         prefix = catalog.scan_prefix(object_id, version)
         names, Ks, poses, boxes = [], [], [], []
+        sizes: list[tuple[int, int]] = []
         first_with_id: dict[str, int] = {}  # frame_id -> index of the frame that sent it
         total = 0
         ended = False
@@ -153,11 +241,35 @@ class MapperService(pb_grpc.MapperServicer):
             total += len(frame.image)
             if total > self.config.max_scan_bytes:
                 raise LimitExceeded(f"scan exceeds the limit of {self.config.max_scan_bytes} bytes")
-            frame_image(frame, where, self.config.max_frame_side)  # decodes: rejects corrupt images now
-            K = frame_intrinsics(frame, where)
-            if not frame.HasField("camera_pose"):
-                raise DataError(f"{where}: scan frames need camera_pose")
-            T = pose_to_matrix(frame.camera_pose, where)
+            image = frame_image(
+                frame, where, self.config.max_frame_side
+            )  # decodes: rejects corrupt images now
+            if kind == ScanKind.UNPOSED and not frame.HasField("intrinsics"):
+                K = None  # estimated by registration; then no frame may have them, and all share a size
+                if Ks and Ks[0] is not None:
+                    raise DataError(
+                        f"{where}: intrinsics are missing while frame 0 has them; send them for all or none"
+                    )
+                if sizes and sizes[0] != image.shape[:2]:
+                    raise DataError(
+                        f"{where}: without intrinsics every frame must have frame 0's size "
+                        f"{sizes[0][1]}x{sizes[0][0]}, got {image.shape[1]}x{image.shape[0]}"
+                    )
+            else:
+                K = frame_intrinsics(frame, where)
+                if Ks and Ks[0] is None:
+                    raise DataError(
+                        f"{where}: intrinsics are given while frame 0 has none; send them for all or none"
+                    )
+            sizes.append(image.shape[:2])
+            if kind == ScanKind.UNPOSED:
+                if frame.HasField("camera_pose"):
+                    raise DataError(f"{where}: unposed scans carry no camera_pose (send kind POSED_NO_BOX)")
+                T = None
+            elif not frame.HasField("camera_pose"):
+                raise DataError(f"{where}: {kind.value} scan frames need camera_pose")
+            else:
+                T = pose_to_matrix(frame.camera_pose, where)
             box = frame_box(frame, where)
             name = f"images/{n:06d}.{image_extension(frame.image)}"
             self.store.put(prefix + name, frame.image)
@@ -169,11 +281,18 @@ class MapperService(pb_grpc.MapperServicer):
             raise DataError(
                 f"the upload stopped after {len(names)} frames without its scan end; nothing stored"
             )
-        if len(names) < MIN_SCAN_FRAMES:
-            raise DataError(f"scan has {len(names)} frames; at least {MIN_SCAN_FRAMES} are needed")
-        box3d = box3d_from_proto(header.box, "scan header")
+        least = MIN_SCAN_FRAMES if kind == ScanKind.POSED else MIN_REGISTRATION_FRAMES
+        if len(names) < least:
+            raise DataError(f"{kind.value} scan has {len(names)} frames; at least {least} are needed")
         manifest = scan_manifest(
-            header.name or object_id, box3d, names, np.stack(Ks), np.stack(poses), np.stack(boxes)
+            header.name or object_id,
+            box3d_from_proto(header.box, "scan header") if kind == ScanKind.POSED else None,
+            names,
+            None if Ks[0] is None else np.stack(Ks),
+            None if poses[0] is None else np.stack(poses),
+            np.stack(boxes),
+            kind=kind,
+            scale=scale,
         )
         self.store.put(prefix + "scan.json", json.dumps(manifest).encode())
         return len(names)
@@ -191,6 +310,8 @@ class MapperService(pb_grpc.MapperServicer):
                 "feature": record.feature,
                 "pair_matcher": self.config.mapping_pair_matcher,
                 "job_id": job_id,  # the job checks that the record still names it before it publishes
+                # the record's box (a posed scan's, or a corrected one); none: the scan's own or the found one
+                "box": [*record.box_min, *record.box_max] if record.box_min else None,
             },
             job_id=job_id,
             retries=self.config.job_retries,
@@ -325,7 +446,7 @@ class MapperService(pb_grpc.MapperServicer):
 
     @grpc_errors
     def UploadScan(self, request_iterator, context):
-        header, feature = self._header(next(request_iterator, pb.UploadScanRequest()))
+        header, feature, kind, scale = self._header(next(request_iterator, pb.UploadScanRequest()))
         object_id = header.object_id
         previous: catalog.ObjectRecord | None = None
         try:
@@ -337,8 +458,11 @@ class MapperService(pb_grpc.MapperServicer):
         except KeyNotFound:
             record = catalog.ObjectRecord(object_id=object_id, name=header.name or object_id, feature=feature)
             tag = None
-        box = box3d_from_proto(header.box, "scan header")
-        record.box_min, record.box_max = box.min.tolist(), box.max.tolist()
+        if kind == ScanKind.POSED:
+            box = box3d_from_proto(header.box, "scan header")
+            record.box_min, record.box_max = box.min.tolist(), box.max.tolist()
+        else:  # found by the mapping job, in the object frame it registers
+            record.box_min, record.box_max = [], []
         version = record.next_version()
         # Claim the version before storing a frame: a concurrent upload of the same id (another thread or
         # mapper replica) loses here (ALREADY_EXISTS, ABORTED) or, if it claimed a newer version meanwhile,
@@ -354,7 +478,7 @@ class MapperService(pb_grpc.MapperServicer):
         call_ended = threading.Event()
         context.add_callback(call_ended.set)
         try:
-            frames = self._store_frames(request_iterator, object_id, version, header)
+            frames = self._store_frames(request_iterator, object_id, version, header, kind, scale)
             log.info(
                 "stored scan",
                 extra={"fields": {"object_id": object_id, "version": version, "frames": frames}},
@@ -433,6 +557,9 @@ class MapperService(pb_grpc.MapperServicer):
             raise DataError(f"object {record.object_id!r} has no mapped version to remap from yet")
         if request.feature:
             record.feature = request.feature
+        if request.HasField("box"):
+            box = box3d_from_proto(request.box, "remap request")
+            record.box_min, record.box_max = box.min.tolist(), box.max.tolist()
         version = record.next_version()
         record.pending_version, record.status, record.error, record.job_id = (
             version,
