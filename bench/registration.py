@@ -13,11 +13,12 @@ squares) on the floor beside it (every 3rd frame of 180 is the scan); a second h
     unposed + height        structure from motion, scale from the object's true height
     unposed, no scale       structure from motion, object units (scored after a similarity alignment)
 
-Registration is scored by the camera error after a similarity alignment to the true poses (ATE), the box's
-IoU with the true box, and the scale error; each map is then built (XFeat, the default) and every 4th test
-frame is localized by Avg + NN in its ground-truth 2D box, its pose expressed in the true object frame through
-the scan's alignment (with the alignment's rigid part only, so a scale error costs what it costs a user; the
-unscaled map's poses are scaled by the alignment).
+Registration is scored by the camera error after a similarity alignment to the true poses (ATE), the found
+box's IoU with the annotated box (the mesh's box plus 5 mm each side; the found box has a 3 % margin), the
+measured object's IoU with the mesh's tight box, and the scale error; each map is then built (XFeat, the
+default) and every 4th test frame is localized by Avg + NN in its ground-truth 2D box, its pose expressed in
+the true object frame through the scan's alignment (with the alignment's rigid part only, so a scale error
+costs what it costs a user; the unscaled map's poses are scaled by the alignment).
 """
 
 from __future__ import annotations
@@ -26,11 +27,13 @@ import argparse
 import time
 from pathlib import Path
 
+import numpy as np
 from common import write_results
 
 from onepose.core.bundle import load_bundle, save_bundle
 from onepose.core.geometry import object_crop_box
 from onepose.core.scan import BoardSpec, ScaleSource, ScanInput, ScanKind
+from onepose.core.sequence import Box3D
 from onepose.evaluation import metrics
 from onepose.evaluation.registration import align, camera_errors, found_box_iou
 from onepose.evaluation.viz import markdown_table
@@ -59,8 +62,8 @@ def render_case(root: Path, kind: str, seed: int) -> tuple[Path, Path]:
     return scan_dir, test_dir
 
 
-def variants(true) -> dict[str, ScanInput | None]:
-    height = float(true.box.max[2] - true.box.min[2])
+def variants(true, size: np.ndarray) -> dict[str, ScanInput | None]:
+    height = float(size[2])  # what a user measures: the object's own height
     common = dict(name=true.name, image_paths=true.image_paths, frame_ids=true.frame_ids, K=true.K)
     return {
         "GT poses + GT box": None,
@@ -113,7 +116,9 @@ def main() -> None:
         true = true.subset(range(0, len(true), 3))
         test = read_scan(test_dir)
         data["objects"][kind] = {}
-        for name, scan in variants(true).items():
+        obj = make_object(kind, args.seed)
+        mesh_box = Box3D(obj.mesh.vertices.min(0), obj.mesh.vertices.max(0))
+        for name, scan in variants(true, mesh_box.max - mesh_box.min).items():
             entry = {"object": kind, "variant": name}
             t0 = time.perf_counter()
             if scan is None:
@@ -123,11 +128,13 @@ def main() -> None:
                 found, report = registration.sequence, registration.report
                 alignment = align(found, true)[0]
                 cams = camera_errors(found, true)
+                size = np.array(report["object_size"])
                 entry |= {
                     "registered": f"{report['registered_frames']}/{report['frames']}",
                     "ATE % of distance": 100 * cams["ate_share"],
                     "rot deg": cams["rotation_deg"],
                     "box IoU": found_box_iou(found, true),
+                    "object IoU": found_box_iou(found, true, Box3D(-size / 2, size / 2), mesh_box),
                     "scale error %": None if name.endswith("no scale") else 100 * cams["scale_error"],
                     "scale spread %": 100 * report["scale_spread"] if name.endswith("board") else None,
                     "register s": time.perf_counter() - t0,

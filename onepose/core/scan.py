@@ -52,8 +52,8 @@ class BoardSpec:
 
 @dataclass(frozen=True)
 class ScaleSource:
-    """Where an unposed scan's metric scale comes from: "none" (object units: the found box's diagonal is 1),
-    "board" (a marker board in view), "dimension" (one side of the found box, in metres)."""
+    """Where an unposed scan's metric scale comes from: "none" (object units: the object's measured diagonal
+    is 1), "board" (a marker board in view), "dimension" (one side of the object, in metres)."""
 
     kind: str = "none"
     board: BoardSpec | None = None
@@ -114,18 +114,19 @@ def parse_scale(board: str | None = None, dimension: str | None = None) -> Scale
         try:
             squares, square, marker, *rest = board.split(":")
             sx, sy = (int(v) for v in squares.lower().split("x"))
-            spec = BoardSpec(sx, sy, float(square), float(marker), *(rest[:1] or ["DICT_4X4_50"]))
+            numbers = float(square), float(marker)
         except ValueError as e:
             raise DataError(
                 f"marker board {board!r}: expected SXxSY:SQUARE_M:MARKER_M[:DICT] ({e})"
             ) from None
-        return ScaleSource("board", spec)
+        return ScaleSource("board", BoardSpec(sx, sy, *numbers, *(rest[:1] or ["DICT_4X4_50"])))
     if dimension:
         axis, _, metres = dimension.partition("=")
         try:
-            return ScaleSource("dimension", dimension_axis=axis, dimension_m=float(metres))
+            length = float(metres)
         except ValueError:
             raise DataError(
                 f"known dimension {dimension!r}: expected AXIS=METRES, e.g. height=0.12"
             ) from None
+        return ScaleSource("dimension", dimension_axis=axis, dimension_m=length)
     return ScaleSource()

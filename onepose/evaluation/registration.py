@@ -82,8 +82,12 @@ def box_iou(box_a: Box3D, T_a: np.ndarray, box_b: Box3D, samples: int = 200_000,
     return float(intersection / (vol_a + vol_b - intersection))
 
 
-def found_box_iou(found: PosedSequence, true: PosedSequence) -> float:
+def found_box_iou(
+    found: PosedSequence, true: PosedSequence, found_box: Box3D | None = None, true_box: Box3D | None = None
+) -> float:
+    """IoU of the found box (default: the found scan's) with the true one (default: the true scan's), the
+    found one taken into the true frame by the scans' camera alignment."""
     a, _ = align(found, true)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = a.s * a.R, a.t
-    return box_iou(found.box, T, true.box)
+    return box_iou(found_box or found.box, T, true_box or true.box)

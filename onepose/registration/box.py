@@ -32,13 +32,17 @@ class BoxConfig:
     max_up_angle_deg: float = 20.0  # a plane this far off a known up is not the support
     max_below_plane: float = 0.05  # share of the points near the object that may lie under the support
     min_object_points: int = 20
+    # the mapping box is the fitted one grown by this share of its diagonal on each side, as an annotator
+    # leaves a margin: points on the object's faces must fall strictly inside it
+    padding: float = 0.03
     seed: int = 0
 
 
 @dataclass(frozen=True)
 class FoundBox:
     T_world_obj: np.ndarray  # (4, 4) rigid: the object frame in the world (input) frame
-    box: Box3D  # in the object frame: centred, axis-aligned
+    box: Box3D  # in the object frame: centred, axis-aligned, padded
+    tight: Box3D  # the fitted box before padding (the object's measured extent)
     num_points: int  # points of the object's cluster
     plane_normal: np.ndarray  # (3,) up, world frame
 
@@ -142,10 +146,10 @@ def find_box(
         raise DataError(
             f"the object's points are scattered (largest cluster {len(cluster)} points): too little texture"
         )
-    return _oriented_box(cluster, n, d, config.outlier_percentile)
+    return _oriented_box(cluster, n, d, config.outlier_percentile, config.padding)
 
 
-def _oriented_box(cluster: np.ndarray, n: np.ndarray, d: float, trim: float) -> FoundBox:
+def _oriented_box(cluster: np.ndarray, n: np.ndarray, d: float, trim: float, padding: float) -> FoundBox:
     """Box of a cluster standing on the plane (n, d): its base on the plane, its sides the minimum-area
     rectangle of the trimmed footprint."""
     # any horizontal basis for the footprint
@@ -173,4 +177,5 @@ def _oriented_box(cluster: np.ndarray, n: np.ndarray, d: float, trim: float) -> 
     T_world_obj[:3, :3] = np.stack([x, y, z], 1)
     T_world_obj[:3, 3] = centre
     half = 0.5 * np.array([w, h, h_hi])
-    return FoundBox(T_world_obj, Box3D(-half, half), int(keep.sum()), n)
+    margin = padding * 2 * np.linalg.norm(half)
+    return FoundBox(T_world_obj, Box3D(-half - margin, half + margin), Box3D(-half, half), int(keep.sum()), n)

@@ -15,8 +15,8 @@ import numpy as np
 
 from onepose.core.geometry import camera_center
 from onepose.core.scan import ScaleSource, ScanInput, ScanKind
-from onepose.core.sequence import DataError, PosedSequence, read_image
-from onepose.registration.box import BoxConfig, find_box
+from onepose.core.sequence import Box3D, DataError, PosedSequence, read_image
+from onepose.registration.box import BoxConfig, convergence_point, find_box
 from onepose.registration.scale import ScaleEstimate, board_scale, dimension_scale, umeyama
 from onepose.registration.sfm import SfMConfig, reconstruct
 
@@ -28,9 +28,10 @@ MIN_FRAMES = 8  # fewer frames cannot be registered reliably
 class RegistrationConfig:
     sfm: SfMConfig = SfMConfig()
     box: BoxConfig = field(default_factory=BoxConfig)
-    max_pose_residual: float = (
-        0.05  # posed scans: SfM centres off the given ones, share of the camera distance
-    )
+    max_pose_residual: float = 0.05  # posed scans: SfM centres off the given ones, share of camera distance
+    # registered frames whose optical axis misses what the others look at by more than this are dropped:
+    # repeated textures can register a frame turned half around
+    max_off_axis_deg: float = 35.0
 
 
 @dataclass
@@ -54,8 +55,8 @@ def register_scan(
         progress("sfm", 0.0)
     sfm = reconstruct(scan.image_paths, scan.K, config.sfm)
     times["sfm_s"] = time.perf_counter() - t0
-    registered = np.flatnonzero(sfm.registered)
-    share = sfm.registered_share
+    registered = looking_at_the_object(sfm.T_cam_world, np.flatnonzero(sfm.registered), config)
+    share = len(registered) / len(scan.image_paths)
     if share < config.sfm.min_registered_share:
         raise DataError(
             f"structure from motion registered {len(registered)} of {len(scan.image_paths)} frames "
@@ -67,6 +68,7 @@ def register_scan(
         "kind": scan.kind.value,
         "frames": len(scan.image_paths),
         "registered_frames": int(len(registered)),
+        "dropped_frames": int(sfm.registered.sum() - len(registered)),
         "registered_share": share,
         "models": sfm.num_models,
         "sfm_points": int(len(points)),
@@ -97,11 +99,12 @@ def register_scan(
     times["box_s"] = time.perf_counter() - t1
     if progress:
         progress("scale", 0.9)
-    scale = _scale(scan, box.box, K, T_cam_world, registered)
+    scale = _scale(scan, box.tight, K, T_cam_world, registered)
     metres_per_unit = scale.metres_per_unit
     T_cam_obj = T_cam_world[registered] @ box.T_world_obj
     T_cam_obj[:, :3, 3] *= metres_per_unit
-    box_m = type(box.box)(box.box.min * metres_per_unit, box.box.max * metres_per_unit)
+    box_m = Box3D(box.box.min * metres_per_unit, box.box.max * metres_per_unit)
+    tight_m = Box3D(box.tight.min * metres_per_unit, box.tight.max * metres_per_unit)
     report.update(
         scale_source="metric" if scan.kind == ScanKind.POSED_NO_BOX else scan.scale.kind,
         metres_per_unit=metres_per_unit,
@@ -110,6 +113,7 @@ def register_scan(
         units="object units" if scan.kind == ScanKind.UNPOSED and scan.scale.kind == "none" else "metres",
         box_points=box.num_points,
         box={"min": box_m.min.tolist(), "max": box_m.max.tolist()},
+        object_size=(tight_m.max - tight_m.min).tolist(),
         seconds={**times, "total_s": time.perf_counter() - t0},
     )
     sequence = PosedSequence(
@@ -121,6 +125,22 @@ def register_scan(
         frame_ids=[scan.frame_ids[i] for i in registered],
     )
     return Registration(sequence, report)
+
+
+def looking_at_the_object(
+    T_cam_world: np.ndarray, registered: np.ndarray, config: RegistrationConfig
+) -> np.ndarray:
+    """The registered frames that look at the point the scan converges on (found again without the others)."""
+    keep = registered
+    for _ in range(3):
+        target = convergence_point(T_cam_world[keep])
+        axes = T_cam_world[registered, 2, :3]
+        to_target = target - np.stack([camera_center(T) for T in T_cam_world[registered]])
+        cos = np.einsum("ij,ij->i", axes, to_target) / np.linalg.norm(to_target, axis=1)
+        keep = registered[cos > np.cos(np.radians(config.max_off_axis_deg))]
+        if len(keep) < 2:
+            return keep
+    return keep
 
 
 def _scale(
@@ -135,4 +155,4 @@ def _scale(
         )
     if source.kind == "dimension":
         return dimension_scale(box, source.dimension_axis, source.dimension_m)
-    return ScaleEstimate(1.0 / box.diagonal, float("nan"), 0)  # object units: the box's diagonal is 1
+    return ScaleEstimate(1.0 / box.diagonal, float("nan"), 0)  # object units: the object's diagonal is 1

@@ -94,6 +94,7 @@ def reconstruct(
     work_dir: Path | None = None,
 ) -> SfMResult:
     """Incremental SfM of images that share one camera (K (N, 3, 3) given, or None: estimated)."""
+    pycolmap.logging.minloglevel = max(pycolmap.logging.minloglevel, 1)  # its per-image INFO lines: no
     image_paths = [Path(p).resolve() for p in image_paths]
     root = image_paths[0].parent
     if any(p.parent != root for p in image_paths):

@@ -10,6 +10,7 @@ import threading
 import time
 import uuid
 from collections.abc import Iterator
+from pathlib import Path
 
 import grpc
 import numpy as np
@@ -210,7 +211,7 @@ class MapperService(pb_grpc.MapperServicer):
     ) -> int:
         """Validate and store every frame, then scan.json; returns the frame count."""
         prefix = catalog.scan_prefix(object_id, version)
-        names, Ks, poses, boxes = [], [], [], []
+        names, ids, Ks, poses, boxes = [], [], [], [], []  # ids: the client's, reported back by registration
         sizes: list[tuple[int, int]] = []
         first_with_id: dict[str, int] = {}  # frame_id -> index of the frame that sent it
         total = 0
@@ -274,6 +275,7 @@ class MapperService(pb_grpc.MapperServicer):
             name = f"images/{n:06d}.{image_extension(frame.image)}"
             self.store.put(prefix + name, frame.image)
             names.append(name)
+            ids.append(frame.frame_id or Path(name).stem)
             Ks.append(K)
             poses.append(T)
             boxes.append(np.full(4, np.nan) if box is None else box)
@@ -293,6 +295,7 @@ class MapperService(pb_grpc.MapperServicer):
             np.stack(boxes),
             kind=kind,
             scale=scale,
+            frame_ids=ids,
         )
         self.store.put(prefix + "scan.json", json.dumps(manifest).encode())
         return len(names)
