@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
@@ -150,32 +149,40 @@ def find_box(
 
 
 def _oriented_box(cluster: np.ndarray, n: np.ndarray, d: float, trim: float, padding: float) -> FoundBox:
-    """Box of a cluster standing on the plane (n, d): its base on the plane, its sides the minimum-area
-    rectangle of the trimmed footprint."""
-    # any horizontal basis for the footprint
-    helper = np.eye(3)[np.argmin(np.abs(n))]
+    """Box of a cluster standing on the plane (n, d): its base on the plane, its footprint the rectangle of
+    least area over the footprint's trimmed extents (percentiles along the rectangle's own sides, so that
+    stray points cannot widen it whichever way the object is turned)."""
+    helper = np.eye(3)[np.argmin(np.abs(n))]  # any horizontal basis
     e1 = np.cross(n, helper)
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
     height = cluster @ n + d
     uv = np.stack([cluster @ e1, cluster @ e2], 1)
-    lo, hi = np.percentile(uv, [trim, 100 - trim], axis=0)
-    h_hi = np.percentile(height, 100 - trim)
-    keep = np.all((uv >= lo) & (uv <= hi), axis=1) & (height <= h_hi)
-    (cu, cv), (w, h), angle = cv2.minAreaRect(uv[keep].astype(np.float32))
-    theta = np.radians(angle)
-    side_a = np.cos(theta) * e1 + np.sin(theta) * e2  # along the rectangle's first side (length w)
-    if h > w:  # x along the longer side
-        w, h = h, w
-        side_a = np.cross(n, side_a)
-    x = side_a / np.linalg.norm(side_a)
-    z = n
+    angles = np.radians(np.arange(0.0, 90.0, 0.5))
+    best = None
+    for theta in angles:
+        c, s = np.cos(theta), np.sin(theta)
+        turned = uv @ np.array([[c, -s], [s, c]])  # coordinates along (c, s) and (-s, c)
+        lo, hi = np.percentile(turned, [trim, 100 - trim], axis=0)
+        area = np.prod(hi - lo)
+        if best is None or area < best[0]:
+            best = (area, theta, lo, hi)
+    _, theta, lo, hi = best
+    side_a = np.cos(theta) * e1 + np.sin(theta) * e2
+    side_b = np.cross(n, side_a)
+    (cu, cv), (length, width) = (lo + hi) / 2, hi - lo
+    centre_uv = cu * side_a + cv * side_b
+    if width > length:  # x along the longer side
+        length, width, side_a = width, length, side_b
+    h_hi = float(np.percentile(height, 100 - trim))
+    x, z = side_a, n
     y = np.cross(z, x)
-    base = cu * e1 + cv * e2 - d * n  # the footprint's centre on the plane
-    centre = base + 0.5 * h_hi * n
+    centre = centre_uv - d * n + 0.5 * h_hi * n  # above the footprint's centre on the plane
     T_world_obj = np.eye(4)
     T_world_obj[:3, :3] = np.stack([x, y, z], 1)
     T_world_obj[:3, 3] = centre
-    half = 0.5 * np.array([w, h, h_hi])
+    half = 0.5 * np.array([length, width, h_hi])
     margin = padding * 2 * np.linalg.norm(half)
-    return FoundBox(T_world_obj, Box3D(-half - margin, half + margin), Box3D(-half, half), int(keep.sum()), n)
+    inside = np.all(np.abs((cluster - centre) @ T_world_obj[:3, :3]) <= half, axis=1)
+    padded = Box3D(-half - margin, half + margin)
+    return FoundBox(T_world_obj, padded, Box3D(-half, half), int(inside.sum()), n)
