@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 
 PROTO_OUT := services/_proto/onepose/v1/onepose_pb2.py
 
-.PHONY: install protos demo demo-library test lint bench-lmo gats-data train-gats clean
+.PHONY: install protos demo demo-video demo-library test lint bench-lmo gats-data train-gats clean
 
 install: $(STAMP) $(PROTO_OUT)
 
@@ -29,6 +29,10 @@ $(STAMP): pyproject.toml
 # the demo runs through the gRPC services (embedded store and queue); demo-library calls the library directly
 demo: install
 	$(PY) -m services.demo --out outputs/demo
+
+# registers the demo object from a plain video (no poses, no box: SfM, box found, scale from a board)
+demo-video: install
+	$(PY) -m services.demo --plain-video --out outputs/demo-video
 
 demo-library: install
 	$(PY) -m onepose.cli demo --out outputs/demo-library

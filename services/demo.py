@@ -7,6 +7,12 @@ localizer detects and tracks), prints accuracy, tracked/estimated/lost counts an
 session of the same object (a phone's device poses with drift, a relocalization jump, the object picked up
 and put down elsewhere) streams twice: with its device poses (anchored in the world) and without (image
 tracking, as a plain stream). Shuts everything down.
+
+With --plain-video (`make demo-video`) it registers an object from a plain video instead: a hand-held orbit
+around the object with a printed ChArUco board on the floor is written as an MP4 file; the client keeps its
+frames by motion and uploads them with no poses and no box; the mapper recovers the poses (structure from
+motion), finds the box and takes the metric scale from the board; the test video then streams against that
+map and against the map of the same frames with their true poses and box, scored in the true object frame.
 """
 
 from __future__ import annotations
@@ -14,15 +20,25 @@ from __future__ import annotations
 import argparse
 import json
 import secrets
+import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
+import numpy as np
+
+from onepose.core.scan import BoardSpec, ScaleSource, ScanInput, ScanKind
 from onepose.evaluation import metrics, viz
 from onepose.evaluation.ar_stream import StreamFrame, source_line, summarize_ar_stream
+from onepose.evaluation.registration import align, camera_errors, found_box_iou
 from onepose.readers import read_scan
+from onepose.readers.scan import REGISTERED
+from onepose.registration.video import select_frames, video_frames, write_frames
 from onepose.synthetic.ar_session import ARSessionConfig, ar_video_config, read_ar_session, render_ar_session
-from onepose.synthetic.video import VideoConfig, render_video_case
+from onepose.synthetic.meshes import make_object
+from onepose.synthetic.render import FloorBoard
+from onepose.synthetic.video import VideoConfig, render_video, render_video_case
 
 from .client.client import (
     OnePoseClient,
@@ -32,6 +48,7 @@ from .client.client import (
     pose_source_name,
     sequence_frames,
 )
+from .common import catalog
 from .common.api import pb
 from .common.config import ServiceConfig
 from .common.states import TRACK_STATE
@@ -39,6 +56,9 @@ from .localizer.server import create_server as create_localizer
 from .mapper.server import create_server as create_mapper
 
 OBJECT_ID = "demo-object"
+PLAIN_OBJECT_ID, GT_OBJECT_ID = "demo-plain-video", "demo-plain-video-true-poses"
+PLAIN_ORBIT = VideoConfig(frames=240, deg_per_frame=1.5, occlusion=None, cut_at=None)  # 8 s, one turn
+BOARD = BoardSpec(5, 7, 0.03, 0.022)
 VIDEO = VideoConfig(frames=90)
 AR_SESSION = ARSessionConfig(video=ar_video_config(frames=210))  # 7 s: moved at 5.2 s, jump at 3.9 s
 TRACK_STATE_OF_PROTO = {proto: state for state, proto in TRACK_STATE.items()}
@@ -47,7 +67,9 @@ TRACK_STATE_OF_PROTO = {proto: state for state, proto in TRACK_STATE.items()}
 DEMO_MATCHERS = ("avg-nn", "gats")
 
 
-def run(out_dir: Path, seed: int = 0, matchers: tuple[str, ...] = DEMO_MATCHERS) -> dict:
+def run(
+    out_dir: Path, seed: int = 0, matchers: tuple[str, ...] = DEMO_MATCHERS, plain_video: bool = False
+) -> dict:
     """Returns the summary of each matcher's stream (the object is mapped once)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     token = secrets.token_hex(16)
@@ -75,6 +97,12 @@ def run(out_dir: Path, seed: int = 0, matchers: tuple[str, ...] = DEMO_MATCHERS)
             f"in {time.perf_counter() - t0:.1f} s"
         )
         with OnePoseClient(f"127.0.0.1:{mapper.port}", f"127.0.0.1:{localizer.port}", token=token) as client:
+            if plain_video:
+                summaries = from_plain_video(client, mapper_service.store, out_dir, seed, query)
+                (out_dir / "results-plain-video.json").write_text(
+                    json.dumps(summaries, indent=1, default=float)
+                )
+                return summaries
             upload = client.register_scan(scan, OBJECT_ID, replace=True)
             final = client.wait_for_job(upload.job_id)
             if final.state != pb.JOB_STATE_SUCCEEDED:
@@ -140,6 +168,95 @@ def ar_streams(client: OnePoseClient, out_dir: Path, seed: int) -> dict:
     return summaries
 
 
+def from_plain_video(client: OnePoseClient, store, out_dir: Path, seed: int, query) -> dict:
+    """Register the object from a plain MP4 video (no poses, no box, a board for scale) and stream the test
+    video against it and against the map of the same frames with their true poses and box."""
+    t0 = time.perf_counter()
+    obj = make_object("box", seed)
+    board = FloorBoard(
+        BOARD, (float(obj.box.max[0]) + 0.03 + BOARD.squares_x * BOARD.square_length_m / 2, 0.0), 15.0
+    )
+    orbit_dir = out_dir / "data" / "plain-orbit"
+    if not (orbit_dir / "scan.json").is_file():
+        render_video(orbit_dir, obj, PLAIN_ORBIT, seed=2 * seed + 3, floor_board=board)
+    orbit = read_scan(orbit_dir)
+    video = out_dir / "data" / "plain-orbit.mp4"
+    write_video(orbit, video, PLAIN_ORBIT.fps)
+    print(f"\nrendered a plain video of {len(orbit)} frames ({video}) in {time.perf_counter() - t0:.1f} s")
+    kept = select_frames(video_frames(video))
+    with tempfile.TemporaryDirectory(prefix="demo-frames-") as tmp:
+        paths = write_frames(kept, Path(tmp))
+        K = np.stack([orbit.K[0]] * len(paths))  # the camera's intrinsics, as a user knows them
+        scan = ScanInput(
+            ScanKind.UNPOSED,
+            "plain video",
+            paths,
+            [p.stem for p in paths],
+            K,
+            None,
+            ScaleSource("board", BOARD),
+        )
+        upload = client.register_scan_input(scan, PLAIN_OBJECT_ID, replace=True)
+    print(f"kept {len(paths)} of {len(orbit)} frames by motion; uploaded with no poses and no box")
+    final = client.wait_for_job(upload.job_id)
+    if final.state != pb.JOB_STATE_SUCCEEDED:
+        raise SystemExit(f"registration failed: {final.message}")
+    info = client.get_object(PLAIN_OBJECT_ID)
+    r = info.registration
+    size = np.round(np.subtract(info.box.max, info.box.min), 3).tolist()
+    print(
+        f"registered {r.registered_frames}/{r.frames} frames, scale from the board (spread "
+        f"{100 * r.scale_spread:.2f} %), box {size} m, "
+        f"{info.stats.points} points, in {info.stats.mapping_seconds:.1f} s"
+    )
+    registered = registered_scan_of(store, PLAIN_OBJECT_ID, info.version, out_dir / "data" / "registered")
+    truth = orbit.subset([orbit.frame_ids.index(f) for f in registered.frame_ids])
+    errors = camera_errors(registered, truth)
+    alignment, _ = align(registered, truth)
+    print(
+        f"against the true poses: camera error (ATE) {100 * errors['ate_m']:.2f} cm, rotation "
+        f"{errors['rotation_deg']:.2f} deg, scale error {100 * errors['scale_error']:.2f} %, box IoU "
+        f"{found_box_iou(registered, truth):.2f}"
+    )
+    upload = client.register_scan(truth, GT_OBJECT_ID, replace=True, progress=False)
+    if client.wait_for_job(upload.job_id, progress=False).state != pb.JOB_STATE_SUCCEEDED:
+        raise SystemExit("mapping the true-pose scan failed")
+    summaries, rows = {"registration": dict(errors)}, []
+    for label, object_id, to_truth in (
+        ("registered from the plain video", PLAIN_OBJECT_ID, alignment.pose),
+        ("same frames, true poses and box", GT_OBJECT_ID, lambda T: T),
+    ):
+        frames = sequence_frames(query, with_pose=False)
+        results = list(client.stream_poses_lockstep([object_id], frames, "avg-nn", pb.BOX_SOURCE_DETECT))
+        records = []
+        for response, _ in results:
+            result = response.results[0]
+            T = to_truth(pose_matrix(result.pose)) if result.status == pb.POSE_STATUS_OK else None
+            records.append((T, query.T_cam_obj[query.frame_ids.index(response.frame_id)]))
+        summary = metrics.summarize(records, query.diameter)
+        summaries[label] = summary
+        rows.append(
+            {"map": label, "frames": summary["frames"], "failures": summary["failures"], **summary["metrics"]}
+        )
+    print(viz.markdown_table(rows, list(rows[0])))
+    return summaries
+
+
+def write_video(seq, path: Path, fps: float) -> None:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (640, 480))
+    try:
+        for i in range(len(seq)):
+            writer.write(cv2.cvtColor(seq.load_image(i), cv2.COLOR_RGB2BGR))
+    finally:
+        writer.release()
+
+
+def registered_scan_of(store, object_id: str, version: int, into: Path):
+    """The registered scan the mapper stored beside the upload (poses in the object frame it found)."""
+    catalog.download_scan(store, object_id, version, into=into)
+    return read_scan(into, REGISTERED)
+
+
 def strip_device_pose(frame: pb.Frame) -> pb.Frame:
     frame.ClearField("device_pose")
     del frame.gravity[:]
@@ -200,8 +317,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--matcher", action="append", help=f"repeatable; default: {' '.join(DEMO_MATCHERS)}")
+    parser.add_argument(
+        "--plain-video", action="store_true", help="register the object from a plain video (no poses, no box)"
+    )
     args = parser.parse_args()
-    run(args.out, args.seed, tuple(args.matcher or DEMO_MATCHERS))
+    run(args.out, args.seed, tuple(args.matcher or DEMO_MATCHERS), args.plain_video)
 
 
 if __name__ == "__main__":

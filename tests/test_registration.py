@@ -14,7 +14,7 @@ from onepose.core.scan import BoardSpec, ScaleSource, ScanInput, ScanKind, parse
 from onepose.core.sequence import Box3D, DataError
 from onepose.evaluation.registration import box_iou, camera_errors, found_box_iou
 from onepose.readers.scan import read_scan, read_scan_input, write_scan_manifest
-from onepose.registration.box import find_box
+from onepose.registration.box import find_box, points_in_boxes
 from onepose.registration.register import RegistrationConfig, looking_at_the_object, register_scan
 from onepose.registration.scale import board_scale, detect_board, dimension_scale, umeyama
 from onepose.registration.video import select_frames
@@ -281,3 +281,30 @@ def test_frames_without_parallax_fail_with_a_clear_error(registration_scan, tmp_
     scan = ScanInput(ScanKind.UNPOSED, "still", still, [str(i) for i in range(10)], true.K[:10], None)
     with pytest.raises(DataError, match="structure from motion registered"):
         register_scan(scan)
+
+
+def test_2d_boxes_pick_one_object_among_several():
+    rng = np.random.default_rng(5)
+    floor = np.column_stack([rng.uniform(-0.6, 0.6, (4000, 2)), np.zeros(4000)])
+    a_size, b_size = np.array([0.16, 0.1, 0.12]), np.array([0.1, 0.1, 0.06])
+    a = box_surface(a_size, 10.0, (-0.12, 0.0), 2500, rng)
+    b = box_surface(b_size, -25.0, (0.12, 0.05), 2500, rng)
+    floor = floor[
+        (np.abs(floor[:, :2] - [-0.12, 0.0]).max(1) > 0.11)
+        & (np.abs(floor[:, :2] - [0.12, 0.05]).max(1) > 0.09)
+    ]
+    points = np.concatenate([floor, a, b])
+    cameras = ring_cameras(np.array([0.0, 0.02, 0.03]), 0.5, 0.35)
+    K = camera_matrix((640, 480), 60)
+    boxes = []
+    for T in cameras:  # a detector's boxes around object a
+        cam = a @ T[:3, :3].T + T[:3, 3]
+        uv = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        boxes.append([*uv.min(0), *uv.max(0)])
+    boxes = np.array(boxes)
+    boxes[::4] = np.nan  # frames without a box
+    cue = points_in_boxes(points, np.stack([K] * len(cameras)), cameras, boxes)
+    assert cue[len(floor) : len(floor) + len(a)].mean() > 0.95
+    found = find_box(points, cameras, cue=cue)
+    np.testing.assert_allclose(found.tight.max - found.tight.min, a_size, rtol=0.05)
+    np.testing.assert_allclose(found.T_world_obj[:2, 3], [-0.12, 0.0], atol=0.005)

@@ -86,6 +86,9 @@ class ScanInput:
     T_cam_world: np.ndarray | None  # (N, 4, 4) world-to-camera, metres (posed kinds)
     box: Box3D | None = None  # posed scans only
     scale: ScaleSource = field(default_factory=ScaleSource)
+    # (N, 4) x0, y0, x1, y1 per frame, NaN rows where unknown: where the object is, for finding its 3D box
+    # among others (a detector's or a user's boxes); None: the object is what the cameras look at
+    boxes2d: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.image_paths)
@@ -100,7 +103,7 @@ class ScanInput:
             )
         if self.scale.kind != "none" and self.kind != ScanKind.UNPOSED:
             raise DataError("a scale source is for unposed scans; posed scans are metric already")
-        for name, array in (("K", self.K), ("T_cam_world", self.T_cam_world)):
+        for name, array in (("K", self.K), ("T_cam_world", self.T_cam_world), ("boxes2d", self.boxes2d)):
             if array is not None and len(array) != n:
                 raise DataError(f"scan: {len(array)} {name} for {n} images")
 

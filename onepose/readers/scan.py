@@ -131,7 +131,7 @@ def read_scan_input(scan_dir: Path | str) -> ScanInput:
     manifest = scan_dir / MANIFEST
     meta = _read_manifest(manifest)
     kind = scan_kind(scan_dir)
-    paths, Ks, poses, ids = [], [], [], []
+    paths, Ks, poses, ids, boxes = [], [], [], [], []
     for n, frame in enumerate(meta["frames"]):
         where = f"{manifest} frame {n}"
         try:
@@ -151,6 +151,8 @@ def read_scan_input(scan_dir: Path | str) -> ScanInput:
         Ks.append(K)
         poses.append(T)
         ids.append(str(frame.get("id", n)))
+        box2d = frame.get("box2d")
+        boxes.append(np.full(4, np.nan) if box2d is None else np.asarray(box2d, float))
     if any(K is None for K in Ks) and not all(K is None for K in Ks):
         raise DataError(f"{manifest}: intrinsics are given for some frames only; give them for all or none")
     if any(T is None for T in poses) and not all(T is None for T in poses):
@@ -175,6 +177,7 @@ def read_scan_input(scan_dir: Path | str) -> ScanInput:
         T_cam_world=None if poses[0] is None else np.stack(poses),
         box=box,
         scale=scale,
+        boxes2d=None if all(np.isnan(b).all() for b in boxes) else np.stack(boxes),
     )
 
 

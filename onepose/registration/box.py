@@ -103,14 +103,20 @@ def support_plane(
 
 
 def find_box(
-    points: np.ndarray, T_cam_world: np.ndarray, config: BoxConfig = BoxConfig(), up: np.ndarray | None = None
+    points: np.ndarray,
+    T_cam_world: np.ndarray,
+    config: BoxConfig = BoxConfig(),
+    up: np.ndarray | None = None,
+    cue: np.ndarray | None = None,
 ) -> FoundBox:
     """The object's box from world points and the registered cameras (see the module docstring).
-    up: gravity's up in the world frame, when known."""
+    up: gravity's up in the world frame, when known. cue: (P,) bool, the points that image-space cues put on
+    the object (e.g. inside its 2D boxes, see points_in_boxes); they replace "near where the cameras look"."""
     target = convergence_point(T_cam_world)
     centres = np.stack([camera_center(T) for T in T_cam_world])
     reach = float(np.median(np.linalg.norm(centres - target, axis=1)))
-    near = points[np.linalg.norm(points - target, axis=1) < 1.5 * reach]
+    close = np.linalg.norm(points - target, axis=1) < 1.5 * reach
+    near, cue = points[close], None if cue is None else cue[close]
     if len(near) < 50:
         raise DataError(
             f"only {len(near)} points near what the cameras look at; the object has too little texture"
@@ -130,7 +136,8 @@ def find_box(
     on_plane = near - np.outer(height, n)
     target_on_plane = target - (target @ n + d) * n
     horizontal = np.linalg.norm(on_plane - target_on_plane, axis=1)
-    candidates = near[(height > config.above_plane * reach) & (horizontal < config.search_radius * reach)]
+    where = horizontal < config.search_radius * reach if cue is None else cue
+    candidates = near[(height > config.above_plane * reach) & where]
     if len(candidates) < 20:
         raise DataError(
             f"only {len(candidates)} points stand on the support plane where the cameras look; the object has"
@@ -146,6 +153,24 @@ def find_box(
             f"the object's points are scattered (largest cluster {len(cluster)} points): too little texture"
         )
     return _oriented_box(cluster, n, d, config.outlier_percentile, config.padding)
+
+
+def points_in_boxes(
+    points: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, boxes2d: np.ndarray, min_share: float = 0.7
+) -> np.ndarray:
+    """(P,) bool: points that project inside the frames' 2D boxes (x0, y0, x1, y1; NaN rows: none) in at least
+    min_share of the boxed frames that have them in front."""
+    inside = np.zeros(len(points))
+    seen = np.zeros(len(points))
+    for K_i, T, box in zip(K, T_cam_world, boxes2d, strict=True):
+        if np.isnan(box).any():
+            continue
+        cam = points @ T[:3, :3].T + T[:3, 3]
+        front = cam[:, 2] > 0
+        uv = cam[:, :2] / np.where(front, cam[:, 2], 1.0)[:, None] * [K_i[0, 0], K_i[1, 1]] + K_i[:2, 2]
+        inside += front & np.all((uv >= box[:2]) & (uv <= box[2:]), axis=1)
+        seen += front
+    return (seen > 0) & (inside >= min_share * np.maximum(seen, 1))
 
 
 def _oriented_box(cluster: np.ndarray, n: np.ndarray, d: float, trim: float, padding: float) -> FoundBox:

@@ -16,9 +16,9 @@ import numpy as np
 from onepose.core.geometry import camera_center
 from onepose.core.scan import ScaleSource, ScanInput, ScanKind
 from onepose.core.sequence import Box3D, DataError, PosedSequence, read_image
-from onepose.registration.box import BoxConfig, convergence_point, find_box
+from onepose.registration.box import BoxConfig, convergence_point, find_box, points_in_boxes
 from onepose.registration.scale import ScaleEstimate, board_scale, dimension_scale, umeyama
-from onepose.registration.sfm import SfMConfig, reconstruct
+from onepose.registration.sfm import SfMConfig, SfMResult, reconstruct
 
 Progress = Callable[[str, float], None]  # (stage, fraction of the registration in [0, 1])
 MIN_FRAMES = 8  # fewer frames cannot be registered reliably
@@ -49,12 +49,24 @@ def register_scan(
         raise DataError(
             f"{scan.kind.value} scan: {len(scan.image_paths)} frames; at least {MIN_FRAMES} are needed"
         )
-    times = {}
     t0 = time.perf_counter()
     if progress:
         progress("sfm", 0.0)
     sfm = reconstruct(scan.image_paths, scan.K, config.sfm)
-    times["sfm_s"] = time.perf_counter() - t0
+    return register_model(scan, sfm, config, progress, {"sfm_s": time.perf_counter() - t0})
+
+
+def register_model(
+    scan: ScanInput,
+    sfm: SfMResult,
+    config: RegistrationConfig = RegistrationConfig(),
+    progress: Progress | None = None,
+    times: dict | None = None,
+) -> Registration:
+    """Registration of `scan` from its reconstruction (the steps after SfM): one reconstruction of a scene
+    can register each of its objects, told apart by their 2D boxes (scan.boxes2d)."""
+    times = dict(times or {})
+    t0 = time.perf_counter() - sum(times.values())
     registered = looking_at_the_object(sfm.T_cam_world, np.flatnonzero(sfm.registered), config)
     share = len(registered) / len(scan.image_paths)
     if share < config.sfm.min_registered_share:
@@ -95,7 +107,11 @@ def register_scan(
     if progress:
         progress("box", 0.8)
     t1 = time.perf_counter()
-    box = find_box(points, T_cam_world[registered], config.box)
+    cue = None
+    if scan.boxes2d is not None and not np.isnan(scan.boxes2d[registered]).all():
+        cue = points_in_boxes(points, K[registered], T_cam_world[registered], scan.boxes2d[registered])
+        report["points_in_2d_boxes"] = int(cue.sum())
+    box = find_box(points, T_cam_world[registered], config.box, cue=cue)
     times["box_s"] = time.perf_counter() - t1
     if progress:
         progress("scale", 0.9)
