@@ -258,6 +258,8 @@ def build_bundle(
         "views": [asdict(v) for v in mapping_views(config)],
         "frame_ids": list(seq.frame_ids),
         "diameter": seq.diameter,
+        # "object units" for scans registered without a metric scale (onepose.registration)
+        "units": seq.extra.get("units", "metres"),
         "stats": stats,
     }
     return Bundle(

@@ -139,6 +139,7 @@ def register_model(
         T_cam_obj=T_cam_obj,
         box=box_m,
         frame_ids=[scan.frame_ids[i] for i in registered],
+        extra={"units": report["units"]},
     )
     return Registration(sequence, report)
 

@@ -246,6 +246,12 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         CACHE_BYTES.set(self.cache.stats().bytes)
         return version, bundle
 
+    def metric(self, object_id: str) -> bool:
+        """Whether the object's published map is in metres (not in object units). Not a counted lookup: the
+        frame's own engine lookup follows."""
+        bundle = self.cache.get((object_id, self.versions.current(catalog.validate_object_id(object_id))))
+        return bundle.meta.get("units", "metres") == "metres"
+
     def _options(self, options: pb.LocalizeOptions, field: str = "options") -> tuple[str, int]:
         matcher = options.matcher or "avg-nn"
         if matcher not in MATCHERS:
@@ -312,12 +318,16 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             timings.decode = elapsed_ms(t0)
         results = []
         for object_id in object_ids:
-            if mode.anchoring:
+            # a map in object units (registered without a scale) cannot sit in a world measured in metres:
+            # it is tracked by image, and no world pose is reported
+            metric = self.metric(object_id)
+            device_pose = T_world_cam if metric else None
+            if mode.anchoring and metric:
                 version, anchored = self._engine(engines, object_id, matcher, "anchored", mode)
                 # the client's clock orders an AR session's frames; the server's when it sends none
                 timestamp = frame.timestamp or pending.received
                 anchor: AnchorResult = anchored(
-                    DeviceFrame(timestamp, K, size, T_world_cam, image.get, box, gravity)
+                    DeviceFrame(timestamp, K, size, device_pose, image.get, box, gravity)
                 )
                 timings.add(anchor.timings_ms)
                 results.append(anchor_pose_result(object_id, version, anchor))
@@ -326,7 +336,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 version, tracker = self._engine(engines, object_id, matcher, "tracker")
                 track: TrackResult = tracker(image.get(), K, box, gravity)
                 timings.add(track.timings_ms)
-                results.append(track_pose_result(object_id, version, track, T_world_cam))
+                results.append(track_pose_result(object_id, version, track, device_pose))
                 continue
             version, localizer = self._engine(engines, object_id, matcher, "localizer")
             if box_source == pb.BOX_SOURCE_DETECT:

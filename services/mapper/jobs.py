@@ -68,6 +68,8 @@ def map_object(
         seq, registration, start = registered_scan(store, object_id, scan_version, scan_dir, progress)
         if box is not None:
             seq = dataclasses.replace(seq, box=Box3D(np.asarray(box[:3], float), np.asarray(box[3:], float)))
+        if registration is not None:
+            seq = dataclasses.replace(seq, extra={**seq.extra, "units": registration["units"]})
         config = MappingConfig(
             features=FeatureConfig(feature),
             pair_matcher=PairMatcherConfig(pair_matcher) if pair_matcher else None,

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from onepose.core.bundle import bundle_to_bytes
+from onepose.core.bundle import bundle_from_bytes, bundle_to_bytes
 from onepose.features.matching import PairMatcherConfig
 from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_scan
@@ -763,6 +763,23 @@ def test_ar_stream_anchors_the_object_in_the_world(ready, scans):
     anchored_ms = [a.timings.total_ms for a in answers[first_anchored + 1 :]]
     assert np.median(anchored_ms) < 0.2 * answers[0].timings.total_ms
     assert all(a.timings.features_ms == 0 for a in answers[first_anchored + 1 :])
+
+
+def test_object_unit_maps_are_not_anchored_in_a_metric_world(ready, scans):
+    """A map registered without a scale (object units) streams by image tracking even with device poses, and
+    reports no world pose: the device's metres and the map's units do not compose."""
+    bundle = bundle_from_bytes(ready_bundle(ready))
+    bundle.meta["units"] = "object units"
+    publish_object(ready.mapper_service.store, "obj-u", bundle_to_bytes(bundle), scans[0].box)
+    answers = [a for a, _ in ready.client.stream_poses_lockstep(["obj-u"], iter(ar_frames(scans, 8)))]
+    results = [a.results[0] for a in answers]
+    assert all(r.source != pb.POSE_SOURCE_ANCHORED for r in results)
+    assert sum(r.status == pb.POSE_STATUS_OK for r in results) >= 6
+    assert not any(r.HasField("world_pose") for r in results)
+
+
+def ready_bundle(services) -> bytes:
+    return services.mapper_service.store.get(catalog.bundle_key("obj-a", 1))
 
 
 def test_stream_without_device_poses_is_unchanged(ready, scans):
