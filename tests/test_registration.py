@@ -4,6 +4,7 @@ chain on a rendered orbit (structure from motion included)."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -17,6 +18,7 @@ from onepose.readers.scan import read_scan, read_scan_input, write_scan_manifest
 from onepose.registration.box import find_box, points_in_boxes
 from onepose.registration.register import RegistrationConfig, looking_at_the_object, register_scan
 from onepose.registration.scale import board_scale, detect_board, dimension_scale, umeyama
+from onepose.registration.sfm import SfMConfig, reconstruct
 from onepose.registration.video import select_frames
 from onepose.synthetic.cameras import camera_matrix, look_at
 from tests.helpers.registration_case import BOARD, render_registration_scan, tight_box
@@ -308,3 +310,14 @@ def test_2d_boxes_pick_one_object_among_several():
     found = find_box(points, cameras, cue=cue)
     np.testing.assert_allclose(found.tight.max - found.tight.min, a_size, rtol=0.05)
     np.testing.assert_allclose(found.T_world_obj[:2, 3], [-0.12, 0.0], atol=0.005)
+
+
+def test_xfeat_features_imported_into_colmap_reconstruct_the_orbit(registration_scan):
+    true, _ = registration_scan
+    config = SfMConfig(features="xfeat", exhaustive_below=0, sequential_overlap=3, retrieval_neighbors=2)
+    sfm = reconstruct(true.image_paths, true.K, config)
+    assert sfm.registered.mean() >= 0.9
+    found = true.subset(np.flatnonzero(sfm.registered))
+    found = replace(found, T_cam_obj=sfm.T_cam_world[sfm.registered])
+    assert camera_errors(found, true)["ate_share"] < 0.01
+    np.testing.assert_allclose(sfm.K[0], true.K[0], atol=1e-9)  # given intrinsics stay as given

@@ -18,6 +18,8 @@ from scipy.spatial import cKDTree
 from onepose.core.geometry import camera_center
 from onepose.core.sequence import Box3D, DataError
 
+SIDE_TOLERANCE = 0.03  # a point lies along a footprint side within this share of the longer side
+
 
 @dataclass(frozen=True)
 class BoxConfig:
@@ -174,24 +176,26 @@ def points_in_boxes(
 
 
 def _oriented_box(cluster: np.ndarray, n: np.ndarray, d: float, trim: float, padding: float) -> FoundBox:
-    """Box of a cluster standing on the plane (n, d): its base on the plane, its footprint the rectangle of
-    least area over the footprint's trimmed extents (percentiles along the rectangle's own sides, so that
-    stray points cannot widen it whichever way the object is turned)."""
+    """Box of a cluster standing on the plane (n, d): its base on the plane, its footprint the rectangle, over
+    the trimmed extents along its own sides (stray points cannot widen it whichever way the object is turned),
+    whose sides the most points lie along: an object's faces line up with its box. Least area alone ties on
+    rounded footprints (a cylinder beside a box fits at 0 and 45 deg alike)."""
     helper = np.eye(3)[np.argmin(np.abs(n))]  # any horizontal basis
     e1 = np.cross(n, helper)
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
     height = cluster @ n + d
     uv = np.stack([cluster @ e1, cluster @ e2], 1)
-    angles = np.radians(np.arange(0.0, 90.0, 0.5))
     best = None
-    for theta in angles:
+    for theta in np.radians(np.arange(0.0, 90.0, 1.0)):
         c, s = np.cos(theta), np.sin(theta)
         turned = uv @ np.array([[c, -s], [s, c]])  # coordinates along (c, s) and (-s, c)
         lo, hi = np.percentile(turned, [trim, 100 - trim], axis=0)
-        area = np.prod(hi - lo)
-        if best is None or area < best[0]:
-            best = (area, theta, lo, hi)
+        tolerance = SIDE_TOLERANCE * (hi - lo).max()
+        on_sides = ((np.abs(turned - lo) < tolerance) | (np.abs(turned - hi) < tolerance)).any(axis=1).sum()
+        key = (int(on_sides), -float(np.prod(hi - lo)))
+        if best is None or key > best[0]:
+            best = (key, theta, lo, hi)
     _, theta, lo, hi = best
     side_a = np.cos(theta) * e1 + np.sin(theta) * e2
     side_b = np.cross(n, side_a)

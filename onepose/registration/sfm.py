@@ -1,8 +1,10 @@
-"""Camera poses of an unposed scan by structure from motion (pycolmap: SIFT, matching, incremental mapping).
+"""Camera poses of an unposed scan by structure from motion (pycolmap: features, matching, mapping).
 
-Pairs are every image with its sequential neighbours (scans are videos) plus its most similar images by
-retrieval (VLAD over the SIFT descriptors), which closes the loop of an orbit; small scans match
-exhaustively. Poses come back in the reconstruction's own frame and units.
+Features are COLMAP's SIFT (the default: it reconstructs these scans more accurately and faster, see
+bench/results/sfm_features) or the project's extractor (XFeat with LighterGlue) imported into COLMAP's
+database and verified by it. Pairs are every image with its sequential neighbours (scans are videos) plus its
+most similar images by retrieval (VLAD over the descriptors), which closes the loop of an orbit; small scans
+match exhaustively. Poses come back in the reconstruction's own frame and units.
 """
 
 from __future__ import annotations
@@ -15,7 +17,9 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from onepose.core.sequence import DataError
+from onepose.core.sequence import DataError, read_image
+from onepose.features.extractors import FeatureConfig, Features, load_extractor
+from onepose.features.matching import PairMatcher, default_pair_matcher
 from onepose.features.retrieval import vlad, vlad_codebook
 
 log = logging.getLogger("onepose.registration")
@@ -24,6 +28,7 @@ log = logging.getLogger("onepose.registration")
 @dataclass(frozen=True)
 class SfMConfig:
     max_image_side: int = 1024  # SIFT runs on images resized to this
+    features: str = "sift"  # COLMAP's SIFT, or the project's extractor by name (xfeat, aliked-n16), imported
     max_features: int = 4096
     sequential_overlap: int = 8  # each image is matched with the next ones
     retrieval_neighbors: int = 8  # and with its most similar others (loop closures)
@@ -72,7 +77,9 @@ def _reader_options(K: np.ndarray | None) -> pycolmap.ImageReaderOptions:
         reader.camera_model = "SIMPLE_PINHOLE"
     else:
         reader.camera_model = "PINHOLE"
-        reader.camera_params = ",".join(str(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+        # COLMAP puts pixel centres at half-integers, OpenCV (and this project) at integers
+        params = (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5)
+        reader.camera_params = ",".join(str(float(v)) for v in params)
     return reader
 
 
@@ -103,43 +110,23 @@ def reconstruct(
     camera = shared_intrinsics(K)
     with tempfile.TemporaryDirectory(dir=work_dir, prefix="sfm-") as tmp:
         database = Path(tmp) / "database.db"
-        extraction = pycolmap.FeatureExtractionOptions()
-        extraction.num_threads = config.num_threads
-        extraction.max_image_size = config.max_image_side
-        extraction.sift.max_num_features = config.max_features
-        pycolmap.extract_features(
-            database,
-            root,
-            image_names=names,
-            camera_mode=pycolmap.CameraMode.SINGLE,
-            reader_options=_reader_options(camera),
-            extraction_options=extraction,
-            device=pycolmap.Device.cpu,
-        )
-        db = pycolmap.Database.open(database)
-        try:
-            image_ids = {im.name: im.image_id for im in db.read_all_images()}
-            descriptors = [
-                np.asarray(db.read_descriptors(image_ids[name]).data, np.float32) for name in names
-            ]
-        finally:
-            db.close()
-        if any(len(d) == 0 for d in descriptors):
-            empty = [names[i] for i, d in enumerate(descriptors) if len(d) == 0]
-            log.warning("no features in %d images (%s...)", len(empty), empty[0])
-        codebook = vlad_codebook(np.concatenate([d for d in descriptors if len(d)] or [np.zeros((1, 128))]))
-        global_descriptors = np.stack([vlad(d, codebook) for d in descriptors])
-        pairs = image_pairs(names, global_descriptors, config)
         pair_list = Path(tmp) / "pairs.txt"
-        pair_list.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = config.num_threads
-        pycolmap.match_image_pairs(
-            database,
-            matching_options=matching,
-            pairing_options=pycolmap.ImportedPairingOptions(match_list_path=str(pair_list)),
-            device=pycolmap.Device.cpu,
-        )
+        if config.features == "sift":
+            descriptors = _colmap_sift(database, root, names, camera, config)
+            pairs = _pairs_file(pair_list, names, descriptors, config)
+            matching = pycolmap.FeatureMatchingOptions()
+            matching.num_threads = config.num_threads
+            pycolmap.match_image_pairs(
+                database,
+                matching_options=matching,
+                pairing_options=pycolmap.ImportedPairingOptions(match_list_path=str(pair_list)),
+                device=pycolmap.Device.cpu,
+            )
+        else:
+            features = _imported_features(database, root, names, camera, config)
+            pairs = _pairs_file(pair_list, names, [f.descriptors for f in features], config)
+            _imported_matches(database, names, features, pairs, config)
+            pycolmap.verify_matches(database, pair_list)
         options = pycolmap.IncrementalPipelineOptions()
         options.num_threads = config.num_threads
         options.random_seed = config.seed
@@ -158,6 +145,83 @@ def reconstruct(
     return _result(model, names, len(models))
 
 
+def _colmap_sift(
+    database: Path, root: Path, names: list[str], camera: np.ndarray | None, config: SfMConfig
+) -> list[np.ndarray]:
+    """COLMAP's SIFT into the database; returns each image's descriptors (for retrieval)."""
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = config.num_threads
+    extraction.max_image_size = config.max_image_side
+    extraction.sift.max_num_features = config.max_features
+    pycolmap.extract_features(
+        database,
+        root,
+        image_names=names,
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=_reader_options(camera),
+        extraction_options=extraction,
+        device=pycolmap.Device.cpu,
+    )
+    db = pycolmap.Database.open(database)
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        return [np.asarray(db.read_descriptors(ids[name]).data, np.float32) for name in names]
+    finally:
+        db.close()
+
+
+def _imported_features(
+    database: Path, root: Path, names: list[str], camera: np.ndarray | None, config: SfMConfig
+) -> list[Features]:
+    """The project's extractor (XFeat, ALIKED) on every image, its keypoints written into the database."""
+    pycolmap.Database.open(database).close()  # import_images needs the file
+    pycolmap.import_images(database, root, pycolmap.CameraMode.SINGLE, names, _reader_options(camera))
+    extractor = load_extractor(FeatureConfig(config.features, max_keypoints=config.max_features))
+    features = []
+    db = pycolmap.Database.open(database)
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        for name in names:
+            f = extractor(read_image(root / name))
+            # COLMAP puts pixel centres at half-integers
+            db.write_keypoints(ids[name], (f.keypoints + 0.5).astype(np.float32))
+            features.append(f)
+    finally:
+        db.close()
+    return features
+
+
+def _imported_matches(
+    database: Path,
+    names: list[str],
+    features: list[Features],
+    pairs: list[tuple[int, int]],
+    config: SfMConfig,
+) -> None:
+    matcher = PairMatcher(default_pair_matcher(config.features), config.features)
+    db = pycolmap.Database.open(database)
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        for i, j in pairs:
+            matches, _ = matcher(features[i], features[j])
+            if len(matches):
+                db.write_matches(ids[names[i]], ids[names[j]], matches.astype(np.uint32))
+    finally:
+        db.close()
+
+
+def _pairs_file(path: Path, names: list[str], descriptors: list[np.ndarray], config: SfMConfig) -> list:
+    """Image pairs (see image_pairs) from retrieval over the images' descriptors, written as COLMAP's list."""
+    if any(len(d) == 0 for d in descriptors):
+        empty = [names[i] for i, d in enumerate(descriptors) if len(d) == 0]
+        log.warning("no features in %d images (%s...)", len(empty), empty[0])
+    dim = next((d.shape[1] for d in descriptors if len(d)), 128)
+    codebook = vlad_codebook(np.concatenate([d for d in descriptors if len(d)] or [np.zeros((1, dim))]))
+    pairs = image_pairs(names, np.stack([vlad(d, codebook) for d in descriptors]), config)
+    path.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
+    return pairs
+
+
 def _result(model: pycolmap.Reconstruction, names: list[str], num_models: int) -> SfMResult:
     index = {name: i for i, name in enumerate(names)}
     n = len(names)
@@ -172,6 +236,7 @@ def _result(model: pycolmap.Reconstruction, names: list[str], num_models: int) -
         registered[i] = True
     camera = next(iter(model.cameras.values()))
     K[:] = camera.calibration_matrix()
+    K[:, :2, 2] -= 0.5  # back to pixel centres at integers
     points = model.points3D.values()
     xyz = np.array([p.xyz for p in points], np.float64).reshape(-1, 3)
     errors = np.array([p.error for p in points], np.float64)
