@@ -321,3 +321,26 @@ def test_xfeat_features_imported_into_colmap_reconstruct_the_orbit(registration_
     found = replace(found, T_cam_obj=sfm.T_cam_world[sfm.registered])
     assert camera_errors(found, true)["ate_share"] < 0.01
     np.testing.assert_allclose(sfm.K[0], true.K[0], atol=1e-9)  # given intrinsics stay as given
+
+
+def test_a_frame_seeing_one_line_of_board_corners_leaves_the_spread_finite(monkeypatch):
+    """PnP on collinear corners returns NaN (OpenCV's IPPE says ok): such a frame gives no per-frame scale."""
+    import onepose.registration.scale as scale
+
+    K = camera_matrix((640, 480), 60)
+    cameras = ring_cameras(np.array([0.075, -0.105, 0.0]), 0.3, 0.4, n=6)
+    views = board_views(cameras, K)
+    real = scale.detect_board
+
+    def one_column_in_frame_0(image, spec, detector=None):
+        ids, pixels = real(image, spec, detector)
+        if image is views[0]:
+            column = ids % (spec.squares_x - 1) == 0
+            ids, pixels = ids[column], pixels[column]
+        return ids, pixels
+
+    monkeypatch.setattr(scale, "detect_board", one_column_in_frame_0)
+    assert len(one_column_in_frame_0(views[0], BOARD)[0]) >= 6
+    estimate = board_scale(lambda i: views[i], np.stack([K] * 6), cameras, list(range(6)), BOARD)
+    assert np.isfinite(estimate.spread) and estimate.spread < 0.01
+    assert estimate.metres_per_unit == pytest.approx(1.0, rel=0.005)

@@ -97,8 +97,11 @@ def board_scale(
     s, R, t = umeyama(layout[corner_ids], np.stack(world))  # reconstruction = s R board + t
     per_frame = []
     for i, (ids, pixels) in seen.items():
+        spread_2d = np.linalg.svd(layout[ids, :2] - layout[ids, :2].mean(0), compute_uv=False)
+        if spread_2d[-1] < 0.5 * spec.square_length_m:  # corners along one line: no pose from them
+            continue
         ok, rvec, tvec = cv2.solvePnP(layout[ids], pixels, K[i], None, flags=cv2.SOLVEPNP_IPPE)
-        if not ok:
+        if not ok or not np.all(np.isfinite(tvec)):
             continue
         R_cb = cv2.Rodrigues(rvec)[0]
         metric = np.linalg.norm(-R_cb.T @ tvec.reshape(3))  # camera to the board's origin, metres
