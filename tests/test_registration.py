@@ -16,7 +16,7 @@ from onepose.core.sequence import Box3D, DataError
 from onepose.evaluation.registration import box_iou, camera_errors, found_box_iou
 from onepose.readers.scan import read_scan, read_scan_input, write_scan_manifest
 from onepose.registration.box import find_box, points_in_boxes
-from onepose.registration.register import RegistrationConfig, looking_at_the_object, register_scan
+from onepose.registration.register import RegistrationConfig, looking_at_the_object, register_scan, world_up
 from onepose.registration.scale import board_scale, detect_board, dimension_scale, umeyama
 from onepose.registration.sfm import SfMConfig, reconstruct
 from onepose.registration.video import select_frames
@@ -344,3 +344,60 @@ def test_a_frame_seeing_one_line_of_board_corners_leaves_the_spread_finite(monke
     estimate = board_scale(lambda i: views[i], np.stack([K] * 6), cameras, list(range(6)), BOARD)
     assert np.isfinite(estimate.spread) and estimate.spread < 0.01
     assert estimate.metres_per_unit == pytest.approx(1.0, rel=0.005)
+
+
+def write_mp4(paths, path, fps: float = 30.0) -> None:
+    first = cv2.imread(str(paths[0]))
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, first.shape[1::-1])
+    for p in paths:
+        writer.write(cv2.imread(str(p)))
+    writer.release()
+
+
+def test_cli_maps_a_plain_video_with_a_board_scale(registration_scan, tmp_path, capsys):
+    from onepose.cli import main
+
+    true, _ = registration_scan
+    video = tmp_path / "orbit.mp4"
+    write_mp4(true.image_paths, video)
+    K = true.K[0]
+    bundle = tmp_path / "object.safetensors"
+    main(
+        [
+            "map", "--format", "video", "--video", str(video), "--intrinsics",
+            f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}", "--board", "5x7:0.03:0.022", "--out", str(bundle),
+        ]
+    )  # fmt: skip
+    report = json.loads(capsys.readouterr().out)
+    assert bundle.is_file() and report["points"] > 200
+    registration = report["registration"]
+    assert (
+        registration["units"] == "metres"
+        and registration["registered_frames"] >= 0.9 * registration["frames"]
+    )
+    registered = read_scan(tmp_path / "object", "registered.json")
+    assert len(registered) == registration["registered_frames"]
+    size = np.array(registration["object_size"])
+    assert np.all(
+        np.abs(np.sort(size) - np.sort(true.box.max - true.box.min)) < 0.02
+    )  # metres, from the board
+
+
+def test_gravity_keeps_a_textured_wall_from_being_the_support():
+    rng = np.random.default_rng(6)
+    size, centre = np.array([0.15, 0.1, 0.1]), (0.0, 0.0)
+    floor = np.column_stack([rng.uniform(-0.3, 0.3, (2000, 2)), np.zeros(2000)])
+    floor = floor[np.abs(floor[:, :2]).max(1) > 0.09]
+    wall = np.column_stack([np.full(6000, 0.33), rng.uniform(-0.3, 0.3, 6000), rng.uniform(0, 0.4, 6000)])
+    obj = box_surface(size, 0.0, centre, 3000, rng)
+    points = np.concatenate([floor, wall, obj]) + rng.normal(0, 0.0005, (len(floor) + 6000 + 3000, 3))
+    cameras = ring_cameras(np.array([0.0, 0.0, 0.05]), 0.3, 0.3)
+    gravity = cameras[:, :3, :3] @ np.array([0.0, 0.0, -1.0])  # down, in each camera
+    s, R, t = 2.0, random_rotation(rng), rng.normal(size=3)
+    points, cameras = similarity(points, cameras, s, R, t)
+    up = world_up(cameras, gravity)
+    np.testing.assert_allclose(up, R @ [0, 0, 1], atol=1e-9)
+    assert abs(find_box(points, cameras).plane_normal @ (R @ [1, 0, 0])) > 0.9  # the wall, without gravity
+    found = find_box(points, cameras, up=up)
+    np.testing.assert_allclose(found.plane_normal, up, atol=0.01)
+    np.testing.assert_allclose((found.tight.max - found.tight.min) / s, size, rtol=0.05)

@@ -89,6 +89,9 @@ class ScanInput:
     # (N, 4) x0, y0, x1, y1 per frame, NaN rows where unknown: where the object is, for finding its 3D box
     # among others (a detector's or a user's boxes); None: the object is what the cameras look at
     boxes2d: np.ndarray | None = None
+    # (N, 3) unit direction of gravity (down) in each camera, OpenCV axes, NaN rows where unknown (an AR
+    # session's): the object frame's z is then up, and the support plane must face it
+    gravity: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.image_paths)
@@ -103,7 +106,13 @@ class ScanInput:
             )
         if self.scale.kind != "none" and self.kind != ScanKind.UNPOSED:
             raise DataError("a scale source is for unposed scans; posed scans are metric already")
-        for name, array in (("K", self.K), ("T_cam_world", self.T_cam_world), ("boxes2d", self.boxes2d)):
+        arrays = (
+            ("K", self.K),
+            ("T_cam_world", self.T_cam_world),
+            ("boxes2d", self.boxes2d),
+            ("gravity", self.gravity),
+        )
+        for name, array in arrays:
             if array is not None and len(array) != n:
                 raise DataError(f"scan: {len(array)} {name} for {n} images")
 

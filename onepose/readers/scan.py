@@ -131,7 +131,7 @@ def read_scan_input(scan_dir: Path | str) -> ScanInput:
     manifest = scan_dir / MANIFEST
     meta = _read_manifest(manifest)
     kind = scan_kind(scan_dir)
-    paths, Ks, poses, ids, boxes = [], [], [], [], []
+    paths, Ks, poses, ids, boxes, gravity = [], [], [], [], [], []
     for n, frame in enumerate(meta["frames"]):
         where = f"{manifest} frame {n}"
         try:
@@ -153,6 +153,8 @@ def read_scan_input(scan_dir: Path | str) -> ScanInput:
         ids.append(str(frame.get("id", n)))
         box2d = frame.get("box2d")
         boxes.append(np.full(4, np.nan) if box2d is None else np.asarray(box2d, float))
+        g = frame.get("gravity")
+        gravity.append(np.full(3, np.nan) if g is None else np.asarray(g, float).reshape(3))
     if any(K is None for K in Ks) and not all(K is None for K in Ks):
         raise DataError(f"{manifest}: intrinsics are given for some frames only; give them for all or none")
     if any(T is None for T in poses) and not all(T is None for T in poses):
@@ -178,6 +180,7 @@ def read_scan_input(scan_dir: Path | str) -> ScanInput:
         box=box,
         scale=scale,
         boxes2d=None if all(np.isnan(b).all() for b in boxes) else np.stack(boxes),
+        gravity=None if all(np.isnan(g).all() for g in gravity) else np.stack(gravity),
     )
 
 
@@ -220,6 +223,7 @@ def scan_manifest(
     kind: ScanKind = ScanKind.POSED,
     scale: ScaleSource | None = None,
     frame_ids: list[str] | None = None,
+    gravity: np.ndarray | None = None,
 ) -> dict:
     """The scan.json content for images stored under the scan directory (names relative to it)."""
     frames = []
@@ -234,6 +238,8 @@ def scan_manifest(
                 "box2d": box2d,
             }
         )
+        if gravity is not None and not np.isnan(gravity[i]).any():
+            frames[-1]["gravity"] = gravity[i].tolist()
     return {
         "format": SCAN_FORMAT,
         "version": SCAN_VERSION,

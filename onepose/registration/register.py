@@ -111,7 +111,9 @@ def register_model(
     if scan.boxes2d is not None and not np.isnan(scan.boxes2d[registered]).all():
         cue = points_in_boxes(points, K[registered], T_cam_world[registered], scan.boxes2d[registered])
         report["points_in_2d_boxes"] = int(cue.sum())
-    box = find_box(points, T_cam_world[registered], config.box, cue=cue)
+    up = world_up(T_cam_world[registered], None if scan.gravity is None else scan.gravity[registered])
+    report["up"] = "support plane" if up is None else "gravity"
+    box = find_box(points, T_cam_world[registered], config.box, up=up, cue=cue)
     times["box_s"] = time.perf_counter() - t1
     if progress:
         progress("scale", 0.9)
@@ -158,6 +160,16 @@ def looking_at_the_object(
         if len(keep) < 2:
             return keep
     return keep
+
+
+def world_up(T_cam_world: np.ndarray, gravity: np.ndarray | None) -> np.ndarray | None:
+    """Up in the world frame from the frames' gravity in their cameras (None when no frame has it)."""
+    if gravity is None or np.isnan(gravity).all():
+        return None
+    known = ~np.isnan(gravity).any(axis=1)
+    down = np.einsum("nji,nj->ni", T_cam_world[known, :3, :3], gravity[known])  # R^T g: into the world
+    up = -down.mean(axis=0)
+    return up / np.linalg.norm(up)
 
 
 def _scale(

@@ -93,7 +93,8 @@ def sequence_frames(seq: PosedSequence, with_pose: bool, with_box: bool = True) 
 
 
 def scan_input_frames(scan: ScanInput) -> Iterator[pb.Frame]:
-    """Frames of a scan without a box: intrinsics when known, world-to-camera poses when posed."""
+    """Frames of a scan without a box: intrinsics when known, world-to-camera poses when posed, gravity when
+    known."""
     for i, path in enumerate(scan.image_paths):
         image_or_bytes, size = file_image(path)
         yield make_frame(
@@ -102,6 +103,7 @@ def scan_input_frames(scan: ScanInput) -> Iterator[pb.Frame]:
             scan.frame_ids[i],
             size,
             pose=None if scan.T_cam_world is None else scan.T_cam_world[i],
+            gravity=None if scan.gravity is None or np.isnan(scan.gravity[i]).any() else scan.gravity[i],
         )
 
 

@@ -24,6 +24,7 @@ from ..common import catalog
 from ..common.api import (
     box3d_from_proto,
     frame_box,
+    frame_gravity,
     frame_image,
     frame_intrinsics,
     frame_label,
@@ -211,7 +212,8 @@ class MapperService(pb_grpc.MapperServicer):
     ) -> int:
         """Validate and store every frame, then scan.json; returns the frame count."""
         prefix = catalog.scan_prefix(object_id, version)
-        names, ids, Ks, poses, boxes = [], [], [], [], []  # ids: the client's, reported back by registration
+        # ids: the client's, reported back by registration; gravity: where the object's up is, when known
+        names, ids, Ks, poses, boxes, gravity = [], [], [], [], [], []
         sizes: list[tuple[int, int]] = []
         first_with_id: dict[str, int] = {}  # frame_id -> index of the frame that sent it
         total = 0
@@ -276,6 +278,8 @@ class MapperService(pb_grpc.MapperServicer):
             self.store.put(prefix + name, frame.image)
             names.append(name)
             ids.append(frame.frame_id or Path(name).stem)
+            g = frame_gravity(frame, where)
+            gravity.append(np.full(3, np.nan) if g is None else g)
             Ks.append(K)
             poses.append(T)
             boxes.append(np.full(4, np.nan) if box is None else box)
@@ -296,6 +300,7 @@ class MapperService(pb_grpc.MapperServicer):
             kind=kind,
             scale=scale,
             frame_ids=ids,
+            gravity=np.stack(gravity),
         )
         self.store.put(prefix + "scan.json", json.dumps(manifest).encode())
         return len(names)

@@ -3,6 +3,8 @@ and the answers to bad uploads."""
 
 from __future__ import annotations
 
+import json
+
 import grpc
 import numpy as np
 import pytest
@@ -16,7 +18,7 @@ from services.client.client import make_frame, scale_source_to_proto, scan_input
 from services.common import catalog
 from services.common.api import box3d_to_proto, matrix_to_pose, pb
 from tests.helpers.registration_case import BOARD, render_registration_scan
-from tests.helpers.services import Services, base_config
+from tests.helpers.services import TOKEN, Services, base_config
 
 
 @pytest.fixture(scope="module")
@@ -212,3 +214,28 @@ def test_bad_registration_uploads_are_invalid_argument_and_store_nothing(service
     assert text in e.value.details(), e.value.details()
     assert services.mapper_service.store.list("objects/") == []
     assert services.client.list_objects() is not None  # still serving
+
+
+def test_client_cli_uploads_a_folder_of_plain_frames(services, orbit, tmp_path, capsys):
+    from services.client.__main__ import main
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for i, path in enumerate(orbit.image_paths):
+        (frames / f"{i:04d}.png").write_bytes(path.read_bytes())
+    K = orbit.K[0]
+    main(
+        [
+            "--mapper", f"127.0.0.1:{services.mapper.port}", "--token", TOKEN,
+            "register", "--object-id", "cup", "--video", str(frames),
+            "--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}",
+            "--known-dimension", "height=0.07", "--no-wait",
+        ]
+    )  # fmt: skip
+    out = capsys.readouterr().out
+    assert f"kept {len(orbit)} frames" in out and "uploaded" in out
+    manifest = services.mapper_service.store.get(catalog.scan_prefix("cup", 1) + "scan.json")
+    meta = json.loads(manifest)
+    assert meta["kind"] == "unposed" and meta["box"] is None and len(meta["frames"]) == len(orbit)
+    assert meta["scale"] == {"source": "dimension", "board": None, "dimension": {"axis": "height", "m": 0.07}}
+    assert all(f["T_cam_obj"] is None and f["K"] is not None for f in meta["frames"])
