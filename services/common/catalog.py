@@ -217,6 +217,48 @@ def publish(
     return update_record(store, object_id, published)
 
 
+VERSION_DIR = re.compile(r"v(\d{6})")
+
+
+def sweep_orphans(store: ObjectStore) -> list[str]:
+    """Delete stored files that no record references, returning their keys: the files of objects without a
+    record (a delete whose second step never ran), and of versions older than the newest one a record names
+    that are neither published nor pending (a job that wrote its bundle but could not record it, a failed
+    upload's frames left by a crash).
+
+    Safe next to running requests: keys are listed BEFORE their record is read, and an upload or remap
+    names its version in the record before writing a file there, so every listed file of a live version is
+    seen as referenced. Only listed keys are deleted, one by one, never a whole prefix, and only versions
+    below the newest referenced one, which no new claim can take again.
+    """
+    keys = [k for k in store.list("objects/") if not k.endswith("/manifest.json")]
+    by_object: dict[str, list[str]] = {}
+    for key in keys:
+        by_object.setdefault(key.split("/")[1], []).append(key)
+    swept = []
+    for object_id, object_keys in sorted(by_object.items()):
+        try:
+            record = read_record(store, object_id)
+            referenced = {*record.versions, record.version, record.pending_version} - {0}
+            newest = max(referenced, default=0)
+        except KeyNotFound:
+            referenced, newest = set(), None  # no record: nothing of it is referenced
+        except CorruptRecord:
+            continue  # its data stays until the record is mended or deleted
+        for key in object_keys:
+            match = VERSION_DIR.fullmatch(key.split("/")[2])
+            version = int(match[1]) if match else None
+            orphan = newest is None or (
+                version is not None and version not in referenced and version < newest
+            )
+            if orphan:
+                store.delete_prefix(key)
+                swept.append(key)
+    if swept:
+        log.info("swept %d unreferenced files", len(swept))
+    return swept
+
+
 def delete_object(store: ObjectStore, object_id: str) -> None:
     """Manifest first, so the object disappears for readers before its data does."""
     store.delete_prefix(manifest_key(object_id))

@@ -336,20 +336,19 @@ class MapperService(pb_grpc.MapperServicer):
         a queued or mapping object whose job the queue no longer knows (the embedded queue dies with its
         process) is queued again under its job id if its scan is complete, else failed with a reason; one
         whose job failed or ended without recording it (e.g. its last write met a read-only store) gets the
-        job's outcome; an upload nobody finished within ONEPOSE_UPLOAD_STALE_S is released."""
+        job's outcome; an upload nobody finished within ONEPOSE_UPLOAD_STALE_S is released. Then files that
+        no record references are swept (catalog.sweep_orphans)."""
         token = ""
-        while True:
-            try:
+        try:
+            while True:
                 records, _, token = catalog.list_records(self.store, 500, token)
                 for record in records:
                     self._reconcile_one(record)
-            except (
-                StoreError
-            ) as e:  # the mapper starts anyway (health says NOT_SERVING); the next round retries
-                log.warning("cannot reconcile pending versions: %s", e)
-                return
-            if not token:
-                return
+                if not token:
+                    break
+            catalog.sweep_orphans(self.store)
+        except StoreError as e:  # the mapper starts anyway (health says NOT_SERVING); the next round retries
+            log.warning("cannot reconcile pending versions: %s", e)
 
     def _reconcile_one(self, record: catalog.ObjectRecord) -> None:
         """One listed record. One deleted or changed meanwhile is left to the request that changed it (or to

@@ -147,3 +147,42 @@ def test_an_object_deleted_during_a_round_does_not_stop_the_round(mapper, tmp_pa
     mapper.reconcile()
     assert catalog.read_record(mapper.store, "stuck").status == catalog.ObjectStatus.FAILED
     assert catalog.read_record(mapper.store, "busy").status == catalog.ObjectStatus.MAPPING  # next round
+
+
+def put_files(
+    store, object_id: str, version: int, names=("scan/scan.json", "bundle.safetensors")
+) -> list[str]:
+    keys = [catalog.version_prefix(object_id, version) + name for name in names]
+    for key in keys:
+        store.put(key, b"x")
+    return keys
+
+
+@pytest.mark.parametrize("backend", ["local", "s3"])
+def test_sweep_removes_only_what_no_record_references(backend, local_store, request):
+    store = local_store if backend == "local" else request.getfixturevalue("s3_store")
+    # a deleted object whose files stayed (its delete's second step never ran)
+    gone = put_files(store, "gone", 1)
+    # published v1 and v3; v2's job wrote its bundle but never recorded it; v4 is being uploaded; a record
+    # whose newest reference is v3 can have a v5 folder only from a claim being made: it stays too
+    record = catalog.ObjectRecord(object_id="cup", name="cup", feature="xfeat", version=3, versions=[1, 3])
+    record.pending_version, record.status = 4, catalog.ObjectStatus.UPLOADING
+    catalog.write_record(store, record)
+    kept = put_files(store, "cup", 1) + put_files(store, "cup", 3) + put_files(store, "cup", 4)
+    orphan = put_files(store, "cup", 2)
+    above = put_files(store, "cup", 5)
+    # a corrupt record: its files wait until it is mended or deleted
+    store.put(catalog.manifest_key("bad"), b"{not json")
+    corrupt = put_files(store, "bad", 1)
+    swept = catalog.sweep_orphans(store)
+    assert sorted(swept) == sorted(gone + orphan)
+    remaining = set(store.list("objects/"))
+    assert all(k in remaining for k in kept + above + corrupt) and not any(k in remaining for k in swept)
+    assert catalog.read_record(store, "cup").versions == [1, 3]
+    assert catalog.sweep_orphans(store) == []  # nothing left to sweep
+
+
+def test_reconcile_rounds_sweep_orphans(mapper):
+    keys = put_files(mapper.store, "gone", 1)
+    mapper.start_reconciling()
+    wait_until(lambda: not any(mapper.store.exists(k) for k in keys), timeout_s=10, what="orphans swept")
