@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from onepose.core.bundle import BundleError, load_bundle, save_bundle
-from onepose.core.scan import ScanInput, ScanKind, parse_scale
-from onepose.core.sequence import DataError, PosedSequence, check_intrinsics, read_image
+from onepose.core.scan import parse_scale
+from onepose.core.sequence import DataError, PosedSequence, check_intrinsics, parse_intrinsics, read_image
 from onepose.features.extractors import FeatureConfig
 from onepose.features.matching import PairMatcherConfig
 from onepose.localization.guided import GuidedConfig
@@ -26,7 +26,7 @@ from onepose.readers import (
 )
 from onepose.readers.scan import REGISTERED, write_scan_manifest
 from onepose.registration.register import register_scan
-from onepose.registration.video import select_frames, video_frames, write_frames
+from onepose.registration.video import video_scan
 
 
 def add_data_args(p: argparse.ArgumentParser, query: bool) -> None:
@@ -152,16 +152,9 @@ def register_video(args: argparse.Namespace) -> tuple[PosedSequence, dict]:
     if args.video is None:
         raise SystemExit("--format video needs --video FILE_OR_FOLDER")
     work = args.work or args.out.with_suffix("")
-    paths = write_frames(select_frames(video_frames(args.video)), work / "images")
-    K = None
-    if args.intrinsics:
-        fx, fy, cx, cy = (float(v) for v in args.intrinsics.split(","))
-        K = np.tile(
-            check_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), "--intrinsics"),
-            (len(paths), 1, 1),
-        )
+    K = None if args.intrinsics is None else parse_intrinsics(args.intrinsics, "--intrinsics")
     scale = parse_scale(args.board, args.known_dimension)
-    scan = ScanInput(ScanKind.UNPOSED, args.video.stem, paths, [p.stem for p in paths], K, None, scale=scale)
+    scan = video_scan(args.video, work / "images", args.video.stem, K, scale)
     registration = register_scan(scan)
     seq = registration.sequence
     names = [str(p.relative_to(work)) for p in seq.image_paths]

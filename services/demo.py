@@ -28,13 +28,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from onepose.core.scan import BoardSpec, ScaleSource, ScanInput, ScanKind
+from onepose.core.scan import BoardSpec, ScaleSource
 from onepose.evaluation import metrics, viz
 from onepose.evaluation.ar_stream import StreamFrame, source_line, summarize_ar_stream
 from onepose.evaluation.registration import align, camera_errors, found_box_iou
 from onepose.readers import read_scan
 from onepose.readers.scan import REGISTERED
-from onepose.registration.video import select_frames, video_frames, write_frames
+from onepose.registration.video import video_scan
 from onepose.synthetic.ar_session import ARSessionConfig, ar_video_config, read_ar_session, render_ar_session
 from onepose.synthetic.meshes import make_object
 from onepose.synthetic.render import FloorBoard
@@ -183,21 +183,11 @@ def from_plain_video(client: OnePoseClient, store, out_dir: Path, seed: int, que
     video = out_dir / "data" / "plain-orbit.mp4"
     write_video(orbit, video, PLAIN_ORBIT.fps)
     print(f"\nrendered a plain video of {len(orbit)} frames ({video}) in {time.perf_counter() - t0:.1f} s")
-    kept = select_frames(video_frames(video))
     with tempfile.TemporaryDirectory(prefix="demo-frames-") as tmp:
-        paths = write_frames(kept, Path(tmp))
-        K = np.stack([orbit.K[0]] * len(paths))  # the camera's intrinsics, as a user knows them
-        scan = ScanInput(
-            ScanKind.UNPOSED,
-            "plain video",
-            paths,
-            [p.stem for p in paths],
-            K,
-            None,
-            ScaleSource("board", BOARD),
-        )
+        # the camera's intrinsics, as a user knows them; no poses, no box
+        scan = video_scan(video, Path(tmp), "plain video", orbit.K[0], ScaleSource("board", BOARD))
         upload = client.register_scan_input(scan, PLAIN_OBJECT_ID, replace=True)
-    print(f"kept {len(paths)} of {len(orbit)} frames by motion; uploaded with no poses and no box")
+    print(f"kept {len(scan.image_paths)} of {len(orbit)} frames by motion; uploaded with no poses and no box")
     final = client.wait_for_job(upload.job_id)
     if final.state != pb.JOB_STATE_SUCCEEDED:
         raise SystemExit(f"registration failed: {final.message}")

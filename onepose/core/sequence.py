@@ -182,6 +182,15 @@ def decode_image(data: bytes, what: str = "image", max_side: int | None = None) 
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
+def parse_intrinsics(text: str, what: str) -> np.ndarray:
+    """K from command-line text "fx,fy,cx,cy" (OpenCV convention), checked."""
+    try:
+        fx, fy, cx, cy = (float(v) for v in text.split(","))
+    except ValueError:
+        raise DataError(f"{what}: expected fx,fy,cx,cy, got {text!r}") from None
+    return check_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), what)
+
+
 def check_intrinsics(K: np.ndarray, where: str) -> np.ndarray:
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):

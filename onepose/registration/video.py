@@ -11,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from onepose.core.scan import ScaleSource, ScanInput, ScanKind
 from onepose.core.sequence import DataError, read_image
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -84,6 +85,16 @@ def select_frames(
     if len(kept) > config.max_frames:
         kept = [kept[int(j)] for j in np.linspace(0, len(kept) - 1, config.max_frames).round()]
     return kept
+
+
+def video_scan(
+    video: Path | str, frames_dir: Path | str, name: str, K: np.ndarray | None, scale: ScaleSource
+) -> ScanInput:
+    """An unposed scan of the frames a video (or image folder) keeps by motion, written under frames_dir;
+    K (3, 3): its camera's intrinsics, None: estimated."""
+    paths = write_frames(select_frames(video_frames(video)), frames_dir)
+    Ks = None if K is None else np.tile(K, (len(paths), 1, 1))
+    return ScanInput(ScanKind.UNPOSED, name, paths, [p.stem for p in paths], Ks, None, scale=scale)
 
 
 def write_frames(kept: list[tuple[int, np.ndarray]], out_dir: Path | str) -> list[Path]:

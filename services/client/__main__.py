@@ -13,12 +13,11 @@ import cv2
 import grpc
 import numpy as np
 
-from onepose.core.scan import ScanInput, ScanKind, parse_scale
-from onepose.core.sequence import Box3D, DataError, check_intrinsics
+from onepose.core.scan import ScanInput, parse_scale
+from onepose.core.sequence import Box3D, DataError, check_intrinsics, parse_intrinsics
 from onepose.evaluation import viz
 from onepose.readers import read_bop_scene
-from onepose.registration.video import select_frames, write_frames
-from onepose.registration.video import video_frames as video_frames_of
+from onepose.registration.video import video_scan
 
 from ..common.api import pb
 from ..common.config import ClientConfig
@@ -70,7 +69,7 @@ def video_frames(path: Path, K: np.ndarray):
 def cmd_register(client: OnePoseClient, args) -> None:
     with tempfile.TemporaryDirectory(prefix="onepose-frames-") as tmp:
         if args.video:
-            scan = video_scan(args, Path(tmp))
+            scan = plain_video_scan(args, Path(tmp))
             upload = client.register_scan_input(
                 scan, args.object_id, feature=args.feature, replace=args.replace
             )
@@ -96,27 +95,14 @@ def cmd_register(client: OnePoseClient, args) -> None:
             )
 
 
-def video_scan(args, frames_dir: Path) -> ScanInput:
-    """An unposed scan of the frames a video (or image folder) keeps by motion, written under frames_dir."""
-    kept = select_frames(video_frames_of(args.video))
-    paths = write_frames(kept, frames_dir)
-    K = None
-    if args.intrinsics:
-        fx, fy, cx, cy = (float(v) for v in args.intrinsics.split(","))
-        K = np.tile(
-            check_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), "--intrinsics"),
-            (len(paths), 1, 1),
-        )
-    print(f"kept {len(paths)} frames of {args.video} by motion")
-    return ScanInput(
-        ScanKind.UNPOSED,
-        args.object_id,
-        paths,
-        [p.stem for p in paths],
-        K,
-        None,
-        scale=parse_scale(args.board, args.known_dimension),
+def plain_video_scan(args, frames_dir: Path) -> ScanInput:
+    """An unposed scan of the frames --video keeps by motion, written under frames_dir."""
+    K = None if args.intrinsics is None else parse_intrinsics(args.intrinsics, "--intrinsics")
+    scan = video_scan(
+        args.video, frames_dir, args.object_id, K, parse_scale(args.board, args.known_dimension)
     )
+    print(f"kept {len(scan.image_paths)} frames of {args.video} by motion")
+    return scan
 
 
 def cmd_objects(client: OnePoseClient, args) -> None:
