@@ -24,8 +24,9 @@ from pathlib import Path
 import numpy as np
 from common import LMO_MAP_FRAMES, LMO_QUERY_FRAMES, LMO_SCENE, NAMES, default_root, write_results
 
+from onepose.core.geometry import camera_center, rotation_angle_deg
 from onepose.core.scan import ScanInput, ScanKind
-from onepose.core.sequence import Box3D
+from onepose.core.sequence import Box3D, DataError
 from onepose.evaluation import metrics
 from onepose.evaluation.registration import align, camera_errors, found_box_iou
 from onepose.evaluation.viz import markdown_table
@@ -33,7 +34,8 @@ from onepose.localization.localizer import Localizer
 from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_bop_scene
 from onepose.registration.register import register_model
-from onepose.registration.sfm import reconstruct
+from onepose.registration.scale import umeyama
+from onepose.registration.sfm import SfMResult, reconstruct
 
 OBJECTS = (1, 5, 6, 8, 9, 10, 11, 12)
 
@@ -46,6 +48,74 @@ def localize(bundle, query, to_truth) -> dict:
         T = result.T_cam_obj
         records.append((None if T is None else to_truth(T), query.T_cam_obj[i]))
     return metrics.summarize(records, query.diameter)
+
+
+def save_sfm(path: Path, sfm: SfMResult, seconds: float) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(
+        path,
+        seconds=seconds,
+        num_models=sfm.num_models,
+        **{
+            k: getattr(sfm, k)
+            for k in ("T_cam_world", "K", "registered", "points", "point_errors", "point_track_lengths")
+        },
+    )
+
+
+def load_sfm(path: Path) -> tuple[SfMResult, float]:
+    data = np.load(path)
+    fields = {
+        k: data[k]
+        for k in ("T_cam_world", "K", "registered", "points", "point_errors", "point_track_lengths")
+    }
+    sfm = SfMResult(
+        **fields, num_models=int(data["num_models"]), mean_reprojection_px=float(data["point_errors"].mean())
+    )
+    return sfm, float(data["seconds"])
+
+
+def local_agreement(sfm: SfMResult, rows: list[int], T_true: np.ndarray) -> dict:
+    """How the reconstruction agrees with an object's ground truth frame to frame (which holds even where the
+    object was moved between segments of the sequence): the relative rotation and the baseline direction
+    between consecutive frames that see it, and the camera error over windows of 30 such frames."""
+    rot, direction = [], []
+    for a, b, Ta, Tb in zip(rows[:-1], rows[1:], T_true[:-1], T_true[1:], strict=True):
+        found = sfm.T_cam_world[b] @ np.linalg.inv(sfm.T_cam_world[a])
+        truth = Tb @ np.linalg.inv(Ta)
+        rot.append(rotation_angle_deg(found[:3, :3], truth[:3, :3]))
+        u, v = found[:3, 3], truth[:3, 3]
+        direction.append(np.degrees(np.arccos(np.clip(u @ v / np.linalg.norm(u) / np.linalg.norm(v), -1, 1))))
+    windows = []
+    for lo in range(0, len(rows) - 29, 30):
+        found = np.stack([camera_center(T) for T in sfm.T_cam_world[rows[lo : lo + 30]]])
+        truth = np.stack([camera_center(T) for T in T_true[lo : lo + 30]])
+        s, R, t = umeyama(found, truth)
+        windows.append(1000 * float(np.median(np.linalg.norm(s * found @ R.T + t - truth, axis=1))))
+    return {
+        "step rot err deg (median)": float(np.median(rot)),
+        "steps off > 5 deg": f"{int(np.sum(np.array(rot) > 5))}/{len(rot)}",
+        "step direction err deg (median)": float(np.median(direction)),
+        "30-frame window ATE mm": ", ".join(f"{w:.0f}" for w in windows),
+    }
+
+
+def rearrangements(scene: dict) -> int:
+    """Frames at which some pair of objects changed its relative pose (by > 5 deg or 2 cm) since the previous
+    frame both were seen in: a static scene has none."""
+    moves = set()
+    objs = sorted(scene)
+    for a, b in zip(objs[:-1], objs[1:], strict=True):
+        A, B = scene[a], scene[b]
+        common = [f for f in A.frame_ids if f in set(B.frame_ids)]
+        rel = [
+            np.linalg.inv(A.T_cam_obj[A.frame_ids.index(f)]) @ B.T_cam_obj[B.frame_ids.index(f)]
+            for f in common
+        ]
+        for f, r0, r1 in zip(common[1:], rel[:-1], rel[1:], strict=True):
+            if rotation_angle_deg(r0[:3, :3], r1[:3, :3]) > 5 or np.linalg.norm(r0[:3, 3] - r1[:3, 3]) > 0.02:
+                moves.add(f)
+    return len(moves)
 
 
 def in_metres(alignment):
@@ -65,6 +135,7 @@ def main() -> None:
     )
     parser.add_argument("--objects", type=int, nargs="+", default=list(OBJECTS))
     parser.add_argument("--out", type=Path, default=Path("bench/results/registration_lmo"))
+    parser.add_argument("--data", type=Path, default=Path("outputs/bench-registration"))
     args = parser.parse_args()
     root = default_root()
     if not root.is_dir():
@@ -73,13 +144,21 @@ def main() -> None:
     paths = sorted({p for seq in scene.values() for p in seq.image_paths})
     frame_ids = [str(int(p.stem)) for p in paths]
     K = np.stack([next(iter(scene.values())).K[0]] * len(paths))  # one camera for the scene
-    t0 = time.perf_counter()
-    sfm = reconstruct(paths, K)
-    sfm_s = time.perf_counter() - t0
+    cache = args.data / "lmo-scene2-sfm.npz"
+    if cache.is_file():  # the reconstruction of an earlier run (its time as it was measured then)
+        sfm, sfm_s = load_sfm(cache)
+    else:
+        t0 = time.perf_counter()
+        sfm = reconstruct(paths, K)
+        sfm_s = time.perf_counter() - t0
+        save_sfm(cache, sfm, sfm_s)
     print(
         f"reconstructed {sfm.registered.sum()}/{len(paths)} images in {sfm_s:.0f} s ({sfm.num_models} models)"
     )
+    moved = rearrangements(scene)
+    print(f"objects rearranged at {moved} of the {len(paths)} frames (from the ground truth)")
     data = {
+        "rearranged_at_frames": moved,
         "images": len(paths),
         "registered": int(sfm.registered.sum()),
         "models": sfm.num_models,
@@ -94,7 +173,21 @@ def main() -> None:
         for f, box in zip(true.frame_ids, true.extra["bbox_visib"], strict=True):
             boxes[position[f]] = box
         scan = ScanInput(ScanKind.UNPOSED, true.name, paths, frame_ids, K, None, boxes2d=boxes)
-        registration = register_model(scan, sfm)
+        rows_of_obj = [position[f] for f in true.frame_ids]
+        local = local_agreement(sfm, rows_of_obj, true.T_cam_obj)
+        try:
+            registration = register_model(scan, sfm)
+        except DataError as e:
+            row = {
+                "object": f"{obj} {NAMES.get(obj, '')}",
+                "frames (visible)": len(true),
+                **local,
+                "registration": f"failed: {e}",
+            }
+            rows.append(row)
+            data["objects"][obj] = {"row": row}
+            print(markdown_table([row], list(row)), flush=True)
+            continue
         found, report = registration.sequence, registration.report
         common = [f for f in found.frame_ids if f in set(true.frame_ids)]
         found_here = found.subset([found.frame_ids.index(f) for f in common])
@@ -111,6 +204,8 @@ def main() -> None:
         row = {
             "object": f"{obj} {NAMES.get(obj, '')}",
             "frames (visible)": len(true),
+            **local,
+            "registration": "ok",
             "ATE % of distance": 100 * cams["ate_share"],
             "rot deg": cams["rotation_deg"],
             "object IoU": iou,
@@ -128,13 +223,12 @@ def main() -> None:
             "reference": reference,
         }
         print(markdown_table([row], list(row)), flush=True)
-    mean = {
-        "object": "mean",
-        **{k: float(np.mean([r[k] for r in rows])) for k in rows[0] if isinstance(rows[0][k], float)},
-    }
-    body = markdown_table([*rows, mean], list(rows[0]))
+    columns = list(dict.fromkeys(k for row in rows for k in row))
+    body = markdown_table(rows, columns)
     print(body)
     note = (
+        "The scene is not static: by its own ground truth, objects were moved relative to each other at "
+        f"{moved} of its frames, so one reconstruction of all images cannot hold every object in place. "
         f"Reconstruction: {data['registered']}/{len(paths)} images registered ({sfm.num_models} models), "
         f"{sfm_s:.0f} s on this machine (SIFT extraction, matching and incremental mapping). ATE after a "
         "similarity alignment of each object's visible frames, as a share of the median camera distance."
