@@ -13,11 +13,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+from onepose.core.scan import BoardSpec
 from onepose.core.sequence import PosedSequence
 from onepose.evaluation.evaluate import machine_info
 from onepose.features.matching import PairMatcherConfig
 from onepose.mapping.build import MappingConfig
 from onepose.readers import read_bop_scene
+from onepose.synthetic.meshes import make_object
+from onepose.synthetic.render import FloorBoard
+from onepose.synthetic.video import VideoConfig, render_video
 from onepose.training.data import TrainingDataConfig, object_seed, render_object_scans
 
 REPO = Path(__file__).resolve().parents[1]
@@ -73,6 +77,24 @@ def synthetic_objects(data: Path, count: int) -> list[tuple[str, Path]]:
             render_object_scans(object_seed("test", i), folder, TrainingDataConfig(n_query=SYNTHETIC_QUERIES))
         objects.append((f"test_{i:03d}", folder))
     return objects
+
+
+BOARD = BoardSpec(5, 7, 0.03, 0.022)
+SCAN_VIDEO = VideoConfig(frames=180, occlusion=None, cut_at=None)
+TEST_VIDEO = VideoConfig(frames=200)
+
+
+def render_case(root: Path, kind: str, seed: int) -> tuple[Path, Path]:
+    """The registration benches' case: a scan video with a board on the floor and a test video."""
+    scan_dir, test_dir = root / "scan-video", root / "test"
+    obj = make_object(kind, seed)
+    if not (scan_dir / "scan.json").is_file():
+        board_w = BOARD.squares_x * BOARD.square_length_m
+        board = FloorBoard(BOARD, (float(obj.box.max[0]) + 0.03 + board_w / 2, 0.0), yaw_deg=15.0)
+        render_video(scan_dir, obj, SCAN_VIDEO, seed=3 * seed + 1, floor_board=board)
+    if not (test_dir / "scan.json").is_file():
+        render_video(test_dir, obj, TEST_VIDEO, seed=3 * seed + 2)
+    return scan_dir, test_dir
 
 
 def git_revision() -> str:

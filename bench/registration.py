@@ -28,11 +28,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import write_results
+from common import BOARD, SCAN_VIDEO, TEST_VIDEO, render_case, write_results
 
 from onepose.core.bundle import load_bundle, save_bundle
 from onepose.core.geometry import object_crop_box
-from onepose.core.scan import BoardSpec, ScaleSource, ScanInput, ScanKind
+from onepose.core.scan import ScaleSource, ScanInput, ScanKind
 from onepose.core.sequence import Box3D
 from onepose.evaluation import metrics
 from onepose.evaluation.registration import align, camera_errors, found_box_iou
@@ -42,24 +42,6 @@ from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers.scan import read_scan
 from onepose.registration.register import register_scan
 from onepose.synthetic.meshes import make_object
-from onepose.synthetic.render import FloorBoard
-from onepose.synthetic.video import VideoConfig, render_video
-
-BOARD = BoardSpec(5, 7, 0.03, 0.022)
-SCAN_VIDEO = VideoConfig(frames=180, occlusion=None, cut_at=None)
-TEST_VIDEO = VideoConfig(frames=200)
-
-
-def render_case(root: Path, kind: str, seed: int) -> tuple[Path, Path]:
-    scan_dir, test_dir = root / "scan-video", root / "test"
-    obj = make_object(kind, seed)
-    if not (scan_dir / "scan.json").is_file():
-        board_w = BOARD.squares_x * BOARD.square_length_m
-        board = FloorBoard(BOARD, (float(obj.box.max[0]) + 0.03 + board_w / 2, 0.0), yaw_deg=15.0)
-        render_video(scan_dir, obj, SCAN_VIDEO, seed=3 * seed + 1, floor_board=board)
-    if not (test_dir / "scan.json").is_file():
-        render_video(test_dir, obj, TEST_VIDEO, seed=3 * seed + 2)
-    return scan_dir, test_dir
 
 
 def variants(true, size: np.ndarray) -> dict[str, ScanInput | None]:

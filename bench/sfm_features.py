@@ -18,8 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import LMO_SCENE, default_root, write_results
-from registration import render_case
+from common import LMO_SCENE, default_root, render_case, write_results
 
 from onepose.core.geometry import camera_center, rotation_angle_deg
 from onepose.evaluation.viz import markdown_table

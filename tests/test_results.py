@@ -20,6 +20,9 @@ BENCH_OWN = {
     "xfeat_runtime",
     "ar_session",
     "gravity_upright",
+    "registration",
+    "registration_lmo",
+    "sfm_features",
 }
 
 

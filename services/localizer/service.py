@@ -246,12 +246,6 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         CACHE_BYTES.set(self.cache.stats().bytes)
         return version, bundle
 
-    def metric(self, object_id: str) -> bool:
-        """Whether the object's published map is in metres (not in object units). Not a counted lookup: the
-        frame's own engine lookup follows."""
-        bundle = self.cache.get((object_id, self.versions.current(catalog.validate_object_id(object_id))))
-        return bundle.meta.get("units", "metres") == "metres"
-
     def _options(self, options: pb.LocalizeOptions, field: str = "options") -> tuple[str, int]:
         matcher = options.matcher or "avg-nn"
         if matcher not in MATCHERS:
@@ -266,11 +260,18 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         return matcher, options.box_source
 
     def _engine(
-        self, trackers: dict, object_id: str, matcher: str, kind: str, mode: StreamMode = StreamMode()
+        self,
+        trackers: dict,
+        object_id: str,
+        matcher: str,
+        kind: str,
+        mode: StreamMode = StreamMode(),
+        looked_up: tuple[int, Bundle] | None = None,
     ):
         """(version, engine) of an object: a shared Localizer / Detector, or the stream's own Tracker or
-        AnchoredTracker (over the shared ones), started over when a new version is published."""
-        version, bundle = self.bundle(object_id)
+        AnchoredTracker (over the shared ones), started over when a new version is published. looked_up:
+        the frame's own lookup of the object's bundle, when it made one."""
+        version, bundle = looked_up or self.bundle(object_id)
         if kind not in ("tracker", "anchored"):
             return version, self.engines.get(object_id, version, bundle, matcher, kind)
         key = (object_id, version, matcher, kind)
@@ -318,12 +319,13 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             timings.decode = elapsed_ms(t0)
         results = []
         for object_id in object_ids:
+            looked_up = self.bundle(object_id)
             # a map in object units (registered without a scale) cannot sit in a world measured in metres:
             # it is tracked by image, and no world pose is reported
-            metric = self.metric(object_id)
+            metric = looked_up[1].meta.get("units", "metres") == "metres"
             device_pose = T_world_cam if metric else None
             if mode.anchoring and metric:
-                version, anchored = self._engine(engines, object_id, matcher, "anchored", mode)
+                version, anchored = self._engine(engines, object_id, matcher, "anchored", mode, looked_up)
                 # the client's clock orders an AR session's frames; the server's when it sends none
                 timestamp = frame.timestamp or pending.received
                 anchor: AnchorResult = anchored(
@@ -333,14 +335,14 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 results.append(anchor_pose_result(object_id, version, anchor))
                 continue
             if mode.tracking:
-                version, tracker = self._engine(engines, object_id, matcher, "tracker")
+                version, tracker = self._engine(engines, object_id, matcher, "tracker", looked_up=looked_up)
                 track: TrackResult = tracker(image.get(), K, box, gravity)
                 timings.add(track.timings_ms)
                 results.append(track_pose_result(object_id, version, track, device_pose))
                 continue
-            version, localizer = self._engine(engines, object_id, matcher, "localizer")
+            version, localizer = self._engine(engines, object_id, matcher, "localizer", looked_up=looked_up)
             if box_source == pb.BOX_SOURCE_DETECT:
-                _, detector = self._engine(engines, object_id, matcher, "detector")
+                _, detector = self._engine(engines, object_id, matcher, "detector", looked_up=looked_up)
                 detection, result = localize_without_box(detector, localizer, image.get(), K, gravity)
                 timings.detect = (timings.detect or 0.0) + detection.timings_ms.total
                 if result is None:

@@ -4,6 +4,7 @@ and the answers to bad uploads."""
 from __future__ import annotations
 
 import json
+import re
 
 import grpc
 import numpy as np
@@ -233,9 +234,10 @@ def test_client_cli_uploads_a_folder_of_plain_frames(services, orbit, tmp_path, 
         ]
     )  # fmt: skip
     out = capsys.readouterr().out
-    assert f"kept {len(orbit)} frames" in out and "uploaded" in out
+    kept = int(re.search(r"kept (\d+) frames", out)[1])  # by motion: some of the orbit's steps are short
+    assert 8 <= kept <= len(orbit) and f"uploaded {kept} frames as cup" in out
     manifest = services.mapper_service.store.get(catalog.scan_prefix("cup", 1) + "scan.json")
     meta = json.loads(manifest)
-    assert meta["kind"] == "unposed" and meta["box"] is None and len(meta["frames"]) == len(orbit)
+    assert meta["kind"] == "unposed" and meta["box"] is None and len(meta["frames"]) == kept
     assert meta["scale"] == {"source": "dimension", "board": None, "dimension": {"axis": "height", "m": 0.07}}
     assert all(f["T_cam_obj"] is None and f["K"] is not None for f in meta["frames"])
