@@ -51,10 +51,6 @@ class SfMResult:
     num_models: int  # models the mapper split the scan into (the largest is kept)
     mean_reprojection_px: float
 
-    @property
-    def registered_share(self) -> float:
-        return float(self.registered.mean()) if len(self.registered) else 0.0
-
 
 def image_pairs(names: list[str], global_descriptors: np.ndarray, config: SfMConfig) -> list[tuple[int, int]]:
     """Sequential neighbours plus retrieval neighbours; every pair when the scan is small."""
