@@ -23,7 +23,6 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, Protocol
@@ -123,7 +122,8 @@ class JobTimedOut(RuntimeError):
 
 
 class InProcessQueue:
-    """Jobs run on a thread pool in this process (single-node deployments, tests). Lost on exit.
+    """Jobs run on threads of this process, at most `workers` at once (single-node deployments, tests).
+    Lost on exit.
 
     Statuses of finished jobs are kept for the `keep_finished` most recent ones, so a long-running
     embedded mapper does not grow without bound.
@@ -131,7 +131,8 @@ class InProcessQueue:
     An attempt that runs past `job_timeout_s` fails without a retry, as RQ's job timeout does: a thread
     cannot be killed, so the job's next progress report raises JobTimedOut (mapping reports per image and
     per pair), and status() reports it failed from then on even if it never reports again (a hung native
-    call); whatever the thread does afterwards no longer changes its status.
+    call); whatever the thread does afterwards no longer changes its status. Its worker slot is given up
+    when the timeout is noticed, so a hung thread never keeps the next job waiting.
     """
 
     def __init__(
@@ -143,27 +144,36 @@ class InProcessQueue:
         job_timeout_s: float = 3600.0,
     ):
         self._allowed = tuple(allowed_modules)
-        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="onepose-job")
+        self._workers = workers
         self._lock = threading.Lock()
         self._jobs: dict[str, JobStatus] = {}
+        self._waiting: collections.deque[tuple[str, Callable[..., dict], dict, int]] = collections.deque()
+        self._slots: dict[str, threading.Thread] = {}  # job id -> the thread running it in a worker slot
         self._started: dict[str, float] = {}  # monotonic start of the running attempt
         self._finished: collections.deque[str] = collections.deque()
         self._keep_finished = keep_finished
+        self._closed = False
         self.job_timeout_s = job_timeout_s
 
     def submit(self, func: str, kwargs: dict, job_id: str, retries: int = 2) -> str:
         fn = resolve_job_func(func, self._allowed)
         kwargs = _json_copy(kwargs, "job kwargs")
-        with self._lock:  # held until the status exists, so the job cannot update it before
+        with self._lock:
             if job_id in self._jobs:
                 return job_id
-            self._pool.submit(self._run, job_id, fn, kwargs, retries)  # RuntimeError once closed
+            if self._closed:
+                raise RuntimeError("the job queue is closed")
             self._jobs[job_id] = JobStatus(job_id, JobState.QUEUED, "", 0.0, "", 0, None, None)
+            self._waiting.append((job_id, fn, kwargs, retries))
+            self._dispatch_locked()
         return job_id
 
-    def _update(self, job_id: str, **changes: Any) -> None:
-        with self._lock:
-            self._update_locked(job_id, **changes)
+    def _dispatch_locked(self) -> None:
+        while self._waiting and len(self._slots) < self._workers and not self._closed:
+            job = self._waiting.popleft()
+            thread = threading.Thread(target=self._run, args=job, name=f"onepose-job-{job[0]}", daemon=True)
+            self._slots[job[0]] = thread
+            thread.start()
 
     def _update_locked(self, job_id: str, **changes: Any) -> None:
         current = self._jobs.get(job_id)
@@ -172,6 +182,8 @@ class InProcessQueue:
         self._jobs[job_id] = dataclasses.replace(current, **changes)
         if changes.get("state") in (JobState.SUCCEEDED, JobState.FAILED):
             self._started.pop(job_id, None)
+            self._slots.pop(job_id, None)  # the slot goes to the next job, even if the thread still runs
+            self._dispatch_locked()
             self._finished.append(job_id)
             while len(self._finished) > self._keep_finished:
                 self._jobs.pop(self._finished.popleft(), None)
@@ -183,31 +195,38 @@ class InProcessQueue:
             self._update_locked(job_id, state=JobState.FAILED, error=error)
 
     def _run(self, job_id: str, fn: Callable[..., dict], kwargs: dict, retries: int) -> None:
-        def progress(stage: str, fraction: float, message: str = "") -> None:
+        me = threading.current_thread()
+
+        def update(**changes: Any) -> None:
+            """Changes the job's status while this thread still runs it (not after its timeout)."""
             with self._lock:
                 self._check_deadline_locked(job_id)
-                if self._jobs.get(job_id, None) is None or self._jobs[job_id].state == JobState.FAILED:
+                if self._slots.get(job_id) is not me:
                     raise JobTimedOut(
                         f"the attempt ran longer than the job timeout of {self.job_timeout_s:g} s"
                     )
-                self._update_locked(job_id, stage=stage, fraction=_clamp(fraction), message=message)
+                self._update_locked(job_id, **changes)
 
-        for attempt in range(1, retries + 2):
-            with self._lock:
-                self._started[job_id] = time.monotonic()
-                self._update_locked(
-                    job_id, state=JobState.RUNNING, attempt=attempt, stage="", fraction=0.0, message=""
-                )
-            try:
-                result = _checked_result(fn(progress, **kwargs))
-            except JobTimedOut:
-                return  # already failed; a retry would time out alike
-            except Exception as e:
-                if attempt > retries:
-                    self._update(job_id, state=JobState.FAILED, error=_error_text(e))
-                continue
-            self._update(job_id, state=JobState.SUCCEEDED, fraction=1.0, result=result)
-            return
+        def progress(stage: str, fraction: float, message: str = "") -> None:
+            update(stage=stage, fraction=_clamp(fraction), message=message)
+
+        try:
+            for attempt in range(1, retries + 2):
+                with self._lock:
+                    self._started[job_id] = time.monotonic()
+                update(state=JobState.RUNNING, attempt=attempt, stage="", fraction=0.0, message="")
+                try:
+                    result = _checked_result(fn(progress, **kwargs))
+                except JobTimedOut:
+                    return  # already failed; a retry would time out alike
+                except Exception as e:
+                    if attempt > retries:
+                        update(state=JobState.FAILED, error=_error_text(e))
+                    continue
+                update(state=JobState.SUCCEEDED, fraction=1.0, result=result)
+                return
+        except JobTimedOut:
+            return  # ended while it ran (timed out): a late result changes nothing
 
     def status(self, job_id: str) -> JobStatus:
         with self._lock:
@@ -221,8 +240,14 @@ class InProcessQueue:
             return sum(s.state == JobState.QUEUED for s in self._jobs.values())
 
     def close(self) -> None:
-        """Drop jobs not yet started and wait for the running ones."""
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        """Drop jobs not yet started and wait for the running ones, each at most until its timeout."""
+        with self._lock:
+            self._closed = True
+            self._waiting.clear()
+            running = [(thread, self._started.get(job_id)) for job_id, thread in self._slots.items()]
+        for thread, started in running:
+            left = self.job_timeout_s - (time.monotonic() - started) if started is not None else None
+            thread.join(timeout=None if left is None else max(0.0, left))
 
 
 def _clamp(fraction: float) -> float:

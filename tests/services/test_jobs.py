@@ -308,3 +308,19 @@ def test_inprocess_silent_job_is_reported_failed_at_the_timeout_and_stays_failed
         assert q.status("hung").state == "failed" and q.status("hung").result is None
     finally:
         q.close()
+
+
+def test_inprocess_hung_job_past_the_timeout_frees_its_worker_slot():
+    """A job hung in a call that never reports again (its thread cannot be killed) gives its slot up once
+    the timeout is noticed: the next job runs beside the stuck thread instead of waiting for it; close()
+    does not wait for the stuck thread either."""
+    q = InProcessQueue(workers=1, allowed_modules=TEST_MODULES, job_timeout_s=0.3)
+    try:
+        q.submit(f"{F}:silent_sleep", {"seconds": 30.0}, "hung")
+        q.submit(f"{F}:add", {"a": 1, "b": 2}, "next")
+        assert wait_state(q, "hung", {"failed", "succeeded"}).state == "failed"
+        assert wait_state(q, "next", {"succeeded", "failed"}, timeout_s=5).result == {"sum": 3}
+    finally:
+        started = time.monotonic()
+        q.close()
+        assert time.monotonic() - started < 5
