@@ -90,7 +90,7 @@ class StandInTracker:
         self.fresh = False
         return self._result(scene, TrackState.ESTIMATED)
 
-    def __call__(self, scene: Scene, K: np.ndarray, box2d=None, gravity=None) -> TrackResult:
+    def __call__(self, scene: Scene, K: np.ndarray, box2d=None, gravity=None, estimate=True) -> TrackResult:
         self.frames += 1
         state = TrackState.ESTIMATED if self.fresh else TrackState.TRACKED
         self.fresh = not scene.recognisable

@@ -160,6 +160,26 @@ def test_lost_frame_recovers_in_the_predicted_box_without_the_detector():
     assert pose_change(back.T_cam_obj, video.T_cam_obj[4])[0] < 5.0
 
 
+def test_flow_only_frames_never_run_the_estimator():
+    """A stream catching up on its backlog follows the track by flow only: the keyframe check waits for the
+    next frame that may estimate, and a frame the flow cannot follow is LOST there without a detector run."""
+    case = tracking_case()
+    video = case.video
+    tracker = Tracker(case.bundle, config=TrackerConfig(keyframe_interval=2, min_keyframe_gap=1))
+    calls = []
+    estimator = tracker.localizer
+    tracker.localizer = lambda *a, **kw: calls.append(1) or estimator(*a, **kw)
+    assert tracker(video.load_image(0), video.K[0]).state == "estimated" and len(calls) == 1
+    flow_only = [tracker(video.load_image(i), video.K[i], estimate=False) for i in (1, 2, 3)]
+    assert [r.state for r in flow_only] == ["tracked"] * 3 and len(calls) == 1
+    for r, i in zip(flow_only, (1, 2, 3), strict=True):
+        assert pose_change(r.T_cam_obj, video.T_cam_obj[i])[0] < 5.0
+    assert tracker(video.load_image(4), video.K[4]).keyframe and len(calls) == 2  # the deferred check
+    blank = tracker(np.zeros_like(video.load_image(5)), video.K[5], estimate=False)
+    assert blank.state == "lost" and blank.detection is None and len(calls) == 2 and not tracker.tracking
+    assert tracker(video.load_image(6), video.K[6]).state == "estimated"
+
+
 def test_client_box_is_used_for_estimation():
     case = tracking_case()
     video = case.video

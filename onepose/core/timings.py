@@ -18,6 +18,7 @@ class StageTimings:
     detect: float | None = None  # bundle-only detection (its own features, matching and PnP)
     estimate: float | None = None  # tracker: the estimator calls, all stages (crop to PnP) together
     keyframe: float | None = None  # tracker: keyframe merge, triangulation and window bundle adjustment
+    wait: float | None = None  # waiting for a slot of an estimator shared with other callers (the services)
     total: float | None = None  # the call's own wall time
 
     def add(self, other: StageTimings) -> None:

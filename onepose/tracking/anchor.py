@@ -87,6 +87,7 @@ class DeviceFrame:
     load_image: Callable[[], np.ndarray]
     box2d: np.ndarray | None = None  # the client's box of the object, if any
     gravity: np.ndarray | None = None  # unit, down, in the camera frame
+    estimate: bool = True  # False: image tracking by optical flow only (a frame a busy stream catches up on)
 
 
 @dataclass
@@ -184,6 +185,11 @@ class AnchoredTracker:
         self.pending_before_jump = (
             False  # the pending check saw the world before the jump: its answer is void
         )
+
+    @property
+    def tracking(self) -> bool:
+        """The object is anchored, or the image tracker can follow it into the next frame."""
+        return self.anchor is not None or (self.tracker_in_step and self.tracker.tracking)
 
     def __call__(self, frame: DeviceFrame) -> AnchorResult:
         t0 = time.perf_counter()
@@ -336,7 +342,7 @@ class AnchoredTracker:
         t_decode = time.perf_counter()
         image = frame.load_image()
         decode_ms = (time.perf_counter() - t_decode) * 1000
-        track = self.tracker(image, frame.K, frame.box2d, frame.gravity)
+        track = self.tracker(image, frame.K, frame.box2d, frame.gravity, estimate=frame.estimate)
         self.tracker_in_step = True
         timings = StageTimings(decode=decode_ms)
         self._settle(frame, track)

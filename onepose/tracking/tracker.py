@@ -245,6 +245,16 @@ class Tracker:
         self.background = np.zeros((0, 2), np.float32)  # corners outside the box, in the last frame
         self.background_motion: np.ndarray | None = None  # (2, 3) similarity since the keyframe
 
+    @property
+    def tracking(self) -> bool:
+        """The last frame had a pose whose points the next frame's optical flow can follow."""
+        return (
+            self.T_cam_obj is not None
+            and self.frames_without_pose == 0
+            and self.prev_gray is not None
+            and len(self.points) > 0
+        )
+
     def predicted_pose(self) -> np.ndarray | None:
         """Constant-velocity prediction for this frame; None without a motion (no two consecutive poses in
         this track: after an unfollowable jump, e.g. LM-O's ~27 deg between frames, the last pose's box finds
@@ -272,9 +282,12 @@ class Tracker:
         K: np.ndarray,
         box2d: np.ndarray | None = None,
         gravity: np.ndarray | None = None,
+        estimate: bool = True,
     ) -> TrackResult:
         """box2d: the client's box of the object, used instead of predicted or detected boxes when given.
-        gravity: the frame's unit down direction in the camera frame, for the estimator's crops."""
+        gravity: the frame's unit down direction in the camera frame, for the estimator's crops.
+        estimate: False follows the track by optical flow only (a frame a busy stream catches up on): no
+        keyframe check, and a frame the flow cannot follow is LOST until the next frame that may estimate."""
         t0 = time.perf_counter()
         self.gravity = gravity
         timings = StageTimings()
@@ -282,27 +295,26 @@ class Tracker:
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
         state, num_inliers, detection, keyframe, restarted = TrackState.LOST, 0, None, False, False
         last_pose = self.T_cam_obj
-        if (
-            self.T_cam_obj is not None
-            and self.frames_without_pose == 0
-            and self.prev_gray is not None
-            and len(self.points)
-        ):
+        if self.tracking:
             T, num_inliers = self._track(gray, K, timings)
             if T is not None:
                 self.T_cam_obj, state = T, TrackState.TRACKED
                 self.frames_since_keyframe += 1
                 if (
-                    self.frames_since_keyframe >= self.next_keyframe
-                    or num_inliers < self.config.refresh_below_inliers
-                ) and self.frames_since_keyframe >= self.config.min_keyframe_gap:
+                    estimate
+                    and (
+                        self.frames_since_keyframe >= self.next_keyframe
+                        or num_inliers < self.config.refresh_below_inliers
+                    )
+                    and self.frames_since_keyframe >= self.config.min_keyframe_gap
+                ):
                     keyframe = True
                     state, num_inliers, restarted = self._keyframe(
                         image, gray, K, box2d, T, num_inliers, timings
                     )
                     if state == TrackState.LOST:  # the health check dropped the track: no stale prediction
                         self.velocity = None
-        if state == TrackState.LOST:
+        if state == TrackState.LOST and estimate:
             state, num_inliers, detection = self._reinitialise(image, gray, K, box2d, timings)
             restarted = True
         self._update_motion(last_pose, state, restarted)

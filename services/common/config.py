@@ -124,6 +124,22 @@ class ServiceConfig:
         "used dropped first",
         int,
     )
+    estimate_slots: int = _setting(
+        "ONEPOSE_ESTIMATE_SLOTS",
+        "0",
+        "localizer: estimator and detector runs at once, shared by every stream and call, the rest wait in "
+        "line (concurrent runs on few cores slow each other down more than they gain); 0: the available "
+        "CPUs over the torch threads, at least 1",
+        int,
+    )
+    stream_catch_up_frames: int = _setting(
+        "ONEPOSE_STREAM_CATCH_UP_FRAMES",
+        "8",
+        "localizer: frames a tracking stream received while busy that are then followed by optical flow "
+        "only (each answered), so the track survives a slow estimate; older ones are skipped. 0: only "
+        "the latest frame is processed",
+        int,
+    )
     verify_workers: int = _setting(
         "ONEPOSE_VERIFY_WORKERS",
         "1",

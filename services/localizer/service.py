@@ -13,7 +13,7 @@ import logging
 import math
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
@@ -55,6 +55,7 @@ from ..common.api import (
 )
 from ..common.cache import LRUCache, VersionResolver
 from ..common.config import ServiceConfig
+from ..common.cpus import available_cpus
 from ..common.errors import LimitExceeded, grpc_errors
 from ..common.messages import echo
 from ..common.server import (
@@ -71,6 +72,43 @@ from ..common.storage import KeyNotFound, ObjectStore
 log = logging.getLogger("onepose.localizer")
 
 
+class EstimateGate:
+    """At most `slots` estimator or detector runs at once in this replica, shared by every stream and unary
+    call; the others wait in line (Python's semaphore wakes its waiters first come, first served). On a few
+    cores, concurrent runs slow each other down more than they gain, and a tracking stream that waits loses
+    little: the frames it receives meanwhile are followed by optical flow afterwards (`FrameBacklog`)."""
+
+    def __init__(self, slots: int):
+        self._slots = threading.Semaphore(max(1, slots))
+        self._waited = threading.local()  # per thread: ms waited since the last take_waited_ms()
+
+    @contextmanager
+    def slot(self) -> Iterator[None]:
+        t0 = time.perf_counter()
+        with self._slots:
+            self._waited.ms = (getattr(self._waited, "ms", None) or 0.0) + elapsed_ms(t0)
+            yield
+
+    def take_waited_ms(self) -> float | None:
+        """What this thread waited for slots since the last call (None: it took none)."""
+        ms, self._waited.ms = getattr(self._waited, "ms", None), None
+        return ms
+
+
+class Gated:
+    """A shared engine whose calls take a slot of the gate; its attributes pass through."""
+
+    def __init__(self, engine: Localizer | Detector, gate: EstimateGate):
+        self._engine, self._gate = engine, gate
+
+    def __call__(self, *args, **kwargs):
+        with self._gate.slot():
+            return self._engine(*args, **kwargs)
+
+    def __getattr__(self, name: str):
+        return getattr(self._engine, name)
+
+
 class SharedEngines:
     """Localizers and detectors shared by every unary call and stream of this replica: one per (object,
     version, matcher, kind), so the matcher's view of a map (GATs' encoding, K-Means' centres, Avg + NN's
@@ -79,16 +117,15 @@ class SharedEngines:
     (the old one was evicted), dropped when a newer version of its object is used, and the least recently
     used go beyond `max_entries` (each keeps its bundle alive)."""
 
-    def __init__(self, max_entries: int):
+    def __init__(self, max_entries: int, gate: EstimateGate):
         self.max_entries = max_entries
-        self._engines: OrderedDict[tuple, Localizer | Detector] = OrderedDict()
+        self.gate = gate
+        self._engines: OrderedDict[tuple, Gated] = OrderedDict()
         self._lock = threading.Lock()
         self._building: dict[tuple, threading.Lock] = {}
         self.builds = 0
 
-    def get(
-        self, object_id: str, version: int, bundle: Bundle, matcher: str, kind: str
-    ) -> Localizer | Detector:
+    def get(self, object_id: str, version: int, bundle: Bundle, matcher: str, kind: str) -> Gated:
         key = (object_id, version, matcher, kind)
         with self._lock:
             engine = self._fresh(key, bundle)
@@ -101,7 +138,8 @@ class SharedEngines:
             if engine is not None:
                 return engine
             try:
-                engine = Detector(bundle, matcher) if kind == "detector" else Localizer(bundle, matcher)
+                built = Detector(bundle, matcher) if kind == "detector" else Localizer(bundle, matcher)
+                engine = Gated(built, self.gate)
             finally:
                 with self._lock:
                     self._building.pop(key, None)
@@ -114,7 +152,7 @@ class SharedEngines:
                     self._engines.popitem(last=False)
         return engine
 
-    def _fresh(self, key: tuple, bundle: Bundle) -> Localizer | Detector | None:
+    def _fresh(self, key: tuple, bundle: Bundle) -> Gated | None:
         engine = self._engines.get(key)
         if engine is None or engine.bundle is not bundle:
             return None
@@ -173,23 +211,25 @@ class PendingFrame:
     received: float  # perf_counter at receipt
 
 
-class LatestFrame:
-    """A one-frame mailbox: a newer frame replaces the pending one, whose id is reported as skipped.
+class FrameBacklog:
+    """A stream's mailbox: the frames received since the handler last took them, at most `keep` + 1; an
+    older one is dropped and its id reported as skipped. keep=0 is latest-frame-wins.
 
     The reader of a stream never blocks and memory stays bounded however fast the client sends.
     """
 
-    def __init__(self):
+    def __init__(self, keep: int = 0):
         self._cond = threading.Condition()
-        self._pending: PendingFrame | None = None
+        self._pending: deque[PendingFrame] = deque()
+        self._keep = keep
         self._skipped: list[str] = []
         self._closed = False
 
     def put(self, frame: pb.Frame) -> None:
         with self._cond:
-            if self._pending is not None:
-                self._skipped.append(self._pending.frame.frame_id)
-            self._pending = PendingFrame(frame, time.perf_counter())
+            self._pending.append(PendingFrame(frame, time.perf_counter()))
+            while len(self._pending) > self._keep + 1:
+                self._skipped.append(self._pending.popleft().frame.frame_id)
             self._cond.notify()
 
     def close(self) -> None:
@@ -197,14 +237,15 @@ class LatestFrame:
             self._closed = True
             self._cond.notify()
 
-    def take(self, timeout: float = 1.0) -> tuple[list[str], PendingFrame | None, bool]:
-        """(skipped frame ids, next frame or None, closed); waits up to timeout for something to happen."""
+    def take(self, timeout: float = 1.0) -> tuple[list[str], list[PendingFrame], bool]:
+        """(skipped frame ids, the frames received in order, closed); waits up to timeout for something
+        to happen."""
         with self._cond:
-            if self._pending is None and not self._skipped and not self._closed:
+            if not self._pending and not self._skipped and not self._closed:
                 self._cond.wait(timeout)
             skipped, self._skipped = self._skipped, []
-            pending, self._pending = self._pending, None
-            return skipped, pending, self._closed and pending is None
+            pending, self._pending = list(self._pending), deque()
+            return skipped, pending, self._closed and not pending
 
 
 class LocalizerService(pb_grpc.LocalizerServicer):
@@ -215,7 +256,9 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         self.versions = VersionResolver(
             lambda object_id: catalog.published_version(store, object_id), ttl_s=config.version_ttl_s
         )
-        self.engines = SharedEngines(config.max_engines)
+        cpus = available_cpus()
+        slots = config.estimate_slots or max(1, cpus // (config.torch_threads or cpus))
+        self.engines = SharedEngines(config.max_engines, EstimateGate(slots))
         self.verifier = Verifier(config.verify_workers)
         self._streams = 0
         self._streams_lock = threading.Lock()
@@ -295,9 +338,11 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         box_source: int,
         pending: PendingFrame,
         mode: StreamMode = StreamMode(),
+        estimate: bool = True,
     ) -> pb.StreamPosesResponse:
         """One frame for every object: from the stream's trackers when tracking (anchored ones for frames
-        with a device pose), else estimated from scratch."""
+        with a device pose), else estimated from scratch. estimate=False: trackers follow their tracks by
+        optical flow only (a frame of a backlog)."""
         frame = pending.frame
         where = f"frame {frame_label(frame)}"
         t0 = time.perf_counter()
@@ -329,14 +374,14 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 # the client's clock orders an AR session's frames; the server's when it sends none
                 timestamp = frame.timestamp or pending.received
                 anchor: AnchorResult = anchored(
-                    DeviceFrame(timestamp, K, size, device_pose, image.get, box, gravity)
+                    DeviceFrame(timestamp, K, size, device_pose, image.get, box, gravity, estimate)
                 )
                 timings.add(anchor.timings_ms)
                 results.append(anchor_pose_result(object_id, version, anchor))
                 continue
             if mode.tracking:
                 version, tracker = self._engine(engines, object_id, matcher, "tracker", looked_up=looked_up)
-                track: TrackResult = tracker(image.get(), K, box, gravity)
+                track: TrackResult = tracker(image.get(), K, box, gravity, estimate=estimate)
                 timings.add(track.timings_ms)
                 results.append(track_pose_result(object_id, version, track, device_pose))
                 continue
@@ -359,6 +404,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 result = localizer(image.get(), K, box, gravity)
             timings.add(result.timings_ms)
             results.append(pose_result(object_id, version, result, T_world_cam))
+        timings.wait = self.engines.gate.take_waited_ms()
         timings.total = elapsed_ms(pending.received)
         observe_stages(timings)
         return pb.StreamPosesResponse(
@@ -427,7 +473,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         box_source,
         mode: StreamMode,
     ):
-        mailbox = LatestFrame()
+        mailbox = FrameBacklog(self.config.stream_catch_up_frames if mode.tracking else 0)
         errors: list[Exception] = []
 
         def read() -> None:
@@ -449,16 +495,28 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         engines: dict = {}  # per stream: one tracker per object, gone with the stream
         while context.is_active():
             skipped, pending, closed = mailbox.take()
-            for frame_id in skipped:
-                FRAMES_SKIPPED.inc()
-                yield pb.StreamPosesResponse(frame_id=frame_id, status=pb.POSE_STATUS_SKIPPED)
             if errors:
                 raise errors[0]
-            if pending is not None:
-                yield self._localize(engines, object_ids, matcher, box_source, pending, mode)
+            *backlog, newest = pending or [None]
+            for frame_id in skipped:
+                yield skipped_response(frame_id)
+            for frame in backlog:  # received while the stream was busy: followed by flow while a track holds
+                if any(t.tracking for t in engines.values()):
+                    yield self._localize(
+                        engines, object_ids, matcher, box_source, frame, mode, estimate=False
+                    )
+                else:
+                    yield skipped_response(frame.frame.frame_id)
+            if newest is not None:
+                yield self._localize(engines, object_ids, matcher, box_source, newest, mode)
             elif closed:
                 break
         reader.join(timeout=1.0)
+
+
+def skipped_response(frame_id: str) -> pb.StreamPosesResponse:
+    FRAMES_SKIPPED.inc()
+    return pb.StreamPosesResponse(frame_id=frame_id, status=pb.POSE_STATUS_SKIPPED)
 
 
 MAX_VERIFY_INTERVAL_S = 60.0

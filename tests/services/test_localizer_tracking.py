@@ -121,3 +121,31 @@ def test_client_cli_streams_a_video_without_boxes(tracking_services, tmp_path, c
         f"{states['TRACK_STATE_TRACKED']} tracked" in printed
         and f"{states['TRACK_STATE_ESTIMATED']} estimated" in printed
     )
+
+
+def test_frames_received_while_busy_are_followed_by_flow_not_skipped(tracking_services):
+    """A burst of frames (a client that sent while the server was busy): while the track holds, every frame
+    of the backlog is followed by optical flow and answered with its pose, none skipped; only the newest
+    frame may run the estimator. Latest-frame-wins would answer most of the burst as skipped."""
+    services, case = tracking_services
+    frames = list(sequence_frames(case.video, with_pose=False, with_box=True))[:9]
+    first_answered = threading.Event()
+
+    def requests():
+        options = pb.LocalizeOptions(matcher="avg-nn", box_source=pb.BOX_SOURCE_FRAME)
+        yield pb.StreamPosesRequest(config=pb.StreamConfig(object_ids=["obj-t"], options=options))
+        yield pb.StreamPosesRequest(frame=frames[0])
+        first_answered.wait(60)
+        for frame in frames[1:]:  # at once: they arrive faster than the server follows them
+            yield pb.StreamPosesRequest(frame=frame)
+
+    answers = []
+    for response in services.client.localizer.StreamPoses(requests(), metadata=services.client.metadata):
+        answers.append(response)
+        first_answered.set()
+    assert [a.frame_id for a in answers] == [f.frame_id for f in frames]
+    assert all(a.status == pb.POSE_STATUS_OK for a in answers), [a.status for a in answers]
+    for a in answers:
+        assert pose_error_cm(a.results[0].pose, case.video.T_cam_obj[int(a.frame_id)]) < 3
+    tracked = [a for a in answers[1:] if a.results[0].track_state == pb.TRACK_STATE_TRACKED]
+    assert len(tracked) >= 7 and all(a.timings.features_ms == 0 for a in tracked[:-1])
