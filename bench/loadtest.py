@@ -1,7 +1,8 @@
 """Load test of a local localizer on 127.0.0.1: streams x fps held, latency percentiles, per-frame cost split.
 
     python bench/loadtest.py --out bench/results/loadtest [--configs 1x5 2x5 4x5 ...] [--duration 20]
-    python bench/loadtest.py --frames video --out bench/results/loadtest_video --configs 4x15 8x15 12x15
+    python bench/loadtest.py --frames video --out bench/results/loadtest_video \
+        --configs 1x15 2x15 4x15 8x15 16x15 1x30 4x30 8x30 4x15:estimate
     python bench/loadtest.py --frames ar --out bench/results/loadtest_ar --configs 8x30 16x30 32x30 48x30
 
 --frames demo (default): the demo object's query frames (PNG, with the renderer's 2D boxes: every frame a
@@ -13,7 +14,10 @@
 
 Renders and maps the demo object once (library), publishes it into a local store, starts the localizer
 as a separate process (`python -m services.localizer`), then runs `services.client.loadtest` for each
-STREAMSxFPS configuration. Prints a markdown table and writes OUT/results.json with the machine info.
+STREAMSxFPS configuration (STREAMSxFPS:estimate: every frame estimated, no tracking). Answered poses
+are scored against the frames' true poses (5cm5deg over answered frames; a frame answered without a pose
+counts as wrong); the localizer's CPU (cores busy) and RSS are read from /proc. Prints a markdown table
+and writes OUT/results.json with the machine info.
 """
 
 from __future__ import annotations
@@ -42,6 +46,19 @@ from services.client.loadtest import loadtest
 from services.common import catalog
 from services.common.api import pb
 from services.common.storage import LocalStore
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (its threads included)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
 
 
 def wait_serving(address: str, timeout_s: float = 120) -> None:
@@ -111,6 +128,7 @@ def main() -> None:
         wait_serving(address)
         box_source = pb.BOX_SOURCE_FRAME
         frames = list(sequence_frames(query, with_pose=False))
+        truth = list(query.T_cam_obj)  # of each frame: answered poses are scored against it
         if args.frames == "video":
             box_source = pb.BOX_SOURCE_UNSPECIFIED
             frames = [make_frame(query.load_image(i), query.K[i], f"v{i}") for i in range(len(query))]
@@ -121,12 +139,15 @@ def main() -> None:
                     query.load_image(0), query.K[0], "ar", box=query.boxes2d[0], device_pose=T_world_cam
                 )
             ]
+            truth = truth[:1]
         with OnePoseClient(None, address, token="bench") as client:
             loadtest(
                 client, "demo-object", frames, 1, 2, 3, box_source=box_source
             )  # warm-up: cache load, allocator
             for spec in args.configs:
-                streams, fps = (float(v) for v in spec.split("x"))
+                shape, _, how = spec.partition(":")
+                streams, fps = (float(v) for v in shape.split("x"))
+                cpu_before, t_before = cpu_seconds(server.pid), time.perf_counter()
                 r = loadtest(
                     client,
                     "demo-object",
@@ -135,9 +156,17 @@ def main() -> None:
                     fps,
                     args.duration,
                     box_source=box_source,
+                    disable_tracking=how == "estimate",
+                    truth=truth,
                 )
+                r["mode"] = how or "tracking"
+                r["server_cpu_cores"] = (cpu_seconds(server.pid) - cpu_before) / (
+                    time.perf_counter() - t_before
+                )
+                r["server_rss_mb"] = rss_mb(server.pid)
                 results.append(r)
                 s = r["server_stage_ms_p50"]
+                sent = max(1, r["sent"])
                 rows.append(
                     {
                         "streams x fps": spec,
@@ -145,16 +174,22 @@ def main() -> None:
                         "p50 ms": r["latency_ms"]["p50"],
                         "p95 ms": r["latency_ms"]["p95"],
                         "p99 ms": r["latency_ms"]["p99"],
-                        "skipped": r["skipped"],
+                        "skipped %": 100 * r["skipped"] / sent,
+                        "lost %": 100 * r["lost"] / sent,
+                        "5cm5deg": (r["accuracy"] or {}).get("5cm5deg"),
                         "server p50 ms": r["server_total_ms"]["p50"],
                         "server p99 ms": r["server_total_ms"]["p99"],
                         "sources": ", ".join(f"{k} {v}" for k, v in sorted(r["sources"].items())),
                         "errors": sum(r["errors"].values()),
                         "decode": s["decode"],
+                        "wait": s["wait"],
                         "features": s["features"],
                         "matching": s["matching"],
                         "pnp": s["pnp"],
+                        "flow": s["flow"],
                         "transport+queue": r["transport_ms_p50"],
+                        "server CPU cores": r["server_cpu_cores"],
+                        "server RSS MB": r["server_rss_mb"],
                     }
                 )
                 print(markdown_table(rows[-1:], list(rows[-1])), flush=True)

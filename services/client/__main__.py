@@ -228,6 +228,8 @@ def cmd_loadtest(client: OnePoseClient, args) -> None:
         args.duration,
         args.matcher,
         BOX_SOURCES[args.box],
+        disable_tracking=args.no_tracking,
+        truth=list(seq.T_cam_obj),
     )
     rows = [
         {
@@ -238,6 +240,8 @@ def cmd_loadtest(client: OnePoseClient, args) -> None:
             "p95 ms": result["latency_ms"]["p95"],
             "p99 ms": result["latency_ms"]["p99"],
             "skipped": result["skipped"],
+            "lost": result["lost"],
+            "5cm5deg": (result["accuracy"] or {}).get("5cm5deg"),
             "errors": sum(result["errors"].values()),
         }
     ]
@@ -322,6 +326,11 @@ def main(argv: list[str] | None = None) -> None:
             p.add_argument("--streams", type=int, default=2)
             p.add_argument("--fps", type=float, default=5.0)
             p.add_argument("--duration", type=float, default=10.0)
+            p.add_argument(
+                "--no-tracking",
+                action="store_true",
+                help="estimate every frame (StreamConfig.disable_tracking)",
+            )
             p.add_argument("--out", type=Path)
 
     args = parser.parse_args(argv)

@@ -322,9 +322,10 @@ class OnePoseClient:
         box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
         anchoring: int = pb.ANCHORING_MODE_UNSPECIFIED,
         verify_interval_s: float = 0.0,
+        disable_tracking: bool = False,
     ) -> Iterator[pb.StreamPosesResponse]:
-        """Responses as they come: one per processed frame,
-        plus SKIPPED ones for frames dropped by latest-frame-wins."""
+        """Responses as they come: one per processed frame, plus SKIPPED ones for frames the server
+        dropped (it was busy, and no track could follow them)."""
 
         def requests() -> Iterator[pb.StreamPosesRequest]:
             yield pb.StreamPosesRequest(
@@ -333,6 +334,7 @@ class OnePoseClient:
                     options=pb.LocalizeOptions(matcher=matcher, box_source=box_source),
                     anchoring=anchoring,
                     verify_interval_s=verify_interval_s,
+                    disable_tracking=disable_tracking,
                 )
             )
             for frame in frames:

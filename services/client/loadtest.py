@@ -11,8 +11,12 @@ from dataclasses import dataclass, field
 import grpc
 import numpy as np
 
+from onepose.evaluation.metrics import cmdeg_success, pose_errors
+
 from ..common.api import pb
-from .client import OnePoseClient
+from .client import OnePoseClient, pose_matrix
+
+STAGES = ("decode", "wait", "features", "matching", "pnp", "flow", "total")  # server stages reported
 
 
 @dataclass
@@ -22,11 +26,10 @@ class StreamStats:
     not_found: int = 0
     skipped: int = 0
     latencies_ms: list[float] = field(default_factory=list)
-    server_ms: dict[str, list[float]] = field(
-        default_factory=lambda: {k: [] for k in ("decode", "features", "matching", "pnp", "total")}
-    )
+    server_ms: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in STAGES})
     errors: Counter = field(default_factory=Counter)
     sources: Counter = field(default_factory=Counter)  # pose source of each answered frame
+    poses: list[tuple[int, np.ndarray | None]] = field(default_factory=list)  # (frame index, pose or None)
 
 
 def run_stream(
@@ -38,9 +41,10 @@ def run_stream(
     matcher: str,
     box_source: int,
     name: str,
+    disable_tracking: bool = False,
 ) -> StreamStats:
     stats = StreamStats()
-    sent_at: dict[str, float] = {}
+    sent_at: dict[str, tuple[float, int]] = {}  # frame id -> (send time, index into frames)
     lock = threading.Lock()
 
     def paced():
@@ -52,16 +56,19 @@ def run_stream(
             frame.frame_id = f"{name}-{n}"
             frame.timestamp = time.time()  # as a live camera stamps its frames (anchored checks go by it)
             with lock:
-                sent_at[frame.frame_id] = time.perf_counter()
+                sent_at[frame.frame_id] = (time.perf_counter(), n % len(frames))
                 stats.sent += 1
             yield frame
             n += 1
             time.sleep(max(0.0, start + n / fps - time.perf_counter()))
 
     try:
-        for response in client.stream_poses([object_id], paced(), matcher=matcher, box_source=box_source):
+        responses = client.stream_poses(
+            [object_id], paced(), matcher=matcher, box_source=box_source, disable_tracking=disable_tracking
+        )
+        for response in responses:
             with lock:
-                t_sent = sent_at.pop(response.frame_id, None)
+                t_sent, index = sent_at.pop(response.frame_id, (None, -1))
             if response.status == pb.POSE_STATUS_SKIPPED:
                 stats.skipped += 1
                 continue
@@ -70,16 +77,13 @@ def run_stream(
             result = response.results[0]
             stats.ok += result.status == pb.POSE_STATUS_OK
             stats.not_found += result.status == pb.POSE_STATUS_NOT_FOUND
+            stats.poses.append(
+                (index, pose_matrix(result.pose) if result.status == pb.POSE_STATUS_OK else None)
+            )
             stats.sources[pb.PoseSource.Name(result.source).removeprefix("POSE_SOURCE_").lower()] += 1
             t = response.timings
-            for key, value in (
-                ("decode", t.decode_ms),
-                ("features", t.features_ms),
-                ("matching", t.matching_ms),
-                ("pnp", t.pnp_ms),
-                ("total", t.total_ms),
-            ):
-                stats.server_ms[key].append(value)
+            for key in STAGES:
+                stats.server_ms[key].append(getattr(t, f"{key}_ms"))
     except grpc.RpcError as e:
         stats.errors[e.code().name] += 1
     return stats
@@ -94,11 +98,17 @@ def loadtest(
     duration_s: float,
     matcher: str = "avg-nn",
     box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
+    disable_tracking: bool = False,
+    truth: list[np.ndarray] | None = None,
 ) -> dict:
+    """truth: the true object-to-camera pose of each frame; the result then scores the answered frames'
+    poses (a frame answered without a pose counts as wrong)."""
     results: list[StreamStats] = [StreamStats() for _ in range(streams)]
 
     def worker(k: int) -> None:
-        results[k] = run_stream(client, object_id, frames, fps, duration_s, matcher, box_source, f"s{k}")
+        results[k] = run_stream(
+            client, object_id, frames, fps, duration_s, matcher, box_source, f"s{k}", disable_tracking
+        )
 
     threads = [threading.Thread(target=worker, args=(k,), daemon=True) for k in range(streams)]
     t0 = time.perf_counter()
@@ -113,10 +123,12 @@ def loadtest(
     def pct(values, q):
         return float(np.percentile(values, q)) if len(values) else None
 
-    server = {
-        k: pct([v for r in results for v in r.server_ms[k]], 50)
-        for k in ("decode", "features", "matching", "pnp", "total")
-    }
+    server = {k: pct([v for r in results for v in r.server_ms[k]], 50) for k in STAGES}
+    accuracy = None
+    if truth is not None:
+        answered = [(i, T) for r in results for i, T in r.poses if i >= 0]
+        right = [cmdeg_success(*pose_errors(T, truth[i]), 5) for i, T in answered]
+        accuracy = {"frames": len(answered), "5cm5deg": float(np.mean(right)) if right else None}
     totals = [v for r in results for v in r.server_ms["total"]]
     return {
         "streams": streams,
@@ -127,6 +139,8 @@ def loadtest(
         "processed": processed,
         "poses": sum(r.ok for r in results),
         "skipped": sum(r.skipped for r in results),
+        "lost": sum(r.not_found for r in results),
+        "accuracy": accuracy,
         "errors": dict(sum((r.errors for r in results), Counter())),
         "sources": dict(sum((r.sources for r in results), Counter())),
         "achieved_fps_per_stream": processed / streams / duration_s if streams else 0.0,

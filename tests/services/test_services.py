@@ -629,11 +629,20 @@ def test_list_objects_pages(ready, scans, bundle_bytes):
 def test_loadtest_reports(ready, scans):
     from services.client.loadtest import loadtest
 
-    result = loadtest(ready.client, "obj-a", query_frames(scans), streams=2, fps=4, duration_s=3)
+    truth = list(scans[1].T_cam_obj)
+    result = loadtest(ready.client, "obj-a", query_frames(scans), streams=2, fps=4, duration_s=3, truth=truth)
     assert result["errors"] == {} and result["processed"] >= 2
     assert result["sent"] == result["processed"] + result["skipped"]
     assert result["latency_ms"]["p50"] > 0 and result["latency_ms"]["p99"] >= result["latency_ms"]["p50"]
+    assert result["accuracy"]["frames"] == result["processed"] and result["accuracy"]["5cm5deg"] > 0.5
     json.dumps(result)
+    # scored against the wrong truth, the same poses are wrong; untracked streams are estimated
+    wrong = [T @ np.diag([1.0, -1.0, -1.0, 1.0]) for T in truth]
+    untracked = loadtest(
+        ready.client, "obj-a", query_frames(scans), 1, 4, 2, disable_tracking=True, truth=wrong
+    )
+    assert untracked["accuracy"]["5cm5deg"] == 0.0
+    assert set(untracked["sources"]) <= {"estimated", "unspecified"}, untracked["sources"]
 
 
 def test_make_frame_round_trip():
