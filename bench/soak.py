@@ -25,6 +25,7 @@ Prints a table per deployment and writes OUT/results.md and OUT/results.json (wi
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import random
 import shutil
@@ -747,6 +748,10 @@ def soak(kind: str, minutes: float, work: Path, scans: list, query, seed: int) -
     }
 
 
+def table(columns: list[str], rows: list[list]) -> str:
+    return markdown_table([dict(zip(columns, row, strict=True)) for row in rows], columns)
+
+
 def report(result: dict) -> str:
     counts: dict[str, Counter] = defaultdict(Counter)
     for row in result["requests"]:
@@ -762,6 +767,7 @@ def report(result: dict) -> str:
         if kind.startswith(("health", "Localize", "ListObjects", "UploadScan", "DeleteObject"))
     ]
     kills = [text for _, text in result["events"] if text.startswith("kill")]
+    killed = ", ".join(f"{text.removeprefix('kill -9 ')} {n}" for text, n in Counter(kills).items())
     rss = [
         [r["role"], r["pid"], r["minutes"], r["rss_third_mb"], r["rss_end_mb"], r["rss_peak_mb"]]
         for r in result["rss"]
@@ -769,19 +775,19 @@ def report(result: dict) -> str:
     parts = [
         f"## {result['deployment']}: {result['minutes']} min of traffic "
         f"({result['wall_s']:.0f} s with settling)",
-        f"Processes killed: {len(kills)} ({Counter(kills)}). Uploads cut short: {result['cut_short']}. "
+        f"Processes killed: {len(kills)} ({killed}). Uploads cut short: {result['cut_short']}. "
         f"Races: {len(result['races'])}. Objects at the end: {result['objects']}. "
         f"Unreferenced files: {len(result['orphans'])}.",
         "**Requests by status code**",
-        markdown_table(["request", "status codes"], rows),
+        table(["request", "status codes"], rows),
         "**Latency of answered requests (ms)**",
-        markdown_table(["request", "n", "p50", "p99", "max"], timing),
+        table(["request", "n", "p50", "p99", "max"], timing),
         "**How long idle streams stayed open (s)**",
-        markdown_table(
+        table(
             ["stream", "n", "max"], [[k, v["n"], v["max"]] for k, v in sorted(result["idle_open_s"].items())]
         ),
         "**RSS per process incarnation of 5 min or more (MB)**",
-        markdown_table(["role", "pid", "minutes", "after 1/3", "end", "peak"], rss),
+        table(["role", "pid", "minutes", "after 1/3", "end", "peak"], rss),
         "**Violations**: " + ("none" if not result["violations"] else ""),
     ]
     parts += [f"- {v}" for v in result["violations"]]
@@ -806,9 +812,10 @@ def main() -> None:
     scan_b = read_scan(render_demo(work / "data-b", seed=5, n_scan=12, n_query=1)[0])
     results = []
     for kind in args.deployments:
-        result = soak(kind, args.minutes, work, [scan_a, scan_b], query, args.seed)
-        print(report(result), flush=True)
-        results.append(result)
+        results.append(soak(kind, args.minutes, work, [scan_a, scan_b], query, args.seed))
+        args.out.mkdir(parents=True, exist_ok=True)  # the raw record first: a report bug loses nothing
+        (args.out / "results.json").write_text(json.dumps({"runs": results}, default=float))
+        print(report(results[-1]), flush=True)
     body = "\n\n".join(report(r) for r in results)
     write_results(
         args.out,
