@@ -89,6 +89,13 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--port", type=int, default=50952)
     parser.add_argument("--frames", choices=["demo", "video", "ar"], default="demo")
+    parser.add_argument(
+        "--server-env",
+        nargs="*",
+        default=[],
+        metavar="ONEPOSE_X=V",
+        help="settings of the localizer under test, e.g. ONEPOSE_STREAM_CATCH_UP_FRAMES=0",
+    )
     args = parser.parse_args()
 
     work = Path(tempfile.mkdtemp(prefix="onepose-loadtest-"))
@@ -121,6 +128,7 @@ def main() -> None:
         # every configured stream is admitted: the limits are what is measured, not the stream caps
         "ONEPOSE_MAX_STREAMS": str(max_streams),
         "ONEPOSE_MAX_OPEN_STREAMS": str(max_streams),
+        **dict(setting.split("=", 1) for setting in args.server_env),
     }
     server = subprocess.Popen([sys.executable, "-m", "services.localizer"], cwd=REPO, env=env)
     rows, results = [], []

@@ -157,6 +157,7 @@ class Deployment:
             "ONEPOSE_AUTH_TOKENS": TOKEN,
             "ONEPOSE_STREAM_IDLE_TIMEOUT_S": str(IDLE_TIMEOUT_S),
             "ONEPOSE_RECONCILE_INTERVAL_S": str(RECONCILE_S),
+            "ONEPOSE_SWEEP_INTERVAL_S": str(RECONCILE_S),
             "ONEPOSE_UPLOAD_STALE_S": "60",
             "ONEPOSE_JOB_TIMEOUT_S": "900",
             "ONEPOSE_VERSION_TTL_S": "1",

@@ -184,6 +184,13 @@ class ServiceConfig:
         "queued again or failed with a reason); 0: only at start-up",
         float,
     )
+    sweep_interval_s: float = _setting(
+        "ONEPOSE_SWEEP_INTERVAL_S",
+        "600",
+        "seconds between the mapper's sweeps of stored files that no record references (each lists every "
+        "stored key, so a large fleet on S3 wants it rarer than reconciling); run within reconcile rounds",
+        float,
+    )
     upload_stale_s: float = _setting(
         "ONEPOSE_UPLOAD_STALE_S",
         "600",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import re
 import threading
 import time
@@ -173,6 +174,7 @@ class MapperService(pb_grpc.MapperServicer):
         self.store = store
         self.queue = queue
         self._closed = threading.Event()
+        self._last_sweep = -math.inf  # monotonic time of the last sweep of unreferenced files
 
     def ready(self) -> bool:
         self.store.ping()
@@ -337,7 +339,7 @@ class MapperService(pb_grpc.MapperServicer):
         process) is queued again under its job id if its scan is complete, else failed with a reason; one
         whose job failed or ended without recording it (e.g. its last write met a read-only store) gets the
         job's outcome; an upload nobody finished within ONEPOSE_UPLOAD_STALE_S is released. Then files that
-        no record references are swept (catalog.sweep_orphans)."""
+        no record references are swept (catalog.sweep_orphans), at most every ONEPOSE_SWEEP_INTERVAL_S."""
         token = ""
         try:
             while True:
@@ -346,7 +348,9 @@ class MapperService(pb_grpc.MapperServicer):
                     self._reconcile_one(record)
                 if not token:
                     break
-            catalog.sweep_orphans(self.store)
+            if time.monotonic() - self._last_sweep >= self.config.sweep_interval_s:
+                catalog.sweep_orphans(self.store)
+                self._last_sweep = time.monotonic()
         except StoreError as e:  # the mapper starts anyway (health says NOT_SERVING); the next round retries
             log.warning("cannot reconcile pending versions: %s", e)
 

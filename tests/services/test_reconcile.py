@@ -182,7 +182,19 @@ def test_sweep_removes_only_what_no_record_references(backend, local_store, requ
     assert catalog.sweep_orphans(store) == []  # nothing left to sweep
 
 
-def test_reconcile_rounds_sweep_orphans(mapper):
-    keys = put_files(mapper.store, "gone", 1)
-    mapper.start_reconciling()
-    wait_until(lambda: not any(mapper.store.exists(k) for k in keys), timeout_s=10, what="orphans swept")
+def test_reconcile_rounds_sweep_orphans(tmp_path):
+    """Sweeps run within reconcile rounds, at most every sweep interval (each lists every stored key)."""
+    store = LocalStore(tmp_path / "store")
+    queue = InProcessQueue(allowed_modules=("services.",))
+    config = base_config(store.root.as_uri(), reconcile_interval_s=0.1, sweep_interval_s=1.5)
+    mapper = MapperService(config, store, queue)
+    try:
+        first = put_files(store, "gone", 1)
+        mapper.start_reconciling()  # the first round sweeps
+        assert not any(store.exists(k) for k in first)
+        second = put_files(store, "also-gone", 1)
+        time.sleep(0.5)  # a few rounds, none of them due to sweep
+        assert all(store.exists(k) for k in second)
+        wait_until(lambda: not any(store.exists(k) for k in second), timeout_s=10, what="the next sweep")
+    finally:
+        mapper.close()
