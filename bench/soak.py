@@ -491,9 +491,11 @@ class Traffic:
             held.set()
         waited = time.perf_counter() - t0
         self.ledger.request(kind, code, waited * 1000)
-        if code == "DEADLINE_EXCEEDED" and waited > IDLE_TIMEOUT_S + 10:
-            self.ledger.violation(f"{kind}: an idle stream stayed open {waited:.0f} s")
-        self.ledger.latency_ms[f"{kind} open s"].append(waited)
+        if code == "DEADLINE_EXCEEDED":  # the server ended it (or, past 60 s, the client's own deadline)
+            if waited > IDLE_TIMEOUT_S + 10:
+                self.ledger.violation(f"{kind}: an idle stream stayed open {waited:.0f} s")
+            with self.ledger.lock:
+                self.ledger.idle_open_s[kind].append(waited)
 
     def streams(self, client: OnePoseClient) -> None:
         """A pose stream at 5 fps for a few seconds, then cancelled or ended by the client."""
@@ -525,6 +527,8 @@ class Traffic:
         except grpc.RpcError as e:
             code = code_name(e)
         self.ledger.request("StreamPoses", code)
+        if code not in ("OK", "CANCELLED"):
+            self.stop.wait(1)  # the localizer is down or refused: reconnect a second later, as a phone does
         with self.ledger.lock:
             self.ledger.codes["stream frames", "answered"] += sum(statuses.values())
 
