@@ -191,6 +191,10 @@ class AnchoredTracker:
         """The object is anchored, or the image tracker can follow it into the next frame."""
         return self.anchor is not None or (self.tracker_in_step and self.tracker.tracking)
 
+    @property
+    def keyframe_overdue(self) -> bool:
+        return self.anchor is None and self.tracker.keyframe_overdue
+
     def __call__(self, frame: DeviceFrame) -> AnchorResult:
         t0 = time.perf_counter()
         if frame.T_world_cam is None:  # nothing to compose an anchor with: the image tracker alone

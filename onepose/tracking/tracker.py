@@ -226,6 +226,7 @@ class Tracker:
         """Forget the stream: the next frame starts from the estimator."""
         self.T_cam_obj: np.ndarray | None = None  # of the last frame with a pose
         self.frames_without_pose = 0  # since that frame
+        self.track_inliers = 0  # of the last frame's pose
         self.velocity: np.ndarray | None = (
             None  # T_t @ inv(T_t-1) of the last two consecutive frames of the track
         )
@@ -253,6 +254,15 @@ class Tracker:
             and self.frames_without_pose == 0
             and self.prev_gray is not None
             and len(self.points) > 0
+        )
+
+    @property
+    def keyframe_overdue(self) -> bool:
+        """The track needs its estimator check now, not later: twice its keyframe interval went by without
+        one, or the last frame kept fewer inliers than `refresh_below_inliers`."""
+        return (
+            self.frames_since_keyframe >= 2 * self.config.keyframe_interval
+            or self.track_inliers < self.config.refresh_below_inliers
         )
 
     def predicted_pose(self) -> np.ndarray | None:
@@ -319,6 +329,7 @@ class Tracker:
             restarted = True
         self._update_motion(last_pose, state, restarted)
         self.prev_gray = gray
+        self.track_inliers = num_inliers if state != TrackState.LOST else 0
         box = (
             geometry.box_from_projection(K, self.T_cam_obj, self.corners)
             if state != TrackState.LOST

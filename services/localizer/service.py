@@ -76,10 +76,15 @@ class EstimateGate:
     """At most `slots` estimator or detector runs at once in this replica, shared by every stream and unary
     call; the others wait in line (Python's semaphore wakes its waiters first come, first served). On a few
     cores, concurrent runs slow each other down more than they gain, and a tracking stream that waits loses
-    little: the frames it receives meanwhile are followed by optical flow afterwards (`FrameBacklog`)."""
+    little: the frames it receives meanwhile are followed by optical flow afterwards (`FrameBacklog`). A
+    running track does not queue for its routine check while the slots are busy: it defers the check to a
+    later frame (up to twice its keyframe interval), so streams that track stay cheap under load."""
 
     def __init__(self, slots: int):
-        self._slots = threading.Semaphore(max(1, slots))
+        self._size = max(1, slots)
+        self._slots = threading.Semaphore(self._size)
+        self._count_lock = threading.Lock()
+        self._taken = 0
         self._waited = threading.local()  # per thread: ms waited since the last take_waited_ms()
 
     @contextmanager
@@ -87,7 +92,18 @@ class EstimateGate:
         t0 = time.perf_counter()
         with self._slots:
             self._waited.ms = (getattr(self._waited, "ms", None) or 0.0) + elapsed_ms(t0)
-            yield
+            with self._count_lock:
+                self._taken += 1
+            try:
+                yield
+            finally:
+                with self._count_lock:
+                    self._taken -= 1
+
+    def busy(self) -> bool:
+        """Every slot is taken (a new run would wait)."""
+        with self._count_lock:
+            return self._taken >= self._size
 
     def take_waited_ms(self) -> float | None:
         """What this thread waited for slots since the last call (None: it took none)."""
@@ -363,6 +379,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             image.get()  # every object needs it; decoded here, so that its time is the decode stage's
             timings.decode = elapsed_ms(t0)
         results = []
+        busy = self.engines.gate.busy()  # then a running track defers its check, unless overdue
         for object_id in object_ids:
             looked_up = self.bundle(object_id)
             # a map in object units (registered without a scale) cannot sit in a world measured in metres:
@@ -373,15 +390,17 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 version, anchored = self._engine(engines, object_id, matcher, "anchored", mode, looked_up)
                 # the client's clock orders an AR session's frames; the server's when it sends none
                 timestamp = frame.timestamp or pending.received
+                may_estimate = estimate and not (busy and anchored.tracking and not anchored.keyframe_overdue)
                 anchor: AnchorResult = anchored(
-                    DeviceFrame(timestamp, K, size, device_pose, image.get, box, gravity, estimate)
+                    DeviceFrame(timestamp, K, size, device_pose, image.get, box, gravity, may_estimate)
                 )
                 timings.add(anchor.timings_ms)
                 results.append(anchor_pose_result(object_id, version, anchor))
                 continue
             if mode.tracking:
                 version, tracker = self._engine(engines, object_id, matcher, "tracker", looked_up=looked_up)
-                track: TrackResult = tracker(image.get(), K, box, gravity, estimate=estimate)
+                may_estimate = estimate and not (busy and tracker.tracking and not tracker.keyframe_overdue)
+                track: TrackResult = tracker(image.get(), K, box, gravity, estimate=may_estimate)
                 timings.add(track.timings_ms)
                 results.append(track_pose_result(object_id, version, track, device_pose))
                 continue

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from collections import Counter
 
 import pytest
@@ -149,3 +150,42 @@ def test_frames_received_while_busy_are_followed_by_flow_not_skipped(tracking_se
         assert pose_error_cm(a.results[0].pose, case.video.T_cam_obj[int(a.frame_id)]) < 3
     tracked = [a for a in answers[1:] if a.results[0].track_state == pb.TRACK_STATE_TRACKED]
     assert len(tracked) >= 7 and all(a.timings.features_ms == 0 for a in tracked[:-1])
+
+
+def test_running_tracks_defer_their_check_while_the_estimator_is_busy(tracking_services):
+    """While another caller holds every estimator slot, a running track is not queued behind it for its
+    routine keyframe check (every 10 frames): frames keep coming back tracked by flow alone until the check
+    is overdue (20 frames, or too few inliers left); only then does a frame wait for the slot."""
+    services, case = tracking_services
+    frames = list(sequence_frames(case.video, with_pose=False, with_box=True))[:30]
+    gate = services.localizer_service.engines.gate
+    held = threading.Event()
+
+    def hold_every_slot():
+        with gate.slot():
+            held.set()
+            time.sleep(3.0)
+
+    turn = threading.Semaphore(1)
+
+    def requests():
+        options = pb.LocalizeOptions(matcher="avg-nn", box_source=pb.BOX_SOURCE_FRAME)
+        yield pb.StreamPosesRequest(config=pb.StreamConfig(object_ids=["obj-t"], options=options))
+        for n, frame in enumerate(frames):
+            turn.acquire()
+            if n == 1:  # the first frame was estimated; from now on another caller holds the estimator
+                threading.Thread(target=hold_every_slot, daemon=True).start()
+                held.wait(10)
+            yield pb.StreamPosesRequest(frame=frame)
+
+    answers = []
+    for response in services.client.localizer.StreamPoses(requests(), metadata=services.client.metadata):
+        answers.append(response)
+        turn.release()
+    assert len(answers) == len(frames) and answers[0].results[0].track_state == pb.TRACK_STATE_ESTIMATED
+    first_wait = next(n for n, a in enumerate(answers) if a.timings.wait_ms > 100)  # for the holder
+    # the routine check of frame 10 was deferred: the frames before the first wait came back by flow alone
+    assert first_wait > 12, [a.results[0].num_inliers for a in answers[:first_wait]]
+    before = answers[1:first_wait]
+    assert all(a.results[0].track_state == pb.TRACK_STATE_TRACKED for a in before)
+    assert all(a.timings.features_ms == 0 and a.timings.wait_ms == 0 for a in before)
