@@ -13,6 +13,8 @@ BENCH_OWN = {
     "loadtest",
     "loadtest_ar",
     "loadtest_video",
+    "loadtest_video_latest_only",
+    "soak",
     "matcher_speed",
     "robustness",
     "map_hygiene",
