@@ -78,25 +78,32 @@ class EstimateGate:
     cores, concurrent runs slow each other down more than they gain, and a tracking stream that waits loses
     little: the frames it receives meanwhile are followed by optical flow afterwards (`FrameBacklog`). A
     running track does not queue for its routine check while the slots are busy: it defers the check to a
-    later frame (up to twice its keyframe interval), so streams that track stay cheap under load."""
+    later frame (up to twice its keyframe interval), so streams that track stay cheap under load. A stream
+    without a track waits for a slot before it picks its frame, and then estimates the newest one."""
 
     def __init__(self, slots: int):
         self._size = max(1, slots)
         self._slots = threading.Semaphore(self._size)
         self._count_lock = threading.Lock()
         self._taken = 0
-        self._waited = threading.local()  # per thread: ms waited since the last take_waited_ms()
+        self._local = threading.local()  # per thread: ms waited since take_waited_ms(), whether it holds one
 
     @contextmanager
     def slot(self) -> Iterator[None]:
+        """One slot for the calling thread; a thread that holds one already goes on with it."""
+        if getattr(self._local, "held", False):
+            yield
+            return
         t0 = time.perf_counter()
         with self._slots:
-            self._waited.ms = (getattr(self._waited, "ms", None) or 0.0) + elapsed_ms(t0)
+            self._local.ms = (getattr(self._local, "ms", None) or 0.0) + elapsed_ms(t0)
             with self._count_lock:
                 self._taken += 1
+            self._local.held = True
             try:
                 yield
             finally:
+                self._local.held = False
                 with self._count_lock:
                     self._taken -= 1
 
@@ -107,7 +114,7 @@ class EstimateGate:
 
     def take_waited_ms(self) -> float | None:
         """What this thread waited for slots since the last call (None: it took none)."""
-        ms, self._waited.ms = getattr(self._waited, "ms", None), None
+        ms, self._local.ms = getattr(self._local, "ms", None), None
         return ms
 
 
@@ -526,7 +533,25 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                     )
                 else:
                     yield skipped_response(frame.frame.frame_id)
-            if newest is not None:
+            if (
+                newest is not None
+                and self.engines.gate.busy()
+                and not any(t.tracking for t in engines.values())
+            ):
+                # no track to follow: the frame needs the estimator, which is busy. Wait for it first, then
+                # estimate the newest frame received meanwhile: one that waited in line would come out stale,
+                # too far from the frames after it for the flow to follow
+                with self.engines.gate.slot():
+                    dropped, later, _ = mailbox.take(timeout=0)
+                    if later:  # the newest is estimated, the ones before it skipped
+                        older = (p.frame.frame_id for p in later[:-1])
+                        dropped = [newest.frame.frame_id, *dropped, *older]
+                        newest = later[-1]
+                    response = self._localize(engines, object_ids, matcher, box_source, newest, mode)
+                for frame_id in dropped:
+                    yield skipped_response(frame_id)
+                yield response
+            elif newest is not None:
                 yield self._localize(engines, object_ids, matcher, box_source, newest, mode)
             elif closed:
                 break

@@ -189,3 +189,36 @@ def test_running_tracks_defer_their_check_while_the_estimator_is_busy(tracking_s
     before = answers[1:first_wait]
     assert all(a.results[0].track_state == pb.TRACK_STATE_TRACKED for a in before)
     assert all(a.timings.features_ms == 0 and a.timings.wait_ms == 0 for a in before)
+
+
+def test_a_stream_without_a_track_estimates_the_newest_frame_once_the_estimator_is_free(tracking_services):
+    """The estimator is busy when a stream's first frame comes: the stream waits for it before choosing a
+    frame, then estimates the newest one received meanwhile (the older ones are skipped), instead of an
+    estimate that comes out as stale as the wait was long."""
+    services, case = tracking_services
+    frames = list(sequence_frames(case.video, with_pose=False, with_box=True))[:6]
+    gate = services.localizer_service.engines.gate
+    held = threading.Event()
+
+    def hold_every_slot():
+        with gate.slot():
+            held.set()
+            time.sleep(1.5)
+
+    threading.Thread(target=hold_every_slot, daemon=True).start()
+    held.wait(10)
+
+    def requests():
+        options = pb.LocalizeOptions(matcher="avg-nn", box_source=pb.BOX_SOURCE_FRAME)
+        yield pb.StreamPosesRequest(config=pb.StreamConfig(object_ids=["obj-t"], options=options))
+        yield pb.StreamPosesRequest(frame=frames[0])
+        time.sleep(0.3)  # the stream is waiting for the estimator now
+        for frame in frames[1:]:
+            yield pb.StreamPosesRequest(frame=frame)
+
+    answers = list(services.client.localizer.StreamPoses(requests(), metadata=services.client.metadata))
+    assert [a.frame_id for a in answers] == [f.frame_id for f in frames]
+    assert all(a.status == pb.POSE_STATUS_SKIPPED for a in answers[:-1]), [a.status for a in answers]
+    last = answers[-1]
+    assert last.results[0].track_state == pb.TRACK_STATE_ESTIMATED and last.timings.wait_ms > 800
+    assert pose_error_cm(last.results[0].pose, case.video.T_cam_obj[5]) < 3
