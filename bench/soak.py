@@ -19,7 +19,9 @@ Then traffic stops, every process is brought back, the objects settle (bounded),
 every object READY or FAILED with a reason, every READY object localizes a query frame, no cut-short
 upload left anything visible, every race had one winner whose scan is the stored one, no stored file is
 unreferenced, no unexpected status code (INTERNAL, UNKNOWN, DATA_LOSS), RSS of each process over time.
-Prints a table per deployment and writes OUT/results.md and OUT/results.json (with the machine).
+Caches are bounded small (128 MiB of bundles, 8 engines), so that they fill within minutes and a growing RSS
+after that is a leak. Prints a table per deployment and writes OUT/DEPLOYMENT.md and OUT/DEPLOYMENT.json
+(with the machine) as each deployment ends.
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ TOKEN = "soak"
 METADATA = (("authorization", f"Bearer {TOKEN}"),)
 IDLE_TIMEOUT_S = 5.0
 RECONCILE_S = 15.0
+CACHE_BYTES = 128 * 1024 * 1024
 UNEXPECTED = {"INTERNAL", "UNKNOWN", "DATA_LOSS"}
 UNSETTLED = {pb.OBJECT_STATUS_UPLOADING, pb.OBJECT_STATUS_QUEUED, pb.OBJECT_STATUS_MAPPING}
 FAKE_AWS = {"AWS_ACCESS_KEY_ID": "soak", "AWS_SECRET_ACCESS_KEY": "soak", "AWS_DEFAULT_REGION": "us-east-1"}
@@ -161,6 +164,9 @@ class Deployment:
             "ONEPOSE_UPLOAD_STALE_S": "60",
             "ONEPOSE_JOB_TIMEOUT_S": "900",
             "ONEPOSE_VERSION_TTL_S": "1",
+            # bounded caches, reached within minutes: after that a growing RSS is a leak, not a cache
+            "ONEPOSE_CACHE_BYTES": str(CACHE_BYTES),
+            "ONEPOSE_MAX_ENGINES": "8",
             "ONEPOSE_LOG_LEVEL": "WARNING",
             "ONEPOSE_METRICS_PORT": "0",
             "TQDM_DISABLE": "1",
@@ -739,6 +745,7 @@ def soak(kind: str, minutes: float, work: Path, scans: list, query, seed: int) -
     return {
         "deployment": kind,
         "minutes": minutes,
+        "cache_mib": CACHE_BYTES // 2**20,
         "wall_s": round(time.time() - start, 1),
         "requests": [{"kind": k, "code": c, "n": n} for (k, c), n in sorted(ledger.codes.items())],
         "latency_ms": latency,
@@ -751,6 +758,9 @@ def soak(kind: str, minutes: float, work: Path, scans: list, query, seed: int) -
         "violations": ledger.violations,
         **outcome,
     }
+
+
+TITLE = "Soak: mixed traffic on loopback while processes are killed"
 
 
 def table(columns: list[str], rows: list[list]) -> str:
@@ -782,7 +792,7 @@ def report(result: dict) -> str:
         f"({result['wall_s']:.0f} s with settling)",
         f"Processes killed: {len(kills)} ({killed}). Uploads cut short: {result['cut_short']}. "
         f"Races: {len(result['races'])}. Objects at the end: {result['objects']}. "
-        f"Unreferenced files: {len(result['orphans'])}.",
+        f"Unreferenced files: {len(result['orphans'])}. Localizer cache: {result['cache_mib']} MiB.",
         "**Requests by status code**",
         table(["request", "status codes"], rows),
         "**Latency of answered requests (ms)**",
@@ -816,19 +826,13 @@ def main() -> None:
     scan_a, query = (read_scan(p) for p in render_demo(work / "data-a", seed=5, n_scan=16, n_query=6))
     scan_b = read_scan(render_demo(work / "data-b", seed=5, n_scan=12, n_query=1)[0])
     results = []
-    for kind in args.deployments:
+    for kind in args.deployments:  # each deployment's results are written as soon as it ends
         results.append(soak(kind, args.minutes, work, [scan_a, scan_b], query, args.seed))
         args.out.mkdir(parents=True, exist_ok=True)  # the raw record first: a report bug loses nothing
-        (args.out / "results.json").write_text(json.dumps({"runs": results}, default=float))
+        (args.out / f"{kind}.json").write_text(json.dumps(results[-1], default=float))
+        record = {"machine": machine_info(), **results[-1]}
+        write_results(args.out, kind, TITLE, report(results[-1]), record)
         print(report(results[-1]), flush=True)
-    body = "\n\n".join(report(r) for r in results)
-    write_results(
-        args.out,
-        "results",
-        "Soak: mixed traffic with processes killed",
-        body,
-        {"machine": machine_info(), "runs": results},
-    )
     shutil.rmtree(work, ignore_errors=True)
     if any(r["violations"] for r in results):
         raise SystemExit(1)
