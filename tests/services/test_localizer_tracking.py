@@ -152,20 +152,25 @@ def test_frames_received_while_busy_are_followed_by_flow_not_skipped(tracking_se
     assert len(tracked) >= 7 and all(a.timings.features_ms == 0 for a in tracked[:-1])
 
 
+def hold_the_estimator(services, seconds: float) -> None:
+    """Another caller takes the localizer's only estimator slot for `seconds`; returns once it holds it."""
+    held = threading.Event()
+
+    def hold() -> None:
+        with services.localizer_service.engines.gate.slot():
+            held.set()
+            time.sleep(seconds)
+
+    threading.Thread(target=hold, daemon=True).start()
+    assert held.wait(10)
+
+
 def test_running_tracks_defer_their_check_while_the_estimator_is_busy(tracking_services):
     """While another caller holds every estimator slot, a running track is not queued behind it for its
     routine keyframe check (every 10 frames): frames keep coming back tracked by flow alone until the check
     is overdue (20 frames, or too few inliers left); only then does a frame wait for the slot."""
     services, case = tracking_services
     frames = list(sequence_frames(case.video, with_pose=False, with_box=True))[:30]
-    gate = services.localizer_service.engines.gate
-    held = threading.Event()
-
-    def hold_every_slot():
-        with gate.slot():
-            held.set()
-            time.sleep(3.0)
-
     turn = threading.Semaphore(1)
 
     def requests():
@@ -174,8 +179,7 @@ def test_running_tracks_defer_their_check_while_the_estimator_is_busy(tracking_s
         for n, frame in enumerate(frames):
             turn.acquire()
             if n == 1:  # the first frame was estimated; from now on another caller holds the estimator
-                threading.Thread(target=hold_every_slot, daemon=True).start()
-                held.wait(10)
+                hold_the_estimator(services, 3.0)
             yield pb.StreamPosesRequest(frame=frame)
 
     answers = []
@@ -197,16 +201,7 @@ def test_a_stream_without_a_track_estimates_the_newest_frame_once_the_estimator_
     estimate that comes out as stale as the wait was long."""
     services, case = tracking_services
     frames = list(sequence_frames(case.video, with_pose=False, with_box=True))[:6]
-    gate = services.localizer_service.engines.gate
-    held = threading.Event()
-
-    def hold_every_slot():
-        with gate.slot():
-            held.set()
-            time.sleep(1.5)
-
-    threading.Thread(target=hold_every_slot, daemon=True).start()
-    held.wait(10)
+    hold_the_estimator(services, 1.5)
 
     def requests():
         options = pb.LocalizeOptions(matcher="avg-nn", box_source=pb.BOX_SOURCE_FRAME)
