@@ -75,12 +75,12 @@ log = logging.getLogger("onepose.localizer")
 class EstimateGate:
     """At most `slots` estimator or detector runs at once in this replica, shared by every stream and unary
     call; the others wait in line (Python's semaphore wakes waiters in the order they came, barring a thread
-    that arrives just as a slot frees). On a few
-    cores, concurrent runs slow each other down more than they gain, and a tracking stream that waits loses
-    little: the frames it receives meanwhile are followed by optical flow afterwards (`FrameBacklog`). A
-    running track does not queue for its routine check while the slots are busy: it defers the check to a
-    later frame (up to twice its keyframe interval), so streams that track stay cheap under load. A stream
-    without a track waits for a slot before it picks its frame, and then estimates the newest one."""
+    that arrives just as a slot frees). On a few cores, concurrent runs slow each other down more than they
+    gain, and a tracking stream that waits loses little: the frames it receives meanwhile are followed by
+    optical flow afterwards (`FrameBacklog`). A running track does not queue for its routine check while the
+    slots are busy: it defers the check to a later frame (up to twice its keyframe interval), so streams that
+    track stay cheap under load. A stream without a track waits for a slot before it picks its frame, and
+    then estimates the newest one."""
 
     def __init__(self, slots: int):
         self._size = max(1, slots)
