@@ -94,7 +94,7 @@ def serving(address: str, timeout_s: float = 2.0) -> bool:
 
 @dataclass
 class Role:
-    """One server process, restartable; `incarnations` keeps (pid, start time) of every start."""
+    """One server process, restartable (each start is a new pid: RSS is summarised per pid)."""
 
     name: str
     command: list[str]
@@ -102,7 +102,6 @@ class Role:
     log: Path
     address: str = ""  # health-checked after a start; empty: no gRPC server (the RQ worker)
     proc: subprocess.Popen | None = None
-    incarnations: list[tuple[int, float]] = field(default_factory=list)
 
     def start(self) -> None:
         with open(self.log, "ab") as out:
@@ -114,7 +113,6 @@ class Role:
                 stderr=subprocess.STDOUT,
                 start_new_session=True,  # its own process group, killed as a whole
             )
-        self.incarnations.append((self.proc.pid, time.time()))
         deadline = time.time() + 120
         while self.address and not serving(self.address):
             if self.proc.poll() is not None or time.time() > deadline:
