@@ -5,7 +5,17 @@ import numpy as np
 import pytest
 
 from onepose.core import geometry
-from onepose.localization.detection import Detector, DetectorConfig, box_iou, windows
+from onepose.features.matching import mutual_nn
+from onepose.localization.detection import (
+    DescribedFrame,
+    Detector,
+    DetectorConfig,
+    box_iou,
+    localize_without_box,
+    mutual_matches,
+    windows,
+)
+from onepose.localization.localizer import Localizer
 from tests.helpers.tracking_case import tracking_case
 
 
@@ -45,9 +55,19 @@ def test_detector_reports_no_box_without_the_object():
     case = tracking_case()
     rng = np.random.default_rng(0)
     noise = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
-    detection = Detector(case.bundle)(noise, case.video.K[0])
-    every_window = sum(len(windows(noise.shape, scale, 0.5)) for scale in DetectorConfig().window_scales)
-    assert not detection.success and detection.box is None and detection.windows == every_window == 42
+    detector = Detector(case.bundle)
+    detection = detector(noise, case.video.K[0])
+    config = DetectorConfig()
+    assert detector.cropped == {0.25}  # 4x the crop scale would need a 2048 px description of the frame
+    # per scale, the most promising windows go through PnP: 1 + 6 of the 1 + 6 windows of scales 1 and 1/2;
+    # all 35 windows of 1/4 (their coarse poses rank the windows that are cropped and described)
+    tried = sum(
+        len(windows(noise.shape, s, 0.5))
+        if s in detector.cropped
+        else min(len(windows(noise.shape, s, 0.5)), config.max_windows)
+        for s in config.window_scales
+    )
+    assert not detection.success and detection.box is None and detection.windows == tried == 42
 
 
 def test_detector_finds_the_object_off_centre_in_a_larger_cluttered_frame():
@@ -68,3 +88,46 @@ def test_detector_finds_the_object_off_centre_in_a_larger_cluttered_frame():
         gt = geometry.box_from_projection(K, video.T_cam_obj[i], video.box.corners())
         ious.append(box_iou(detection.box, gt) if detection.success else 0.0)
     assert min(ious) > 0.5, ious
+
+
+def test_window_matches_are_the_mutual_nearest_neighbours_of_the_window_alone():
+    """Sharing one frame-to-points similarity between windows changes no match: the same pairs as mutual
+    nearest neighbours computed on the window's keypoints alone."""
+    rng = np.random.default_rng(0)
+
+    def unit(n: int) -> np.ndarray:
+        d = rng.normal(size=(n, 16)).astype(np.float32)
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    frame_desc, point_desc = unit(300), unit(120)
+    similarity = frame_desc @ point_desc.T
+    nearest = similarity.argmax(1)
+    frame = DescribedFrame(None, None, None, None, similarity, nearest, None)
+    for inside in (np.arange(300), np.sort(rng.choice(300, 80, replace=False)), np.arange(10, 40)):
+        keypoints, points = mutual_matches(frame, inside)
+        expected, _ = mutual_nn(frame_desc[inside], point_desc)
+        assert sorted(zip(keypoints.tolist(), points.tolist(), strict=True)) == sorted(
+            zip(inside[expected[:, 0]].tolist(), expected[:, 1].tolist(), strict=True)
+        )
+
+
+def test_box_free_estimation_stops_at_the_first_accepted_estimate():
+    case = tracking_case()
+    video = case.video
+    detector, localizer = Detector(case.bundle), Localizer(case.bundle)
+    image, K = video.load_image(0), video.K[0]
+    boxes = []
+
+    def estimate(box):
+        boxes.append(box)
+        return localizer(image, K, box)
+
+    detection, result = localize_without_box(detector, estimate, image, K)
+    assert result.success and result.num_inliers >= 15 and len(boxes) == 1
+    gt = geometry.box_from_projection(K, video.T_cam_obj[0], video.box.corners())
+    assert box_iou(detection.box, gt) > 0.5
+    boxes.clear()
+    # nothing is good enough: every scale's candidate is estimated, and the best estimate is kept
+    _, best = localize_without_box(detector, estimate, image, K, accept_inliers=10**6)
+    assert len(boxes) == len(detector.config.window_scales)
+    assert best.num_inliers >= result.num_inliers

@@ -10,6 +10,7 @@ from onepose.evaluation.results import RESULTS_VERSION, EvalResults, TrackResult
 RESULTS = Path(__file__).resolve().parents[1] / "bench" / "results"
 # results.json files the bench scripts write themselves (machine, rows, ...), not `onepose eval` output
 BENCH_OWN = {
+    "detection",
     "loadtest",
     "loadtest_ar",
     "loadtest_video",

@@ -249,3 +249,39 @@ def test_cli_eval_track_uses_no_gt_box(tmp_path, capsys):
     assert (tmp_path / "out" / "results.md").read_text().startswith("| run |")
     with pytest.raises(SystemExit):
         main([*args, "--box", "gt", "--out", str(tmp_path / "x")])
+
+
+class RecordingDetector:
+    """A detector that records the scales of every scan."""
+
+    def __init__(self, detector, scanned: list):
+        self.detector, self.scanned, self.levels = detector, scanned, detector.levels
+
+    def __call__(self, image, K, accept=None, scales=None):
+        self.scanned.append(scales)
+        return self.detector(image, K, accept, scales)
+
+
+def test_a_lost_stream_scans_one_detector_level_per_frame_and_finds_the_object_again():
+    """Without the object, each frame scans the next description level (the whole frame, then the finer
+    windows) instead of every level, and after a full round only every lost_scan_interval-th frame; once
+    the object is back it is found within a round, and the next loss starts again from the whole frame."""
+    case = tracking_case()
+    video = case.video
+    tracker = Tracker(case.bundle, config=TrackerConfig(lost_scan_interval=3))
+    scanned: list = []
+    levels = tracker.detector.levels
+    tracker.detector = RecordingDetector(tracker.detector, scanned)
+    assert levels == [(1.0,), (0.5, 0.25)]
+    noise = np.random.default_rng(0).integers(0, 255, video.load_image(0).shape, dtype=np.uint8)
+    lost = [tracker(noise, video.K[0]) for _ in range(8)]
+    assert [r.state for r in lost] == ["lost"] * 8
+    assert [r.detection is not None for r in lost] == [True, True, False, False, True, False, False, True]
+    assert scanned == [levels[0], levels[1], levels[0], levels[1]]
+    back = [tracker(video.load_image(i), video.K[i]).state for i in range(1, 1 + 2 * 3)]
+    assert "estimated" in back, back
+    assert tracker.scan_level == 0 and tracker.lost_frames == 0
+    full = Tracker(case.bundle, config=TrackerConfig(spread_detection=False), localizer=tracker.localizer)
+    full.detector = RecordingDetector(full.detector, scanned)
+    assert [full(noise, video.K[0]).detection is not None for _ in range(3)] == [True] * 3
+    assert scanned[-3:] == [None] * 3  # every level on every frame

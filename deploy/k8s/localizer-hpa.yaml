@@ -1,5 +1,9 @@
-# Scales the localizer on CPU (utilization of the 2-CPU request). Existing streams stay on their pod
-# until the client reconnects; see deploy/README.md on spreading long-lived streams after scale-out.
+# Scales the localizer on open streams per pod (onepose_active_streams, served to the HPA by
+# prometheus-adapter: deploy/prometheus-adapter-values.yaml) and on CPU (utilization of the 2-CPU request),
+# whichever asks for more pods. CPU alone lags stream load: a pod whose streams track uses little CPU per
+# stream until their objects are lost and the estimator queue, not the CPU, holds them back. Without the
+# adapter the HPA goes on scaling on CPU. Existing streams stay on their pod until the client reconnects;
+# see deploy/README.md on spreading long-lived streams after scale-out.
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler
 metadata:
@@ -17,6 +21,13 @@ spec:
   minReplicas: 2
   maxReplicas: 10
   metrics:
+    - type: Pods
+      pods:
+        metric:
+          name: onepose_active_streams
+        target:
+          type: AverageValue
+          averageValue: "4"
     - type: Resource
       resource:
         name: cpu

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -139,7 +140,9 @@ def run_per_frame(detector: Detector, localizer: Localizer, query: PosedSequence
     for i in tqdm(range(len(query)), desc=BASELINE, unit="frame", leave=False):
         image = query.load_image(i)
         t0 = time.perf_counter()
-        detection, result = localize_without_box(detector, localizer, image, query.K[i])
+        detection, result = localize_without_box(
+            detector, partial(localizer, image, query.K[i]), image, query.K[i]
+        )
         T = None if result is None else result.T_cam_obj
         ms.append((time.perf_counter() - t0) * 1000)
         detect_ms.append(detection.timings_ms.total)

@@ -2,25 +2,32 @@
 
 No per-object training. Windows of one scale tile the frame (the whole frame first, then overlapping finer
 windows: a small object vanishes when the whole frame is resized to one crop, and its inliers drown among
-the whole frame's wrong matches). For each scale the frame is described once, at the resolution where a
-window has the estimator's crop scale; the keypoints inside each window are matched to the bundle's 3D
-points and go through PnP. The pose with the most inliers wins, scanning stops at the first scale with a
-confident pose, and the box is the pose's projected 3D box.
+the whole frame's wrong matches). Each window is matched at the estimator's crop scale. The frame is
+described at most twice: the whole-frame window at the crop scale, the windows of half the frame on one
+description at twice that resolution (`max_resolution`). Windows finer than that would need a description
+of the whole frame at 4x the crop scale (1.3-1.7 s on 2 CPU cores); instead they are ranked on the shared
+description, and only the most promising are cropped and described on their own. Per scale, the windows
+with the most keypoints that resemble some 3D point are matched to the bundle (mutual nearest neighbours of
+the points' mean descriptors) and go through PnP; the pose with the most inliers is the scale's candidate.
+Scanning stops at the first scale whose candidate is confident, or that the caller accepts (`accept`: e.g.
+the estimator found a pose in the candidate's box), and the box is the pose's projected 3D box.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+import torch
 
 from onepose.core import geometry
 from onepose.core.bundle import Bundle
 from onepose.core.timings import StageTimings
 from onepose.features.extractors import FeatureConfig, Features, load_extractor
-from onepose.localization.localizer import LocalizationResult, Localizer, full_frame_box
-from onepose.localization.matchers import load_matcher
+from onepose.features.matching import mutual_nn
+from onepose.localization.localizer import LocalizationResult, full_frame_box
 from onepose.localization.pnp import PnPConfig, solve_pnp
 
 
@@ -28,13 +35,20 @@ from onepose.localization.pnp import PnPConfig, solve_pnp
 class DetectorConfig:
     # window side / the image's longer side, coarse to fine. On LM-O (objects 30-140 px in 640 x 480 frames)
     # adding 0.25 raised detection success on 4 objects from 0.46 / 0.08 / 0 / 0 to 0.85 / 0.42 / 0.25 / 0.23
-    # at 5x the cost (1.5 s against 0.3 s a frame on 2 CPU cores), paid only when coarser scales find nothing
     window_scales: tuple[float, ...] = (1.0, 0.5, 0.25)
     overlap: float = 0.5  # of neighbouring windows at one scale
-    max_resolution: int = 2048  # cap on the resized frame's longer side, pixels
+    # cap on the described frame's longer side, pixels; windows that would need more are cropped and
+    # described one by one (at most `max_window_crops` per scale). 2048 described the 640 x 480 frame
+    # at every scale's crop scale: 1.3-1.7 s a frame on 2 CPU cores (bench/results/detection)
+    max_resolution: int = 1024
     keypoints_per_crop: int | None = (
         None  # per crop_size^2 of resized frame; None: the bundle's extraction budget
     )
+    # per scale, the windows that go through matching and PnP: those with the most keypoints whose nearest
+    # 3D point is more similar than the frame's `resemblance_quantile` of such similarities; None: all
+    max_windows: int | None = 6
+    max_window_crops: int = 4
+    resemblance_quantile: float = 0.75
     min_inliers: int = 12  # a coarse pose with fewer inliers is no detection
     confident_inliers: int = 40  # stop at the first scale that reaches this many
     max_box_scale: float = 1.5  # reject boxes larger than this times the image's longer side
@@ -49,7 +63,7 @@ class Detection:
     T_cam_obj: np.ndarray | None  # the coarse pose behind it
     num_inliers: int
     windows: int  # windows with enough matches for PnP
-    timings_ms: StageTimings
+    timings_ms: StageTimings  # the detector's own work, without the time spent in `accept`
 
     @property
     def success(self) -> bool:
@@ -86,90 +100,210 @@ def plausible_box(
     return bool(depth.min() > 0 and 0 <= cx < w and 0 <= cy < h and 4 <= side <= max_scale * max(w, h))
 
 
-class Detector:
-    """Finds the object's 2D box in a frame with the estimator's features and matcher;
-    holds no per-frame state."""
+@dataclass
+class DescribedFrame:
+    """The frame resized to one resolution, described, and compared with every 3D point once."""
 
-    def __init__(
-        self,
-        bundle: Bundle,
-        method: str = "avg-nn",
-        config: DetectorConfig = DetectorConfig(),
-        crop_size: int = 512,
-    ):
+    features: Features
+    keypoints: np.ndarray  # of the features, in image pixels
+    K: np.ndarray  # of the resized frame
+    size: tuple[int, int]
+    similarity: np.ndarray  # (keypoints, points) cosine
+    nearest: np.ndarray  # (keypoints,) index of the most similar point
+    resembles: np.ndarray  # (keypoints,) bool: that similarity is in the frame's top quantile
+
+
+def mutual_matches(frame: DescribedFrame, inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mutual nearest neighbours between the keypoints `inside` a window and the 3D points: (keypoint
+    indices into the frame, point indices). A keypoint's nearest point does not depend on the window;
+    whether the point's nearest keypoint is this one does."""
+    nearest = frame.nearest[inside]
+    best = frame.similarity[inside, nearest]
+    # per point, the best similarity of any window keypoint, over the columns that some keypoint chose
+    columns, column_of = np.unique(nearest, return_inverse=True)
+    column_max = frame.similarity[np.ix_(inside, columns)].max(0)
+    keep = best >= column_max[column_of]
+    # exact ties let two keypoints share a point's maximum: keep the first
+    _, first = np.unique(nearest[keep], return_index=True)
+    kept = np.flatnonzero(keep)[first]
+    return inside[kept], nearest[kept]
+
+
+class Detector:
+    """Finds the object's 2D box in a frame with the estimator's features and mutual nearest neighbours of
+    the points' mean descriptors (a coarse pose needs no more: the estimator refines it with its own
+    matcher, and a learned matcher per window would cost a network run per window); holds no per-frame
+    state."""
+
+    def __init__(self, bundle: Bundle, config: DetectorConfig = DetectorConfig(), crop_size: int = 512):
         self.bundle = bundle
         self.config = config
         self.corners = bundle.box.corners()
+        self.crop_size = crop_size
         self.resolutions = {
             scale: min(config.max_resolution, round(crop_size / scale)) for scale in config.window_scales
         }
+        # scales whose windows are described one by one at the crop scale (ranked on the shared description)
+        self.cropped = {s for s in config.window_scales if round(crop_size / s) > config.max_resolution}
+        # scales that share a description, coarse to fine: what one lost frame of a stream scans (the tracker)
+        self.levels: list[tuple[float, ...]] = []
+        for scale in config.window_scales:
+            if self.levels and self.resolutions[self.levels[-1][0]] == self.resolutions[scale]:
+                self.levels[-1] += (scale,)
+            else:
+                self.levels.append((scale,))
         features = FeatureConfig(**bundle.feature_settings)
         per_crop = config.keypoints_per_crop or features.max_keypoints
         # the budget grows with the area so that every window keeps the estimator's keypoint density
         self.extractors = {
             r: load_extractor(replace(features, max_keypoints=round(per_crop * (r / crop_size) ** 2)))
-            for r in set(self.resolutions.values())
+            for r in {*self.resolutions.values(), crop_size}
         }
-        self.matcher = load_matcher(method, bundle.feature_name)
+        self.point_descriptors = torch.from_numpy(np.ascontiguousarray(bundle.point_descriptors, np.float32))
 
-    def describe(
-        self, image: np.ndarray, K: np.ndarray, resolution: int
-    ) -> tuple[Features, np.ndarray, np.ndarray, tuple[int, int]]:
-        """Features of the frame resized to `resolution` (longer side): (features, their keypoints in image
-        pixels, K of the resized frame, its size)."""
+    def describe(self, image: np.ndarray, K: np.ndarray, resolution: int) -> DescribedFrame:
+        """The frame resized to `resolution` (longer side), its features, their similarity to the points."""
         h, w = image.shape[:2]
         s = resolution / max(h, w)
         size = (max(1, round(w * s)), max(1, round(h * s)))
         frame, K_frame, A = geometry.crop(image, K, np.array([-0.5, -0.5, w - 0.5, h - 0.5]), size)
         features = self.extractors[resolution](frame)
-        return features, (features.keypoints - A[:2, 2]) / np.diag(A)[:2], K_frame, size
+        similarity = (torch.from_numpy(features.descriptors) @ self.point_descriptors.T).numpy()
+        if len(features) == 0 or similarity.shape[1] == 0:
+            nearest, best = np.zeros(len(features), np.int64), np.zeros(len(features), np.float32)
+        else:
+            nearest = similarity.argmax(1)
+            best = similarity[np.arange(len(features)), nearest]
+        resembles = (
+            best >= np.quantile(best, self.config.resemblance_quantile) if len(best) else best.astype(bool)
+        )
+        keypoints = (features.keypoints - A[:2, 2]) / np.diag(A)[:2]
+        return DescribedFrame(features, keypoints, K_frame, size, similarity, nearest, resembles)
 
-    def __call__(self, image: np.ndarray, K: np.ndarray) -> Detection:
+    def __call__(
+        self,
+        image: np.ndarray,
+        K: np.ndarray,
+        accept: Callable[[Detection], bool] | None = None,
+        scales: tuple[float, ...] | None = None,
+    ) -> Detection:
+        """The best detection over `scales` (default: all), coarse to fine. accept: called with each scale's
+        candidate; True ends the scan with it (e.g. the estimator found a pose in its box)."""
         t0 = time.perf_counter()
-        described: dict[int, tuple] = {}
-        features_ms = 0.0
-        best: tuple[int, np.ndarray, np.ndarray] | None = None
-        tried, matching_ms = 0, 0.0
-        for scale in self.config.window_scales:
+        described: dict[int, DescribedFrame] = {}
+        features_ms = matching_ms = outside_ms = 0.0
+        best: Detection | None = None
+        tried = 0
+        for scale in scales or self.config.window_scales:
             resolution = self.resolutions[scale]
             if resolution not in described:
                 tf = time.perf_counter()
                 described[resolution] = self.describe(image, K, resolution)
                 features_ms += (time.perf_counter() - tf) * 1000
-            features, keypoints, K_frame, size = described[resolution]
-            for window in windows(image.shape, scale, self.config.overlap):
-                inside = np.flatnonzero((keypoints >= window[:2]).all(1) & (keypoints <= window[2:]).all(1))
-                if len(inside) < self.config.min_inliers:
-                    continue
-                # matched per window: mutual matching among the whole frame's keypoints would let background
-                # clutter take a small object's 3D points
+            frame = described[resolution]
+            tm = time.perf_counter()
+            ranked = self.ranked_windows(frame, image.shape, scale)
+            matching_ms += (time.perf_counter() - tm) * 1000
+            candidate: Detection | None = None
+            # windows finer than the shared description: the coarse poses of every window on it rank them
+            # (PnP inliers: of the signals measured, the one whose top windows most often hold a small object)
+            # and the best are described on their own at the crop scale
+            coarse_inliers: list[tuple[int, np.ndarray]] = []
+            for window, inside in ranked[: None if scale in self.cropped else self.config.max_windows]:
                 tm = time.perf_counter()
-                window_features = features.select(inside)
-                corr = self.matcher(window_features, self.bundle)
+                keypoint_ids, point_ids = mutual_matches(frame, inside)
                 matching_ms += (time.perf_counter() - tm) * 1000
-                if len(corr) < self.config.min_inliers:
-                    continue
-                tried += 1
-                uv = window_features.keypoints[corr.keypoint_ids]
-                result = solve_pnp(uv, self.bundle.points3d[corr.point_ids], K_frame, size, self.config.pnp)
-                if result.T_cam_obj is None or result.num_inliers < self.config.min_inliers:
-                    continue
-                box = geometry.box_from_projection(K, result.T_cam_obj, self.corners)
-                if not plausible_box(
-                    box, result.T_cam_obj, self.corners, image.shape, self.config.max_box_scale
-                ):
-                    continue
-                if best is None or result.num_inliers > best[0]:
-                    best = (result.num_inliers, box, result.T_cam_obj)
-            if best is not None and best[0] >= self.config.confident_inliers:
+                uv, xyz = frame.features.keypoints[keypoint_ids], self.bundle.points3d[point_ids]
+                tried += len(uv) >= self.config.min_inliers
+                found = self.window_pose(uv, xyz, frame.K, frame.size, K, image.shape)
+                coarse_inliers.append((0 if found is None else found.num_inliers, window))
+                if found is not None and (candidate is None or found.num_inliers > candidate.num_inliers):
+                    candidate = found
+            if scale in self.cropped:
+                coarse_inliers.sort(key=lambda c: -c[0])
+                for _, window in coarse_inliers[: self.config.max_window_crops]:
+                    tm = time.perf_counter()
+                    uv, xyz, K_crop, size, described_ms = self.match_window_crop(image, K, window)
+                    features_ms += described_ms
+                    matching_ms += (time.perf_counter() - tm) * 1000 - described_ms
+                    found = self.window_pose(uv, xyz, K_crop, size, K, image.shape)
+                    if found is not None and (candidate is None or found.num_inliers > candidate.num_inliers):
+                        candidate = found
+            if candidate is None:
+                continue
+            if best is None or candidate.num_inliers > best.num_inliers:
+                best = candidate
+            if candidate.num_inliers >= self.config.confident_inliers and accept is None:
                 break
-        total = (time.perf_counter() - t0) * 1000
+            if accept is not None:
+                ta = time.perf_counter()
+                accepted = accept(candidate)
+                outside_ms += (time.perf_counter() - ta) * 1000
+                if accepted:
+                    best = candidate
+                    break
+        total = (time.perf_counter() - t0) * 1000 - outside_ms
         timings = StageTimings(
             features=features_ms, matching=matching_ms, pnp=total - features_ms - matching_ms, total=total
         )
         if best is None:
             return Detection(None, None, 0, tried, timings)
-        return Detection(best[1], best[2], best[0], tried, timings)
+        return replace(best, windows=tried, timings_ms=timings)
+
+    def window_pose(
+        self,
+        uv: np.ndarray,
+        xyz: np.ndarray,
+        K_pnp: np.ndarray,
+        size: tuple[int, int],
+        K: np.ndarray,
+        image_shape: tuple[int, ...],
+    ) -> Detection | None:
+        """The coarse pose of one window's matches (uv in the pixels of the image that K_pnp describes) and
+        its box in the frame; None when too weak or implausible."""
+        if len(uv) < self.config.min_inliers:
+            return None
+        result = solve_pnp(uv, xyz, K_pnp, size, self.config.pnp)
+        if result.T_cam_obj is None or result.num_inliers < self.config.min_inliers:
+            return None
+        box = geometry.box_from_projection(K, result.T_cam_obj, self.corners)
+        if not plausible_box(box, result.T_cam_obj, self.corners, image_shape, self.config.max_box_scale):
+            return None
+        return Detection(box, result.T_cam_obj, result.num_inliers, 0, StageTimings())
+
+    def ranked_windows(
+        self, frame: DescribedFrame, image_shape: tuple[int, ...], scale: float
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(window, the keypoints inside it) at this scale, the most promising first: windows with the most
+        keypoints that resemble some 3D point (the object's)."""
+        candidates = []
+        for window in windows(image_shape, scale, self.config.overlap):
+            inside = np.flatnonzero(
+                (frame.keypoints >= window[:2]).all(1) & (frame.keypoints <= window[2:]).all(1)
+            )
+            if len(inside) >= self.config.min_inliers:
+                candidates.append((int(frame.resembles[inside].sum()), window, inside))
+        candidates.sort(key=lambda c: -c[0])
+        return [(window, inside) for _, window, inside in candidates]
+
+    def match_window_crop(
+        self, image: np.ndarray, K: np.ndarray, window: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int], float]:
+        """One window cropped and described at the crop scale, matched to the points: (keypoints in crop
+        pixels, their 3D points, K of the crop, its size, ms spent describing)."""
+        t0 = time.perf_counter()
+        size = (self.crop_size, self.crop_size)
+        crop, K_crop, _ = geometry.crop(image, K, window, size)
+        features = self.extractors[self.crop_size](crop)
+        described_ms = (time.perf_counter() - t0) * 1000
+        matches, _ = mutual_nn(features.descriptors, self.point_descriptors)
+        return (
+            features.keypoints[matches[:, 0]],
+            self.bundle.points3d[matches[:, 1]],
+            K_crop,
+            size,
+            described_ms,
+        )
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -182,13 +316,25 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> float:
 
 def localize_without_box(
     detector: Detector,
-    localizer: Localizer,
+    estimate: Callable[[np.ndarray], LocalizationResult],
     image: np.ndarray,
     K: np.ndarray,
-    gravity: np.ndarray | None = None,
+    accept_inliers: int = 30,  # TrackerConfig.detection_accept_inliers
+    scales: tuple[float, ...] | None = None,
 ) -> tuple[Detection, LocalizationResult | None]:
-    """Box-free estimation of one frame: the detector's box, then the estimator in it."""
-    detection = detector(image, K)
-    if not detection.success:
+    """Box-free estimation of one frame: each scale's detection, coarse to fine, goes to the estimator
+    (`estimate(box)`) until one estimate has `accept_inliers` inliers; the best estimate and its detection.
+    An estimate in the coarse box usually has many more inliers than the coarse pose itself, so most frames
+    of an object that fills a good part of the frame stop at the first scale."""
+    estimates: list[tuple[Detection, LocalizationResult]] = []
+
+    def accept(candidate: Detection) -> bool:
+        result = estimate(geometry.square_box(candidate.box))
+        estimates.append((candidate, result))
+        return result.success and result.num_inliers >= accept_inliers
+
+    detection = detector(image, K, accept, scales)
+    if not estimates:
         return detection, None
-    return detection, localizer(image, K, geometry.square_box(detection.box), gravity)
+    candidate, result = max(estimates, key=lambda e: (e[1].success, e[1].num_inliers))
+    return replace(candidate, windows=detection.windows, timings_ms=detection.timings_ms), result

@@ -36,7 +36,7 @@ from onepose.core import geometry
 from onepose.core.bundle import Bundle
 from onepose.core.geometry import object_crop_box
 from onepose.core.timings import StageTimings
-from onepose.localization.detection import Detection, Detector, DetectorConfig
+from onepose.localization.detection import Detection, Detector, DetectorConfig, localize_without_box
 from onepose.localization.localizer import LocalizationResult, LocalizeConfig, Localizer
 from onepose.localization.pnp import PnPConfig, solve_pnp
 
@@ -85,6 +85,15 @@ class TrackerConfig:
     max_jump_diameters: float = 0.25  # per frame
     # constant-velocity motion model: initial optical flow, and the box to re-estimate in after a failed frame
     max_prediction_frames: int = 5  # frames without a pose after which only the detector re-initialises
+    # a lost stream scans one of the detector's description levels per frame (the whole frame, then the finer
+    # windows on the next frame, ...) instead of all of them on every frame, and once every level found
+    # nothing, only every `lost_scan_interval`-th frame: a stream that does not see the object costs a
+    # fraction of a full scan per frame, and finds it again a few frames later (bench/results/detection)
+    spread_detection: bool = True
+    lost_scan_interval: int = 3
+    # the estimate in a detection's box that ends the detector's scan; weaker ones let finer scales try
+    # (the best estimate wins): on LM-O, stopping at 15 inliers lost 5cm5deg 0.125 -> 0.104
+    detection_accept_inliers: int = 30
     # online map and bundle adjustment
     new_corners: int = 150  # candidate corners per keyframe inside the projected 3D box
     min_parallax_deg: float = 2.0
@@ -209,7 +218,7 @@ class Tracker:
         self.bundle = bundle
         self.config = config
         self.localizer = localizer or Localizer(bundle, method, config.localize)
-        self.detector = detector or Detector(bundle, method, config.detector, config.localize.crop_size)
+        self.detector = detector or Detector(bundle, config.detector, config.localize.crop_size)
         self.corners = bundle.box.corners()
         self.diameter = float(np.linalg.norm(bundle.box.max - bundle.box.min))
         self.flow_params = {
@@ -233,6 +242,8 @@ class Tracker:
         self.last_box: np.ndarray | None = None
         self.gravity: np.ndarray | None = None  # of the frame being tracked
         self.frame_index = -1
+        self.scan_level = 0  # the detector level the next lost frame scans (spread_detection)
+        self.lost_frames = 0  # frames that reached the detector since the last strong estimate
         self._new_track()
 
     def _new_track(self) -> None:
@@ -599,15 +610,33 @@ class Tracker:
         else:
             if prediction is not None:
                 estimate = self._estimate(image, K, object_crop_box(K, prediction, self.bundle.box), timings)
-            if not self.strong(estimate):
-                detection = self.detector(image, K)
+            if not self.strong(estimate) and self._scans_this_frame():
+                levels = self.detector.levels
+                scales = levels[self.scan_level % len(levels)] if self.config.spread_detection else None
+                detection, estimate = localize_without_box(
+                    self.detector,
+                    lambda box: self._estimate(image, K, box, timings),
+                    image,
+                    K,
+                    self.config.detection_accept_inliers,
+                    scales,
+                )
                 timings.detect = detection.timings_ms.total
-                if detection.success:
-                    estimate = self._estimate(image, K, geometry.square_box(detection.box), timings)
+                self.scan_level += 1
         if not self.strong(estimate):
             return TrackState.LOST, 0, detection
+        self.scan_level = self.lost_frames = 0
         self.T_cam_obj = estimate.T_cam_obj
         return TrackState.ESTIMATED, self._add_keyframe(gray, K, estimate, timings), detection
+
+    def _scans_this_frame(self) -> bool:
+        """Whether this lost frame runs the detector (spread_detection): every frame until each level has
+        been scanned once, then every lost_scan_interval-th."""
+        self.lost_frames += 1
+        if not self.config.spread_detection:
+            return True
+        after_full_scan = self.lost_frames - len(self.detector.levels)
+        return after_full_scan <= 0 or after_full_scan % self.config.lost_scan_interval == 0
 
     def _add_keyframe(
         self, gray: np.ndarray, K: np.ndarray, estimate: LocalizationResult, timings: StageTimings

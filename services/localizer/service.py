@@ -162,7 +162,7 @@ class SharedEngines:
             if engine is not None:
                 return engine
             try:
-                built = Detector(bundle, matcher) if kind == "detector" else Localizer(bundle, matcher)
+                built = Detector(bundle) if kind == "detector" else Localizer(bundle, matcher)
                 engine = Gated(built, self.gate)
             finally:
                 with self._lock:
@@ -415,7 +415,9 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             version, localizer = self._engine(engines, object_id, matcher, "localizer", looked_up=looked_up)
             if box_source == pb.BOX_SOURCE_DETECT:
                 _, detector = self._engine(engines, object_id, matcher, "detector", looked_up=looked_up)
-                detection, result = localize_without_box(detector, localizer, image.get(), K, gravity)
+                frame = image.get()
+                estimate_in = timed_estimate(localizer, frame, K, gravity, timings)
+                detection, result = localize_without_box(detector, estimate_in, frame, K)
                 timings.detect = (timings.detect or 0.0) + detection.timings_ms.total
                 if result is None:
                     results.append(
@@ -429,7 +431,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                     continue
             else:
                 result = localizer(image.get(), K, box, gravity)
-            timings.add(result.timings_ms)
+                timings.add(result.timings_ms)
             results.append(pose_result(object_id, version, result, T_world_cam))
         timings.wait = self.engines.gate.take_waited_ms()
         timings.total = elapsed_ms(pending.received)
@@ -593,6 +595,20 @@ def with_pose(
         if T_world_cam is not None:
             out.world_pose.CopyFrom(matrix_to_pose(T_world_cam @ T_cam_obj))
     return out
+
+
+def timed_estimate(
+    localizer: Localizer, image: np.ndarray, K: np.ndarray, gravity: np.ndarray | None, timings: StageTimings
+) -> Callable[[np.ndarray], LocalizationResult]:
+    """The estimator in a given box of this frame, its stage times added to `timings` (a box-free estimate may
+    run it in several boxes)."""
+
+    def estimate(crop_box: np.ndarray) -> LocalizationResult:
+        result = localizer(image, K, crop_box, gravity)
+        timings.add(result.timings_ms)
+        return result
+
+    return estimate
 
 
 def pose_result(

@@ -751,6 +751,28 @@ def test_hpa_targets_the_localizer(manifests: list[dict]):
     assert "replicas" not in localizer["spec"], "the HPA owns the localizer's replica count"
 
 
+def test_hpa_scales_on_open_streams_that_the_adapter_rules_serve(manifests: list[dict]):
+    """The HPA's per-pod stream metric is the localizer's own gauge, and the prometheus-adapter values map
+    exactly that series, per pod, to that name: a rename on either side would leave the HPA on CPU only."""
+    from services.common.server import ACTIVE_STREAMS
+
+    hpa = _by_kind(manifests, "HorizontalPodAutoscaler")["localizer"]
+    pods = [m["pods"] for m in hpa["spec"]["metrics"] if m["type"] == "Pods"]
+    assert len(pods) == 1
+    name = pods[0]["metric"]["name"]
+    assert name == ACTIVE_STREAMS._name
+    target = pods[0]["target"]
+    assert target["type"] == "AverageValue" and float(target["averageValue"]) > 0
+    values = _yaml().safe_load((DEPLOY / "prometheus-adapter-values.yaml").read_text())
+    rules = [r for r in values["rules"]["custom"] if r["name"]["as"] == name]
+    assert len(rules) == 1
+    rule = rules[0]
+    assert rule["seriesQuery"].startswith(f"{name}{{")
+    assert re.fullmatch(rule["name"]["matches"], name)
+    assert rule["resources"]["overrides"]["pod"] == {"resource": "pod"}
+    assert "by (<<.GroupBy>>)" in rule["metricsQuery"]
+
+
 def test_pdb_covers_the_localizer(manifests: list[dict]):
     pdbs = [m for m in manifests if m["kind"] == "PodDisruptionBudget"]
     assert len(pdbs) == 1

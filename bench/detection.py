@@ -1,0 +1,303 @@
+"""Box-free estimation (bundle-only detector + estimator) per frame: success, cost, frames without the object.
+
+    python bench/detection.py --out bench/results/detection [--synthetic-step 8] [--lmo-step 2]
+
+Every frame runs every configuration, interleaved (so machine noise hits them alike):
+- before: the detector as it was: every scale described at the crop scale (the frame resized to 512, 1024
+  and 2048 px), every window matched and through PnP, stop at the first scale with a 40-inlier pose; then
+  the estimator in the best box.
+- now: the frame described at most at 1024 px; per scale of 1 and 1/2 the 6 windows with the most keypoints
+  that resemble the map; the 1/4 windows ranked by their coarse poses on the 1024 px description and the
+  best 4 described on their own at the crop scale; each scale's candidate straight into the estimator,
+  stopping at the first estimate with 30 inliers (`localize_without_box`).
+- now, one level per frame (frames without the object only): what a lost stream pays per frame with the
+  tracker's `spread_detection`, one description level (the whole frame, or the finer windows) per frame:
+  the mean cost over the levels.
+
+Data (no GT box is used, GT poses only score):
+- synthetic: the rendered videos of bench/track.py (outputs/bench-track/KIND/video, their scans' bundles;
+  rendered and mapped when missing), every --synthetic-step-th frame;
+- lmo: LM-O scene 2, every object, query frames 2:200:4 (every --lmo-step-th), bundles mapped on 0:200:4
+  (reused from --lmo-bundles, mapped there when missing);
+- absent: each synthetic video's frames against another object's bundle (the object is not there: any pose
+  is a false detection).
+
+Re-acquisition (--reacquisition): a tracked stream (the service's `Tracker`) sees --absent-frames frames of
+another object's video, then its own object's video from several start frames: the frames it takes to
+report a right pose (5cm5deg) once the object is there, and the mean server cost of a frame while it is not,
+with the tracker's `spread_detection` (one level per lost frame) and without (every level on every frame).
+Writes OUT/reacquisition.md and .json.
+
+Metrics: detection success (IoU >= 0.5 between the detection box and the GT box, both the projected 3D box),
+5cm5deg of the final pose (no pose counts as a failure), ms per frame (detector + estimator, and the
+detector alone: "detector ms"). Writes
+OUT/results.md and OUT/results.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+from common import LMO_SCENE, NAMES, REPO, default_root, lmo_sequences, machine_info, write_results
+from tqdm import tqdm
+
+from onepose.core.bundle import Bundle, load_bundle, save_bundle
+from onepose.core.sequence import PosedSequence
+from onepose.evaluation import metrics
+from onepose.evaluation.track import gt_box
+from onepose.evaluation.viz import markdown_table
+from onepose.localization.detection import Detector, DetectorConfig, box_iou, localize_without_box
+from onepose.localization.localizer import Localizer
+from onepose.mapping.build import MappingConfig, build_bundle
+from onepose.readers import list_bop_objects, read_scan
+from onepose.synthetic.video import VideoConfig, render_video_case, still_camera_config
+from onepose.tracking.tracker import Tracker, TrackerConfig, TrackState
+
+# name: (object kind, render seed, video), as bench/track.py renders them
+SYNTHETIC = {
+    "box": ("box", 0, VideoConfig()),
+    "cylinder": ("cylinder", 1, VideoConfig()),
+    "composite": ("composite", 2, VideoConfig()),
+    "held-box": ("box", 10, still_camera_config("held")),
+    "held-composite": ("composite", 11, still_camera_config("held")),
+    "turntable-cylinder": ("cylinder", 12, still_camera_config("turntable")),
+}
+ABSENT = {"box": "cylinder", "cylinder": "composite", "composite": "box", "held-box": "turntable-cylinder"}
+BEFORE = DetectorConfig(max_resolution=2048, max_windows=None)
+CONFIGS = ("before", "now")
+SPREAD = "now, one level per frame"
+
+
+def synthetic_case(data: Path, name: str) -> tuple[Bundle, PosedSequence]:
+    """The bench/track.py video and its scan's bundle, rendered and mapped when missing."""
+    kind, seed, video = SYNTHETIC[name]
+    folder = data / name
+    if not (folder / "video" / "scan.json").is_file():
+        render_video_case(folder, kind, seed, video)
+    bundle_path = folder / "xfeat.safetensors"
+    if not bundle_path.is_file():
+        save_bundle(build_bundle(read_scan(folder / "scan"), MappingConfig()), bundle_path)
+    return load_bundle(bundle_path), read_scan(folder / "video")
+
+
+def lmo_case(root: Path, bundles: Path, obj: int) -> tuple[Bundle, PosedSequence]:
+    map_seq, query = lmo_sequences(root, obj)
+    bundle_path = bundles / f"obj_{obj:02d}.safetensors"
+    if not bundle_path.is_file():
+        bundles.mkdir(parents=True, exist_ok=True)
+        save_bundle(build_bundle(map_seq, MappingConfig()), bundle_path)
+    return load_bundle(bundle_path), query
+
+
+class Engines:
+    """The estimator and both detectors of one bundle."""
+
+    def __init__(self, bundle: Bundle):
+        self.localizer = Localizer(bundle)
+        self.before = Detector(bundle, BEFORE)
+        self.now = Detector(bundle)
+
+
+def run_frame(engines: Engines, config: str, image: np.ndarray, K: np.ndarray) -> tuple:
+    """(detection, pose or None, ms, ms of the detector alone) of one configuration on one frame."""
+
+    def estimate(box: np.ndarray):
+        return engines.localizer(image, K, box)
+
+    t0 = time.perf_counter()
+    if config == "before":
+        detection = engines.before(image, K)
+        result = estimate(detection.box) if detection.success else None
+        ms = (time.perf_counter() - t0) * 1000
+    elif config == "now":
+        detection, result = localize_without_box(engines.now, estimate, image, K)
+        ms = (time.perf_counter() - t0) * 1000
+    else:
+        # each level on its own, as consecutive lost frames scan them: the cost is their mean, and any pose
+        # a level returns is a false one
+        ms_levels, found = [], None
+        for scales in engines.now.levels:
+            t = time.perf_counter()
+            detection, r = localize_without_box(engines.now, estimate, image, K, scales=scales)
+            ms_levels.append((time.perf_counter() - t) * 1000)
+            found = found or (r if r is not None and r.success else None)
+        result, ms = found, float(np.mean(ms_levels))
+    T = None if result is None or not result.success else result.T_cam_obj
+    return detection, T, ms, detection.timings_ms.total
+
+
+def evaluate(
+    engines: Engines, query: PosedSequence, frames: list[int], present: bool, label: str
+) -> dict[str, dict]:
+    configs = CONFIGS if present else (*CONFIGS, SPREAD)
+    keys = ("ious", "poses", "ms", "detect_ms", "truth")
+    out: dict[str, dict] = {c: {k: [] for k in keys} for c in configs}
+    for i in tqdm(frames, desc=label, unit="frame", leave=False):
+        image = query.load_image(i)
+        for config in configs:
+            detection, T, ms, detect_ms = run_frame(engines, config, image, query.K[i])
+            record = out[config]
+            record["ms"].append(ms)
+            record["detect_ms"].append(detect_ms)
+            record["poses"].append(T)
+            record["truth"].append(query.T_cam_obj[i])
+            if present:
+                record["ious"].append(box_iou(detection.box, gt_box(query, i)) if detection.success else 0.0)
+    return out
+
+
+def row(group: str, label: str, config: str, record: dict, present: bool) -> dict:
+    ms = np.array(record["ms"])
+    found = np.array([T is not None for T in record["poses"]])
+    r: dict = {"data": group, "sequence": label, "config": config, "frames": len(ms)}
+    if present:
+        errors = metrics.frame_errors(list(zip(record["poses"], record["truth"], strict=True)))
+        r["detect ok"] = float(np.mean(np.array(record["ious"]) >= 0.5))
+        r["5cm5deg"] = float(np.mean(metrics.cmdeg_success(errors["t_err_cm"], errors["R_err_deg"], 5)))
+    else:
+        r["false pose"] = float(found.mean())
+    r.update(
+        {"ms p50": float(np.median(ms)), "ms p95": float(np.percentile(ms, 95)), "ms mean": float(ms.mean())}
+    )
+    r["detector ms p50"] = float(np.median(record["detect_ms"]))
+    return r
+
+
+def reacquisition(
+    bundle: Bundle, video: PosedSequence, absent: PosedSequence, starts: list[int], absent_frames: int
+) -> list[dict]:
+    """Per tracker config: frames from the object's return to a right pose, and ms per absent frame."""
+    rows = []
+    for spread in (True, False):
+        tracker = Tracker(bundle, config=TrackerConfig(spread_detection=spread))
+        delays, absent_ms = [], []
+        for start in starts:
+            tracker.reset()
+            for i in range(absent_frames):
+                j = i % len(absent)
+                absent_ms.append(tracker(absent.load_image(j), absent.K[j]).timings_ms.total)
+            delay = None
+            for n, i in enumerate(range(start, min(start + 30, len(video)))):
+                result = tracker(video.load_image(i), video.K[i])
+                if result.state != TrackState.LOST:
+                    errors = metrics.frame_errors([(result.T_cam_obj, video.T_cam_obj[i])])
+                    if metrics.cmdeg_success(errors["t_err_cm"], errors["R_err_deg"], 5)[0]:
+                        delay = n
+                        break
+            delays.append(delay)
+        found = [d for d in delays if d is not None]
+        rows.append(
+            {
+                "spread_detection": spread,
+                "returns": len(delays),
+                "found within 30 frames": len(found) / len(delays),
+                "frames to a right pose, mean": float(np.mean(found)) if found else None,
+                "frames to a right pose, max": max(found) if found else None,
+                "absent ms mean": float(np.mean(absent_ms)),
+                "absent ms p95": float(np.percentile(absent_ms, 95)),
+                "delays": delays,
+            }
+        )
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--out", type=Path, default=Path("bench/results/detection"))
+    parser.add_argument("--data", type=Path, default=REPO / "outputs" / "bench-track")
+    parser.add_argument("--synthetic", nargs="*", default=list(SYNTHETIC), choices=list(SYNTHETIC))
+    parser.add_argument("--synthetic-step", type=int, default=8)
+    parser.add_argument("--absent-step", type=int, default=10)
+    parser.add_argument("--lmo", nargs="*", type=int, default=None, help="LM-O objects (default: scene 2's)")
+    parser.add_argument("--lmo-step", type=int, default=2, help="every n-th of the query frames 2:200:4")
+    parser.add_argument("--root", type=Path, default=default_root())
+    parser.add_argument("--lmo-bundles", type=Path, default=REPO / "outputs" / "bench-detection")
+    parser.add_argument(
+        "--reacquisition",
+        action="store_true",
+        help="the re-acquisition test instead",
+    )
+    parser.add_argument("--absent-frames", type=int, default=12)
+    args = parser.parse_args()
+    if args.reacquisition:
+        main_reacquisition(args)
+        return
+
+    rows, cases = [], {}
+    for name in args.synthetic:
+        bundle, video = synthetic_case(args.data, name)
+        frames = list(range(0, len(video), args.synthetic_step))
+        cases[("synthetic", name)] = (evaluate(Engines(bundle), video, frames, True, name), True)
+    for name, other in ABSENT.items():
+        if name not in args.synthetic or other not in args.synthetic:
+            continue
+        bundle, _ = synthetic_case(args.data, other)
+        _, video = synthetic_case(args.data, name)
+        frames = list(range(0, len(video), args.absent_step))
+        label = f"{name} video, {other} map"
+        cases[("absent", label)] = (evaluate(Engines(bundle), video, frames, False, label), False)
+    if args.root.is_dir():
+        objects = args.lmo or list_bop_objects(args.root, LMO_SCENE)
+        for obj in objects:
+            bundle, query = lmo_case(args.root, args.lmo_bundles, obj)
+            frames = list(range(0, len(query), args.lmo_step))
+            label = f"{obj} {NAMES.get(obj, '')}"
+            cases[("lmo", label)] = (evaluate(Engines(bundle), query, frames, True, label), True)
+    else:
+        print(f"LM-O not found at {args.root}: its rows are left out")
+
+    for (group, label), (records, present) in cases.items():
+        rows += [row(group, label, c, records[c], present) for c in records]
+    means = []
+    for group, config in dict.fromkeys((r["data"], r["config"]) for r in rows):
+        mine = [r for r in rows if r["data"] == group and r["config"] == config]
+        mean = {"data": group, "sequence": "mean", "config": config, "frames": sum(r["frames"] for r in mine)}
+        for key in mine[0]:
+            if key not in mean:
+                mean[key] = float(np.mean([r[key] for r in mine]))
+        means.append(mean)
+    columns = ["data", "sequence", "config", "frames", "detect ok", "5cm5deg", "false pose"]
+    columns += ["ms p50", "ms p95", "ms mean", "detector ms p50"]
+    table = [{c: r.get(c) for c in columns} for r in rows + means]
+    mean_table = [{c: r.get(c) for c in columns} for r in means]
+    body = "## Mean per data set\n\n" + markdown_table(mean_table, columns)
+    body += "\n\n## Per sequence\n\n" + markdown_table(table, columns)
+    print(body)
+    write_results(
+        args.out,
+        "results",
+        "Box-free estimation: bundle-only detector + estimator",
+        body,
+        {"machine": machine_info(), "rows": rows, "means": means},
+    )
+
+
+def main_reacquisition(args: argparse.Namespace) -> None:
+    rows = []
+    for name, other in ABSENT.items():
+        if name not in args.synthetic or other not in args.synthetic:
+            continue
+        bundle, video = synthetic_case(args.data, name)
+        _, absent = synthetic_case(args.data, other)
+        starts = list(range(0, len(video) - 30, 40))
+        for r in reacquisition(bundle, video, absent, starts, args.absent_frames):
+            rows.append({"video": name, "absent frames from": other, **r})
+    columns = [c for c in rows[0] if c != "delays"]
+    body = markdown_table(rows, columns)
+    print(body)
+    write_results(
+        args.out,
+        "reacquisition",
+        f"Re-acquisition after {args.absent_frames} frames without the object (tracked stream, no boxes)",
+        body,
+        {"machine": machine_info(), "rows": rows},
+    )
+
+
+if __name__ == "__main__":
+    main()
