@@ -6,13 +6,13 @@ Every frame runs every configuration, interleaved (so machine noise hits them al
 - before: the detector as it was: every scale described at the crop scale (the frame resized to 512, 1024
   and 2048 px), every window matched and through PnP, stop at the first scale with a 40-inlier pose; then
   the estimator in the best box.
-- now: the frame described at most at 1024 px; per scale of 1 and 1/2 the 6 windows with the most keypoints
-  that resemble the map; the 1/4 windows ranked by their coarse poses on the 1024 px description and the
-  best 4 described on their own at the crop scale; each scale's candidate straight into the estimator,
-  stopping at the first estimate with 30 inliers (`localize_without_box`).
+- now: the frame described at most at 1536 px (512 and 1024 px for scales 1 and 1/2: their 6 windows with
+  the most keypoints that resemble the map); the 1/4 windows ranked by their coarse poses on the 1536 px
+  description and the best 4 described on their own at the crop scale; each scale's candidate straight
+  into the estimator, stopping at the first estimate with 30 inliers (`localize_without_box`).
 - now, one level per frame (frames without the object only): what a lost stream pays per frame with the
-  tracker's `spread_detection`, one description level (the whole frame, or the finer windows) per frame:
-  the mean cost over the levels.
+  tracker's `spread_detection`, one scale per frame: the mean cost over the scales (after a full round
+  the tracker scans only every 3rd lost frame; --reacquisition measures that).
 
 Data (no GT box is used, GT poses only score):
 - synthetic: the rendered videos of bench/track.py (outputs/bench-track/KIND/video, their scans' bundles;

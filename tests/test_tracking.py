@@ -272,13 +272,13 @@ def test_a_lost_stream_scans_one_detector_level_per_frame_and_finds_the_object_a
     scanned: list = []
     levels = tracker.detector.levels
     tracker.detector = RecordingDetector(tracker.detector, scanned)
-    assert levels == [(1.0,), (0.5, 0.25)]
+    assert levels == [(1.0,), (0.5,), (0.25,)]
     noise = np.random.default_rng(0).integers(0, 255, video.load_image(0).shape, dtype=np.uint8)
     lost = [tracker(noise, video.K[0]) for _ in range(8)]
     assert [r.state for r in lost] == ["lost"] * 8
-    assert [r.detection is not None for r in lost] == [True, True, False, False, True, False, False, True]
-    assert scanned == [levels[0], levels[1], levels[0], levels[1]]
-    back = [tracker(video.load_image(i), video.K[i]).state for i in range(1, 1 + 2 * 3)]
+    assert [r.detection is not None for r in lost] == [True, True, True, False, False, True, False, False]
+    assert scanned == [levels[0], levels[1], levels[2], levels[0]]
+    back = [tracker(video.load_image(i), video.K[i]).state for i in range(1, 1 + 3 * 3)]
     assert "estimated" in back, back
     assert tracker.scan_level == 0 and tracker.lost_frames == 0
     full = Tracker(case.bundle, config=TrackerConfig(spread_detection=False), localizer=tracker.localizer)

@@ -2,11 +2,11 @@
 
 No per-object training. Windows of one scale tile the frame (the whole frame first, then overlapping finer
 windows: a small object vanishes when the whole frame is resized to one crop, and its inliers drown among
-the whole frame's wrong matches). Each window is matched at the estimator's crop scale. The frame is
-described at most twice: the whole-frame window at the crop scale, the windows of half the frame on one
-description at twice that resolution (`max_resolution`). Windows finer than that would need a description
-of the whole frame at 4x the crop scale (1.3-1.7 s on 2 CPU cores); instead they are ranked on the shared
-description, and only the most promising are cropped and described on their own. Per scale, the windows
+the whole frame's wrong matches). Each window is matched at the estimator's crop scale: the frame is
+described once per scale, resized so that a window has the crop's scale, up to `max_resolution`. Finer
+windows would need a description of the whole frame at 4x the crop scale (1.2-1.7 s on 2 CPU cores);
+instead they are ranked on the description at the cap, and only the most promising are cropped and
+described on their own. Per scale, the windows
 with the most keypoints that resemble some 3D point are matched to the bundle (mutual nearest neighbours of
 the points' mean descriptors) and go through PnP; the pose with the most inliers is the scale's candidate.
 Scanning stops at the first scale whose candidate is confident, or that the caller accepts (`accept`: e.g.
@@ -37,10 +37,12 @@ class DetectorConfig:
     # adding 0.25 raised detection success on 4 objects from 0.46 / 0.08 / 0 / 0 to 0.85 / 0.42 / 0.25 / 0.23
     window_scales: tuple[float, ...] = (1.0, 0.5, 0.25)
     overlap: float = 0.5  # of neighbouring windows at one scale
-    # cap on the described frame's longer side, pixels; windows that would need more are cropped and
-    # described one by one (at most `max_window_crops` per scale). 2048 described the 640 x 480 frame
-    # at every scale's crop scale: 1.3-1.7 s a frame on 2 CPU cores (bench/results/detection)
-    max_resolution: int = 1024
+    # cap on the described frame's longer side, pixels; windows that would need more are ranked on a
+    # description at the cap and the best are cropped and described one by one (`max_window_crops`).
+    # On 640 x 480 frames, 2048 described every scale at its crop scale: 1.2 s a frame on 2 CPU cores.
+    # 1024 (the 1/4 windows ranked at half their crop scale) halved that again but lost the smallest LM-O
+    # objects (5cm5deg on ape, cat, eggbox, glue 0.067 -> 0.0); 1536 keeps them (bench/results/detection)
+    max_resolution: int = 1536
     keypoints_per_crop: int | None = (
         None  # per crop_size^2 of resized frame; None: the bundle's extraction budget
     )
