@@ -25,7 +25,8 @@ Data (no GT box is used, GT poses only score):
 Re-acquisition (--reacquisition): a tracked stream (the service's `Tracker`) sees --absent-frames frames of
 another object's video, then its own object's video from several start frames: the frames it takes to
 report a right pose (5cm5deg) once the object is there, and the mean server cost of a frame while it is not,
-with the tracker's `spread_detection` (one level per lost frame) and without (every level on every frame).
+with the tracker's `spread_detection` (a full scan on the first lost frame, then one scale per frame, and
+after a round every 3rd frame) and without (every scale on every lost frame).
 Writes OUT/reacquisition.md and .json.
 
 Metrics: detection success (IoU >= 0.5 between the detection box and the GT box, both the projected 3D box),

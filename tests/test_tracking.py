@@ -263,9 +263,9 @@ class RecordingDetector:
 
 
 def test_a_lost_stream_scans_one_detector_level_per_frame_and_finds_the_object_again():
-    """Without the object, each frame scans the next description level (the whole frame, then the finer
-    windows) instead of every level, and after a full round only every lost_scan_interval-th frame; once
-    the object is back it is found within a round, and the next loss starts again from the whole frame."""
+    """Without the object, the first lost frame scans every scale, the next ones one scale each (the whole
+    frame, then the finer windows), and after a round only every lost_scan_interval-th frame; once the object
+    is back it is found within a round, and the next loss starts again with a full scan."""
     case = tracking_case()
     video = case.video
     tracker = Tracker(case.bundle, config=TrackerConfig(lost_scan_interval=3))
@@ -274,10 +274,10 @@ def test_a_lost_stream_scans_one_detector_level_per_frame_and_finds_the_object_a
     tracker.detector = RecordingDetector(tracker.detector, scanned)
     assert levels == [(1.0,), (0.5,), (0.25,)]
     noise = np.random.default_rng(0).integers(0, 255, video.load_image(0).shape, dtype=np.uint8)
-    lost = [tracker(noise, video.K[0]) for _ in range(8)]
-    assert [r.state for r in lost] == ["lost"] * 8
-    assert [r.detection is not None for r in lost] == [True, True, True, False, False, True, False, False]
-    assert scanned == [levels[0], levels[1], levels[2], levels[0]]
+    lost = [tracker(noise, video.K[0]) for _ in range(9)]
+    assert [r.state for r in lost] == ["lost"] * 9
+    assert [r.detection is not None for r in lost] == [True] * 4 + [False, False, True, False, False]
+    assert scanned == [None, levels[0], levels[1], levels[2], levels[0]]
     back = [tracker(video.load_image(i), video.K[i]).state for i in range(1, 1 + 3 * 3)]
     assert "estimated" in back, back
     assert tracker.scan_level == 0 and tracker.lost_frames == 0

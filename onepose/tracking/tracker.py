@@ -85,10 +85,10 @@ class TrackerConfig:
     max_jump_diameters: float = 0.25  # per frame
     # constant-velocity motion model: initial optical flow, and the box to re-estimate in after a failed frame
     max_prediction_frames: int = 5  # frames without a pose after which only the detector re-initialises
-    # a lost stream scans one of the detector's description levels per frame (the whole frame, then the finer
-    # windows on the next frame, ...) instead of all of them on every frame, and once every level found
-    # nothing, only every `lost_scan_interval`-th frame: a stream that does not see the object costs a
-    # fraction of a full scan per frame, and finds it again a few frames later (bench/results/detection)
+    # a stream that stays lost after a full scan scans one of the detector's scales per frame (the whole
+    # frame, then the finer windows on the next frame, ...), and after a round of them only every
+    # `lost_scan_interval`-th frame: a stream that does not see the object costs a fraction of a full scan
+    # per frame, and finds it again a few frames after it is back (bench/results/detection)
     spread_detection: bool = True
     lost_scan_interval: int = 3
     # the estimate in a detection's box that ends the detector's scan; weaker ones let finer scales try
@@ -610,9 +610,8 @@ class Tracker:
         else:
             if prediction is not None:
                 estimate = self._estimate(image, K, object_crop_box(K, prediction, self.bundle.box), timings)
-            if not self.strong(estimate) and self._scans_this_frame():
-                levels = self.detector.levels
-                scales = levels[self.scan_level % len(levels)] if self.config.spread_detection else None
+            scan, scales = self._detector_scan() if not self.strong(estimate) else (False, None)
+            if scan:
                 detection, estimate = localize_without_box(
                     self.detector,
                     lambda box: self._estimate(image, K, box, timings),
@@ -622,21 +621,25 @@ class Tracker:
                     scales,
                 )
                 timings.detect = detection.timings_ms.total
-                self.scan_level += 1
         if not self.strong(estimate):
             return TrackState.LOST, 0, detection
         self.scan_level = self.lost_frames = 0
         self.T_cam_obj = estimate.T_cam_obj
         return TrackState.ESTIMATED, self._add_keyframe(gray, K, estimate, timings), detection
 
-    def _scans_this_frame(self) -> bool:
-        """Whether this lost frame runs the detector (spread_detection): every frame until each level has
-        been scanned once, then every lost_scan_interval-th."""
+    def _detector_scan(self) -> tuple[bool, tuple[float, ...] | None]:
+        """(whether this lost frame runs the detector, on which scales; None: all). The first lost frame
+        scans every scale (a cut or a fast move: the object is most likely there); with spread_detection the
+        next ones scan one scale each, and after a full round only every lost_scan_interval-th frame."""
         self.lost_frames += 1
-        if not self.config.spread_detection:
-            return True
-        after_full_scan = self.lost_frames - len(self.detector.levels)
-        return after_full_scan <= 0 or after_full_scan % self.config.lost_scan_interval == 0
+        if not self.config.spread_detection or self.lost_frames == 1:
+            return True, None
+        levels = self.detector.levels
+        after_round = self.lost_frames - 1 - len(levels)
+        if after_round > 0 and after_round % self.config.lost_scan_interval:
+            return False, None
+        self.scan_level += 1
+        return True, levels[(self.scan_level - 1) % len(levels)]
 
     def _add_keyframe(
         self, gray: np.ndarray, K: np.ndarray, estimate: LocalizationResult, timings: StageTimings
