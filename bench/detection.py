@@ -22,12 +22,12 @@ Data (no GT box is used, GT poses only score):
 - absent: each synthetic video's frames against another object's bundle (the object is not there: any pose
   is a false detection).
 
-Re-acquisition (--reacquisition): a tracked stream (the service's `Tracker`) sees --absent-frames frames of
-another object's video, then its own object's video from several start frames: the frames it takes to
-report a right pose (5cm5deg) once the object is there, and the mean server cost of a frame while it is not,
-with the tracker's `spread_detection` (a full scan on the first lost frame, then one scale per frame, and
-after a round every 3rd frame) and without (every scale on every lost frame).
-Writes OUT/reacquisition.md and .json.
+Re-acquisition (--reacquisition): a tracked stream (the service's `Tracker`) sees --absent-frames (+0, +1,
+... for each return) frames of another object's video, then its own object's video from several start
+frames: the frames it takes to report a right pose (5cm5deg) once the object is there, and the mean server
+cost of a frame while it is not, with the tracker's `spread_detection` (a full scan on the first lost
+frame, then one scale per frame, and after a round every 3rd frame) and without (every scale on every lost
+frame). Writes OUT/reacquisition.md and .json.
 
 Metrics: detection success (IoU >= 0.5 between the detection box and the GT box, both the projected 3D box),
 5cm5deg of the final pose (no pose counts as a failure), ms per frame (detector + estimator, and the
@@ -175,9 +175,10 @@ def reacquisition(
     for spread in (True, False):
         tracker = Tracker(bundle, config=TrackerConfig(spread_detection=spread))
         delays, absent_ms = [], []
-        for start in starts:
+        for k, start in enumerate(starts):
             tracker.reset()
-            for i in range(absent_frames):
+            # absences of different lengths: the object comes back at every phase of the lost-frame scans
+            for i in range(absent_frames + k):
                 j = i % len(absent)
                 absent_ms.append(tracker(absent.load_image(j), absent.K[j]).timings_ms.total)
             delay = None
@@ -294,7 +295,7 @@ def main_reacquisition(args: argparse.Namespace) -> None:
     write_results(
         args.out,
         "reacquisition",
-        f"Re-acquisition after {args.absent_frames} frames without the object (tracked stream, no boxes)",
+        f"Re-acquisition after {args.absent_frames}+ frames without the object (tracked stream, no boxes)",
         body,
         {"machine": machine_info(), "rows": rows},
     )

@@ -278,6 +278,10 @@ def test_a_lost_stream_scans_one_detector_level_per_frame_and_finds_the_object_a
     assert [r.state for r in lost] == ["lost"] * 9
     assert [r.detection is not None for r in lost] == [True] * 4 + [False, False, True, False, False]
     assert scanned == [None, levels[0], levels[1], levels[2], levels[0]]
+    busy = Tracker(case.bundle, localizer=tracker.localizer)
+    busy.detector = RecordingDetector(busy.detector, scanned)
+    busy(noise, video.K[0], scan_all=False)  # others wait for the estimator: one scale even at first
+    assert scanned[-1] == levels[0]
     back = [tracker(video.load_image(i), video.K[i]).state for i in range(1, 1 + 3 * 3)]
     assert "estimated" in back, back
     assert tracker.scan_level == 0 and tracker.lost_frames == 0

@@ -304,13 +304,17 @@ class Tracker:
         box2d: np.ndarray | None = None,
         gravity: np.ndarray | None = None,
         estimate: bool = True,
+        scan_all: bool = True,
     ) -> TrackResult:
         """box2d: the client's box of the object, used instead of predicted or detected boxes when given.
         gravity: the frame's unit down direction in the camera frame, for the estimator's crops.
         estimate: False follows the track by optical flow only (a frame a busy stream catches up on): no
-        keyframe check, and a frame the flow cannot follow is LOST until the next frame that may estimate."""
+        keyframe check, and a frame the flow cannot follow is LOST until the next frame that may estimate.
+        scan_all: the first frame without the object may run every scale of the detector; False scans one
+        (spread_detection), e.g. while other streams wait for the estimator."""
         t0 = time.perf_counter()
         self.gravity = gravity
+        self.scan_all = scan_all
         timings = StageTimings()
         self.frame_index += 1
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
@@ -629,10 +633,11 @@ class Tracker:
 
     def _detector_scan(self) -> tuple[bool, tuple[float, ...] | None]:
         """(whether this lost frame runs the detector, on which scales; None: all). The first lost frame
-        scans every scale (a cut or a fast move: the object is most likely there); with spread_detection the
-        next ones scan one scale each, and after a full round only every lost_scan_interval-th frame."""
+        scans every scale unless the caller says not to (`scan_all`): after a cut or a fast move the object
+        is most likely there. With spread_detection the next ones scan one scale each, and after a full round
+        only every lost_scan_interval-th frame."""
         self.lost_frames += 1
-        if not self.config.spread_detection or self.lost_frames == 1:
+        if not self.config.spread_detection or (self.lost_frames == 1 and self.scan_all):
             return True, None
         levels = self.detector.levels
         after_round = self.lost_frames - 1 - len(levels)
