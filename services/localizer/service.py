@@ -87,7 +87,6 @@ class EstimateGate:
         self._slots = threading.Semaphore(self._size)
         self._count_lock = threading.Lock()
         self._taken = 0
-        self._waiting = 0
         self._local = threading.local()  # per thread: ms waited since take_waited_ms(), whether it holds one
 
     @contextmanager
@@ -97,12 +96,9 @@ class EstimateGate:
             yield
             return
         t0 = time.perf_counter()
-        with self._count_lock:
-            self._waiting += 1
         with self._slots:
             self._local.ms = (getattr(self._local, "ms", None) or 0.0) + elapsed_ms(t0)
             with self._count_lock:
-                self._waiting -= 1
                 self._taken += 1
             self._local.held = True
             try:
@@ -116,11 +112,6 @@ class EstimateGate:
         """Every slot is taken (a new run would wait)."""
         with self._count_lock:
             return self._taken >= self._size
-
-    def contended(self) -> bool:
-        """Some thread waits in line for a slot."""
-        with self._count_lock:
-            return self._waiting > 0
 
     def take_waited_ms(self) -> float | None:
         """What this thread waited for slots since the last call (None: it took none)."""
@@ -397,8 +388,6 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             timings.decode = elapsed_ms(t0)
         results = []
         busy = self.engines.gate.busy()  # then a running track defers its check, unless overdue
-        # then a stream that just lost its object scans one detector scale, not all, so the others go on
-        contended = self.engines.gate.contended()
         for object_id in object_ids:
             looked_up = self.bundle(object_id)
             # a map in object units (registered without a scale) cannot sit in a world measured in metres:
@@ -419,8 +408,11 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             if mode.tracking:
                 version, tracker = self._engine(engines, object_id, matcher, "tracker", looked_up=looked_up)
                 may_estimate = estimate and not (busy and tracker.tracking and not tracker.keyframe_overdue)
+                # a lost stream scans one detector scale per frame, even the first: the replica's streams
+                # share one estimator, and full scans at every loss held the others back (8 x 15 fps
+                # streams held 10.5 fps each with one scale, 3.4-6.2 with full first scans)
                 track: TrackResult = tracker(
-                    image.get(), K, box, gravity, estimate=may_estimate, scan_all=not contended
+                    image.get(), K, box, gravity, estimate=may_estimate, scan_all=False
                 )
                 timings.add(track.timings_ms)
                 results.append(track_pose_result(object_id, version, track, device_pose))

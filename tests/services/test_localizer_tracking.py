@@ -217,30 +217,3 @@ def test_a_stream_without_a_track_estimates_the_newest_frame_once_the_estimator_
     last = answers[-1]
     assert last.results[0].track_state == pb.TRACK_STATE_ESTIMATED and last.timings.wait_ms > 800
     assert pose_error_cm(last.results[0].pose, case.video.T_cam_obj[5]) < 3
-
-
-def test_the_estimator_gate_tells_when_someone_waits_in_line():
-    """`contended` (a thread waits for a slot), not `busy` (every slot taken, maybe by the asking stream
-    itself), is what makes a lost stream scan one detector scale instead of all."""
-    from services.localizer.service import EstimateGate
-
-    gate = EstimateGate(1)
-    held, release = threading.Event(), threading.Event()
-
-    def holder():
-        with gate.slot():
-            held.set()
-            release.wait(5)
-
-    threading.Thread(target=holder, daemon=True).start()
-    assert held.wait(5)
-    assert gate.busy() and not gate.contended()
-    waiter = threading.Thread(target=lambda: gate.slot().__enter__(), daemon=True)
-    waiter.start()
-    deadline = time.time() + 5
-    while not gate.contended() and time.time() < deadline:
-        time.sleep(0.01)
-    assert gate.contended()
-    release.set()
-    waiter.join(5)
-    assert not gate.contended()
