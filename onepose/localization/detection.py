@@ -5,10 +5,10 @@ windows: a small object vanishes when the whole frame is resized to one crop, an
 the whole frame's wrong matches). Each window is matched at the estimator's crop scale: the frame is
 described once per scale, resized so that a window has the crop's scale, up to `max_resolution`. Finer
 windows would need a description of the whole frame at 4x the crop scale (1.2-1.7 s on 2 CPU cores);
-instead they are ranked on the description at the cap, and only the most promising are cropped and
-described on their own. Per scale, the windows
-with the most keypoints that resemble some 3D point are matched to the bundle (mutual nearest neighbours of
-the points' mean descriptors) and go through PnP; the pose with the most inliers is the scale's candidate.
+instead they are ranked by their coarse poses on the description at the cap, and only the best are cropped
+and described on their own. At the other scales, the windows with the most keypoints that resemble some 3D
+point are matched to the bundle (mutual nearest neighbours of the points' mean descriptors) and go through
+PnP. The pose with the most inliers is the scale's candidate.
 Scanning stops at the first scale whose candidate is confident, or that the caller accepts (`accept`: e.g.
 the estimator found a pose in the candidate's box), and the box is the pose's projected 3D box.
 """
@@ -46,8 +46,10 @@ class DetectorConfig:
     keypoints_per_crop: int | None = (
         None  # per crop_size^2 of resized frame; None: the bundle's extraction budget
     )
-    # per scale, the windows that go through matching and PnP: those with the most keypoints whose nearest
-    # 3D point is more similar than the frame's `resemblance_quantile` of such similarities; None: all
+    # per scale that is not cropped, the windows that go through matching and PnP: those with the most
+    # keypoints whose nearest 3D point is more similar than the frame's `resemblance_quantile` of such
+    # similarities; None: all. (The windows of a cropped scale all go through PnP on the shared description:
+    # of the signals measured, their inliers rank the window that holds a small object highest.)
     max_windows: int | None = 6
     max_window_crops: int = 4
     resemblance_quantile: float = 0.75
