@@ -40,7 +40,7 @@ class DetectorConfig:
     # cap on the described frame's longer side, pixels; windows that would need more are ranked on a
     # description at the cap and the best are cropped and described one by one (`max_window_crops`).
     # On 640 x 480 frames, 2048 described every scale at its crop scale: 1.2 s a frame on 2 CPU cores.
-    # 1024 (the 1/4 windows ranked at half their crop scale) cost half of 1536 but lost the smallest LM-O
+    # 1024 (the 1/4 windows ranked at half their crop scale) cost 2/3 of 1536 but lost the smallest LM-O
     # objects (5cm5deg on a sample of ape, cat, eggbox, glue 0.067 -> 0.0, 1536: 0.067). On all of LM-O,
     # 1536 gives 0.204 against 2048's 0.208 at 0.8x the time (bench/results/detection)
     max_resolution: int = 1536
