@@ -244,6 +244,7 @@ class Tracker:
         self.frame_index = -1
         self.scan_level = 0  # the detector level the next lost frame scans (spread_detection)
         self.lost_frames = 0  # frames that reached the detector since the last strong estimate
+        self.scan_all = True  # of the frame being tracked: its first lost frame may scan every scale
         self._new_track()
 
     def _new_track(self) -> None:

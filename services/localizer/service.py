@@ -409,8 +409,8 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 version, tracker = self._engine(engines, object_id, matcher, "tracker", looked_up=looked_up)
                 may_estimate = estimate and not (busy and tracker.tracking and not tracker.keyframe_overdue)
                 # a lost stream scans one detector scale per frame, even the first: the replica's streams
-                # share one estimator, and full scans at every loss held the others back (8 x 15 fps
-                # streams held 10.5 fps each with one scale, 3.4-6.2 with full first scans)
+                # share one estimator, and a full scan at every loss holds the others back (the best load
+                # test run was one scale per lost frame; the runs vary widely: bench/results/loadtest_video)
                 track: TrackResult = tracker(
                     image.get(), K, box, gravity, estimate=may_estimate, scan_all=False
                 )
