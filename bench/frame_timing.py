@@ -2,11 +2,11 @@
 noisy machine slows every method alike (GT boxes, one object, prebuilt NN map).
 
     python bench/frame_timing.py --object 5 --bundle outputs/bench-view-change/obj_05.safetensors
-        [--variants views no-views rotation-search guided] [--query-roll 90]
+        [--variants views no-views rotation-search guided pycolmap-pnp] [--query-roll 90]
 
 Each method runs in each variant: with the bundle's turned views (the default), without them, with
-test-time rotation search (4 quarter turns, no views: the answer before views), or with guided
-re-matching on top of the views.
+test-time rotation search (4 quarter turns, no views: the answer before views), with guided
+re-matching on top of the views, or with the views and the PnP before bench/pnp.py (pycolmap-pnp).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from onepose.evaluation.view_change import change_view
 from onepose.evaluation.viz import markdown_table
 from onepose.localization.guided import GuidedConfig
 from onepose.localization.localizer import LocalizeConfig, Localizer
+from onepose.localization.pnp import PnPConfig
 from onepose.readers import read_bop_scene
 
 STAGES = ("features", "matching", "pnp", "total")
@@ -32,6 +33,12 @@ VARIANTS = {
     "no-views": LocalizeConfig(use_views=False),
     "rotation-search": LocalizeConfig(rotations=(0, 1, 2, 3), use_views=False),
     "guided": LocalizeConfig(guided=GuidedConfig()),
+    # the PnP before bench/pnp.py: pycolmap's uniform LO-RANSAC, 10000 trials, a fixed 8 px threshold
+    "pycolmap-pnp": LocalizeConfig(
+        pnp=PnPConfig(backend="pycolmap", threshold_px=8.0, max_iterations=10000),
+        image_threshold_px=0.0,
+        hedge_iterations=1000,
+    ),
 }
 
 

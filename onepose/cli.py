@@ -115,7 +115,12 @@ def localize_config(args: argparse.Namespace) -> LocalizeConfig:
 
 
 def add_localize_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--pnp-threshold", type=float, default=8.0, help="RANSAC threshold in crop pixels")
+    p.add_argument(
+        "--pnp-threshold",
+        type=float,
+        default=LocalizeConfig().pnp.threshold_px,
+        help="RANSAC threshold in crop pixels, plus 1.5 image pixels x the crop's upsampling (at most 16)",
+    )
     p.add_argument(
         "--rotation-search",
         action="store_true",

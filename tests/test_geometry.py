@@ -74,7 +74,7 @@ def test_pnp_recovers_known_pose_with_outliers():
     uv += rng.normal(0, 0.5, uv.shape)
     outliers = rng.random(300) < 0.4
     uv[outliers] = rng.uniform(0, 640, (outliers.sum(), 2))
-    for backend in ("pycolmap", "opencv"):
+    for backend in ("poselib", "pycolmap", "opencv"):
         result = solve_pnp(uv, points, K, (640, 480), PnPConfig(backend=backend, threshold_px=3.0))
         assert result.T_cam_obj is not None, backend
         t_err = np.linalg.norm(result.T_cam_obj[:3, 3] - T[:3, 3])
@@ -82,6 +82,26 @@ def test_pnp_recovers_known_pose_with_outliers():
         assert t_err < 0.003 and R_err < 0.5, (backend, t_err, R_err)
         assert result.inliers[~outliers].mean() > 0.95
         assert result.inliers[outliers].mean() < 0.05
+
+
+def test_progressive_sampling_finds_a_pose_that_few_uniform_trials_miss_when_scores_rank_it_first():
+    """95 % outliers: 100 uniform P3P samples hold an all-inlier one with probability ~1 %; samples drawn
+    in score order, where the inliers score highest, hold one at once."""
+    rng = np.random.default_rng(3)
+    T = look_at(np.array([0.4, -0.3, 0.25]))
+    points = rng.uniform(-0.08, 0.08, (400, 3))
+    uv, _ = geometry.project(K, T, points)
+    inlier = np.zeros(400, bool)
+    inlier[rng.choice(400, 20, replace=False)] = True
+    uv[~inlier] = rng.uniform(0, 640, ((~inlier).sum(), 2))
+    scores = np.where(inlier, rng.uniform(0.8, 1.0, 400), rng.uniform(0.5, 0.9, 400))
+    config = PnPConfig(threshold_px=2.0, max_iterations=100)
+    ordered = solve_pnp(uv, points, K, (640, 480), config, scores)
+    assert ordered.T_cam_obj is not None
+    assert geometry.rotation_angle_deg(ordered.T_cam_obj[:3, :3], T[:3, :3]) < 0.5
+    assert ordered.inliers[inlier].all()
+    uniform = solve_pnp(uv, points, K, (640, 480), config)  # no scores: uniform sampling
+    assert uniform.T_cam_obj is None or not uniform.inliers[inlier].all()
 
 
 def test_pnp_reports_failure_on_too_few_points():

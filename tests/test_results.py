@@ -11,6 +11,7 @@ RESULTS = Path(__file__).resolve().parents[1] / "bench" / "results"
 # results.json files the bench scripts write themselves (machine, rows, ...), not `onepose eval` output
 BENCH_OWN = {
     "detection",
+    "pnp",
     "loadtest",
     "loadtest_ar",
     "loadtest_video",

@@ -219,8 +219,9 @@ class Detector:
                 keypoint_ids, point_ids = mutual_matches(frame, inside)
                 matching_ms += (time.perf_counter() - tm) * 1000
                 uv, xyz = frame.features.keypoints[keypoint_ids], self.bundle.points3d[point_ids]
+                scores = frame.similarity[keypoint_ids, point_ids]
                 tried += len(uv) >= self.config.min_inliers
-                found = self.window_pose(uv, xyz, frame.K, frame.size, K, image.shape)
+                found = self.window_pose(uv, xyz, scores, frame.K, frame.size, K, image.shape)
                 coarse_inliers.append((0 if found is None else found.num_inliers, window))
                 if found is not None and (candidate is None or found.num_inliers > candidate.num_inliers):
                     candidate = found
@@ -228,10 +229,10 @@ class Detector:
                 coarse_inliers.sort(key=lambda c: -c[0])
                 for _, window in coarse_inliers[: self.config.max_window_crops]:
                     tm = time.perf_counter()
-                    uv, xyz, K_crop, size, described_ms = self.match_window_crop(image, K, window)
+                    uv, xyz, scores, K_crop, size, described_ms = self.match_window_crop(image, K, window)
                     features_ms += described_ms
                     matching_ms += (time.perf_counter() - tm) * 1000 - described_ms
-                    found = self.window_pose(uv, xyz, K_crop, size, K, image.shape)
+                    found = self.window_pose(uv, xyz, scores, K_crop, size, K, image.shape)
                     if found is not None and (candidate is None or found.num_inliers > candidate.num_inliers):
                         candidate = found
             if candidate is None:
@@ -259,16 +260,18 @@ class Detector:
         self,
         uv: np.ndarray,
         xyz: np.ndarray,
+        scores: np.ndarray,
         K_pnp: np.ndarray,
         size: tuple[int, int],
         K: np.ndarray,
         image_shape: tuple[int, ...],
     ) -> Detection | None:
         """The coarse pose of one window's matches (uv in the pixels of the image that K_pnp describes) and
-        its box in the frame; None when too weak or implausible."""
+        its box in the frame (scores: the matches' similarities, the order PnP samples them in); None when
+        too weak or implausible."""
         if len(uv) < self.config.min_inliers:
             return None
-        result = solve_pnp(uv, xyz, K_pnp, size, self.config.pnp)
+        result = solve_pnp(uv, xyz, K_pnp, size, self.config.pnp, scores)
         if result.T_cam_obj is None or result.num_inliers < self.config.min_inliers:
             return None
         box = geometry.box_from_projection(K, result.T_cam_obj, self.corners)
@@ -293,18 +296,19 @@ class Detector:
 
     def match_window_crop(
         self, image: np.ndarray, K: np.ndarray, window: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int], float]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple[int, int], float]:
         """One window cropped and described at the crop scale, matched to the points: (keypoints in crop
-        pixels, their 3D points, K of the crop, its size, ms spent describing)."""
+        pixels, their 3D points, the matches' similarities, K of the crop, its size, ms spent describing)."""
         t0 = time.perf_counter()
         size = (self.crop_size, self.crop_size)
         crop, K_crop, _ = geometry.crop(image, K, window, size)
         features = self.extractors[self.crop_size](crop)
         described_ms = (time.perf_counter() - t0) * 1000
-        matches, _ = mutual_nn(features.descriptors, self.point_descriptors)
+        matches, scores = mutual_nn(features.descriptors, self.point_descriptors)
         return (
             features.keypoints[matches[:, 0]],
             self.bundle.points3d[matches[:, 1]],
+            scores,
             K_crop,
             size,
             described_ms,

@@ -89,7 +89,9 @@ def guided_resolve(
     if len(corr) < max(min_inliers, 4):
         return None
     pnp = PnPConfig(threshold_px=config.threshold_px, max_iterations=config.max_iterations)
-    result = solve_pnp(keypoints[corr.keypoint_ids], points3d[corr.point_ids], K, image_size, pnp)
+    result = solve_pnp(
+        keypoints[corr.keypoint_ids], points3d[corr.point_ids], K, image_size, pnp, corr.scores
+    )
     if result.T_cam_obj is None or result.num_inliers < min_inliers:
         return None
     return corr, result

@@ -22,7 +22,13 @@ from onepose.localization.views import BundleViews
 @dataclass(frozen=True)
 class LocalizeConfig:
     crop_size: int = 512
-    pnp: PnPConfig = field(default_factory=PnPConfig)
+    # the inlier threshold is pnp.threshold_px crop pixels (keypoint noise) plus image_threshold_px image
+    # pixels (pose and blur noise, which the crop's upsampling magnifies): the mapping's epipolar model
+    pnp: PnPConfig = field(default_factory=lambda: PnPConfig(threshold_px=4.0))
+    image_threshold_px: float = 1.5
+    # at most this many crop pixels (3 % of a 512 px crop): looser, chance agreement of wrong matches passes
+    # for a pose in a tiny box blown up to the crop
+    max_threshold_px: float = 16.0
     min_matches: int = 6
     # Test-time rotation search: quarter turns of the crop to try,
     # keeping the one whose pose has the most inliers.
@@ -36,14 +42,19 @@ class LocalizeConfig:
     # too and the pose with more inliers is kept: weak evidence (an occluded or tiny object) picks a wrong
     # view often enough to cost more than the second PnP
     weak_view_evidence: int = 8
-    # RANSAC trials of that second PnP: it only has to show whether the scan explains more matches, and a
-    # full one doubled the PnP time of turned frames, where the evidence is often weak
-    hedge_iterations: int = 1000
+    # RANSAC trials of that second PnP: it only has to show whether the scan explains more matches
+    hedge_iterations: int = 300
     # guided re-matching once a pose is found (onepose.localization.guided); None: the first pose stands
     guided: GuidedConfig | None = None
     # frames with gravity: turn the crop by the quarter turns that put the world's up where the scan's was
     # (onepose.localization.upright) instead of `rotations`, when the map has such an up
     gravity_upright: bool = True
+
+
+def crop_pnp(config: LocalizeConfig, upsampling: float) -> PnPConfig:
+    """The PnP of a crop `upsampling` times the image's resolution."""
+    threshold = config.pnp.threshold_px + config.image_threshold_px * upsampling
+    return replace(config.pnp, threshold_px=min(threshold, config.max_threshold_px))
 
 
 def unrotate_keypoints(keypoints: np.ndarray, turns: int, size: int) -> np.ndarray:
@@ -120,6 +131,7 @@ class Localizer:
         crop, K_crop, A = geometry.crop(image, K, box, (size, size))
         timings = StageTimings(crop=(time.perf_counter() - t0) * 1000, features=0.0, matching=0.0, pnp=0.0)
         best: tuple | None = None
+        crop_config = crop_pnp(self.config, A[0, 0])
         rotations = self.config.rotations
         if gravity is not None and self.config.gravity_upright and self.map_up_roll is not None:
             rotations = (upright_turns(K, box, gravity, self.map_up_roll),)
@@ -127,9 +139,9 @@ class Localizer:
             features = self.describe(crop, turns, timings)
             for n, view in enumerate(self.candidate_views(features, timings)):
                 pnp = (
-                    self.config.pnp
+                    crop_config
                     if n == 0
-                    else replace(self.config.pnp, max_iterations=self.config.hedge_iterations)
+                    else replace(crop_config, max_iterations=self.config.hedge_iterations)
                 )
                 tick = time.perf_counter()
                 corr = self.matcher(features, self.view_bundle(view))
@@ -148,6 +160,7 @@ class Localizer:
                         K_crop,
                         (size, size),
                         pnp,
+                        corr.scores,
                     )
                     T, inliers, error = result.T_cam_obj, result.inliers, result.reprojection_error
                     status = LocalizeStatus.OK if T is not None else LocalizeStatus.PNP_FAILED

@@ -1,4 +1,5 @@
-"""Absolute pose from 2D-3D correspondences: LO-RANSAC + refinement (pycolmap) or P3P RANSAC + LM (OpenCV)."""
+"""Absolute pose from 2D-3D correspondences: LO-RANSAC + refinement (pycolmap, poselib) or P3P RANSAC + LM
+(OpenCV). poselib can sample confidence-ordered (PROSAC): the most similar matches are tried first."""
 
 from __future__ import annotations
 
@@ -6,16 +7,21 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import poselib
 import pycolmap
 
 
 @dataclass(frozen=True)
 class PnPConfig:
-    backend: str = "pycolmap"  # pycolmap | opencv
-    threshold_px: float = 8.0  # in crop pixels
-    max_iterations: int = 10000
+    backend: str = "poselib"  # poselib | pycolmap | opencv
+    threshold_px: float = 8.0  # in the pixels of the image the points lie in
+    # with progressive sampling a right sample comes early when the scores rank right matches high: on LM-O
+    # 1000 trials were as accurate as 10000 uniform ones at 1/13 of the time (bench/results/pnp)
+    max_iterations: int = 1000
     confidence: float = 0.9999
     min_inliers: int = 6
+    # poselib only: when scores are given, draw samples from the matches in decreasing score order (PROSAC)
+    progressive: bool = True
 
 
 @dataclass
@@ -30,8 +36,14 @@ class PnPResult:
 
 
 def solve_pnp(
-    points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, image_size: tuple[int, int], config: PnPConfig
+    points2d: np.ndarray,
+    points3d: np.ndarray,
+    K: np.ndarray,
+    image_size: tuple[int, int],
+    config: PnPConfig,
+    scores: np.ndarray | None = None,
 ) -> PnPResult:
+    """scores: (N,) the matches' confidences, higher better; the order progressive sampling follows."""
     n = len(points2d)
     empty = PnPResult(None, np.zeros(n, bool), None)
     if n < 4:
@@ -55,6 +67,31 @@ def solve_pnp(
         T = np.eye(4)
         T[:3] = result["cam_from_world"].matrix()
         inliers = np.asarray(result["inlier_mask"], bool)
+    elif config.backend == "poselib":
+        progressive = config.progressive and scores is not None
+        order = np.argsort(-np.asarray(scores), kind="stable") if progressive else np.arange(n)
+        camera = {
+            "model": "PINHOLE",
+            "width": image_size[0],
+            "height": image_size[1],
+            "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+        }
+        ransac = {
+            "max_reproj_error": config.threshold_px,
+            "max_iterations": config.max_iterations,
+            "min_iterations": min(1000, config.max_iterations),
+            "success_prob": config.confidence,
+            "progressive_sampling": progressive,
+            "max_prosac_iterations": config.max_iterations,
+            "seed": 0,
+        }
+        pose, info = poselib.estimate_absolute_pose(p2[order], p3[order], camera, ransac, {})
+        inliers = np.zeros(n, bool)
+        inliers[order] = np.asarray(info["inliers"], bool)
+        if not inliers.any():
+            return empty
+        T = np.eye(4)
+        T[:3] = pose.Rt
     elif config.backend == "opencv":
         ok, rvec, tvec, idx = cv2.solvePnPRansac(
             p3,
