@@ -3,6 +3,7 @@ noisy machine slows every method alike (GT boxes, one object, prebuilt NN map).
 
     python bench/frame_timing.py --object 5 --bundle outputs/bench-view-change/obj_05.safetensors
         [--variants views no-views rotation-search guided pycolmap-pnp] [--query-roll 90]
+        [--runtimes torch onnxruntime]
 
 Each method runs in each variant: with the bundle's turned views (the default), without them, with
 test-time rotation search (4 quarter turns, no views: the answer before views), with guided
@@ -22,6 +23,7 @@ from onepose.evaluation import metrics
 from onepose.evaluation.evaluate import query_box
 from onepose.evaluation.view_change import change_view
 from onepose.evaluation.viz import markdown_table
+from onepose.features.extractors import XFEAT_RUNTIMES, set_xfeat_runtime
 from onepose.localization.guided import GuidedConfig
 from onepose.localization.localizer import LocalizeConfig, Localizer
 from onepose.localization.pnp import PnPConfig
@@ -52,11 +54,20 @@ def main() -> None:
     parser.add_argument("--methods", nargs="*", default=["avg-nn", "gats", "avg-attn", "kmeans-nn"])
     parser.add_argument("--variants", nargs="*", choices=sorted(VARIANTS), default=["views"])
     parser.add_argument("--query-roll", type=float, default=0.0, help="turn every query frame by DEG")
+    parser.add_argument(
+        "--runtimes", nargs="*", choices=XFEAT_RUNTIMES, default=["torch"], help="what runs XFeat's network"
+    )
     parser.add_argument("--out", type=Path, default=Path("bench/results/frame_timing"))
     args = parser.parse_args()
     query = change_view(read_bop_scene(args.root, LMO_SCENE, args.object, LMO_QUERY_FRAMES), args.query_roll)
     bundle = load_bundle(args.bundle)
-    localizers = {f"{m} {v}": Localizer(bundle, m, VARIANTS[v]) for m in args.methods for v in args.variants}
+    localizers = {}
+    for runtime in args.runtimes:
+        set_xfeat_runtime(runtime)  # the extractors made from here on run on it
+        suffix = f" {runtime}" if len(args.runtimes) > 1 else ""
+        for m in args.methods:
+            for v in args.variants:
+                localizers[f"{m} {v}{suffix}"] = Localizer(bundle, m, VARIANTS[v])
     image0 = query.load_image(0)
     for localize in localizers.values():  # warm-up and per-bundle preparation
         localize(image0, query.K[0], query_box(query, 0, "gt"))
@@ -87,7 +98,14 @@ def main() -> None:
         f"Per-frame time, LM-O object {args.object}, {len(query)} frames turned by {args.query_roll:g} deg, "
         "methods interleaved per frame",
         table,
-        {"machine": info, "object": args.object, "roll": args.query_roll, "frames": len(query), "rows": rows},
+        {
+            "machine": info,
+            "object": args.object,
+            "roll": args.query_roll,
+            "frames": len(query),
+            "runtimes": args.runtimes,
+            "rows": rows,
+        },
         info,
     )
     print(table)

@@ -95,6 +95,23 @@ def test_the_view_whose_descriptors_the_query_shares_is_chosen():
     assert views.select(scan)[0] == 0 and views.view(0) is bundle
 
 
+def test_view_votes_count_the_confident_mutual_nearest_neighbours_of_each_view():
+    bundle = make_bundle()
+    views = BundleViews(bundle, vote_keypoints=20, vote_points=25, min_similarity=0.3)
+    rng = np.random.default_rng(4)
+    noisy = bundle.point_descriptors[:20] + rng.normal(0, 0.08, (20, bundle.point_descriptors.shape[1]))
+    noisy = (noisy / np.linalg.norm(noisy, axis=1, keepdims=True)).astype(np.float32)
+    query = Features(np.zeros((20, 2), np.float32), noisy, rng.random(20).astype(np.float32), (8, 8))
+    votes = []
+    for v in range(len(views) + 1):
+        sim = noisy @ views.vote_descriptors[v].numpy().T
+        best_point, best_query = sim.argmax(1), sim.argmax(0)
+        mutual = best_query[best_point] == np.arange(len(noisy))
+        votes.append(int((mutual & (sim.max(1) > 0.3)).sum()))
+    assert max(votes) > 0
+    assert views.select(query) == (int(np.argmax(votes)), max(votes))
+
+
 def test_a_quarter_turned_view_matches_the_turned_map_view():
     """The map's 90 deg view is chosen for a frame turned by 90 deg, and its pose explains far more matches
     than the scan's own descriptors do."""

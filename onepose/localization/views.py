@@ -63,10 +63,13 @@ class BundleViews:
             return 0, 0
         strongest = np.argsort(-query.scores, kind="stable")[: self.vote_keypoints]
         q = torch.from_numpy(query.descriptors[strongest]).float()
-        similarity = torch.einsum("qd,vpd->vqp", q, self.vote_descriptors)  # (V + 1, Q, Pv)
-        best, best_point = similarity.max(2)
-        best_query = similarity.argmax(1)
-        mutual = torch.gather(best_query, 1, best_point) == torch.arange(len(q))[None]
+        similarity = torch.matmul(q[None], self.vote_descriptors.transpose(1, 2))  # (V + 1, Q, Pv)
+        # numpy's argmax along the contiguous axis and torch's amax across the other are several times
+        # faster than torch's argmax on this CPU: mutual = a keypoint's best score is its point's maximum
+        sim = similarity.numpy()
+        best_point = sim.argmax(2)
+        best = np.take_along_axis(sim, best_point[..., None], 2)[..., 0]
+        mutual = best >= np.take_along_axis(torch.amax(similarity, 1).numpy(), best_point, 1)
         confident = (mutual & (best > self.min_similarity)).sum(1)
         view = int(confident.argmax())
         return view, int(confident[view])
