@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from onepose.core import geometry
+from onepose.localization.localizer import LocalizeConfig, crop_pnp
 from onepose.localization.pnp import PnPConfig, solve_pnp
 from onepose.mapping.pairs import pairs_from_poses
 from onepose.mapping.triangulation import (
@@ -102,6 +103,14 @@ def test_progressive_sampling_finds_a_pose_that_few_uniform_trials_miss_when_sco
     assert ordered.inliers[inlier].all()
     uniform = solve_pnp(uv, points, K, (640, 480), config)  # no scores: uniform sampling
     assert uniform.T_cam_obj is None or not uniform.inliers[inlier].all()
+
+
+def test_crop_threshold_adds_image_pixels_times_the_upsampling_up_to_its_cap():
+    config = LocalizeConfig()
+    assert crop_pnp(config, 0.8).threshold_px == pytest.approx(4.0 + 1.5 * 0.8)  # a full 640 px frame
+    assert crop_pnp(config, 6.0).threshold_px == pytest.approx(13.0)  # a 85 px LM-O object
+    assert crop_pnp(config, 25.0).threshold_px == config.max_threshold_px  # a 20 px box
+    assert crop_pnp(config, 6.0).max_iterations == config.pnp.max_iterations
 
 
 def test_pnp_reports_failure_on_too_few_points():

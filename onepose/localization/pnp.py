@@ -113,7 +113,7 @@ def solve_pnp(
         T[:3, 3] = tvec.ravel()
     else:
         raise ValueError(f"unknown PnP backend {config.backend!r}")
-    if inliers.sum() < config.min_inliers:
+    if inliers.sum() < config.min_inliers or not np.isfinite(T).all():
         return PnPResult(None, inliers, None)
     p_cam = p3[inliers] @ T[:3, :3].T + T[:3, 3]
     proj = p_cam @ K.T
