@@ -1,10 +1,13 @@
 """Robust PnP on the same 2D-3D matches: accuracy and time of each estimator, interleaved frame by frame.
 
-    python bench/pnp.py [--objects 1 5 ...] [--synthetic 8] [--query-roll 90] [--out bench/results/pnp]
+    python bench/pnp.py [--objects 1 5 ...] [--synthetic 8] [--video-step 2] [--query-roll 90]
+        [--out bench/results/pnp]
 
 LM-O scene 2 objects are mapped with the default (frames 0:200:4) and queried on frames 2:200:4; the
 held-out synthetic objects (the "test" seeds of onepose.training.data, 32 queries each in another scene) are
-mapped from their scans. Bundles and renders are cached in outputs/bench-pnp. Every query frame is
+mapped from their scans; the 6 hand-held and still-camera videos of bench/track.py (every --video-step-th
+frame; outputs/bench-track, rendered and mapped when missing) are the third set. Bundles and renders are
+cached in outputs/bench-pnp. Every query frame is
 described and matched once by the default Avg + NN localizer (GT box, the bundle view it chooses); each
 variant then solves the same matches, so the tables isolate the estimator: pycolmap's uniform LO-RANSAC
 (the default before), poselib's, confidence-ordered PROSAC sampling (poselib; the matches' similarity
@@ -21,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 from common import LMO_PROTOCOL, REPO, default_root, lmo_label, lmo_sequences, write_results
+from detection import SYNTHETIC as VIDEOS
+from detection import synthetic_case
 
 from onepose.core import geometry
 from onepose.core.bundle import Bundle, load_bundle, save_bundle
@@ -163,6 +168,15 @@ def synthetic_runs(count: int, cache: Path, roll: float) -> dict[str, dict]:
     return runs
 
 
+def video_runs(data: Path, step: int, roll: float) -> dict[str, dict]:
+    runs = {}
+    for name in VIDEOS:
+        bundle, video = synthetic_case(data, name)
+        runs[name] = run_sequence(bundle, change_view(video.subset(np.arange(0, len(video), step)), roll))
+        print(name, "done", flush=True)
+    return runs
+
+
 def summary(rows: dict) -> dict:
     t, R = np.asarray(rows["t_err_cm"], float), np.asarray(rows["R_err_deg"], float)
     return {f"{k}cm{k}deg": float(np.mean(metrics.cmdeg_success(t, R, k))) for k in (1, 3, 5)}
@@ -193,6 +207,8 @@ def main() -> None:
     parser.add_argument("--root", type=Path, default=default_root())
     parser.add_argument("--objects", type=int, nargs="*", help="LM-O objects; default all 8")
     parser.add_argument("--synthetic", type=int, default=8, help="held-out synthetic objects")
+    parser.add_argument("--video-step", type=int, default=2, help="every n-th frame of the videos")
+    parser.add_argument("--videos", type=Path, default=REPO / "outputs" / "bench-track")
     parser.add_argument("--query-roll", type=float, default=0.0, help="turn every query frame by DEG")
     parser.add_argument("--cache", type=Path, default=REPO / "outputs" / "bench-pnp")
     parser.add_argument("--out", type=Path, default=Path("bench/results/pnp"))
@@ -205,6 +221,9 @@ def main() -> None:
         ),
         f"held-out synthetic ({args.synthetic} objects, {SYNTHETIC_QUERIES} queries each)": synthetic_runs(
             args.synthetic, args.cache, args.query_roll
+        ),
+        f"synthetic videos ({len(VIDEOS)}, every {args.video_step}-th frame)": video_runs(
+            args.videos, args.video_step, args.query_roll
         ),
     }
     body = (
