@@ -13,15 +13,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+from onepose.core.bundle import Bundle, load_bundle, save_bundle
 from onepose.core.scan import BoardSpec
 from onepose.core.sequence import PosedSequence
 from onepose.evaluation.evaluate import machine_info
 from onepose.features.matching import PairMatcherConfig
-from onepose.mapping.build import MappingConfig
-from onepose.readers import read_bop_scene
+from onepose.mapping.build import MappingConfig, build_bundle
+from onepose.readers import read_bop_scene, read_scan
 from onepose.synthetic.meshes import make_object
 from onepose.synthetic.render import FloorBoard
-from onepose.synthetic.video import VideoConfig, render_video
+from onepose.synthetic.video import VideoConfig, render_video, render_video_case, still_camera_config
 from onepose.training.data import TrainingDataConfig, object_seed, render_object_scans
 
 REPO = Path(__file__).resolve().parents[1]
@@ -95,6 +96,29 @@ def render_case(root: Path, kind: str, seed: int) -> tuple[Path, Path]:
     if not (test_dir / "scan.json").is_file():
         render_video(test_dir, obj, TEST_VIDEO, seed=3 * seed + 2)
     return scan_dir, test_dir
+
+
+# name: (object kind, render seed, video), as bench/track.py renders them
+TRACK_VIDEOS = {
+    "box": ("box", 0, VideoConfig()),
+    "cylinder": ("cylinder", 1, VideoConfig()),
+    "composite": ("composite", 2, VideoConfig()),
+    "held-box": ("box", 10, still_camera_config("held")),
+    "held-composite": ("composite", 11, still_camera_config("held")),
+    "turntable-cylinder": ("cylinder", 12, still_camera_config("turntable")),
+}
+
+
+def track_video_case(data: Path, name: str) -> tuple[Bundle, PosedSequence]:
+    """The bench/track.py video and its scan's bundle, rendered and mapped when missing."""
+    kind, seed, video = TRACK_VIDEOS[name]
+    folder = data / name
+    if not (folder / "video" / "scan.json").is_file():
+        render_video_case(folder, kind, seed, video)
+    bundle_path = folder / "xfeat.safetensors"
+    if not bundle_path.is_file():
+        save_bundle(build_bundle(read_scan(folder / "scan"), MappingConfig()), bundle_path)
+    return load_bundle(bundle_path), read_scan(folder / "video")
 
 
 def git_revision() -> str:

@@ -42,7 +42,17 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import LMO_SCENE, NAMES, REPO, default_root, lmo_sequences, machine_info, write_results
+from common import (
+    LMO_SCENE,
+    NAMES,
+    REPO,
+    TRACK_VIDEOS,
+    default_root,
+    lmo_sequences,
+    machine_info,
+    track_video_case,
+    write_results,
+)
 from tqdm import tqdm
 
 from onepose.core.bundle import Bundle, load_bundle, save_bundle
@@ -53,35 +63,13 @@ from onepose.evaluation.viz import markdown_table
 from onepose.localization.detection import Detector, DetectorConfig, box_iou, localize_without_box
 from onepose.localization.localizer import Localizer
 from onepose.mapping.build import MappingConfig, build_bundle
-from onepose.readers import list_bop_objects, read_scan
-from onepose.synthetic.video import VideoConfig, render_video_case, still_camera_config
+from onepose.readers import list_bop_objects
 from onepose.tracking.tracker import Tracker, TrackerConfig, TrackState
 
-# name: (object kind, render seed, video), as bench/track.py renders them
-SYNTHETIC = {
-    "box": ("box", 0, VideoConfig()),
-    "cylinder": ("cylinder", 1, VideoConfig()),
-    "composite": ("composite", 2, VideoConfig()),
-    "held-box": ("box", 10, still_camera_config("held")),
-    "held-composite": ("composite", 11, still_camera_config("held")),
-    "turntable-cylinder": ("cylinder", 12, still_camera_config("turntable")),
-}
 ABSENT = {"box": "cylinder", "cylinder": "composite", "composite": "box", "held-box": "turntable-cylinder"}
 BEFORE = DetectorConfig(max_resolution=2048, max_windows=None)
 CONFIGS = ("before", "now")
 SPREAD = "now, one level per frame"
-
-
-def synthetic_case(data: Path, name: str) -> tuple[Bundle, PosedSequence]:
-    """The bench/track.py video and its scan's bundle, rendered and mapped when missing."""
-    kind, seed, video = SYNTHETIC[name]
-    folder = data / name
-    if not (folder / "video" / "scan.json").is_file():
-        render_video_case(folder, kind, seed, video)
-    bundle_path = folder / "xfeat.safetensors"
-    if not bundle_path.is_file():
-        save_bundle(build_bundle(read_scan(folder / "scan"), MappingConfig()), bundle_path)
-    return load_bundle(bundle_path), read_scan(folder / "video")
 
 
 def lmo_case(root: Path, bundles: Path, obj: int) -> tuple[Bundle, PosedSequence]:
@@ -212,7 +200,7 @@ def main() -> None:
     )
     parser.add_argument("--out", type=Path, default=Path("bench/results/detection"))
     parser.add_argument("--data", type=Path, default=REPO / "outputs" / "bench-track")
-    parser.add_argument("--synthetic", nargs="*", default=list(SYNTHETIC), choices=list(SYNTHETIC))
+    parser.add_argument("--synthetic", nargs="*", default=list(TRACK_VIDEOS), choices=list(TRACK_VIDEOS))
     parser.add_argument("--synthetic-step", type=int, default=8)
     parser.add_argument("--absent-step", type=int, default=10)
     parser.add_argument("--lmo", nargs="*", type=int, default=None, help="LM-O objects (default: scene 2's)")
@@ -232,14 +220,14 @@ def main() -> None:
 
     rows, cases = [], {}
     for name in args.synthetic:
-        bundle, video = synthetic_case(args.data, name)
+        bundle, video = track_video_case(args.data, name)
         frames = list(range(0, len(video), args.synthetic_step))
         cases[("synthetic", name)] = (evaluate(Engines(bundle), video, frames, True, name), True)
     for name, other in ABSENT.items():
         if name not in args.synthetic or other not in args.synthetic:
             continue
-        bundle, _ = synthetic_case(args.data, other)
-        _, video = synthetic_case(args.data, name)
+        bundle, _ = track_video_case(args.data, other)
+        _, video = track_video_case(args.data, name)
         frames = list(range(0, len(video), args.absent_step))
         label = f"{name} video, {other} map"
         cases[("absent", label)] = (evaluate(Engines(bundle), video, frames, False, label), False)
@@ -284,8 +272,8 @@ def main_reacquisition(args: argparse.Namespace) -> None:
     for name, other in ABSENT.items():
         if name not in args.synthetic or other not in args.synthetic:
             continue
-        bundle, video = synthetic_case(args.data, name)
-        _, absent = synthetic_case(args.data, other)
+        bundle, video = track_video_case(args.data, name)
+        _, absent = track_video_case(args.data, other)
         starts = list(range(0, len(video) - 30, 40))
         for r in reacquisition(bundle, video, absent, starts, args.absent_frames):
             rows.append({"video": name, "absent frames from": other, **r})

@@ -23,9 +23,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from common import LMO_PROTOCOL, REPO, default_root, lmo_label, lmo_sequences, write_results
-from detection import SYNTHETIC as VIDEOS
-from detection import synthetic_case
+from common import (
+    LMO_PROTOCOL,
+    REPO,
+    TRACK_VIDEOS,
+    default_root,
+    lmo_label,
+    lmo_sequences,
+    track_video_case,
+    write_results,
+)
 
 from onepose.core import geometry
 from onepose.core.bundle import Bundle, load_bundle, save_bundle
@@ -170,8 +177,8 @@ def synthetic_runs(count: int, cache: Path, roll: float) -> dict[str, dict]:
 
 def video_runs(data: Path, step: int, roll: float) -> dict[str, dict]:
     runs = {}
-    for name in VIDEOS:
-        bundle, video = synthetic_case(data, name)
+    for name in TRACK_VIDEOS:
+        bundle, video = track_video_case(data, name)
         runs[name] = run_sequence(bundle, change_view(video.subset(np.arange(0, len(video), step)), roll))
         print(name, "done", flush=True)
     return runs
@@ -222,7 +229,7 @@ def main() -> None:
         f"held-out synthetic ({args.synthetic} objects, {SYNTHETIC_QUERIES} queries each)": synthetic_runs(
             args.synthetic, args.cache, args.query_roll
         ),
-        f"synthetic videos ({len(VIDEOS)}, every {args.video_step}-th frame)": video_runs(
+        f"synthetic videos ({len(TRACK_VIDEOS)}, every {args.video_step}-th frame)": video_runs(
             args.videos, args.video_step, args.query_roll
         ),
     }
