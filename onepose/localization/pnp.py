@@ -16,7 +16,7 @@ class PnPConfig:
     backend: str = "poselib"  # poselib | pycolmap | opencv
     threshold_px: float = 8.0  # in the pixels of the image the points lie in
     # with progressive sampling a right sample comes early when the scores rank right matches high: on LM-O
-    # 1000 trials were as accurate as 10000 uniform ones at 1/13 of the time (bench/results/pnp)
+    # 1000 trials were as accurate as 10000 uniform ones at 1/16 of the time (bench/results/pnp)
     max_iterations: int = 1000
     confidence: float = 0.9999
     min_inliers: int = 6
