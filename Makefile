@@ -49,7 +49,8 @@ bench-lmo: install
 	$(PY) bench/lmo.py --out bench/results/lmo
 
 # Retrain the shipped GATs weights (onepose/weights/MODEL_CARD.md): synthetic objects rendered and mapped in two
-# parallel shards, then the model and the no-aggregation ablation trained side by side, one thread each.
+# parallel shards, then the model and the no-aggregation ablation trained side by side, one thread each, then
+# each file's match threshold chosen by pose accuracy on rendered validation objects.
 GATS_DATA ?= outputs/gats-data
 GATS_OBJECTS ?= 140
 gats-data: install
@@ -62,6 +63,8 @@ train-gats: gats-data
 	$(PY) -m onepose.training.train --data $(GATS_DATA) --out outputs/runs/avg-attn --no-aggregation --threads 1 --seed 0; wait
 	cp outputs/runs/gats/best.safetensors onepose/weights/gats_xfeat.safetensors
 	cp outputs/runs/avg-attn/best.safetensors onepose/weights/avg-attn_xfeat.safetensors
+	$(PY) -m onepose.training.operating_point --data outputs/gats-operating-point \
+		--weights onepose/weights/gats_xfeat.safetensors onepose/weights/avg-attn_xfeat.safetensors
 
 clean:
 	rm -rf $(VENV) outputs

@@ -13,6 +13,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from onepose.core.bundle import Bundle, load_bundle, save_bundle
 from onepose.core.scan import BoardSpec
 from onepose.core.sequence import PosedSequence
@@ -69,13 +71,14 @@ def lmo_label(obj: int) -> str:
     return f"{obj} {NAMES.get(obj, '')}"
 
 
-def synthetic_objects(data: Path, count: int) -> list[tuple[str, Path]]:
-    """(name, folder) of the first `count` held-out objects, rendered into data/ when missing."""
+def synthetic_objects(data: Path, count: int, queries: int = SYNTHETIC_QUERIES) -> list[tuple[str, Path]]:
+    """(name, folder) of the first `count` held-out objects, `queries` views each in another scene, rendered
+    into data/ when missing."""
     objects = []
     for i in range(count):
         folder = data / f"test_{i:03d}"
         if not (folder / "query" / "scan.json").is_file():
-            render_object_scans(object_seed("test", i), folder, TrainingDataConfig(n_query=SYNTHETIC_QUERIES))
+            render_object_scans(object_seed("test", i), folder, TrainingDataConfig(n_query=queries))
         objects.append((f"test_{i:03d}", folder))
     return objects
 
@@ -119,6 +122,44 @@ def track_video_case(data: Path, name: str) -> tuple[Bundle, PosedSequence]:
     if not bundle_path.is_file():
         save_bundle(build_bundle(read_scan(folder / "scan"), MappingConfig()), bundle_path)
     return load_bundle(bundle_path), read_scan(folder / "video")
+
+
+def cached_bundle(path: Path, scan: PosedSequence) -> Bundle:
+    """The default mapping of `scan`, built and saved at `path` when missing."""
+    if path.is_file():
+        return load_bundle(path)
+    bundle = build_bundle(scan, MappingConfig())
+    save_bundle(bundle, path)
+    return bundle
+
+
+def lmo_cases(root: Path, objects: list[int], cache: Path) -> dict[str, tuple[Bundle, PosedSequence]]:
+    """Per LM-O object: its default map (cached as cache/obj_XX.safetensors) and its query sequence."""
+    cases = {}
+    for obj in objects:
+        scan, query = lmo_sequences(root, obj)
+        cases[lmo_label(obj)] = (cached_bundle(cache / f"obj_{obj:02d}.safetensors", scan), query)
+    return cases
+
+
+def synthetic_cases(cache: Path, count: int, queries: int) -> dict[str, tuple[Bundle, PosedSequence]]:
+    """The held-out synthetic objects of `synthetic_objects` with their default maps (cached beside them)."""
+    return {
+        name: (
+            cached_bundle(folder / "bundle.safetensors", read_scan(folder / "scan")),
+            read_scan(folder / "query"),
+        )
+        for name, folder in synthetic_objects(cache, count, queries)
+    }
+
+
+def video_cases(data: Path, step: int) -> dict[str, tuple[Bundle, PosedSequence]]:
+    """The track videos (every `step`-th frame) and their scans' bundles."""
+    cases = {}
+    for name in TRACK_VIDEOS:
+        bundle, video = track_video_case(data, name)
+        cases[name] = (bundle, video.subset(np.arange(0, len(video), step)))
+    return cases
 
 
 def git_revision() -> str:

@@ -28,14 +28,14 @@ from common import (
     REPO,
     TRACK_VIDEOS,
     default_root,
-    lmo_label,
-    lmo_sequences,
-    track_video_case,
+    lmo_cases,
+    synthetic_cases,
+    video_cases,
     write_results,
 )
 
 from onepose.core import geometry
-from onepose.core.bundle import Bundle, load_bundle, save_bundle
+from onepose.core.bundle import Bundle
 from onepose.core.sequence import PosedSequence
 from onepose.core.timings import StageTimings
 from onepose.evaluation import metrics
@@ -45,9 +45,7 @@ from onepose.evaluation.viz import markdown_table
 from onepose.localization.guided import GuidedConfig, guided_resolve
 from onepose.localization.localizer import LocalizeConfig, Localizer, crop_pnp
 from onepose.localization.pnp import PnPConfig, solve_pnp
-from onepose.mapping.build import MappingConfig, build_bundle
-from onepose.readers import list_bop_objects, read_scan
-from onepose.training.data import TrainingDataConfig, object_seed, render_object_scans
+from onepose.readers import list_bop_objects
 
 SYNTHETIC_QUERIES = 32
 
@@ -145,41 +143,10 @@ def run_sequence(bundle: Bundle, query: PosedSequence) -> dict[str, dict]:
     return rows
 
 
-def cached_bundle(path: Path, scan: PosedSequence) -> Bundle:
-    if path.is_file():
-        return load_bundle(path)
-    bundle = build_bundle(scan, MappingConfig())
-    save_bundle(bundle, path)
-    return bundle
-
-
-def lmo_runs(root: Path, objects: list[int], cache: Path, roll: float) -> dict[str, dict]:
+def runs_of(cases: dict[str, tuple[Bundle, PosedSequence]], roll: float) -> dict[str, dict]:
     runs = {}
-    for obj in objects:
-        scan, query = lmo_sequences(root, obj)
-        bundle = cached_bundle(cache / f"obj_{obj:02d}.safetensors", scan)
-        runs[lmo_label(obj)] = run_sequence(bundle, change_view(query, roll))
-        print(lmo_label(obj), "done", flush=True)
-    return runs
-
-
-def synthetic_runs(count: int, cache: Path, roll: float) -> dict[str, dict]:
-    runs = {}
-    for i in range(count):
-        folder = cache / "synthetic" / f"test_{i:03d}"
-        if not (folder / "query" / "scan.json").is_file():
-            render_object_scans(object_seed("test", i), folder, TrainingDataConfig(n_query=SYNTHETIC_QUERIES))
-        bundle = cached_bundle(folder / "bundle.safetensors", read_scan(folder / "scan"))
-        runs[folder.name] = run_sequence(bundle, change_view(read_scan(folder / "query"), roll))
-        print(folder.name, "done", flush=True)
-    return runs
-
-
-def video_runs(data: Path, step: int, roll: float) -> dict[str, dict]:
-    runs = {}
-    for name in TRACK_VIDEOS:
-        bundle, video = track_video_case(data, name)
-        runs[name] = run_sequence(bundle, change_view(video.subset(np.arange(0, len(video), step)), roll))
+    for name, (bundle, query) in cases.items():
+        runs[name] = run_sequence(bundle, change_view(query, roll))
         print(name, "done", flush=True)
     return runs
 
@@ -223,14 +190,14 @@ def main() -> None:
     args.cache.mkdir(parents=True, exist_ok=True)
     objects = args.objects or list_bop_objects(args.root, 2)
     sets = {
-        f"LM-O scene 2 ({len(objects)} objects, {LMO_PROTOCOL})": lmo_runs(
-            args.root, objects, args.cache, args.query_roll
+        f"LM-O scene 2 ({len(objects)} objects, {LMO_PROTOCOL})": runs_of(
+            lmo_cases(args.root, objects, args.cache), args.query_roll
         ),
-        f"held-out synthetic ({args.synthetic} objects, {SYNTHETIC_QUERIES} queries each)": synthetic_runs(
-            args.synthetic, args.cache, args.query_roll
+        f"held-out synthetic ({args.synthetic} objects, {SYNTHETIC_QUERIES} queries each)": runs_of(
+            synthetic_cases(args.cache / "synthetic", args.synthetic, SYNTHETIC_QUERIES), args.query_roll
         ),
-        f"synthetic videos ({len(TRACK_VIDEOS)}, every {args.video_step}-th frame)": video_runs(
-            args.videos, args.video_step, args.query_roll
+        f"synthetic videos ({len(TRACK_VIDEOS)}, every {args.video_step}-th frame)": runs_of(
+            video_cases(args.videos, args.video_step), args.query_roll
         ),
     }
     body = (

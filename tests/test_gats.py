@@ -1,10 +1,13 @@
 """GATs matcher: model shapes and masking, dual-softmax, GT assignment, training, shipped weights."""
 
+import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from safetensors import safe_open
 
 from onepose.core import geometry
 from onepose.core.bundle import load_bundle, save_bundle
@@ -25,6 +28,7 @@ from onepose.models.gats import (
 from onepose.readers import read_scan
 from onepose.synthetic.render import render_demo
 from onepose.training.data import assign_ground_truth, visible_points
+from onepose.training.operating_point import choose_threshold, write_threshold
 from onepose.training.train import Sample, focal_loss, to_tensors
 
 SMALL = GATsConfig(model_dim=32, num_heads=2, num_stages=2, num_leaves=4)
@@ -235,3 +239,28 @@ def demo_bundle_path(tmp_path_factory) -> Path:
     scan_dir, _ = render_demo(root, seed=3, n_scan=16, n_query=1)
     bundle = build_bundle(read_scan(scan_dir), MappingConfig(pair_matcher=PairMatcherConfig("nn")))
     return save_bundle(bundle, root / "bundle.safetensors")
+
+
+def test_operating_point_is_written_into_the_weights_and_keeps_the_training_record(tmp_path):
+    model = randomized(GATs(SMALL))
+    path = save_model(model, tmp_path / "m.safetensors", {"step": 7})
+    write_threshold(path, 0.03, {"threshold": 0.03, "sweep": {}})
+    loaded = load_model(path)
+    assert loaded.config == replace(SMALL, match_threshold=0.03)
+    with safe_open(str(path), "pt") as f:
+        info = json.loads(f.metadata()["info"])
+    assert info["step"] == 7 and info["operating_point"]["threshold"] == 0.03
+    q, p, lv, mask = random_inputs()
+    with torch.no_grad():
+        assert torch.equal(model(q, p, lv, mask), loaded(q, p, lv, mask))
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_the_operating_point_sweep_prefers_a_threshold_that_keeps_matches(tmp_path):
+    """A threshold above every confidence leaves no match and no pose: the sweep must not choose it."""
+    scan_dir, query_dir = render_demo(tmp_path, seed=3, n_scan=16, n_query=2)
+    bundle = build_bundle(read_scan(scan_dir), MappingConfig())
+    weights = WEIGHTS_DIR / "gats_xfeat.safetensors"
+    best, sweep = choose_threshold(weights, [(bundle, read_scan(query_dir))], (0.1, 1.01))
+    assert sweep["1.01"] == {"1cm1deg": 0.0, "3cm3deg": 0.0, "5cm5deg": 0.0}
+    assert sweep["0.1"]["5cm5deg"] > 0 and best == 0.1

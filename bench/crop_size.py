@@ -1,0 +1,140 @@
+"""Query crop size and keypoint count against accuracy and per-frame time, interleaved frame by frame.
+
+    python bench/crop_size.py [--sizes 512 448 384 320] [--keypoints 2048 1024] [--method avg-nn]
+        [--objects 1 5 ...] [--synthetic 8] [--video-step 2] [--out bench/results/crop_size]
+
+The maps stay the default (512 px mapping crops); only the localizer's query crop and the query's top-k
+keypoints change. Sets and cached maps are bench/pnp.py's: LM-O scene 2 (8 objects), the held-out synthetic
+objects (32 queries each in another scene) and the 6 track videos (every --video-step-th frame); GT boxes.
+Every frame runs every variant in turn, so a noisy machine slows them alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from common import (
+    LMO_PROTOCOL,
+    REPO,
+    TRACK_VIDEOS,
+    default_root,
+    lmo_cases,
+    synthetic_cases,
+    video_cases,
+    write_results,
+)
+
+from onepose.core.bundle import Bundle
+from onepose.core.sequence import PosedSequence
+from onepose.evaluation import metrics
+from onepose.evaluation.evaluate import query_box
+from onepose.evaluation.viz import markdown_table
+from onepose.features.extractors import load_extractor
+from onepose.localization.localizer import LocalizeConfig, Localizer
+from onepose.readers import list_bop_objects
+
+SYNTHETIC_QUERIES = 32
+
+
+def variant_name(size: int, keypoints: int) -> str:
+    return f"{size} px, {keypoints} keypoints"
+
+
+def localizers(bundle: Bundle, method: str, sizes: list[int], keypoints: list[int]) -> dict[str, Localizer]:
+    out = {}
+    for size in sizes:
+        for k in keypoints:
+            localizer = Localizer(bundle, method, LocalizeConfig(crop_size=size))
+            localizer.extractor = load_extractor(replace(localizer.extractor.config, max_keypoints=k))
+            out[variant_name(size, k)] = localizer
+    return out
+
+
+def run_case(variants: dict[str, Localizer], query: PosedSequence) -> dict:
+    rows = {name: {"t_err_cm": [], "R_err_deg": [], "ms": [], "features_ms": []} for name in variants}
+    names = list(variants)
+    for i in range(len(query)):
+        image, box = query.load_image(i), query_box(query, i, "gt")
+        for name in names[i % len(names) :] + names[: i % len(names)]:  # rotate who runs first
+            result = variants[name](image, query.K[i], box)
+            t_err, R_err = metrics.pose_errors(result.T_cam_obj, query.T_cam_obj[i])
+            row = rows[name]
+            row["t_err_cm"].append(t_err)
+            row["R_err_deg"].append(R_err)
+            row["ms"].append(result.timings.total)
+            row["features_ms"].append(result.timings.features)
+    return rows
+
+
+def summary(rows: dict) -> dict:
+    t, R = np.asarray(rows["t_err_cm"], float), np.asarray(rows["R_err_deg"], float)
+    return {f"{k}cm{k}deg": float(np.mean(metrics.cmdeg_success(t, R, k))) for k in (1, 3, 5)}
+
+
+def table(runs: dict[str, dict], variants: list[str]) -> list[dict]:
+    """Per variant: accuracy as the mean over objects, times pooled over every frame."""
+    rows = []
+    for name in variants:
+        sums = [summary(r[name]) for r in runs.values()]
+        ms = np.concatenate([r[name]["ms"] for r in runs.values()])
+        features = np.concatenate([r[name]["features_ms"] for r in runs.values()])
+        rows.append(
+            {
+                "variant": name,
+                **{k: float(np.mean([s[k] for s in sums])) for k in sums[0]},
+                "features ms p50": float(np.median(features)),
+                "total ms p50": float(np.median(ms)),
+                "total ms p90": float(np.percentile(ms, 90)),
+            }
+        )
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--root", type=Path, default=default_root())
+    parser.add_argument("--sizes", type=int, nargs="+", default=[512, 448, 384, 320])
+    parser.add_argument("--keypoints", type=int, nargs="+", default=[2048])
+    parser.add_argument("--method", default="avg-nn")
+    parser.add_argument("--objects", type=int, nargs="*", help="LM-O objects; default all 8")
+    parser.add_argument("--synthetic", type=int, default=8, help="held-out synthetic objects")
+    parser.add_argument("--video-step", type=int, default=2, help="every n-th frame of the videos")
+    parser.add_argument("--videos", type=Path, default=REPO / "outputs" / "bench-track")
+    parser.add_argument("--cache", type=Path, default=REPO / "outputs" / "bench-pnp")
+    parser.add_argument("--out", type=Path, default=Path("bench/results/crop_size"))
+    args = parser.parse_args()
+    objects = args.objects or list_bop_objects(args.root, 2)
+    sets = {
+        f"LM-O scene 2 ({len(objects)} objects, {LMO_PROTOCOL})": lmo_cases(args.root, objects, args.cache),
+        f"held-out synthetic ({args.synthetic} objects, {SYNTHETIC_QUERIES} queries each)": synthetic_cases(
+            args.cache / "synthetic", args.synthetic, SYNTHETIC_QUERIES
+        ),
+        f"synthetic videos ({len(TRACK_VIDEOS)}, every {args.video_step}-th frame)": video_cases(
+            args.videos, args.video_step
+        ),
+    }
+    variants = [variant_name(s, k) for s in args.sizes for k in args.keypoints]
+    body = (
+        f"{args.method}, GT boxes, default maps (512 px mapping crops). Accuracy: mean over objects; ms: the"
+        " localizer's own stage timings, pooled over every frame."
+    )
+    data: dict = {"method": args.method, "sets": {}}
+    for title, cases in sets.items():
+        runs = {}
+        for name, (bundle, query) in cases.items():
+            runs[name] = run_case(localizers(bundle, args.method, args.sizes, args.keypoints), query)
+            print(name, "done", flush=True)
+        rows = table(runs, variants)
+        body += f"\n\n## {title}\n\n" + markdown_table(rows, list(rows[0]))
+        data["sets"][title] = {"summary": rows, "objects": runs}
+        print(title, "\n" + markdown_table(rows, list(rows[0])), flush=True)
+    write_results(args.out, "results", f"Query crop size and keypoints ({args.method})", body, data)
+
+
+if __name__ == "__main__":
+    main()
