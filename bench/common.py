@@ -11,6 +11,7 @@ import os
 import shlex
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,7 @@ LMO_MAP_FRAMES = slice(0, 200, 4)
 LMO_QUERY_FRAMES = slice(2, 200, 4)
 NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
 
+DEFAULT_MAPPING = MappingConfig()
 # the ablation's held-out synthetic objects (the "test" seed range of onepose.training.data)
 ABLATION_MAPPING = MappingConfig(pair_matcher=PairMatcherConfig("nn"))  # as the GATs training data
 SYNTHETIC_QUERIES = 16
@@ -124,41 +126,53 @@ def track_video_case(data: Path, name: str) -> tuple[Bundle, PosedSequence]:
     return load_bundle(bundle_path), read_scan(folder / "video")
 
 
-def cached_bundle(path: Path, scan: PosedSequence) -> Bundle:
-    """The default mapping of `scan`, built and saved at `path` when missing."""
+def cached_bundle(path: Path, scan: PosedSequence, config: MappingConfig = DEFAULT_MAPPING) -> Bundle:
+    """The mapping of `scan` with `config`, built and saved at `path` when missing."""
     if path.is_file():
         return load_bundle(path)
-    bundle = build_bundle(scan, MappingConfig())
+    bundle = build_bundle(scan, config)
     save_bundle(bundle, path)
     return bundle
 
 
-def lmo_cases(root: Path, objects: list[int], cache: Path) -> dict[str, tuple[Bundle, PosedSequence]]:
-    """Per LM-O object: its default map (cached as cache/obj_XX.safetensors) and its query sequence."""
+@dataclass(frozen=True)
+class MapCase:
+    """A scan, its query frames, and where its maps are cached."""
+
+    scan: PosedSequence
+    query: PosedSequence
+    bundle_path: Path  # the default map; maps of other configs are cached beside it, by tag
+
+    def bundle(self, config: MappingConfig = DEFAULT_MAPPING, tag: str = "") -> Bundle:
+        path = self.bundle_path.with_stem(f"{self.bundle_path.stem}_{tag}") if tag else self.bundle_path
+        return cached_bundle(path, self.scan, config)
+
+
+def lmo_cases(root: Path, objects: list[int], cache: Path) -> dict[str, MapCase]:
+    """Per LM-O object: its scan and queries, the default map cached as cache/obj_XX.safetensors."""
     cases = {}
     for obj in objects:
         scan, query = lmo_sequences(root, obj)
-        cases[lmo_label(obj)] = (cached_bundle(cache / f"obj_{obj:02d}.safetensors", scan), query)
+        cases[lmo_label(obj)] = MapCase(scan, query, cache / f"obj_{obj:02d}.safetensors")
     return cases
 
 
-def synthetic_cases(cache: Path, count: int, queries: int) -> dict[str, tuple[Bundle, PosedSequence]]:
-    """The held-out synthetic objects of `synthetic_objects` with their default maps (cached beside them)."""
+def synthetic_cases(cache: Path, count: int, queries: int) -> dict[str, MapCase]:
+    """The held-out synthetic objects of `synthetic_objects`, maps cached beside them."""
     return {
-        name: (
-            cached_bundle(folder / "bundle.safetensors", read_scan(folder / "scan")),
-            read_scan(folder / "query"),
-        )
+        name: MapCase(read_scan(folder / "scan"), read_scan(folder / "query"), folder / "bundle.safetensors")
         for name, folder in synthetic_objects(cache, count, queries)
     }
 
 
-def video_cases(data: Path, step: int) -> dict[str, tuple[Bundle, PosedSequence]]:
-    """The track videos (every `step`-th frame) and their scans' bundles."""
+def video_cases(data: Path, step: int) -> dict[str, MapCase]:
+    """The track videos (every `step`-th frame) and their scans."""
     cases = {}
     for name in TRACK_VIDEOS:
-        bundle, video = track_video_case(data, name)
-        cases[name] = (bundle, video.subset(np.arange(0, len(video), step)))
+        _, video = track_video_case(data, name)  # rendered and mapped when missing
+        folder = data / name
+        frames = video.subset(np.arange(0, len(video), step))
+        cases[name] = MapCase(read_scan(folder / "scan"), frames, folder / "xfeat.safetensors")
     return cases
 
 

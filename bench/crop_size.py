@@ -1,10 +1,11 @@
 """Query crop size and keypoint count against accuracy and per-frame time, interleaved frame by frame.
 
-    python bench/crop_size.py [--sizes 512 448 384 320] [--keypoints 2048 1024] [--method avg-nn]
-        [--objects 1 5 ...] [--synthetic 8] [--video-step 2] [--out bench/results/crop_size]
+    python bench/crop_size.py [--sizes 512 448 384 320] [--matched-sizes 448 384] [--keypoints 2048 1024]
+        [--method avg-nn] [--objects 1 5 ...] [--synthetic 8] [--video-step 2] [--out bench/results/crop_size]
 
-The maps stay the default (512 px mapping crops); only the localizer's query crop and the query's top-k
-keypoints change. Sets and cached maps are bench/pnp.py's: LM-O scene 2 (8 objects), the held-out synthetic
+--sizes: the localizer's query crop against the default map (512 px mapping crops); --matched-sizes: maps
+built from crops of that size (cached beside the default map), queried at the same size; --keypoints: the
+query's top-k. Sets and cached maps are bench/pnp.py's: LM-O scene 2 (8 objects), the held-out synthetic
 objects (32 queries each in another scene) and the 6 track videos (every --video-step-th frame); GT boxes.
 Every frame runs every variant in turn, so a noisy machine slows them alike.
 """
@@ -12,14 +13,16 @@ Every frame runs every variant in turn, so a noisy machine slows them alike.
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 from common import (
+    DEFAULT_MAPPING,
     LMO_PROTOCOL,
     REPO,
     TRACK_VIDEOS,
+    MapCase,
     default_root,
     lmo_cases,
     synthetic_cases,
@@ -27,7 +30,6 @@ from common import (
     write_results,
 )
 
-from onepose.core.bundle import Bundle
 from onepose.core.sequence import PosedSequence
 from onepose.evaluation import metrics
 from onepose.evaluation.evaluate import query_box
@@ -39,17 +41,25 @@ from onepose.readers import list_bop_objects
 SYNTHETIC_QUERIES = 32
 
 
-def variant_name(size: int, keypoints: int) -> str:
-    return f"{size} px, {keypoints} keypoints"
+@dataclass(frozen=True)
+class Variant:
+    map_size: int  # the mapping crop (512: the default map)
+    query_size: int  # the localizer's crop
+    keypoints: int  # the query's top-k
+
+    @property
+    def name(self) -> str:
+        return f"map {self.map_size} px, query {self.query_size} px, {self.keypoints} keypoints"
 
 
-def localizers(bundle: Bundle, method: str, sizes: list[int], keypoints: list[int]) -> dict[str, Localizer]:
+def localizers(case: MapCase, method: str, variants: list[Variant]) -> dict[str, Localizer]:
     out = {}
-    for size in sizes:
-        for k in keypoints:
-            localizer = Localizer(bundle, method, LocalizeConfig(crop_size=size))
-            localizer.extractor = load_extractor(replace(localizer.extractor.config, max_keypoints=k))
-            out[variant_name(size, k)] = localizer
+    for v in variants:
+        mapping = replace(DEFAULT_MAPPING, crop_size=v.map_size)
+        bundle = case.bundle(mapping, "" if v.map_size == DEFAULT_MAPPING.crop_size else f"crop{v.map_size}")
+        localizer = Localizer(bundle, method, LocalizeConfig(crop_size=v.query_size))
+        localizer.extractor = load_extractor(replace(localizer.extractor.config, max_keypoints=v.keypoints))
+        out[v.name] = localizer
     return out
 
 
@@ -64,8 +74,8 @@ def run_case(variants: dict[str, Localizer], query: PosedSequence) -> dict:
             row = rows[name]
             row["t_err_cm"].append(t_err)
             row["R_err_deg"].append(R_err)
-            row["ms"].append(result.timings.total)
-            row["features_ms"].append(result.timings.features)
+            row["ms"].append(result.timings_ms.total)
+            row["features_ms"].append(result.timings_ms.features)
     return rows
 
 
@@ -98,7 +108,12 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--root", type=Path, default=default_root())
-    parser.add_argument("--sizes", type=int, nargs="+", default=[512, 448, 384, 320])
+    parser.add_argument(
+        "--sizes", type=int, nargs="+", default=[512, 448, 384, 320], help="query crops on the default map"
+    )
+    parser.add_argument(
+        "--matched-sizes", type=int, nargs="*", default=[448, 384], help="maps and queries at this crop"
+    )
     parser.add_argument("--keypoints", type=int, nargs="+", default=[2048])
     parser.add_argument("--method", default="avg-nn")
     parser.add_argument("--objects", type=int, nargs="*", help="LM-O objects; default all 8")
@@ -118,18 +133,20 @@ def main() -> None:
             args.videos, args.video_step
         ),
     }
-    variants = [variant_name(s, k) for s in args.sizes for k in args.keypoints]
+    default = DEFAULT_MAPPING.crop_size
+    variants = [Variant(default, s, k) for s in args.sizes for k in args.keypoints]
+    variants += [Variant(s, s, k) for s in args.matched_sizes for k in args.keypoints]
     body = (
-        f"{args.method}, GT boxes, default maps (512 px mapping crops). Accuracy: mean over objects; ms: the"
-        " localizer's own stage timings, pooled over every frame."
+        f"{args.method}, GT boxes, the default mapping with its crop size as named. Accuracy: mean over"
+        " objects; ms: the localizer's own stage timings, pooled over every frame."
     )
     data: dict = {"method": args.method, "sets": {}}
     for title, cases in sets.items():
         runs = {}
-        for name, (bundle, query) in cases.items():
-            runs[name] = run_case(localizers(bundle, args.method, args.sizes, args.keypoints), query)
+        for name, case in cases.items():
+            runs[name] = run_case(localizers(case, args.method, variants), case.query)
             print(name, "done", flush=True)
-        rows = table(runs, variants)
+        rows = table(runs, [v.name for v in variants])
         body += f"\n\n## {title}\n\n" + markdown_table(rows, list(rows[0]))
         data["sets"][title] = {"summary": rows, "objects": runs}
         print(title, "\n" + markdown_table(rows, list(rows[0])), flush=True)

@@ -27,6 +27,7 @@ from common import (
     LMO_PROTOCOL,
     REPO,
     TRACK_VIDEOS,
+    MapCase,
     default_root,
     lmo_cases,
     synthetic_cases,
@@ -143,10 +144,10 @@ def run_sequence(bundle: Bundle, query: PosedSequence) -> dict[str, dict]:
     return rows
 
 
-def runs_of(cases: dict[str, tuple[Bundle, PosedSequence]], roll: float) -> dict[str, dict]:
+def runs_of(cases: dict[str, MapCase], roll: float) -> dict[str, dict]:
     runs = {}
-    for name, (bundle, query) in cases.items():
-        runs[name] = run_sequence(bundle, change_view(query, roll))
+    for name, case in cases.items():
+        runs[name] = run_sequence(case.bundle(), change_view(case.query, roll))
         print(name, "done", flush=True)
     return runs
 

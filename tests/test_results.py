@@ -12,6 +12,7 @@ RESULTS = Path(__file__).resolve().parents[1] / "bench" / "results"
 BENCH_OWN = {
     "detection",
     "pnp",
+    "crop_size",
     "loadtest",
     "loadtest_ar",
     "loadtest_video",
