@@ -120,7 +120,8 @@ def test_a_quarter_turned_view_matches_the_turned_map_view():
     turned, K_turned, T_turned, box = quarter_turned_frame(case.video)
     errors = {}
     for use_views in (True, False):
-        result = Localizer(case.bundle, config=LocalizeConfig(use_views=use_views))(turned, K_turned, box)
+        config = LocalizeConfig(use_views=use_views, turn_back_views=False)
+        result = Localizer(case.bundle, config=config)(turned, K_turned, box)
         errors[use_views] = (
             metrics.pose_errors(result.T_cam_obj, T_turned) if result.success else (np.inf, np.inf),
             result.view,
@@ -130,6 +131,33 @@ def test_a_quarter_turned_view_matches_the_turned_map_view():
     assert t_err < 2.0 and R_err < 3.0 and case.bundle.views[view - 1]["roll_deg"] == 90.0, errors
     _, view_plain, inliers_plain = errors[False]
     assert view_plain == 0 and inliers > 1.5 * inliers_plain, errors
+
+
+def test_a_frame_like_a_quarter_turned_view_is_also_described_turned_back():
+    """The 90 deg view wins the vote, so the crop is described again turned back by a quarter turn and matched
+    against the scan: the pose kept explains at least as many matches as the view's; an upright frame is
+    described once."""
+    case = tracking_case()
+    turned, K_turned, T_turned, box = quarter_turned_frame(case.video)
+    localizer = Localizer(case.bundle)
+    turns_described = []
+    describe = localizer.describe
+
+    def spy(crop, turns, timings):
+        turns_described.append(turns)
+        return describe(crop, turns, timings)
+
+    localizer.describe = spy
+    result = localizer(turned, K_turned, box)
+    view_only = Localizer(case.bundle, config=LocalizeConfig(turn_back_views=False))(turned, K_turned, box)
+    assert turns_described == [0, 3]
+    assert result.view == 0 and result.num_inliers >= view_only.num_inliers > 0
+    t_err, R_err = metrics.pose_errors(result.T_cam_obj, T_turned)
+    assert t_err < 2.0 and R_err < 3.0, (t_err, R_err)
+    turns_described.clear()
+    video = case.video
+    localizer(video.load_image(0), video.K[0], video.boxes2d[0])
+    assert turns_described == [0]
 
 
 def test_a_turned_view_on_little_evidence_is_checked_against_the_scan_itself():

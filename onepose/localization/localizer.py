@@ -44,6 +44,12 @@ class LocalizeConfig:
     weak_view_evidence: int = 8
     # RANSAC trials of that second PnP: it only has to show whether the scan explains more matches
     hedge_iterations: int = 300
+    # when the view vote picks a view turned by whole quarter turns, the crop turned back by them is described
+    # again and matched against the scan's own descriptors, keeping the pose with more inliers: keypoints
+    # detected on the turned-back crop fall where the scan's were, which the turned view's descriptors (taken
+    # at the scan's keypoints) cannot give. On LM-O turned 90 / 180 deg: 5cm5deg 0.217 -> 0.236, 0.221 ->
+    # 0.250 (Avg + NN), at one more extraction on those frames only (bench/results/view_change)
+    turn_back_views: bool = True
     # guided re-matching once a pose is found (onepose.localization.guided); None: the first pose stands
     guided: GuidedConfig | None = None
     # frames with gravity: turn the crop by the quarter turns that put the world's up where the scan's was
@@ -135,6 +141,7 @@ class Localizer:
         rotations = self.config.rotations
         if gravity is not None and self.config.gravity_upright and self.map_up_roll is not None:
             rotations = (upright_turns(K, box, gravity, self.map_up_roll),)
+        best_turns = 0
         for turns in rotations:
             features = self.describe(crop, turns, timings)
             for n, view in enumerate(self.candidate_views(features, timings)):
@@ -143,34 +150,17 @@ class Localizer:
                     if n == 0
                     else replace(crop_config, max_iterations=self.config.hedge_iterations)
                 )
-                tick = time.perf_counter()
-                corr = self.matcher(features, self.view_bundle(view))
-                timings.matching += (time.perf_counter() - tick) * 1000
-                tick = time.perf_counter()
-                status, T, inliers, error = (
-                    LocalizeStatus.TOO_FEW_MATCHES,
-                    None,
-                    np.zeros(len(corr), bool),
-                    None,
-                )
-                if len(corr) >= self.config.min_matches:
-                    result = solve_pnp(
-                        features.keypoints[corr.keypoint_ids],
-                        self.bundle.points3d[corr.point_ids],
-                        K_crop,
-                        (size, size),
-                        pnp,
-                        corr.scores,
-                    )
-                    T, inliers, error = result.T_cam_obj, result.inliers, result.reprojection_error
-                    status = LocalizeStatus.OK if T is not None else LocalizeStatus.PNP_FAILED
-                timings.pnp += (time.perf_counter() - tick) * 1000
-                # the turn and view whose pose explains the most matches: the match count alone favours
-                # wrong turns for matchers that always return many (mostly wrong) mutual neighbours (Avg + NN)
-                rank = (T is not None, int(inliers.sum()), len(corr))
-                if best is None or rank > best[0]:
-                    best = (rank, features, corr, status, T, inliers, error, view)
-        _, features, corr, status, T, inliers, error, view = best  # type: ignore[misc]  # rotations is non-empty (checked in __init__)
+                candidate = self.solve(features, view, K_crop, pnp, timings)
+                if best is None or candidate[0] > best[0]:
+                    best, best_turns = candidate, turns
+        assert best is not None  # rotations is non-empty (checked in __init__)
+        turns_back = self.turns_back(best[-1])
+        if turns_back:
+            features = self.describe(crop, best_turns + turns_back, timings)
+            candidate = self.solve(features, 0, K_crop, crop_config, timings)
+            if candidate[0] > best[0]:
+                best = candidate
+        _, features, corr, status, T, inliers, error, view = best
         if T is not None and self.config.guided is not None:
             tick = time.perf_counter()
             guided = guided_resolve(
@@ -205,6 +195,41 @@ class Localizer:
             inliers,
             view,
         )
+
+    def solve(
+        self, features: Features, view: int, K_crop: np.ndarray, pnp: PnPConfig, timings: StageTimings
+    ) -> tuple:
+        """(rank, features, corr, status, T, inliers, error, view) of the features matched against one view.
+        The rank prefers the pose that explains the most matches: the match count alone favours wrong turns
+        for matchers that always return many (mostly wrong) mutual neighbours (Avg + NN)."""
+        tick = time.perf_counter()
+        corr = self.matcher(features, self.view_bundle(view))
+        timings.matching += (time.perf_counter() - tick) * 1000
+        tick = time.perf_counter()
+        status, T, inliers, error = LocalizeStatus.TOO_FEW_MATCHES, None, np.zeros(len(corr), bool), None
+        if len(corr) >= self.config.min_matches:
+            size = self.config.crop_size
+            result = solve_pnp(
+                features.keypoints[corr.keypoint_ids],
+                self.bundle.points3d[corr.point_ids],
+                K_crop,
+                (size, size),
+                pnp,
+                corr.scores,
+            )
+            T, inliers, error = result.T_cam_obj, result.inliers, result.reprojection_error
+            status = LocalizeStatus.OK if T is not None else LocalizeStatus.PNP_FAILED
+        timings.pnp += (time.perf_counter() - tick) * 1000
+        rank = (T is not None, int(inliers.sum()), len(corr))
+        return rank, features, corr, status, T, inliers, error, view
+
+    def turns_back(self, view: int) -> int:
+        """Quarter turns (np.rot90's) that bring features resembling `view` to the scan's orientation, when
+        that view is turned by whole quarter turns and turning back is on; else 0."""
+        if not self.config.turn_back_views or view == 0:
+            return 0
+        roll = self.bundle.views[view - 1]["roll_deg"] % 360
+        return 0 if roll % 90 else int(-roll // 90) % 4
 
     def describe(self, crop: np.ndarray, turns: int, timings: StageTimings) -> Features:
         """Features of the crop turned by `turns` quarter turns, keypoints in unturned crop pixels."""
