@@ -19,6 +19,7 @@ import numpy as np
 from onepose.core.bundle import Bundle, load_bundle, save_bundle
 from onepose.core.scan import BoardSpec
 from onepose.core.sequence import PosedSequence
+from onepose.evaluation import metrics
 from onepose.evaluation.evaluate import machine_info
 from onepose.features.matching import PairMatcherConfig
 from onepose.mapping.build import MappingConfig, build_bundle
@@ -174,6 +175,12 @@ def video_cases(data: Path, step: int) -> dict[str, MapCase]:
         frames = video.subset(np.arange(0, len(video), step))
         cases[name] = MapCase(read_scan(folder / "scan"), frames, folder / "xfeat.safetensors")
     return cases
+
+
+def success_rates(rows: dict) -> dict[str, float]:
+    """1/3/5 cm-deg success rates of per-frame errors (rows["t_err_cm"], rows["R_err_deg"]; NaN: no pose)."""
+    t, R = np.asarray(rows["t_err_cm"], float), np.asarray(rows["R_err_deg"], float)
+    return {f"{k}cm{k}deg": float(np.mean(metrics.cmdeg_success(t, R, k))) for k in (1, 3, 5)}
 
 
 def git_revision() -> str:

@@ -25,6 +25,7 @@ from common import (
     MapCase,
     default_root,
     lmo_cases,
+    success_rates,
     synthetic_cases,
     video_cases,
     write_results,
@@ -79,16 +80,11 @@ def run_case(variants: dict[str, Localizer], query: PosedSequence) -> dict:
     return rows
 
 
-def summary(rows: dict) -> dict:
-    t, R = np.asarray(rows["t_err_cm"], float), np.asarray(rows["R_err_deg"], float)
-    return {f"{k}cm{k}deg": float(np.mean(metrics.cmdeg_success(t, R, k))) for k in (1, 3, 5)}
-
-
 def table(runs: dict[str, dict], variants: list[str]) -> list[dict]:
     """Per variant: accuracy as the mean over objects, times pooled over every frame."""
     rows = []
     for name in variants:
-        sums = [summary(r[name]) for r in runs.values()]
+        sums = [success_rates(r[name]) for r in runs.values()]
         ms = np.concatenate([r[name]["ms"] for r in runs.values()])
         features = np.concatenate([r[name]["features_ms"] for r in runs.values()])
         rows.append(

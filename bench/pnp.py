@@ -30,6 +30,7 @@ from common import (
     MapCase,
     default_root,
     lmo_cases,
+    success_rates,
     synthetic_cases,
     video_cases,
     write_results,
@@ -152,16 +153,11 @@ def runs_of(cases: dict[str, MapCase], roll: float) -> dict[str, dict]:
     return runs
 
 
-def summary(rows: dict) -> dict:
-    t, R = np.asarray(rows["t_err_cm"], float), np.asarray(rows["R_err_deg"], float)
-    return {f"{k}cm{k}deg": float(np.mean(metrics.cmdeg_success(t, R, k))) for k in (1, 3, 5)}
-
-
 def table(runs: dict[str, dict]) -> list[dict]:
     """Per variant: accuracy as the mean over objects, time pooled over every frame."""
     rows = []
     for name in VARIANTS:
-        sums = [summary(r[name]) for r in runs.values()]
+        sums = [success_rates(r[name]) for r in runs.values()]
         ms = np.concatenate([r[name]["ms"] for r in runs.values()])
         accuracy = {k: float(np.mean([s[k] for s in sums])) for k in sums[0]}
         rows.append(
@@ -210,7 +206,8 @@ def main() -> None:
     for title, runs in sets.items():
         rows = table(runs)
         per_object = [
-            {"variant": v, **{name: summary(r[v])["5cm5deg"] for name, r in runs.items()}} for v in VARIANTS
+            {"variant": v, **{name: success_rates(r[v])["5cm5deg"] for name, r in runs.items()}}
+            for v in VARIANTS
         ]
         body += f"\n\n## {title}\n\n" + markdown_table(rows, list(rows[0]))
         body += "\n\n5cm5deg per object:\n\n" + markdown_table(per_object, list(per_object[0]))

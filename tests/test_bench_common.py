@@ -20,8 +20,10 @@ def common():
     # loaded from its file: bench/ is a folder of scripts, not a package
     spec = importlib.util.spec_from_file_location("bench_common", BENCH / "common.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses resolve their annotations through sys.modules
     spec.loader.exec_module(module)
-    return module
+    yield module
+    del sys.modules[spec.name]
 
 
 def test_header_carries_the_command_revision_and_date(common):
