@@ -58,6 +58,7 @@ def pose_accuracy(
     """Success rates over all validation queries of the GATs localizer at one threshold (GT boxes)."""
     records = []
     for bundle, query in objects:
+        # the registry's matchers load the shipped files at their stored threshold: this one is swept
         localizer = Localizer(bundle, "avg-nn")
         localizer.matcher = GATsMatcher(weights, threshold)
         for i in range(len(query)):
