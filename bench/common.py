@@ -183,6 +183,20 @@ def success_rates(rows: dict) -> dict[str, float]:
     return {f"{k}cm{k}deg": float(np.mean(metrics.cmdeg_success(t, R, k))) for k in (1, 3, 5)}
 
 
+def variant_rows(runs: dict[str, dict], variants: list[str], timings: dict[str, str]) -> list[dict]:
+    """Per variant of runs[case][variant]: success rates as the mean over cases, and per `timings` entry
+    (column label: per-frame key) p50 and p90 pooled over every frame."""
+    rows = []
+    for name in variants:
+        rates = [success_rates(r[name]) for r in runs.values()]
+        row = {"variant": name, **{k: float(np.mean([x[k] for x in rates])) for k in rates[0]}}
+        for label, key in timings.items():
+            ms = np.concatenate([r[name][key] for r in runs.values()])
+            row[f"{label} p50"], row[f"{label} p90"] = float(np.median(ms)), float(np.percentile(ms, 90))
+        rows.append(row)
+    return rows
+
+
 def git_revision() -> str:
     """Short commit of the checkout, '+dirty' with uncommitted changes to tracked files."""
     env = {**os.environ, "GIT_OPTIONAL_LOCKS": "0"}  # a read: never touch the index

@@ -16,7 +16,6 @@ import argparse
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import numpy as np
 from common import (
     DEFAULT_MAPPING,
     LMO_PROTOCOL,
@@ -25,8 +24,8 @@ from common import (
     MapCase,
     default_root,
     lmo_cases,
-    success_rates,
     synthetic_cases,
+    variant_rows,
     video_cases,
     write_results,
 )
@@ -80,25 +79,6 @@ def run_case(variants: dict[str, Localizer], query: PosedSequence) -> dict:
     return rows
 
 
-def table(runs: dict[str, dict], variants: list[str]) -> list[dict]:
-    """Per variant: accuracy as the mean over objects, times pooled over every frame."""
-    rows = []
-    for name in variants:
-        sums = [success_rates(r[name]) for r in runs.values()]
-        ms = np.concatenate([r[name]["ms"] for r in runs.values()])
-        features = np.concatenate([r[name]["features_ms"] for r in runs.values()])
-        rows.append(
-            {
-                "variant": name,
-                **{k: float(np.mean([s[k] for s in sums])) for k in sums[0]},
-                "features ms p50": float(np.median(features)),
-                "total ms p50": float(np.median(ms)),
-                "total ms p90": float(np.percentile(ms, 90)),
-            }
-        )
-    return rows
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -142,7 +122,8 @@ def main() -> None:
         for name, case in cases.items():
             runs[name] = run_case(localizers(case, args.method, variants), case.query)
             print(name, "done", flush=True)
-        rows = table(runs, [v.name for v in variants])
+        timings = {"features ms": "features_ms", "total ms": "ms"}
+        rows = variant_rows(runs, [v.name for v in variants], timings)
         body += f"\n\n## {title}\n\n" + markdown_table(rows, list(rows[0]))
         data["sets"][title] = {"summary": rows, "objects": runs}
         print(title, "\n" + markdown_table(rows, list(rows[0])), flush=True)

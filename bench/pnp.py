@@ -32,6 +32,7 @@ from common import (
     lmo_cases,
     success_rates,
     synthetic_cases,
+    variant_rows,
     video_cases,
     write_results,
 )
@@ -153,24 +154,6 @@ def runs_of(cases: dict[str, MapCase], roll: float) -> dict[str, dict]:
     return runs
 
 
-def table(runs: dict[str, dict]) -> list[dict]:
-    """Per variant: accuracy as the mean over objects, time pooled over every frame."""
-    rows = []
-    for name in VARIANTS:
-        sums = [success_rates(r[name]) for r in runs.values()]
-        ms = np.concatenate([r[name]["ms"] for r in runs.values()])
-        accuracy = {k: float(np.mean([s[k] for s in sums])) for k in sums[0]}
-        rows.append(
-            {
-                "variant": name,
-                **accuracy,
-                "ms p50": float(np.median(ms)),
-                "ms p90": float(np.percentile(ms, 90)),
-            }
-        )
-    return rows
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -204,7 +187,7 @@ def main() -> None:
     )
     data: dict = {"query_roll": args.query_roll, "sets": {}}
     for title, runs in sets.items():
-        rows = table(runs)
+        rows = variant_rows(runs, list(VARIANTS), {"ms": "ms"})
         per_object = [
             {"variant": v, **{name: success_rates(r[v])["5cm5deg"] for name, r in runs.items()}}
             for v in VARIANTS
