@@ -88,6 +88,9 @@ def main() -> None:
     )
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--port", type=int, default=50952)
+    parser.add_argument(
+        "--verify-interval", type=float, default=0.0, help="AR streams' check interval in s (0: the server's)"
+    )
     parser.add_argument("--frames", choices=["demo", "video", "ar"], default="demo")
     parser.add_argument(
         "--server-env",
@@ -166,6 +169,7 @@ def main() -> None:
                     box_source=box_source,
                     disable_tracking=how == "estimate",
                     truth=truth,
+                    verify_interval_s=args.verify_interval,
                 )
                 r["mode"] = how or "tracking"
                 r["server_cpu_cores"] = (cpu_seconds(server.pid) - cpu_before) / (

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import cv2
@@ -40,8 +41,8 @@ def inverse(T: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    cos = (np.trace(R_a @ R_b.T) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    cos = (float(np.sum(R_a * R_b)) - 1) / 2  # trace(R_a R_b^T), without the matrix product
+    return math.degrees(math.acos(min(1.0, max(-1.0, cos))))
 
 
 def box_from_projection(K: np.ndarray, T_cam_obj: np.ndarray, corners: np.ndarray) -> np.ndarray:

@@ -191,6 +191,10 @@ def parse_intrinsics(text: str, what: str) -> np.ndarray:
     return check_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), what)
 
 
+_IDENTITY3 = np.eye(3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
 def check_intrinsics(K: np.ndarray, where: str) -> np.ndarray:
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
@@ -199,7 +203,7 @@ def check_intrinsics(K: np.ndarray, where: str) -> np.ndarray:
         raise DataError(f"{where}: intrinsics contain NaN or infinity")
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise DataError(f"{where}: non-positive focal length fx={K[0, 0]} fy={K[1, 1]}")
-    if not np.allclose(K[2], [0, 0, 1]) or abs(K[1, 0]) > 1e-9:
+    if np.abs(K[2] - _LAST_ROW[1:]).max() > 1e-5 or abs(K[1, 0]) > 1e-9:
         raise DataError(f"{where}: intrinsics last row must be [0, 0, 1] and K[1,0] zero")
     return K
 
@@ -215,12 +219,15 @@ def check_pose(T: np.ndarray, where: str, tol: float = 0.02) -> np.ndarray:
         T = np.vstack([T, [0, 0, 0, 1]])
     if T.shape != (4, 4):
         raise DataError(f"{where}: pose must be 4x4 or 3x4, got shape {T.shape}")
-    if not np.all(np.isfinite(T)):
+    # plain comparisons and the 3x3 determinant by hand: this runs on every streamed frame's device pose
+    if not np.isfinite(T).all():
         raise DataError(f"{where}: pose contains NaN or infinity")
     R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=tol) or np.linalg.det(R) < 0:
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    determinant = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    if np.abs(R @ R.T - _IDENTITY3).max() > tol or determinant < 0:
         raise DataError(f"{where}: pose rotation is not a proper rotation (non-rigid transform)")
-    if not np.allclose(T[3], [0, 0, 0, 1]):
+    if np.abs(T[3] - _LAST_ROW).max() > 1e-5:
         raise DataError(f"{where}: pose last row must be [0, 0, 0, 1]")
     U, _, Vt = np.linalg.svd(R)
     T = T.copy()

@@ -225,13 +225,13 @@ class AnchoredTracker:
         relocalization (or a fast, jerky move, where VIO slips)."""
         if self.last_T_world_cam is None or self.previous_T_world_cam is None:
             return False
-        step = np.linalg.inv(self.previous_T_world_cam) @ self.last_T_world_cam
+        step = geometry.inverse(self.previous_T_world_cam) @ self.last_T_world_cam
         rot, trans = pose_change(T_world_cam, self.last_T_world_cam @ step)
         return rot > self.config.jump_deg or trans > self.config.jump_m
 
     def _anchored(self, frame: DeviceFrame, t0: float) -> AnchorResult:
         c, anchor = self.config, self.anchor
-        T_cam_obj = np.linalg.inv(frame.T_world_cam) @ anchor.T_world_obj
+        T_cam_obj = geometry.inverse(frame.T_world_cam) @ anchor.T_world_obj
         visible = visible_share(frame.K, T_cam_obj, self.corners, frame.image_size) >= c.min_visible
         age = frame.timestamp - anchor.verified_at
         since_check = frame.timestamp - (
@@ -254,7 +254,7 @@ class AnchoredTracker:
                     timings.total = (time.perf_counter() - t0) * 1000
                     return AnchorResult(None, None, None, 0.0, 0, None, timings, outcome)
                 anchor = self.anchor
-                T_cam_obj = np.linalg.inv(frame.T_world_cam) @ anchor.T_world_obj
+                T_cam_obj = geometry.inverse(frame.T_world_cam) @ anchor.T_world_obj
                 age = frame.timestamp - anchor.verified_at
             else:
                 self.pending = self.submit(job)

@@ -23,6 +23,7 @@ the bundle-only detector. The same prediction seeds the optical flow.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -197,9 +198,7 @@ def pose_support(
 
 def pose_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """(rotation degrees, translation metres) between two object-to-camera poses."""
-    return geometry.rotation_angle_deg(T_a[:3, :3], T_b[:3, :3]), float(
-        np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])
-    )
+    return geometry.rotation_angle_deg(T_a[:3, :3], T_b[:3, :3]), math.dist(T_a[:3, 3], T_b[:3, 3])
 
 
 class Tracker:

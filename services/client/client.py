@@ -158,6 +158,7 @@ class OnePoseClient:
             ("grpc.max_receive_message_length", max_message_bytes),
         ]
         self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        self.localizer_address, self.channel_options = localizer, options
         self._channels = []
         if mapper:
             channel = grpc.insecure_channel(mapper, options=options)

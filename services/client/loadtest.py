@@ -1,9 +1,13 @@
 """Load test of a running localizer: N concurrent StreamPoses streams at F fps for D seconds
-(loopback only)."""
+(loopback only).
+
+The streams run on one asyncio event loop (grpc.aio) instead of a thread or two per stream: the generator
+shares the machine with the server under test on loopback, and threads contending for one interpreter lock
+cost it most of a core at a few hundred frames per second."""
 
 from __future__ import annotations
 
-import threading
+import asyncio
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -13,7 +17,7 @@ import numpy as np
 
 from onepose.evaluation.metrics import cmdeg_success, pose_errors
 
-from ..common.api import pb
+from ..common.api import pb, pb_grpc
 from .client import OnePoseClient, pose_matrix
 
 STAGES = ("decode", "wait", "features", "matching", "pnp", "flow", "total")  # server stages reported
@@ -32,43 +36,40 @@ class StreamStats:
     poses: list[tuple[int, np.ndarray | None]] = field(default_factory=list)  # (frame index, pose or None)
 
 
-def run_stream(
-    client: OnePoseClient,
-    object_id: str,
-    frames: list[pb.Frame],
-    fps: float,
-    duration_s: float,
-    matcher: str,
-    box_source: int,
-    name: str,
-    disable_tracking: bool = False,
-) -> StreamStats:
+@dataclass(frozen=True)
+class StreamPlan:
+    object_id: str
+    frames: list[pb.Frame]
+    fps: float
+    duration_s: float
+    config: pb.StreamConfig
+
+
+async def run_stream(stub: pb_grpc.LocalizerStub, metadata, plan: StreamPlan, name: str) -> StreamStats:
     stats = StreamStats()
     sent_at: dict[str, tuple[float, int]] = {}  # frame id -> (send time, index into frames)
-    lock = threading.Lock()
 
-    def paced():
+    async def paced():
+        yield pb.StreamPosesRequest(config=plan.config)
         start = time.perf_counter()
         n = 0
-        while time.perf_counter() - start < duration_s:
-            frame = pb.Frame()
-            frame.CopyFrom(frames[n % len(frames)])
-            frame.frame_id = f"{name}-{n}"
-            frame.timestamp = time.time()  # as a live camera stamps its frames (anchored checks go by it)
-            with lock:
-                sent_at[frame.frame_id] = (time.perf_counter(), n % len(frames))
-                stats.sent += 1
-            yield frame
+        while time.perf_counter() - start < plan.duration_s:
+            index = n % len(plan.frames)
+            request = pb.StreamPosesRequest(frame=plan.frames[index])
+            request.frame.frame_id = f"{name}-{n}"
+            request.frame.timestamp = (
+                time.time()
+            )  # as a live camera stamps its frames (anchored checks go by it)
+            sent_at[request.frame.frame_id] = (time.perf_counter(), index)
+            stats.sent += 1
+            yield request
             n += 1
-            time.sleep(max(0.0, start + n / fps - time.perf_counter()))
+            await asyncio.sleep(max(0.0, start + n / plan.fps - time.perf_counter()))
 
     try:
-        responses = client.stream_poses(
-            [object_id], paced(), matcher=matcher, box_source=box_source, disable_tracking=disable_tracking
-        )
-        for response in responses:
-            with lock:
-                t_sent, index = sent_at.pop(response.frame_id, (None, -1))
+        call = stub.StreamPoses(paced(), metadata=metadata, timeout=plan.duration_s + 120)
+        async for response in call:
+            t_sent, index = sent_at.pop(response.frame_id, (None, -1))
             if response.status == pb.POSE_STATUS_SKIPPED:
                 stats.skipped += 1
                 continue
@@ -89,6 +90,14 @@ def run_stream(
     return stats
 
 
+async def run_streams(client: OnePoseClient, plan: StreamPlan, streams: int) -> list[StreamStats]:
+    async with grpc.aio.insecure_channel(client.localizer_address, options=client.channel_options) as channel:
+        stub = pb_grpc.LocalizerStub(channel)
+        return await asyncio.gather(
+            *(run_stream(stub, client.metadata, plan, f"s{k}") for k in range(streams))
+        )
+
+
 def loadtest(
     client: OnePoseClient,
     object_id: str,
@@ -100,22 +109,20 @@ def loadtest(
     box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
     disable_tracking: bool = False,
     truth: list[np.ndarray] | None = None,
+    verify_interval_s: float = 0.0,
 ) -> dict:
     """truth: the true object-to-camera pose of each frame; the result then scores the answered frames'
     poses (a frame answered without a pose counts as wrong)."""
-    results: list[StreamStats] = [StreamStats() for _ in range(streams)]
-
-    def worker(k: int) -> None:
-        results[k] = run_stream(
-            client, object_id, frames, fps, duration_s, matcher, box_source, f"s{k}", disable_tracking
-        )
-
-    threads = [threading.Thread(target=worker, args=(k,), daemon=True) for k in range(streams)]
+    config = pb.StreamConfig(
+        object_ids=[object_id],
+        options=pb.LocalizeOptions(matcher=matcher, box_source=box_source),
+        verify_interval_s=verify_interval_s,
+        disable_tracking=disable_tracking,
+    )
     t0 = time.perf_counter()
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(timeout=duration_s + 120)
+    results = asyncio.run(
+        run_streams(client, StreamPlan(object_id, frames, fps, duration_s, config), streams)
+    )
     wall = time.perf_counter() - t0
     latencies = np.array([v for r in results for v in r.latencies_ms])
     processed = sum(r.ok + r.not_found for r in results)

@@ -41,7 +41,7 @@ def _finite(values, n: int, what: str) -> np.ndarray:
     arr = np.asarray(list(values), dtype=np.float64)
     if arr.shape != (n,):
         raise DataError(f"{what}: expected {n} values, got {arr.size}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise DataError(f"{what}: contains NaN or infinity")
     return arr
 

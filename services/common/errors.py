@@ -42,6 +42,12 @@ class CorruptRecord(Exception):
 class StreamIdle(Exception):
     """A client stream sent nothing for the configured idle timeout."""
 
+    def __init__(self, idle_timeout_s: float):
+        super().__init__(
+            f"no message from the client within the idle timeout of {idle_timeout_s:g} s: "
+            "the stream is closed; open a new one to go on"
+        )
+
 
 class StreamEnded(Exception):
     """The call ended (client cancel, expired deadline) while its handler was still reading requests."""

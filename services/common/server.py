@@ -11,7 +11,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent import futures
 from contextlib import contextmanager
-from dataclasses import asdict
+from dataclasses import fields
 from typing import Any
 
 import grpc
@@ -172,10 +172,7 @@ class IdleLimitedRequests:
     def __next__(self) -> Any:
         with self._cond:
             if not self._cond.wait_for(lambda: self._next is not None or self._closed, self._idle_timeout_s):
-                raise StreamIdle(
-                    f"no message from the client within the idle timeout of {self._idle_timeout_s:g} s: "
-                    "the stream is closed; open a new one to go on"
-                )
+                raise StreamIdle(self._idle_timeout_s)
             if self._next is None:  # the call ended and the reader, which stops then, holds nothing more
                 raise StreamEnded("the call ended (cancelled or past its deadline) before the stream did")
             kind, value = self._next
@@ -243,12 +240,15 @@ class StreamGuard(grpc.ServerInterceptor):
     At most `limit` streaming RPCs (any method but health's, whose Watch holds no thread) run at once; the
     server's thread pool has `limit` threads more than its unary workers, so beyond the limit a new stream
     is refused with RESOURCE_EXHAUSTED instead of queueing everything behind it. A client stream that sends
-    nothing for `idle_timeout_s` ends with DEADLINE_EXCEEDED and frees its slot.
+    nothing for `idle_timeout_s` ends with DEADLINE_EXCEEDED and frees its slot: its requests are read
+    through IdleLimitedRequests, except for the `self_limited` methods, which read ahead on a thread of their
+    own anyway and apply the same timeout there (one thread handing each message on instead of two).
     """
 
-    def __init__(self, limit: int, idle_timeout_s: float):
+    def __init__(self, limit: int, idle_timeout_s: float, self_limited: Iterable[str] = ()):
         self.limit = limit
         self.idle_timeout_s = idle_timeout_s
+        self.self_limited = frozenset(self_limited)
         self._open = 0
         self._lock = threading.Lock()
 
@@ -267,7 +267,7 @@ class StreamGuard(grpc.ServerInterceptor):
         behavior = _behavior(handler)
 
         def requests_of(request, context):
-            if handler.request_streaming:
+            if handler.request_streaming and details.method not in self.self_limited:
                 return IdleLimitedRequests(request, self.idle_timeout_s, context)
             return request
 
@@ -310,10 +310,19 @@ class GrpcServer:
     graceful shutdown."""
 
     def __init__(
-        self, config: ServiceConfig, address: str, service_names: list[str], ready: Callable[[], bool]
+        self,
+        config: ServiceConfig,
+        address: str,
+        service_names: list[str],
+        ready: Callable[[], bool],
+        idle_limited_by_handler: Iterable[str] = (),
     ):
+        """idle_limited_by_handler: full names of streaming methods that end idle client streams themselves
+        (StreamGuard)."""
         self.config = config
-        self.streams = StreamGuard(config.max_open_streams, config.stream_idle_timeout_s)
+        self.streams = StreamGuard(
+            config.max_open_streams, config.stream_idle_timeout_s, idle_limited_by_handler
+        )
         self.server = grpc.server(
             # every admitted stream holds a thread: the `workers` stay free for unary RPCs and health
             futures.ThreadPoolExecutor(
@@ -410,10 +419,13 @@ def start_metrics(port: int) -> None:
         start_http_server(port)
 
 
+_STAGE_HISTOGRAMS = {f.name: STAGE_SECONDS.labels(f.name) for f in fields(StageTimings)}  # labels() is slow
+
+
 def observe_stages(timings: StageTimings) -> None:
     """Every stage of every frame, 0 for those that did not run (as the responses report them)."""
-    for stage, ms in asdict(timings).items():
-        STAGE_SECONDS.labels(stage).observe((ms or 0.0) / 1000)
+    for stage, histogram in _STAGE_HISTOGRAMS.items():
+        histogram.observe((getattr(timings, stage) or 0.0) / 1000)
 
 
 def elapsed_ms(t0: float) -> float:

@@ -5,12 +5,18 @@ from __future__ import annotations
 from ..common.config import ServiceConfig
 from ..common.server import GrpcServer, serve
 from ..common.storage import store_from_url
-from .service import LocalizerService, add_to_server
+from .service import STREAM_POSES_METHOD, LocalizerService, add_to_server
 
 
 def create_server(config: ServiceConfig, address: str | None = None) -> tuple[GrpcServer, LocalizerService]:
     service = LocalizerService(config, store_from_url(config.store, config.s3_endpoint))
-    server = GrpcServer(config, address or config.localizer_addr, ["onepose.v1.Localizer"], service.ready)
+    server = GrpcServer(
+        config,
+        address or config.localizer_addr,
+        ["onepose.v1.Localizer"],
+        service.ready,
+        idle_limited_by_handler=[STREAM_POSES_METHOD],
+    )
     add_to_server(service, server.server)
     return server, service
 

@@ -56,13 +56,14 @@ from ..common.api import (
 from ..common.cache import LRUCache, VersionResolver
 from ..common.config import ServiceConfig
 from ..common.cpus import available_cpus
-from ..common.errors import LimitExceeded, grpc_errors
+from ..common.errors import LimitExceeded, StreamIdle, grpc_errors
 from ..common.messages import echo
 from ..common.server import (
     ACTIVE_STREAMS,
     CACHE_BYTES,
     CACHE_EVENTS,
     FRAMES_SKIPPED,
+    IDLE_READER_THREAD,
     elapsed_ms,
     observe_stages,
 )
@@ -235,25 +236,61 @@ class PendingFrame:
     received: float  # perf_counter at receipt
 
 
-class FrameBacklog:
-    """A stream's mailbox: the frames received since the handler last took them, at most `keep` + 1; an
-    older one is dropped and its id reported as skipped. keep=0 is latest-frame-wins.
+STREAM_POSES_METHOD = "/onepose.v1.Localizer/StreamPoses"
 
-    The reader of a stream never blocks and memory stays bounded however fast the client sends.
+
+class StreamInbox:
+    """A pose stream's requests, read on a thread of its own so that the handler sees every frame received
+    while it was busy: first the config, then the frames received since the handler last took them, at most
+    `keep` + 1; an older one is dropped and its id reported as skipped (keep=0: the latest frame wins).
+
+    The reader never blocks and memory stays bounded however fast the client sends. A client that sends
+    nothing for `idle_timeout_s` gets StreamIdle from `config()` and `take()` (the server's StreamGuard
+    leaves this stream's idle limit to the inbox: one reader thread instead of two per stream).
     """
 
-    def __init__(self, keep: int = 0):
+    def __init__(self, requests: Iterator[pb.StreamPosesRequest], context, idle_timeout_s: float, keep: int):
         self._cond = threading.Condition()
+        self._config: pb.StreamConfig | None = None
         self._pending: deque[PendingFrame] = deque()
-        self._keep = keep
         self._skipped: list[str] = []
         self._closed = False
+        self._error: Exception | None = None
+        self._idle_timeout_s = idle_timeout_s
+        self._last_message = time.monotonic()
+        self.keep = keep  # until the config has been read: the most any stream may keep
+        context.add_callback(self.close)
+        self._reader = threading.Thread(
+            target=self._read, args=(requests,), daemon=True, name=f"{IDLE_READER_THREAD}-poses"
+        )
+        self._reader.start()
 
-    def put(self, frame: pb.Frame) -> None:
+    def _read(self, requests: Iterator[pb.StreamPosesRequest]) -> None:
+        try:
+            for n, request in enumerate(requests):
+                self._put(n, request)
+        except grpc.RpcError:
+            pass  # the client went away: the handler sees the closed inbox / inactive context
+        except Exception as e:  # noqa: BLE001 - raised to the handler
+            with self._cond:
+                self._error = e
+        finally:
+            self.close()
+
+    def _put(self, n: int, request: pb.StreamPosesRequest) -> None:
+        kind = request.WhichOneof("item")
+        if n == 0 and kind != "config":
+            raise DataError("the first StreamPoses message must be a config")
+        if n > 0 and kind != "frame":
+            raise DataError(f"message {n + 1}: only frames may follow the stream config")
         with self._cond:
-            self._pending.append(PendingFrame(frame, time.perf_counter()))
-            while len(self._pending) > self._keep + 1:
-                self._skipped.append(self._pending.popleft().frame.frame_id)
+            self._last_message = time.monotonic()
+            if kind == "config":
+                self._config = request.config
+            else:
+                self._pending.append(PendingFrame(request.frame, time.perf_counter()))
+                while len(self._pending) > self.keep + 1:
+                    self._skipped.append(self._pending.popleft().frame.frame_id)
             self._cond.notify()
 
     def close(self) -> None:
@@ -261,12 +298,35 @@ class FrameBacklog:
             self._closed = True
             self._cond.notify()
 
+    def join(self, timeout: float) -> None:
+        self._reader.join(timeout)
+
+    def _idle(self) -> bool:
+        return time.monotonic() - self._last_message > self._idle_timeout_s
+
+    def config(self) -> pb.StreamConfig:
+        """The stream's config message, waiting for it up to the idle timeout."""
+        with self._cond:
+            while self._config is None and self._error is None and not self._closed:
+                if self._idle():
+                    raise StreamIdle(self._idle_timeout_s)
+                self._cond.wait(self._idle_timeout_s)
+            if self._error is not None:
+                raise self._error
+            if self._config is None:
+                raise DataError("the first StreamPoses message must be a config")
+            return self._config
+
     def take(self, timeout: float = 1.0) -> tuple[list[str], list[PendingFrame], bool]:
         """(skipped frame ids, the frames received in order, closed); waits up to timeout for something
         to happen."""
         with self._cond:
-            if not self._pending and not self._skipped and not self._closed:
+            if not self._pending and not self._skipped and not self._closed and self._error is None:
                 self._cond.wait(timeout)
+            if self._error is not None:
+                raise self._error
+            if not self._pending and not self._closed and self._idle():
+                raise StreamIdle(self._idle_timeout_s)
             skipped, self._skipped = self._skipped, []
             pending, self._pending = list(self._pending), deque()
             return skipped, pending, self._closed and not pending
@@ -460,23 +520,25 @@ class LocalizerService(pb_grpc.LocalizerServicer):
 
     @grpc_errors
     def StreamPoses(self, request_iterator, context):
-        first = next(request_iterator, None)
-        if first is None or first.WhichOneof("item") != "config":
-            raise DataError("the first StreamPoses message must be a config")
-        object_ids = list(dict.fromkeys(first.config.object_ids))
+        inbox = StreamInbox(
+            request_iterator, context, self.config.stream_idle_timeout_s, self.config.stream_catch_up_frames
+        )
+        config = inbox.config()
+        object_ids = list(dict.fromkeys(config.object_ids))
         if not object_ids:
             raise DataError("stream config names no object")
         if len(object_ids) > self.config.max_stream_objects:
             raise LimitExceeded(f"a stream may track at most {self.config.max_stream_objects} objects")
         for object_id in object_ids:
             catalog.validate_object_id(object_id, "config.object_ids")
-        matcher, box_source = self._options(first.config.options, "config.options")
-        mode = stream_mode(first.config)
+        matcher, box_source = self._options(config.options, "config.options")
+        mode = stream_mode(config)
         for object_id in object_ids:
             # fail fast: NOT_FOUND / FAILED_PRECONDITION / UNAVAILABLE before any frame
             self.bundle(object_id, "config.object_ids")
+        inbox.keep = self.config.stream_catch_up_frames if mode.tracking else 0
         with self._open_stream():
-            yield from self._serve_stream(request_iterator, context, object_ids, matcher, box_source, mode)
+            yield from self._serve_stream(inbox, context, object_ids, matcher, box_source, mode)
 
     @contextmanager
     def _open_stream(self):
@@ -500,37 +562,16 @@ class LocalizerService(pb_grpc.LocalizerServicer):
 
     def _serve_stream(
         self,
-        requests: Iterator[pb.StreamPosesRequest],
+        inbox: StreamInbox,
         context,
         object_ids,
         matcher,
         box_source,
         mode: StreamMode,
     ):
-        mailbox = FrameBacklog(self.config.stream_catch_up_frames if mode.tracking else 0)
-        errors: list[Exception] = []
-
-        def read() -> None:
-            try:
-                for n, request in enumerate(requests):
-                    if request.WhichOneof("item") != "frame":
-                        raise DataError(f"message {n + 2}: only frames may follow the stream config")
-                    mailbox.put(request.frame)
-            except grpc.RpcError:
-                pass  # the client went away: the handler sees the closed mailbox / inactive context
-            except Exception as e:  # noqa: BLE001 - reported on the stream
-                errors.append(e)
-            finally:
-                mailbox.close()
-
-        reader = threading.Thread(target=read, daemon=True, name="stream-reader")
-        context.add_callback(mailbox.close)
-        reader.start()
         engines: dict = {}  # per stream: one tracker per object, gone with the stream
         while context.is_active():
-            skipped, pending, closed = mailbox.take()
-            if errors:
-                raise errors[0]
+            skipped, pending, closed = inbox.take()
             *backlog, newest = pending or [None]
             for frame_id in skipped:
                 yield skipped_response(frame_id)
@@ -550,7 +591,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 # estimate the newest frame received meanwhile: one that waited in line would come out stale,
                 # too far from the frames after it for the flow to follow
                 with self.engines.gate.slot():
-                    dropped, later, _ = mailbox.take(timeout=0)
+                    dropped, later, _ = inbox.take(timeout=0)
                     if later:  # the newest is estimated, the ones before it skipped
                         older = (p.frame.frame_id for p in later[:-1])
                         dropped = [newest.frame.frame_id, *dropped, *older]
@@ -563,7 +604,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 yield self._localize(engines, object_ids, matcher, box_source, newest, mode)
             elif closed:
                 break
-        reader.join(timeout=1.0)
+        inbox.join(timeout=1.0)
 
 
 def skipped_response(frame_id: str) -> pb.StreamPosesResponse:
