@@ -787,6 +787,28 @@ def test_object_unit_maps_are_not_anchored_in_a_metric_world(ready, scans):
     assert not any(r.HasField("world_pose") for r in results)
 
 
+def test_objects_of_one_ar_stream_are_anchored_each_on_its_own(ready, scans):
+    """Two objects in one stream: the metric map is anchored in the world, the object-units map beside it
+    (the same object, another id) is tracked by image in the same frames; neither changes the other."""
+    bundle = bundle_from_bytes(ready_bundle(ready))
+    bundle.meta["units"] = "object units"
+    publish_object(ready.mapper_service.store, "obj-u2", bundle_to_bytes(bundle), scans[0].box)
+    frames = ar_frames(scans, 12)
+    answers = [a for a, _ in ready.client.stream_poses_lockstep(["obj-a", "obj-u2"], iter(frames))]
+    by_object = {
+        oid: [next(r for r in a.results if r.object_id == oid) for a in answers]
+        for oid in ("obj-a", "obj-u2")
+    }
+    metric, units = by_object["obj-a"], by_object["obj-u2"]
+    assert pb.POSE_SOURCE_ANCHORED in [r.source for r in metric[3:5]]
+    assert all(r.HasField("world_pose") for r in metric)
+    assert all(r.source != pb.POSE_SOURCE_ANCHORED and not r.HasField("world_pose") for r in units)
+    assert sum(r.status == pb.POSE_STATUS_OK for r in units) >= 10
+    for a, u in zip(metric, units, strict=True):  # one object seen twice: the two poses agree
+        if a.status == u.status == pb.POSE_STATUS_OK:
+            assert np.linalg.norm(pose_matrix(a.pose)[:3, 3] - pose_matrix(u.pose)[:3, 3]) < 0.02
+
+
 def ready_bundle(services) -> bytes:
     return services.mapper_service.store.get(catalog.bundle_key("obj-a", 1))
 
