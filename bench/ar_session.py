@@ -12,14 +12,11 @@ Per session, the same frames through:
 - anchored: AnchoredTracker, checks on the frame (their cost lands on the frame that asks);
 - anchored-background: the same with checks on one background worker, as the localizer service runs
   them, frames at the session's 30 fps: the frame's own cost, what a client waits for;
-- anchored-background, estimator checks only: every check a full estimate (no flow checks), as before;
 - tracked: the flow Tracker alone (what a stream without device poses gets);
 - estimated: the estimator on every 3rd frame, in the box of the ground-truth pose (an upper bound of
   per-frame estimation: no detector misses).
 
-"estimator runs" counts the estimator's calls of a run (checks, keyframes, re-initialisations), on the frame
-or in the background: most of a stream's CPU. Per-frame server cost is the library call's wall time (the
-service adds decoding and gRPC; see
+Per-frame server cost is the library call's wall time (the service adds decoding and gRPC; see
 bench/loadtest.py --ar for streams through the service). Runs one after another on this machine: never
 next to another heavy job.
 """
@@ -49,7 +46,7 @@ from onepose.synthetic.ar_session import (
     read_ar_session,
     render_ar_session,
 )
-from onepose.tracking.anchor import AnchorConfig, AnchoredTracker, DeviceFrame
+from onepose.tracking.anchor import AnchoredTracker, DeviceFrame
 from onepose.tracking.tracker import Tracker, TrackState
 
 FPS = 30.0
@@ -66,29 +63,10 @@ def prepare(kind: str, seconds: float, root: Path, seed: int) -> tuple[ARSession
     return read_ar_session(case / "session"), load_bundle(bundle_path)
 
 
-class CountedLocalizer:
-    """A Localizer that counts its runs (the estimator's cost of a stream, wherever it runs)."""
-
-    def __init__(self, localizer: Localizer):
-        self.localizer, self.runs = localizer, 0
-
-    def __call__(self, *args, **kwargs):
-        self.runs += 1
-        return self.localizer(*args, **kwargs)
-
-    def __getattr__(self, name: str):
-        return getattr(self.localizer, name)
-
-
-def run_anchored(
-    bundle, session: ARSession, pool: ThreadPoolExecutor | None, config: AnchorConfig | None = None
-) -> tuple[list[StreamFrame], int]:
-    """(frames, estimator runs)"""
-    localizer = CountedLocalizer(Localizer(bundle, "avg-nn"))
+def run_anchored(bundle, session: ARSession, pool: ThreadPoolExecutor | None) -> list[StreamFrame]:
+    localizer = Localizer(bundle, "avg-nn")
     anchored = AnchoredTracker(
-        Tracker(bundle, localizer=localizer),
-        config or AnchorConfig(),
-        submit=None if pool is None else pool.submit,
+        Tracker(bundle, localizer=localizer), submit=None if pool is None else pool.submit
     )
     seq = session.sequence
     w, h = seq.load_image(0).shape[1::-1]
@@ -109,12 +87,11 @@ def run_anchored(
         t0 = time.perf_counter()
         r = anchored(frame)
         out.append(StreamFrame(r.T_cam_obj, r.source or "lost", (time.perf_counter() - t0) * 1000))
-    return out, localizer.runs
+    return out
 
 
-def run_tracked(bundle, session: ARSession) -> tuple[list[StreamFrame], int]:
-    localizer = CountedLocalizer(Localizer(bundle, "avg-nn"))
-    tracker = Tracker(bundle, localizer=localizer)
+def run_tracked(bundle, session: ARSession) -> list[StreamFrame]:
+    tracker = Tracker(bundle, "avg-nn")
     seq = session.sequence
     out = []
     for i in range(len(seq)):
@@ -123,7 +100,7 @@ def run_tracked(bundle, session: ARSession) -> tuple[list[StreamFrame], int]:
         r = tracker(image, seq.K[i])
         source = "lost" if r.state == TrackState.LOST else str(r.state)
         out.append(StreamFrame(r.T_cam_obj, source, (time.perf_counter() - t0) * 1000))
-    return out, localizer.runs
+    return out
 
 
 def run_estimated(bundle, session: ARSession, every: int = 3) -> tuple[list[StreamFrame], ARSession]:
@@ -183,7 +160,6 @@ def row(label: str, run: str, summary: dict) -> dict:
         "jitter cm p50": summary["jitter"]["cm_p50"],
         "ms p50": ms["p50"],
         "ms p99": ms["p99"],
-        "estimator runs": summary["estimator_runs"],
         # a move carries the object for 1 s: seconds from its start until every pose is right again
         "moved: right again after s (wrong frames)": ", ".join(
             ("never" if m["right_again_s"] is None else f"{m['right_again_s']:.2f}")
@@ -215,19 +191,11 @@ def main() -> None:
         runs = {"anchored": run_anchored(bundle, session, None)}
         with ThreadPoolExecutor(1) as pool:
             runs["anchored-background"] = run_anchored(bundle, session, pool)
-        with ThreadPoolExecutor(1) as pool:
-            runs["anchored-background, estimator checks only"] = run_anchored(
-                bundle, session, pool, AnchorConfig(flow_checks_per_estimate=0)
-            )
         runs["tracked"] = run_tracked(bundle, session)
-        summaries = {}
-        for name, (frames, estimator_runs) in runs.items():
-            summaries[name] = summarize_ar_stream(frames, session)
-            summaries[name]["estimator_runs"] = estimator_runs
+        summaries = {name: summarize_ar_stream(frames, session) for name, frames in runs.items()}
         if seconds == args.seconds:
             estimated, sub = run_estimated(bundle, session)
             summaries["estimated (every 3rd frame, GT box)"] = summarize_ar_stream(estimated, sub)
-            summaries["estimated (every 3rd frame, GT box)"]["estimator_runs"] = len(estimated)
         for name, summary in summaries.items():
             rows.append(row(label, name, summary))
             print(rows[-1], flush=True)

@@ -40,10 +40,6 @@ class Estimate:
     num_inliers: int
     timings_ms: StageTimings
     crop_box: np.ndarray
-    # no 2D-3D matches: the anchor keeps no flow reference, and every check is the estimator's
-    correspondences: None = None
-    keypoints_image: None = None
-    inliers: None = None
 
     @property
     def success(self) -> bool:
@@ -64,7 +60,7 @@ class StandInTracker:
     """The interface AnchoredTracker uses, answering from the scene's true pose."""
 
     def __init__(self):
-        self.bundle = type("B", (), {"box": BOX, "points3d": np.zeros((0, 3))})()
+        self.bundle = type("B", (), {"box": BOX})()
         self.corners = BOX.corners()
         self.diameter = float(np.linalg.norm(BOX.max - BOX.min))
         self.localizer = StandInLocalizer()

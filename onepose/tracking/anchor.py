@@ -4,10 +4,7 @@ A phone running ARKit or ARCore knows its camera-to-world pose on every frame (v
 Once the object has been located and has stood still for a few frames, its world pose is held (the anchor)
 and every frame's object-to-camera pose is the device pose composed with it: no image work at all. The
 anchor is verified by the estimator now and then (every `verify_interval_s`, at once when the device pose
-jumps, e.g. a VIO relocalization, and when the object comes back into view), in the anchored pose's box.
-Between two full estimates up to `flow_checks_per_estimate` checks are optical flow only
-(onepose.tracking.flow_check): they follow the last estimate's inliers into the frame and confirm and refine
-the anchored pose in a few milliseconds or, when inconclusive, hand the check to the estimator at once:
+jumps, e.g. a VIO relocalization, and when the object comes back into view), in the anchored pose's box:
 
 - the estimate agrees closely: the anchor follows it a little (a first-order filter), so VIO drift is
   corrected without the box jumping;
@@ -31,7 +28,6 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from enum import StrEnum
-from functools import partial
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -40,14 +36,6 @@ from onepose.core import geometry
 from onepose.core.geometry import object_crop_box
 from onepose.core.timings import StageTimings
 from onepose.localization.localizer import LocalizationResult
-from onepose.tracking.flow_check import (
-    FlowCheck,
-    FlowCheckConfig,
-    FlowReference,
-    flow_check,
-    flow_reference,
-    to_gray,
-)
 from onepose.tracking.tracker import Tracker, TrackResult, TrackState, pose_change
 
 
@@ -85,11 +73,6 @@ class AnchorConfig:
     recheck_deg: float = 1.5
     recheck_diameters: float = 0.03
     min_visible: float = 0.3  # share of the projected box inside the image for a verification
-    # checks confirmed by optical flow between two full estimates (0: every check is a full estimate). A full
-    # estimate still comes at least every (this + 1) intervals: flow only confirms, and a stale reference
-    # drifts away from the device's views
-    flow_checks_per_estimate: int = 3
-    flow: FlowCheckConfig = field(default_factory=FlowCheckConfig)
     confidence_half_life_s: float = 2.0  # an anchored pose's confidence halves this long after its check
 
 
@@ -114,24 +97,19 @@ class Anchor:
     inliers: int  # of the pose it was set or last refined from
     failures: int = 0  # verifications in a row that found nothing supporting it
     checked_at: float | None = None  # timestamp of the last verification, whatever it found
-    reference: FlowReference | None = None  # of the last full estimate that refined it
-    flow_checks: int = 0  # flow checks that confirmed it since the last full estimate
 
 
 @dataclass
 class Verification:
-    """A check of the anchored pose on one frame (computed off the anchor's thread): by optical flow, or by
-    the estimator."""
+    """The estimator's check of the anchored pose on one frame (computed off the anchor's thread)."""
 
     timestamp: float
     T_world_cam: np.ndarray
     K: np.ndarray
     image: np.ndarray
-    estimate: LocalizationResult | None  # None: confirmed by flow
-    decision: str  # flow, or Tracker.arbitrate's: agree | estimate | tracker | unsupported
+    estimate: LocalizationResult
+    decision: str  # Tracker.arbitrate's: agree | estimate | tracker | unsupported
     timings_ms: StageTimings
-    flow: FlowCheck | None = None
-    reference: FlowReference | None = None  # of an agreeing estimate, for the flow checks after it
 
 
 @dataclass
@@ -299,33 +277,23 @@ class AnchoredTracker:
 
     def _verification_job(self, frame: DeviceFrame, T_cam_obj: np.ndarray) -> Callable[[], Verification]:
         """The check of the anchored pose T_cam_obj on `frame`: reads the tracker, changes nothing."""
-        c, anchor = self.config, self.anchor
         box = (
             frame.box2d
             if frame.box2d is not None
             else object_crop_box(frame.K, T_cam_obj, self.tracker.bundle.box)
         )
-        reference = anchor.reference if anchor.flow_checks < c.flow_checks_per_estimate else None
 
         def verify() -> Verification:
             t0 = time.perf_counter()
             image = frame.load_image()
             timings = StageTimings(decode=(time.perf_counter() - t0) * 1000)
-            checked = partial(Verification, frame.timestamp, frame.T_world_cam, frame.K, image)
-            if reference is not None:
-                t_flow = time.perf_counter()
-                check = flow_check(reference, to_gray(image), frame.K, T_cam_obj, self.diameter, c.flow)
-                timings.flow = (time.perf_counter() - t_flow) * 1000
-                if check.T_cam_obj is not None:
-                    return checked(None, "flow", timings, flow=check)
             estimate = self.tracker.localizer(image, frame.K, np.asarray(box, float), frame.gravity)
             timings.add(estimate.timings_ms)
             timings.estimate = estimate.timings_ms.total
             decision = self.tracker.arbitrate(T_cam_obj, estimate, frame.K)
-            new_reference = None
-            if decision == "agree" and self.tracker.strong(estimate):
-                new_reference = flow_reference(image, estimate, self.tracker.bundle.points3d, c.flow)
-            return checked(estimate, decision, timings, reference=new_reference)
+            return Verification(
+                frame.timestamp, frame.T_world_cam, frame.K, image, estimate, decision, timings
+            )
 
         return verify
 
@@ -333,21 +301,21 @@ class AnchoredTracker:
         """Update the anchor from a verification: (outcome, the new track's first result when it moved)."""
         c, anchor, estimate = self.config, self.anchor, verification.estimate
         decision = verification.decision
-        if decision == "flow":
-            anchor.flow_checks += 1
-            self._refine(verification.T_world_cam @ verification.flow.T_cam_obj, verification.timestamp)
-            anchor.inliers = verification.flow.fitting
-            return "refined", None
-        anchor.flow_checks = 0
         if decision == "agree" and self.tracker.strong(estimate):
             T_world_est = verification.T_world_cam @ estimate.T_cam_obj
             rot, trans = pose_change(T_world_est, anchor.T_world_obj)
             if rot > c.follow_deg or trans > c.follow_diameters * self.diameter:
                 decision = "estimate"
             else:
-                anchor.reference = verification.reference
-                self._refine(T_world_est, verification.timestamp)
-                anchor.inliers = estimate.num_inliers
+                if rot > c.recheck_deg or trans > c.recheck_diameters * self.diameter:
+                    self.check_now = True
+                anchor.T_world_obj = blend_pose(anchor.T_world_obj, T_world_est, c.smoothing)
+                anchor.verified_at, anchor.inliers, anchor.failures = (
+                    verification.timestamp,
+                    estimate.num_inliers,
+                    0,
+                )
+                anchor.checked_at = verification.timestamp
                 return "refined", None
         if decision in ("agree", "tracker"):  # the anchored pose is supported; the estimate adds nothing
             anchor.verified_at, anchor.checked_at, anchor.failures = (
@@ -371,19 +339,6 @@ class AnchoredTracker:
         self.anchor, self.tracker_in_step = None, False
         self.settling.clear()
         return "dropped", None
-
-    def _refine(self, T_world_est: np.ndarray, timestamp: float) -> None:
-        """An agreeing check moves the anchor part of the way to its pose. One that moves it noticeably asks
-        for another, full, check at once: the object may be being picked up (VIO drift corrects by far less
-        between two checks)."""
-        c, anchor = self.config, self.anchor
-        rot, trans = pose_change(T_world_est, anchor.T_world_obj)
-        if rot > c.recheck_deg or trans > c.recheck_diameters * self.diameter:
-            self.check_now = True
-            anchor.flow_checks = c.flow_checks_per_estimate
-        anchor.T_world_obj = blend_pose(anchor.T_world_obj, T_world_est, c.smoothing)
-        anchor.verified_at = anchor.checked_at = timestamp
-        anchor.failures = 0
 
     def _track(self, frame: DeviceFrame, t0: float, outcome: str | None = None) -> AnchorResult:
         if not self.tracker_in_step:
