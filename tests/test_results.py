@@ -24,6 +24,7 @@ BENCH_OWN = {
     "mapping_time",
     "xfeat_runtime",
     "ar_session",
+    "stream_frame_cost",
     "gravity_upright",
     "registration",
     "registration_lmo",
