@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from onepose.core.bundle import Bundle, load_bundle, save_bundle
+from onepose.core.bundle import Bundle, bundle_to_bytes, load_bundle, save_bundle
 from onepose.core.scan import BoardSpec
 from onepose.core.sequence import PosedSequence
 from onepose.evaluation import metrics
@@ -28,6 +28,8 @@ from onepose.synthetic.meshes import make_object
 from onepose.synthetic.render import FloorBoard
 from onepose.synthetic.video import VideoConfig, render_video, render_video_case, still_camera_config
 from onepose.training.data import TrainingDataConfig, object_seed, render_object_scans
+from services.common import catalog
+from services.common.storage import ObjectStore
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -234,3 +236,17 @@ def write_results(
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{stem}.md").write_text(results_header(title, machine or machine_info(), note) + body + "\n")
     (out / f"{stem}.json").write_text(json.dumps(data, indent=1, default=float))
+
+
+def publish_object(store: ObjectStore, object_id: str, scan: PosedSequence, bundle: Bundle) -> None:
+    """A mapped object as the mapper leaves it in the store: its record and version 1 published."""
+    record = catalog.ObjectRecord(
+        object_id=object_id,
+        name=object_id,
+        feature="xfeat",
+        box_min=scan.box.min.tolist(),
+        box_max=scan.box.max.tolist(),
+        pending_version=1,
+    )
+    catalog.write_record(store, record)
+    catalog.publish(store, object_id, 1, bundle_to_bytes(bundle), {})

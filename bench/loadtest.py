@@ -32,10 +32,9 @@ from pathlib import Path
 
 import grpc
 import numpy as np
-from common import REPO, machine_info, write_results
+from common import REPO, machine_info, publish_object, write_results
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from onepose.core.bundle import bundle_to_bytes
 from onepose.evaluation.viz import markdown_table
 from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_scan
@@ -43,7 +42,6 @@ from onepose.synthetic.render import render_demo
 from onepose.synthetic.video import VideoConfig, render_video_case
 from services.client.client import OnePoseClient, make_frame, sequence_frames
 from services.client.loadtest import loadtest
-from services.common import catalog
 from services.common.api import pb
 from services.common.storage import LocalStore
 
@@ -109,16 +107,7 @@ def main() -> None:
         scan_dir, query_dir = render_demo(work / "data", seed=0)
     scan, query = read_scan(scan_dir), read_scan(query_dir)
     store = LocalStore(work / "store")
-    record = catalog.ObjectRecord(
-        object_id="demo-object",
-        name="demo",
-        feature="xfeat",
-        box_min=scan.box.min.tolist(),
-        box_max=scan.box.max.tolist(),
-        pending_version=1,
-    )
-    catalog.write_record(store, record)
-    catalog.publish(store, "demo-object", 1, bundle_to_bytes(build_bundle(scan, MappingConfig())), {})
+    publish_object(store, "demo-object", scan, build_bundle(scan, MappingConfig()))
 
     address = f"127.0.0.1:{args.port}"
     max_streams = max(16, *(int(spec.split("x")[0]) for spec in args.configs))

@@ -17,15 +17,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import machine_info, write_results
+from common import machine_info, publish_object, write_results
 
-from onepose.core.bundle import bundle_to_bytes, load_bundle, save_bundle
+from onepose.core.bundle import load_bundle, save_bundle
 from onepose.evaluation.viz import markdown_table
 from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_scan
 from onepose.synthetic.render import render_demo
 from services.client.client import make_frame
-from services.common import catalog
 from services.common.api import pb
 from services.common.config import ServiceConfig
 from services.common.storage import LocalStore
@@ -70,16 +69,7 @@ def main() -> None:
     args = parser.parse_args()
     scan, query, bundle = demo_case(args.root)
     store = LocalStore(Path(tempfile.mkdtemp(prefix="onepose-frame-cost-")))
-    record = catalog.ObjectRecord(
-        object_id="demo",
-        name="demo",
-        feature="xfeat",
-        box_min=scan.box.min.tolist(),
-        box_max=scan.box.max.tolist(),
-        pending_version=1,
-    )
-    catalog.write_record(store, record)
-    catalog.publish(store, "demo", 1, bundle_to_bytes(bundle), {})
+    publish_object(store, "demo", scan, bundle)
     service = LocalizerService(ServiceConfig(), store)
     image, K, box = query.load_image(0), query.K[0], query.boxes2d[0]
     still_phone = make_frame(image, K, "f", box=box, device_pose=np.linalg.inv(query.T_cam_obj[0]))
