@@ -46,17 +46,36 @@ from services.common.api import pb
 from services.common.storage import LocalStore
 
 
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process so far (its threads included)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+def _stat(pid: int) -> list[str]:
+    """Fields of /proc/PID/stat after the command name (field 3 on: state, ppid, ...)."""
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
 
 
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+def server_pids(pid: int) -> list[int]:
+    """The server and its child processes (a localizer of several processes)."""
+    children = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if int(_stat(int(entry.name))[1]) == pid:
+                    children.append(int(entry.name))
+            except (OSError, IndexError):  # it ended meanwhile
+                pass
+    return [pid, *children]
+
+
+def cpu_seconds(pids: list[int]) -> float:
+    """User + system CPU time of the processes so far (their threads included)."""
+    return sum(int(f[11]) + int(f[12]) for f in map(_stat, pids)) / os.sysconf("SC_CLK_TCK")
+
+
+def rss_mb(pids: list[int]) -> float:
+    total = 0
+    for pid in pids:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                total += int(line.split()[1])
+    return total / 1024
 
 
 def wait_serving(address: str, timeout_s: float = 120) -> None:
@@ -147,7 +166,9 @@ def main() -> None:
             for spec in args.configs:
                 shape, _, how = spec.partition(":")
                 streams, fps = (float(v) for v in shape.split("x"))
-                cpu_before, t_before = cpu_seconds(server.pid), time.perf_counter()
+                pids = server_pids(server.pid)
+                cpu_before, t_before = cpu_seconds(pids), time.perf_counter()
+                client_cpu_before = time.process_time()
                 r = loadtest(
                     client,
                     "demo-object",
@@ -161,10 +182,11 @@ def main() -> None:
                     verify_interval_s=args.verify_interval,
                 )
                 r["mode"] = how or "tracking"
-                r["server_cpu_cores"] = (cpu_seconds(server.pid) - cpu_before) / (
-                    time.perf_counter() - t_before
-                )
-                r["server_rss_mb"] = rss_mb(server.pid)
+                wall = time.perf_counter() - t_before
+                r["server_cpu_cores"] = (cpu_seconds(pids) - cpu_before) / wall
+                r["client_cpu_cores"] = (time.process_time() - client_cpu_before) / wall
+                r["server_processes"] = len(pids)
+                r["server_rss_mb"] = rss_mb(pids)
                 results.append(r)
                 s = r["server_stage_ms_p50"]
                 sent = max(1, r["sent"])
@@ -190,6 +212,7 @@ def main() -> None:
                         "flow": s["flow"],
                         "transport+queue": r["transport_ms_p50"],
                         "server CPU cores": r["server_cpu_cores"],
+                        "load generator CPU cores": r["client_cpu_cores"],
                         "server RSS MB": r["server_rss_mb"],
                     }
                 )

@@ -90,12 +90,17 @@ async def run_stream(stub: pb_grpc.LocalizerStub, metadata, plan: StreamPlan, na
     return stats
 
 
+async def run_connected_stream(client: OnePoseClient, plan: StreamPlan, name: str) -> StreamStats:
+    """One stream on a connection of its own, as each phone has: a server with several processes on one port
+    (SO_REUSEPORT) spreads connections, not streams. gRPC shares a connection between channels to the same
+    address unless each has its own subchannel pool."""
+    options = [*client.channel_options, ("grpc.use_local_subchannel_pool", 1)]
+    async with grpc.aio.insecure_channel(client.localizer_address, options=options) as channel:
+        return await run_stream(pb_grpc.LocalizerStub(channel), client.metadata, plan, name)
+
+
 async def run_streams(client: OnePoseClient, plan: StreamPlan, streams: int) -> list[StreamStats]:
-    async with grpc.aio.insecure_channel(client.localizer_address, options=client.channel_options) as channel:
-        stub = pb_grpc.LocalizerStub(channel)
-        return await asyncio.gather(
-            *(run_stream(stub, client.metadata, plan, f"s{k}") for k in range(streams))
-        )
+    return await asyncio.gather(*(run_connected_stream(client, plan, f"s{k}") for k in range(streams)))
 
 
 def loadtest(

@@ -92,6 +92,15 @@ class ServiceConfig:
         "seconds a localizer trusts its view of an object's published version",
         float,
     )
+    localizer_processes: int = _setting(
+        "ONEPOSE_LOCALIZER_PROCESSES",
+        "1",
+        "localizer processes serving its one address (SO_REUSEPORT: the kernel spreads connections, a stream "
+        "stays on its connection's process), the CPUs shared out between them: per-frame work of anchored "
+        "streams is bound by each process's interpreter lock; 0: one per available CPU. Stream limits apply "
+        "per process",
+        int,
+    )
     workers: int = _setting(
         "ONEPOSE_GRPC_WORKERS",
         "32",
@@ -234,6 +243,16 @@ class ClientConfig:
         "ONEPOSE_LOCALIZER", "127.0.0.1:50052", "client: localizer address (`--localizer`)"
     )
     token: str = _setting("ONEPOSE_TOKEN", "", "client: bearer token (`--token`); empty: none")
+
+
+def env_of(**values: Any) -> dict[str, str]:
+    """The environment variables that set these ServiceConfig fields (by field name) to `values`, for a
+    child process."""
+    env = {f.name: f.metadata["env"] for f in fields(ServiceConfig)}
+    return {
+        env[name]: ",".join(value) if isinstance(value, tuple) else str(value)
+        for name, value in values.items()
+    }
 
 
 def settings_table() -> str:

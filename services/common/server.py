@@ -37,12 +37,15 @@ STAGE_SECONDS = Histogram(
     ["stage"],
     buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10),
 )
-ACTIVE_STREAMS = Gauge("onepose_active_streams", "Open StreamPoses streams")
+# gauges of a multi-process localizer (services.common.processes) are summed over its live processes
+ACTIVE_STREAMS = Gauge("onepose_active_streams", "Open StreamPoses streams", multiprocess_mode="livesum")
 FRAMES_SKIPPED = Counter("onepose_frames_skipped_total", "Frames dropped because a newer one arrived")
 CACHE_EVENTS = Counter(
     "onepose_bundle_cache_total", "Bundle cache lookups and the loads (misses) they caused", ["event"]
 )
-CACHE_BYTES = Gauge("onepose_bundle_cache_bytes", "Bytes of bundles held by the cache")
+CACHE_BYTES = Gauge(
+    "onepose_bundle_cache_bytes", "Bytes of bundles held by the cache", multiprocess_mode="livesum"
+)
 QUEUE_DEPTH = Gauge("onepose_mapping_queue_depth", "Mapping jobs waiting")
 
 
