@@ -41,7 +41,7 @@ from onepose.readers import read_scan
 from onepose.synthetic.render import render_demo
 from onepose.synthetic.video import VideoConfig, render_video_case
 from services.client.client import OnePoseClient, make_frame, sequence_frames
-from services.client.loadtest import loadtest
+from services.client.loadtest import SETTLED_S, loadtest
 from services.common.api import pb
 from services.common.storage import LocalStore
 
@@ -197,6 +197,8 @@ def main() -> None:
                         "p50 ms": r["latency_ms"]["p50"],
                         "p95 ms": r["latency_ms"]["p95"],
                         "p99 ms": r["latency_ms"]["p99"],
+                        f"p99 ms after {SETTLED_S:g} s": r["settled_latency_ms"]["p99"],
+                        "p99 ms, device-pose frames": r["image_free_latency_ms"]["p99"],
                         "skipped %": 100 * r["skipped"] / sent,
                         "lost %": 100 * r["lost"] / sent,
                         "5cm5deg": (r["accuracy"] or {}).get("5cm5deg"),

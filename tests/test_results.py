@@ -15,6 +15,7 @@ BENCH_OWN = {
     "crop_size",
     "loadtest",
     "loadtest_ar",
+    "loadtest_ar_2proc",
     "loadtest_video",
     "loadtest_video_latest_only",
     "soak",

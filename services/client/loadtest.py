@@ -20,6 +20,8 @@ from onepose.evaluation.metrics import cmdeg_success, pose_errors
 from ..common.api import pb, pb_grpc
 from .client import OnePoseClient, pose_matrix
 
+SETTLED_S = 2.0  # a stream's first seconds locate the object (estimates queued behind every other stream's)
+IMAGE_FREE_SOURCES = ("anchored", "predicted")  # poses from the device pose alone: no image work on the frame
 STAGES = ("decode", "wait", "features", "matching", "pnp", "flow", "total")  # server stages reported
 
 
@@ -30,6 +32,8 @@ class StreamStats:
     not_found: int = 0
     skipped: int = 0
     latencies_ms: list[float] = field(default_factory=list)
+    latencies_by_source: dict[str, list[float]] = field(default_factory=dict)  # answered frames' pose source
+    settled_latencies_ms: list[float] = field(default_factory=list)  # of frames sent SETTLED_S or more in
     server_ms: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in STAGES})
     errors: Counter = field(default_factory=Counter)
     sources: Counter = field(default_factory=Counter)  # pose source of each answered frame
@@ -47,7 +51,9 @@ class StreamPlan:
 
 async def run_stream(stub: pb_grpc.LocalizerStub, metadata, plan: StreamPlan, name: str) -> StreamStats:
     stats = StreamStats()
-    sent_at: dict[str, tuple[float, int]] = {}  # frame id -> (send time, index into frames)
+    sent_at: dict[
+        str, tuple[float, int, float]
+    ] = {}  # frame id -> (send time, index into frames, stream age)
 
     async def paced():
         yield pb.StreamPosesRequest(config=plan.config)
@@ -60,7 +66,7 @@ async def run_stream(stub: pb_grpc.LocalizerStub, metadata, plan: StreamPlan, na
             request.frame.timestamp = (
                 time.time()
             )  # as a live camera stamps its frames (anchored checks go by it)
-            sent_at[request.frame.frame_id] = (time.perf_counter(), index)
+            sent_at[request.frame.frame_id] = (time.perf_counter(), index, time.perf_counter() - start)
             stats.sent += 1
             yield request
             n += 1
@@ -69,19 +75,23 @@ async def run_stream(stub: pb_grpc.LocalizerStub, metadata, plan: StreamPlan, na
     try:
         call = stub.StreamPoses(paced(), metadata=metadata, timeout=plan.duration_s + 120)
         async for response in call:
-            t_sent, index = sent_at.pop(response.frame_id, (None, -1))
+            t_sent, index, age = sent_at.pop(response.frame_id, (None, -1, 0.0))
             if response.status == pb.POSE_STATUS_SKIPPED:
                 stats.skipped += 1
                 continue
+            result = response.results[0]
+            source = pb.PoseSource.Name(result.source).removeprefix("POSE_SOURCE_").lower()
             if t_sent is not None:
                 stats.latencies_ms.append((time.perf_counter() - t_sent) * 1000)
-            result = response.results[0]
+                stats.latencies_by_source.setdefault(source, []).append(stats.latencies_ms[-1])
+                if age >= SETTLED_S:
+                    stats.settled_latencies_ms.append(stats.latencies_ms[-1])
             stats.ok += result.status == pb.POSE_STATUS_OK
             stats.not_found += result.status == pb.POSE_STATUS_NOT_FOUND
             stats.poses.append(
                 (index, pose_matrix(result.pose) if result.status == pb.POSE_STATUS_OK else None)
             )
-            stats.sources[pb.PoseSource.Name(result.source).removeprefix("POSE_SOURCE_").lower()] += 1
+            stats.sources[source] += 1
             t = response.timings
             for key in STAGES:
                 stats.server_ms[key].append(getattr(t, f"{key}_ms"))
@@ -130,6 +140,8 @@ def loadtest(
     )
     wall = time.perf_counter() - t0
     latencies = np.array([v for r in results for v in r.latencies_ms])
+    settled = [v for r in results for v in r.settled_latencies_ms]
+    image_free = [v for r in results for k in IMAGE_FREE_SOURCES for v in r.latencies_by_source.get(k, [])]
     processed = sum(r.ok + r.not_found for r in results)
 
     def pct(values, q):
@@ -158,6 +170,17 @@ def loadtest(
         "achieved_fps_per_stream": processed / streams / duration_s if streams else 0.0,
         "achieved_fps_total": processed / duration_s,
         "latency_ms": {"p50": pct(latencies, 50), "p95": pct(latencies, 95), "p99": pct(latencies, 99)},
+        "settled_latency_ms": {"p50": pct(settled, 50), "p95": pct(settled, 95), "p99": pct(settled, 99)},
+        "image_free_latency_ms": {
+            "p50": pct(image_free, 50),
+            "p95": pct(image_free, 95),
+            "p99": pct(image_free, 99),
+        },
+        "latency_ms_by_source": {
+            source: {"frames": len(values), "p50": pct(values, 50), "p99": pct(values, 99)}
+            for source in sorted({k for r in results for k in r.latencies_by_source})
+            for values in [[v for r in results for v in r.latencies_by_source.get(source, [])]]
+        },
         "server_stage_ms_p50": server,
         "server_total_ms": {"p50": pct(totals, 50), "p99": pct(totals, 99)},
         "transport_ms_p50": None

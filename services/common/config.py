@@ -156,6 +156,13 @@ class ServiceConfig:
         "check finds them busy tries again on its next frame, so under load objects are checked less often",
         int,
     )
+    verify_nice: int = _setting(
+        "ONEPOSE_VERIFY_NICE",
+        "10",
+        "localizer: how much lower the scheduling priority of the background-check threads is (Linux, per "
+        "thread), so that checks take the CPU that frames leave; 0: unchanged",
+        int,
+    )
     max_open_streams: int = _setting(
         "ONEPOSE_MAX_OPEN_STREAMS",
         "64",

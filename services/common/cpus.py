@@ -10,6 +10,8 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sys
+import threading
 from pathlib import Path
 
 from .config import ServiceConfig
@@ -35,6 +37,14 @@ def available_cpus(cpu_max: Path = CGROUP_CPU_MAX) -> int:
     except (OSError, ValueError):  # no cgroup v2 here, or an unexpected format: the affinity stands
         pass
     return cpus
+
+
+def lower_thread_priority(nice: int) -> None:
+    """Lowers the calling thread's scheduling priority by `nice` (Linux schedules threads on their own;
+    elsewhere this would lower the whole process, so it does nothing there)."""
+    if nice and sys.platform.startswith("linux"):
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + nice)
 
 
 def configure_cpus(config: ServiceConfig, role: str) -> int:

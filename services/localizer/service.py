@@ -55,7 +55,7 @@ from ..common.api import (
 )
 from ..common.cache import LRUCache, VersionResolver
 from ..common.config import ServiceConfig
-from ..common.cpus import available_cpus
+from ..common.cpus import available_cpus, lower_thread_priority
 from ..common.errors import LimitExceeded, StreamIdle, grpc_errors
 from ..common.messages import echo
 from ..common.server import (
@@ -193,8 +193,12 @@ class Verifier:
     and none waits in line: a stream whose check finds every worker busy tries again on its next frame (its
     anchored poses go on meanwhile), so checks never delay a frame and never pile up under load."""
 
-    def __init__(self, workers: int):
-        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="verify")
+    def __init__(self, workers: int, nice: int = 0):
+        """nice: how much lower the workers' scheduling priority is, so that checks take the CPU that frames
+        leave (a check is 100-300 ms of image work, a device-pose frame well under 1 ms)."""
+        self._pool = ThreadPoolExecutor(
+            workers, thread_name_prefix="verify", initializer=lower_thread_priority, initargs=(nice,)
+        )
         self._free = threading.BoundedSemaphore(workers)
 
     def submit(self, job: Callable) -> Future | None:
@@ -343,7 +347,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         cpus = available_cpus()
         slots = config.estimate_slots or max(1, cpus // (config.torch_threads or cpus))
         self.engines = SharedEngines(config.max_engines, EstimateGate(slots))
-        self.verifier = Verifier(config.verify_workers)
+        self.verifier = Verifier(config.verify_workers, config.verify_nice)
         self._streams = 0
         self._streams_lock = threading.Lock()
         load_extractor(FeatureConfig())  # the default model is loaded before the server reports SERVING

@@ -1,14 +1,17 @@
-"""A service process sizes torch from the CPUs it may use, waits passively, and maps below localization."""
+"""A service process sizes torch from the CPUs it may use, waits passively, maps below localization, and
+checks anchored objects below its streams."""
 
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
+import threading
 
 import pytest
 
 from services.common.cpus import available_cpus, set_passive_waits
+from services.localizer.service import Verifier
 
 AFFINITY = len(os.sched_getaffinity(0))
 
@@ -50,3 +53,15 @@ def test_mapping_processes_run_at_a_lower_priority_with_the_configured_threads(r
     env = {**os.environ, "ONEPOSE_TORCH_THREADS": "1", "ONEPOSE_MAPPING_NICE": "7"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["1", "1", str(lowered)], out.stderr
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread priorities are Linux's")
+def test_background_checks_run_below_the_frames_threads():
+    def priority() -> int:
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    own = priority()
+    checked = Verifier(1, nice=5).submit(priority)
+    assert checked is not None and checked.result(timeout=10) == min(own + 5, 19)
+    assert priority() == own  # the thread that submitted it (a stream's) keeps its priority
+    assert Verifier(1).submit(priority).result(timeout=10) == own
