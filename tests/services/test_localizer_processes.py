@@ -21,6 +21,8 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from onepose.core.bundle import bundle_to_bytes
+from services.client.client import OnePoseClient, make_frame
+from services.client.loadtest import loadtest
 from services.common import processes
 from services.common.api import pb, pb_grpc
 from services.common.config import ServiceConfig, env_of
@@ -220,6 +222,29 @@ def test_connections_spread_over_both_processes_and_metrics_are_merged(replica, 
     per_child = [established_connections(pid, replica.port) for pid in children]
     assert sum(per_child) >= 16 and min(per_child) > 0, per_child
     assert replica.children() == children
+
+
+def test_the_load_generators_streams_spread_over_both_processes(replica):
+    children = replica.wait_serving()
+    K = np.array([[60.0, 0, 32], [0, 60, 24], [0, 0, 1]])
+    frame = make_frame(np.zeros((48, 64, 3), np.uint8), K, "blank", box=np.array([0, 0, 64, 48.0]))
+    seen: list[list[int]] = []
+
+    def count_while_running() -> None:
+        try:
+            wait_until(lambda: sum(established_connections(pid, replica.port) for pid in children) >= 12, 30)
+        except AssertionError:
+            return
+        seen.append([established_connections(pid, replica.port) for pid in children])
+
+    counter = threading.Thread(target=count_while_running)
+    counter.start()
+    with OnePoseClient(None, replica.address, token=TOKEN) as client:
+        result = loadtest(client, "obj-a", [frame], 12, 5, 6, box_source=pb.BOX_SOURCE_FRAME)
+    counter.join()
+    assert result["errors"] == {} and result["processed"] > 0
+    assert seen, "the 12 streams never held 12 connections: they shared"
+    assert min(seen[0]) > 0, seen  # all 12 on one process by a chance of 1 in 2048
 
 
 def test_a_dead_process_is_replaced_and_the_replica_keeps_serving(replica, open_streams):
