@@ -4,6 +4,8 @@
     python bench/loadtest.py --frames video --out bench/results/loadtest_video \
         --configs 1x15 2x15 4x15 8x15 16x15 1x30 4x30 8x30 4x15:estimate
     python bench/loadtest.py --frames ar --out bench/results/loadtest_ar --configs 8x30 16x30 32x30 48x30
+    python bench/loadtest.py --frames video --out bench/results/loadtest_video_processes --configs 4x15 8x15 \
+        --processes 1 2
 
 --frames demo (default): the demo object's query frames (PNG, with the renderer's 2D boxes: every frame a
   different viewpoint, so most are estimated). video: tracked streams of a rendered hand-held video
@@ -14,7 +16,9 @@
 
 Renders and maps the demo object once (library), publishes it into a local store, starts the localizer
 as a separate process (`python -m services.localizer`), then runs `services.client.loadtest` for each
-STREAMSxFPS configuration (STREAMSxFPS:estimate: every frame estimated, no tracking). Answered poses
+STREAMSxFPS configuration (STREAMSxFPS:estimate: every frame estimated, no tracking), once per localizer
+process count of --processes. Every stream has a connection of its own, as phones do, and all start at
+once; "p99 after 2 s" leaves out the frames of each stream's first 2 s (locating the object). Answered poses
 are scored against the frames' true poses (5cm5deg over answered frames; a frame answered without a pose
 counts as wrong); the localizer's CPU (cores busy) and RSS are read from /proc. Prints a markdown table
 and writes OUT/results.json with the machine info.
@@ -95,6 +99,38 @@ def wait_serving(address: str, timeout_s: float = 120) -> None:
     raise TimeoutError(f"localizer at {address} did not become SERVING")
 
 
+def table_row(spec: str, processes: int, r: dict) -> dict:
+    s = r["server_stage_ms_p50"]
+    sent = max(1, r["sent"])
+    return {
+        "streams x fps": spec,
+        "localizer processes": processes,
+        "held fps/stream": r["achieved_fps_per_stream"],
+        "p50 ms": r["latency_ms"]["p50"],
+        "p95 ms": r["latency_ms"]["p95"],
+        "p99 ms": r["latency_ms"]["p99"],
+        f"p99 ms after {SETTLED_S:g} s": r["settled_latency_ms"]["p99"],
+        "p99 ms, device-pose frames": r["image_free_latency_ms"]["p99"],
+        "skipped %": 100 * r["skipped"] / sent,
+        "lost %": 100 * r["lost"] / sent,
+        "5cm5deg": (r["accuracy"] or {}).get("5cm5deg"),
+        "server p50 ms": r["server_total_ms"]["p50"],
+        "server p99 ms": r["server_total_ms"]["p99"],
+        "sources": ", ".join(f"{k} {v}" for k, v in sorted(r["sources"].items())),
+        "errors": sum(r["errors"].values()),
+        "decode": s["decode"],
+        "wait": s["wait"],
+        "features": s["features"],
+        "matching": s["matching"],
+        "pnp": s["pnp"],
+        "flow": s["flow"],
+        "transport+queue": r["transport_ms_p50"],
+        "server CPU cores": r["server_cpu_cores"],
+        "load generator CPU cores": r["client_cpu_cores"],
+        "server RSS MB": r["server_rss_mb"],
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -109,6 +145,13 @@ def main() -> None:
         "--verify-interval", type=float, default=0.0, help="AR streams' check interval in s (0: the server's)"
     )
     parser.add_argument("--frames", choices=["demo", "video", "ar"], default="demo")
+    parser.add_argument(
+        "--processes",
+        nargs="*",
+        type=int,
+        default=[1],
+        help="localizer processes (ONEPOSE_LOCALIZER_PROCESSES): every config runs once per count",
+    )
     parser.add_argument(
         "--server-env",
         nargs="*",
@@ -141,87 +184,58 @@ def main() -> None:
         "ONEPOSE_MAX_OPEN_STREAMS": str(max_streams),
         **dict(setting.split("=", 1) for setting in args.server_env),
     }
-    server = subprocess.Popen([sys.executable, "-m", "services.localizer"], cwd=REPO, env=env)
+    box_source = pb.BOX_SOURCE_FRAME
+    frames = list(sequence_frames(query, with_pose=False))
+    truth = list(query.T_cam_obj)  # of each frame: answered poses are scored against it
+    if args.frames == "video":
+        box_source = pb.BOX_SOURCE_UNSPECIFIED
+        frames = [make_frame(query.load_image(i), query.K[i], f"v{i}") for i in range(len(query))]
+    if args.frames == "ar":
+        T_world_cam = np.linalg.inv(query.T_cam_obj[0])  # the world: the object's frame
+        frames = [
+            make_frame(query.load_image(0), query.K[0], "ar", box=query.boxes2d[0], device_pose=T_world_cam)
+        ]
+        truth = truth[:1]
     rows, results = [], []
-    try:
-        wait_serving(address)
-        box_source = pb.BOX_SOURCE_FRAME
-        frames = list(sequence_frames(query, with_pose=False))
-        truth = list(query.T_cam_obj)  # of each frame: answered poses are scored against it
-        if args.frames == "video":
-            box_source = pb.BOX_SOURCE_UNSPECIFIED
-            frames = [make_frame(query.load_image(i), query.K[i], f"v{i}") for i in range(len(query))]
-        if args.frames == "ar":
-            T_world_cam = np.linalg.inv(query.T_cam_obj[0])  # the world: the object's frame
-            frames = [
-                make_frame(
-                    query.load_image(0), query.K[0], "ar", box=query.boxes2d[0], device_pose=T_world_cam
-                )
-            ]
-            truth = truth[:1]
-        with OnePoseClient(None, address, token="bench") as client:
-            loadtest(
-                client, "demo-object", frames, 1, 2, 3, box_source=box_source
-            )  # warm-up: cache load, allocator
-            for spec in args.configs:
-                shape, _, how = spec.partition(":")
-                streams, fps = (float(v) for v in shape.split("x"))
-                pids = server_pids(server.pid)
-                cpu_before, t_before = cpu_seconds(pids), time.perf_counter()
-                client_cpu_before = time.process_time()
-                r = loadtest(
-                    client,
-                    "demo-object",
-                    frames,
-                    int(streams),
-                    fps,
-                    args.duration,
-                    box_source=box_source,
-                    disable_tracking=how == "estimate",
-                    truth=truth,
-                    verify_interval_s=args.verify_interval,
-                )
-                r["mode"] = how or "tracking"
-                wall = time.perf_counter() - t_before
-                r["server_cpu_cores"] = (cpu_seconds(pids) - cpu_before) / wall
-                r["client_cpu_cores"] = (time.process_time() - client_cpu_before) / wall
-                r["server_processes"] = len(pids)
-                r["server_rss_mb"] = rss_mb(pids)
-                results.append(r)
-                s = r["server_stage_ms_p50"]
-                sent = max(1, r["sent"])
-                rows.append(
-                    {
-                        "streams x fps": spec,
-                        "held fps/stream": r["achieved_fps_per_stream"],
-                        "p50 ms": r["latency_ms"]["p50"],
-                        "p95 ms": r["latency_ms"]["p95"],
-                        "p99 ms": r["latency_ms"]["p99"],
-                        f"p99 ms after {SETTLED_S:g} s": r["settled_latency_ms"]["p99"],
-                        "p99 ms, device-pose frames": r["image_free_latency_ms"]["p99"],
-                        "skipped %": 100 * r["skipped"] / sent,
-                        "lost %": 100 * r["lost"] / sent,
-                        "5cm5deg": (r["accuracy"] or {}).get("5cm5deg"),
-                        "server p50 ms": r["server_total_ms"]["p50"],
-                        "server p99 ms": r["server_total_ms"]["p99"],
-                        "sources": ", ".join(f"{k} {v}" for k, v in sorted(r["sources"].items())),
-                        "errors": sum(r["errors"].values()),
-                        "decode": s["decode"],
-                        "wait": s["wait"],
-                        "features": s["features"],
-                        "matching": s["matching"],
-                        "pnp": s["pnp"],
-                        "flow": s["flow"],
-                        "transport+queue": r["transport_ms_p50"],
-                        "server CPU cores": r["server_cpu_cores"],
-                        "load generator CPU cores": r["client_cpu_cores"],
-                        "server RSS MB": r["server_rss_mb"],
-                    }
-                )
-                print(markdown_table(rows[-1:], list(rows[-1])), flush=True)
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
+    for processes in args.processes:
+        server_env = {**env, "ONEPOSE_LOCALIZER_PROCESSES": str(processes)}
+        server = subprocess.Popen([sys.executable, "-m", "services.localizer"], cwd=REPO, env=server_env)
+        try:
+            wait_serving(address)
+            with OnePoseClient(None, address, token="bench") as client:
+                loadtest(
+                    client, "demo-object", frames, 1, 2, 3, box_source=box_source
+                )  # warm-up: cache load, allocator
+                for spec in args.configs:
+                    shape, _, how = spec.partition(":")
+                    streams, fps = (float(v) for v in shape.split("x"))
+                    pids = server_pids(server.pid)
+                    cpu_before, t_before = cpu_seconds(pids), time.perf_counter()
+                    client_cpu_before = time.process_time()
+                    r = loadtest(
+                        client,
+                        "demo-object",
+                        frames,
+                        int(streams),
+                        fps,
+                        args.duration,
+                        box_source=box_source,
+                        disable_tracking=how == "estimate",
+                        truth=truth,
+                        verify_interval_s=args.verify_interval,
+                    )
+                    r["mode"] = how or "tracking"
+                    wall = time.perf_counter() - t_before
+                    r["server_cpu_cores"] = (cpu_seconds(pids) - cpu_before) / wall
+                    r["client_cpu_cores"] = (time.process_time() - client_cpu_before) / wall
+                    r["localizer_processes"] = processes
+                    r["server_rss_mb"] = rss_mb(pids)
+                    results.append(r)
+                    rows.append(table_row(spec, processes, r))
+                    print(markdown_table(rows[-1:], list(rows[-1])), flush=True)
+        finally:
+            server.terminate()
+            server.wait(timeout=60)
     table = markdown_table(rows, list(rows[0]))
     machine = machine_info()
     write_results(

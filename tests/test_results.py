@@ -18,6 +18,7 @@ BENCH_OWN = {
     "loadtest_ar_2proc",
     "loadtest_video",
     "loadtest_video_latest_only",
+    "loadtest_video_processes",
     "soak",
     "matcher_speed",
     "robustness",
