@@ -66,12 +66,14 @@ spec:
               value: "0.0.0.0:50052"
             - name: ONEPOSE_SHUTDOWN_GRACE_S
               value: "60"   # server.stop() grace after SIGTERM; + preStop 10 s < terminationGracePeriodSeconds
+            - name: ONEPOSE_LOCALIZER_PROCESSES
+              value: "2"            # = CPU request: one server process per CPU on the one port (SO_REUSEPORT)
             - name: OMP_NUM_THREADS
-              value: "2"            # = CPU request
+              value: "1"            # per process: the CPU request over the processes
             - name: ONEPOSE_CACHE_BYTES
-              value: "2147483648"   # 2 GiB in-memory bundle cache; keep below the memory limit
+              value: "1073741824"   # 1 GiB bundle cache per process; 2 x (cache + ~1 GiB) below the memory limit
             - name: ONEPOSE_MAX_STREAMS
-              value: "16"
+              value: "16"           # per process
           ports:
             - name: grpc
               containerPort: 50052
@@ -108,10 +110,10 @@ spec:
             # The HPA scales on utilization of the CPU request.
             requests:
               cpu: "2"
-              memory: 3Gi
+              memory: 4Gi
             limits:
               cpu: "4"
-              memory: 4Gi
+              memory: 5Gi
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true
