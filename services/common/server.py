@@ -336,6 +336,8 @@ class GrpcServer:
             options=[
                 ("grpc.max_receive_message_length", config.max_message_bytes),
                 ("grpc.max_send_message_length", config.max_message_bytes),
+                # (gRPC's default on Linux) the processes of one localizer replica share its port
+                ("grpc.so_reuseport", 1),
                 # long-lived streams pin to one server: make clients reconnect (and rebalance) now and then
                 ("grpc.max_connection_age_ms", 30 * 60 * 1000),
                 ("grpc.max_connection_age_grace_ms", int(config.grace_s * 1000)),
