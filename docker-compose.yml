@@ -170,9 +170,10 @@ services:
     command: ["python", "-m", "services.localizer"]
     environment:
       <<: *onepose-env
-      OMP_NUM_THREADS: "2"
-      ONEPOSE_CACHE_BYTES: "2147483648"
-      ONEPOSE_MAX_STREAMS: "16"
+      ONEPOSE_LOCALIZER_PROCESSES: "2"   # one server process per CPU of the limit, on the one port
+      OMP_NUM_THREADS: "1"               # per process
+      ONEPOSE_CACHE_BYTES: "805306368"   # 768 MiB bundle cache per process: 2 x (cache + ~1 GiB) < 4G
+      ONEPOSE_MAX_STREAMS: "16"          # per process
       ONEPOSE_SHUTDOWN_GRACE_S: "45"   # < stop_grace_period
     ports:
       - "50052:50052"
