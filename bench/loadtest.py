@@ -12,7 +12,8 @@
   (JPEG, quality 90, no boxes: the localizer detects, then tracks; each stream loops over the video).
   ar: AR-session streams, each a still phone (one JPEG frame with its device pose, stamped with the send
   time): after three frames the object is anchored and frames need no image work, and checks run on the
-  localizer's background verifier (ONEPOSE_VERIFY_WORKERS).
+  localizer's background verifier (ONEPOSE_VERIFY_WORKERS). --ar-images on-demand: a frame carries its image
+  only when the last result asked for it (PoseResult.needs_image), as a bandwidth-minded AR client sends.
 
 Renders and maps the demo object once (library), publishes it into a local store, starts the localizer
 as a separate process (`python -m services.localizer`), then runs `services.client.loadtest` for each
@@ -112,6 +113,7 @@ def table_row(spec: str, processes: int, r: dict) -> dict:
         f"p99 ms after {SETTLED_S:g} s": r["settled_latency_ms"]["p99"],
         "p99 ms, device-pose frames": r["image_free_latency_ms"]["p99"],
         "skipped %": 100 * r["skipped"] / sent,
+        "images sent %": 100 * r["images_sent"] / sent,
         "lost %": 100 * r["lost"] / sent,
         "5cm5deg": (r["accuracy"] or {}).get("5cm5deg"),
         "server p50 ms": r["server_total_ms"]["p50"],
@@ -145,6 +147,12 @@ def main() -> None:
         "--verify-interval", type=float, default=0.0, help="AR streams' check interval in s (0: the server's)"
     )
     parser.add_argument("--frames", choices=["demo", "video", "ar"], default="demo")
+    parser.add_argument(
+        "--ar-images",
+        choices=["always", "on-demand"],
+        default="always",
+        help="ar: every frame carries its image, or only those a result asked for (needs_image)",
+    )
     parser.add_argument(
         "--processes",
         nargs="*",
@@ -223,6 +231,7 @@ def main() -> None:
                         disable_tracking=how == "estimate",
                         truth=truth,
                         verify_interval_s=args.verify_interval,
+                        images_on_demand=args.ar_images == "on-demand",
                     )
                     r["mode"] = how or "tracking"
                     wall = time.perf_counter() - t_before

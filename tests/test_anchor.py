@@ -122,14 +122,21 @@ class Session:
         self.anchored = anchored
         self.loaded: list[int] = []
 
-    def frame(self, i: int, T_world_cam: np.ndarray, T_world_obj: np.ndarray, recognisable: bool = True):
+    def frame(
+        self,
+        i: int,
+        T_world_cam: np.ndarray,
+        T_world_obj: np.ndarray,
+        recognisable: bool = True,
+        with_image: bool = True,
+    ):
         scene = Scene(np.linalg.inv(T_world_cam) @ T_world_obj, recognisable)
 
         def load():
             self.loaded.append(i)
             return scene
 
-        return self.anchored(DeviceFrame(i / FPS, K, SIZE, T_world_cam, load))
+        return self.anchored(DeviceFrame(i / FPS, K, SIZE, T_world_cam, load if with_image else None))
 
 
 W0 = yaw_pose(25.0, (0.8, -0.3, 0.7))
@@ -159,6 +166,39 @@ def test_anchored_frames_compose_the_device_pose_and_load_no_image():
     assert verified == [i for i in range(90) if i >= 17 and (i - 2) % 15 == 0], verified
     assert tracker.localizer.calls == len(verified)
     assert all(r.verification == "refined" for i, r in enumerate(results) if i in verified)
+
+
+def test_frames_sent_without_their_image_stay_anchored_and_ask_for_one_when_a_check_is_due():
+    tracker = StandInTracker()
+    session = Session(AnchoredTracker(tracker))
+    cams = camera_path(60, W0)
+    settle = AnchorConfig().settle_frames
+    results = [session.frame(i, cams[i], W0) for i in range(settle)]
+    asked = []
+    for i in range(settle, 60):  # as an AR client does: the image only when the last result asked for it
+        if results[-1].needs_image:
+            asked.append(i)
+        results.append(session.frame(i, cams[i], W0, with_image=bool(asked) and asked[-1] == i))
+    # a check falls due on an image-less frame (0.5 s = 15 frames after the last) and runs on the next one
+    assert asked == [18, 34, 50] and session.loaded == [*range(settle), *asked]
+    assert tracker.localizer.calls == 3
+    assert [i for i, r in enumerate(results) if r.needs_image] == [0, 1, 17, 33, 49]  # settling, checks
+    for i, r in enumerate(results[settle:], settle):
+        assert r.source == PoseSource.ANCHORED
+        np.testing.assert_allclose(r.T_cam_obj, np.linalg.inv(cams[i]) @ W0, atol=1e-9)
+    assert all(r.verification == "refined" for i, r in enumerate(results) if i in asked)
+
+
+def test_a_frame_without_its_image_gets_no_pose_before_the_object_is_anchored():
+    tracker = StandInTracker()
+    session = Session(AnchoredTracker(tracker))
+    cams = camera_path(5, W0)
+    first = session.frame(0, cams[0], W0, with_image=False)
+    assert first.T_cam_obj is None and first.needs_image and session.loaded == []
+    assert tracker.localizer.calls == 0 and tracker.frames == 0
+    following = [session.frame(i, cams[i], W0) for i in range(1, 5)]  # the images come: it anchors as usual
+    assert [r.source for r in following[:3]] == [PoseSource.ESTIMATED, PoseSource.TRACKED, PoseSource.TRACKED]
+    assert [r.needs_image for r in following] == [True, True, False, False]  # anchored on the third
 
 
 def test_a_moved_object_is_followed_and_anchored_again():

@@ -78,13 +78,14 @@ class AnchorConfig:
 
 @dataclass(frozen=True)
 class DeviceFrame:
-    """One frame of an AR session. `load_image` is called only when the frame needs image work."""
+    """One frame of an AR session. `load_image` is called only when the frame needs image work; None: the
+    frame came without its image (an AR client sends it only when a result asked for it, `needs_image`)."""
 
     timestamp: float  # seconds
     K: np.ndarray
     image_size: tuple[int, int]  # (width, height)
     T_world_cam: np.ndarray | None  # camera-to-world, OpenCV camera axes, metres; None: not known
-    load_image: Callable[[], np.ndarray]
+    load_image: Callable[[], np.ndarray] | None
     box2d: np.ndarray | None = None  # the client's box of the object, if any
     gravity: np.ndarray | None = None  # unit, down, in the camera frame
     estimate: bool = True  # False: image tracking by optical flow only (a frame a busy stream catches up on)
@@ -124,6 +125,9 @@ class AnchorResult:
     # what a verification applied on this frame concluded: refined | kept | moved | failed | dropped
     verification: str | None = None
     track: TrackResult | None = field(default=None, repr=False)  # when the tracker ran on this frame
+    # the next frames should carry their image: a check is due, or the object is not anchored (a frame
+    # without its image then gets no pose)
+    needs_image: bool = False
 
     @property
     def success(self) -> bool:
@@ -241,7 +245,10 @@ class AnchoredTracker:
         self.was_visible = visible
         timings = StageTimings()
         outcome = None
-        if due and self.pending is None:
+        needs_image = due and self.pending is None and frame.load_image is None
+        if needs_image:
+            self.check_now = True  # on the next frame that carries its image
+        elif due and self.pending is None:
             self.check_now = False
             job = self._verification_job(frame, T_cam_obj)
             if self.submit is None:
@@ -273,6 +280,7 @@ class AnchoredTracker:
             geometry.box_from_projection(frame.K, T_cam_obj, self.corners),
             timings,
             outcome,
+            needs_image=needs_image,
         )
 
     def _verification_job(self, frame: DeviceFrame, T_cam_obj: np.ndarray) -> Callable[[], Verification]:
@@ -341,6 +349,11 @@ class AnchoredTracker:
         return "dropped", None
 
     def _track(self, frame: DeviceFrame, t0: float, outcome: str | None = None) -> AnchorResult:
+        if frame.load_image is None:  # nothing to track on: no pose until the client sends images again
+            self.tracker_in_step = False
+            self.settling.clear()
+            timings = StageTimings(total=(time.perf_counter() - t0) * 1000)
+            return AnchorResult(None, None, None, 0.0, 0, None, timings, outcome, needs_image=True)
         if not self.tracker_in_step:
             self.tracker.reset()
         t_decode = time.perf_counter()
@@ -376,8 +389,9 @@ class AnchoredTracker:
     ) -> AnchorResult:
         timings.add(track.timings_ms)
         timings.total = (time.perf_counter() - t0) * 1000
+        unanchored = self.anchor is None  # the image tracker goes on (or settles) with the next frame's image
         if not track.success:
-            return AnchorResult(None, None, None, 0.0, 0, track.box, timings, outcome, track)
+            return AnchorResult(None, None, None, 0.0, 0, track.box, timings, outcome, track, unanchored)
         source = PoseSource.ESTIMATED if track.state == TrackState.ESTIMATED else PoseSource.TRACKED
         return AnchorResult(
             track.T_cam_obj,
@@ -389,4 +403,5 @@ class AnchoredTracker:
             timings,
             outcome,
             track,
+            unanchored,
         )

@@ -351,15 +351,19 @@ class OnePoseClient:
         box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
         **stream_options,
     ) -> Iterator[tuple[pb.StreamPosesResponse, float]]:
-        """(response, round trip ms) for every frame: the next frame goes when the previous answer arrived, so
-        none is dropped (a recorded video processed offline; a live camera uses `stream_poses`)."""
+        """(response, round trip ms) for every frame: the next frame is taken from `frames` and sent once the
+        previous answer arrived and the caller has seen it, so none is dropped (a recorded video processed
+        offline; a live camera uses `stream_poses`), and a frame may depend on the last answer (an AR client
+        sending the image only when asked)."""
         turn, ended = threading.Semaphore(1), threading.Event()
         sent: dict[str, float] = {}
 
         def paced() -> Iterator[pb.Frame]:
-            for frame in frames:
+            remaining = iter(frames)
+            while True:
                 turn.acquire()
-                if ended.is_set():
+                frame = None if ended.is_set() else next(remaining, None)
+                if frame is None:
                     return
                 sent[frame.frame_id] = time.perf_counter()
                 yield frame

@@ -28,6 +28,7 @@ STAGES = ("decode", "wait", "features", "matching", "pnp", "flow", "total")  # s
 @dataclass
 class StreamStats:
     sent: int = 0
+    images_sent: int = 0  # frames sent with their image (all unless images_on_demand)
     ok: int = 0
     not_found: int = 0
     skipped: int = 0
@@ -47,13 +48,14 @@ class StreamPlan:
     fps: float
     duration_s: float
     config: pb.StreamConfig
+    images_on_demand: bool = False  # AR frames carry their image only when the last result asked for it
 
 
 async def run_stream(stub: pb_grpc.LocalizerStub, metadata, plan: StreamPlan, name: str) -> StreamStats:
     stats = StreamStats()
-    sent_at: dict[
-        str, tuple[float, int, float]
-    ] = {}  # frame id -> (send time, index into frames, stream age)
+    image_wanted = True  # until a result says otherwise
+    # frame id -> (send time, index into frames, stream age)
+    sent_at: dict[str, tuple[float, int, float]] = {}
 
     async def paced():
         yield pb.StreamPosesRequest(config=plan.config)
@@ -62,6 +64,9 @@ async def run_stream(stub: pb_grpc.LocalizerStub, metadata, plan: StreamPlan, na
         while time.perf_counter() - start < plan.duration_s:
             index = n % len(plan.frames)
             request = pb.StreamPosesRequest(frame=plan.frames[index])
+            if plan.images_on_demand and not image_wanted:
+                request.frame.ClearField("image")
+            stats.images_sent += bool(request.frame.image)
             request.frame.frame_id = f"{name}-{n}"
             request.frame.timestamp = (
                 time.time()
@@ -80,6 +85,7 @@ async def run_stream(stub: pb_grpc.LocalizerStub, metadata, plan: StreamPlan, na
                 stats.skipped += 1
                 continue
             result = response.results[0]
+            image_wanted = any(r.needs_image for r in response.results)
             source = pb.PoseSource.Name(result.source).removeprefix("POSE_SOURCE_").lower()
             if t_sent is not None:
                 stats.latencies_ms.append((time.perf_counter() - t_sent) * 1000)
@@ -125,6 +131,7 @@ def loadtest(
     disable_tracking: bool = False,
     truth: list[np.ndarray] | None = None,
     verify_interval_s: float = 0.0,
+    images_on_demand: bool = False,
 ) -> dict:
     """truth: the true object-to-camera pose of each frame; the result then scores the answered frames'
     poses (a frame answered without a pose counts as wrong)."""
@@ -136,7 +143,7 @@ def loadtest(
     )
     t0 = time.perf_counter()
     results = asyncio.run(
-        run_streams(client, StreamPlan(object_id, frames, fps, duration_s, config), streams)
+        run_streams(client, StreamPlan(object_id, frames, fps, duration_s, config, images_on_demand), streams)
     )
     wall = time.perf_counter() - t0
     latencies = np.array([v for r in results for v in r.latencies_ms])
@@ -160,6 +167,7 @@ def loadtest(
         "duration_s": duration_s,
         "wall_s": wall,
         "sent": sum(r.sent for r in results),
+        "images_sent": sum(r.images_sent for r in results),
         "processed": processed,
         "poses": sum(r.ok for r in results),
         "skipped": sum(r.skipped for r in results),

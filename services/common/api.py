@@ -107,11 +107,14 @@ def frame_image(frame: pb.Frame, where: str, max_side: int) -> np.ndarray:
     return image
 
 
-def checked_frame_size(frame: pb.Frame, where: str, max_side: int) -> tuple[int, int]:
+def checked_frame_size(
+    frame: pb.Frame, where: str, max_side: int, image_optional: bool = False
+) -> tuple[int, int]:
     """(width, height) of a frame, checked against its image's header and the size limit, without decoding.
 
     The size in the image's own header is what the decoder allocates (a small file can declare a huge
-    image), and what anchored frames, whose image may never be decoded, are checked by.
+    image), and what anchored frames, whose image may never be decoded, are checked by. image_optional: a
+    frame without image bytes is checked by its declared size alone (an anchoring stream's AR frames).
     """
     if frame.width == 0 or frame.height == 0:
         raise DataError(f"{where}: width and height must be set")
@@ -120,7 +123,12 @@ def checked_frame_size(frame: pb.Frame, where: str, max_side: int) -> tuple[int,
             f"{where}: frame {frame.width}x{frame.height} exceeds the {max_side} px limit per side"
         )
     if not frame.image:
-        raise DataError(f"{where}: image bytes are empty")
+        if image_optional:
+            return frame.width, frame.height
+        raise DataError(
+            f"{where}: image bytes are empty (only frames with a device_pose of an anchoring stream may omit "
+            "them)"
+        )
     width, height = encoded_image_size(frame.image, where)
     if max(width, height) > max_side:
         raise DataError(f"{where}: image is {width}x{height}, over the {max_side} px limit per side")

@@ -434,10 +434,12 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         frame = pending.frame
         where = f"frame {frame_label(frame)}"
         t0 = time.perf_counter()
-        size = checked_frame_size(frame, where, self.config.max_frame_side)
+        T_world_cam = frame_device_pose(frame, where)
+        # frames of an anchoring stream that carry a device pose may come without their image
+        imageless = not frame.image and mode.anchoring and T_world_cam is not None
+        size = checked_frame_size(frame, where, self.config.max_frame_side, image_optional=imageless)
         K = frame_intrinsics(frame, where)
         box = frame_box(frame, where)
-        T_world_cam = frame_device_pose(frame, where)
         gravity = frame_gravity(frame, where)
         if box_source == pb.BOX_SOURCE_FRAME and box is None:
             raise DataError(f"{where}: the stream asks for frame boxes but this frame has none")
@@ -463,11 +465,15 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 # the client's clock orders an AR session's frames; the server's when it sends none
                 timestamp = frame.timestamp or pending.received
                 may_estimate = estimate and not (busy and anchored.tracking and not anchored.keyframe_overdue)
+                load = None if imageless else image.get
                 anchor: AnchorResult = anchored(
-                    DeviceFrame(timestamp, K, size, device_pose, image.get, box, gravity, may_estimate)
+                    DeviceFrame(timestamp, K, size, device_pose, load, box, gravity, may_estimate)
                 )
                 timings.add(anchor.timings_ms)
                 results.append(anchor_pose_result(object_id, version, anchor))
+                continue
+            if imageless:  # an object tracked by image (in object units) gets no pose from the device pose
+                results.append(image_needed_result(object_id, looked_up[0]))
                 continue
             if mode.tracking:
                 version, tracker = self._engine(engines, object_id, matcher, "tracker", looked_up=looked_up)
@@ -709,6 +715,7 @@ def anchor_pose_result(object_id: str, version: int, anchor: AnchorResult) -> pb
         ),
         track_state=TRACK_STATE[state],
         confidence=anchor.confidence,
+        needs_image=anchor.needs_image,
     )
     if anchor.T_cam_obj is not None:
         out.pose.CopyFrom(matrix_to_pose(anchor.T_cam_obj))
@@ -716,6 +723,17 @@ def anchor_pose_result(object_id: str, version: int, anchor: AnchorResult) -> pb
         if anchor.T_world_obj is not None:
             out.world_pose.CopyFrom(matrix_to_pose(anchor.T_world_obj))
     return out
+
+
+def image_needed_result(object_id: str, version: int) -> pb.PoseResult:
+    return pb.PoseResult(
+        object_id=object_id,
+        object_version=version,
+        status=TRACK_POSE_STATUS[TrackState.LOST],
+        detail="image needed: this object is tracked by image",
+        track_state=TRACK_STATE[TrackState.LOST],
+        needs_image=True,
+    )
 
 
 def add_to_server(service: LocalizerService, server: grpc.Server) -> None:

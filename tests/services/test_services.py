@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -645,6 +646,17 @@ def test_loadtest_reports(ready, scans):
     assert set(untracked["sources"]) <= {"estimated", "unspecified"}, untracked["sources"]
 
 
+def test_loadtest_sends_ar_images_on_demand(ready, scans):
+    from services.client.loadtest import loadtest
+
+    frames = ar_frames(scans, 1)
+    result = loadtest(ready.client, "obj-a", frames, streams=2, fps=10, duration_s=3, images_on_demand=True)
+    assert result["errors"] == {} and result["processed"] >= 20, result
+    assert 0 < result["images_sent"] < result["sent"] / 2, result
+    by_device_pose = result["sources"].get("anchored", 0) + result["sources"].get("predicted", 0)
+    assert by_device_pose >= result["processed"] / 2, result["sources"]
+
+
 def test_make_frame_round_trip():
     image = np.zeros((20, 30, 3), np.uint8)
     frame = make_frame(
@@ -807,6 +819,69 @@ def test_objects_of_one_ar_stream_are_anchored_each_on_its_own(ready, scans):
     for a, u in zip(metric, units, strict=True):  # one object seen twice: the two poses agree
         if a.status == u.status == pb.POSE_STATUS_OK:
             assert np.linalg.norm(pose_matrix(a.pose)[:3, 3] - pose_matrix(u.pose)[:3, 3]) < 0.02
+
+
+def without_image(frame: pb.Frame) -> pb.Frame:
+    bare = pb.Frame()
+    bare.CopyFrom(frame)
+    bare.ClearField("image")
+    return bare
+
+
+def test_ar_frames_may_omit_the_image_until_a_result_asks_for_it(ready, scans):
+    """An AR client sends the image only when the last result asked for it (needs_image): anchored poses go
+    on from the device pose alone, and checks are asked for on time."""
+    frames, answers, bare = ar_frames(scans, 45), [], []
+
+    def on_demand() -> Iterator[pb.Frame]:
+        for i, frame in enumerate(frames):
+            if answers and not answers[-1].results[0].needs_image:
+                bare.append(i)
+                frame = without_image(frame)
+            yield frame
+
+    for answer, _ in ready.client.stream_poses_lockstep(["obj-a"], on_demand()):
+        answers.append(answer)
+    results = [a.results[0] for a in answers]
+    assert len(bare) >= 35, bare  # all but the frames that located the object and those a check asked for
+    asked = [i + 1 for i, r in enumerate(results) if r.needs_image and i >= 3]
+    assert asked and all(
+        i not in bare for i in asked
+    )  # checks due at 0.5 s got their image on the next frame
+    for i in bare:
+        r = results[i]
+        assert r.status == pb.POSE_STATUS_OK and r.source in (
+            pb.POSE_SOURCE_ANCHORED,
+            pb.POSE_SOURCE_PREDICTED,
+        )
+        assert np.linalg.norm(pose_matrix(r.world_pose)[:3, 3] - W_OBJ[:3, 3]) < 0.02
+        assert answers[i].timings.decode_ms == 0
+
+
+def test_a_frame_without_its_image_before_anchoring_asks_for_it(ready, scans):
+    bundle = bundle_from_bytes(ready_bundle(ready))
+    bundle.meta["units"] = "object units"  # tracked by image: a device pose cannot place it
+    publish_object(ready.mapper_service.store, "obj-u3", bundle_to_bytes(bundle), scans[0].box)
+    frame = without_image(ar_frames(scans, 1)[0])
+    answer = list(ready.client.stream_poses(["obj-a", "obj-u3"], iter([frame])))[0]
+    for r in answer.results:
+        assert r.needs_image and not r.HasField("pose") and r.status == pb.POSE_STATUS_NOT_FOUND, r
+
+
+@pytest.mark.parametrize(
+    ("options", "drop_device_pose"), [({}, True), ({"anchoring": pb.ANCHORING_MODE_OFF}, False)]
+)
+def test_a_frame_without_its_image_outside_anchoring_is_invalid_argument(
+    ready, scans, options, drop_device_pose
+):
+    frame = without_image(ar_frames(scans, 1)[0])
+    if drop_device_pose:
+        frame.ClearField("device_pose")
+    assert_code(
+        lambda: list(ready.client.stream_poses(["obj-a"], iter([frame]), **options)),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "image bytes are empty",
+    )
 
 
 def ready_bundle(services) -> bytes:
