@@ -189,6 +189,20 @@ def test_frames_sent_without_their_image_stay_anchored_and_ask_for_one_when_a_ch
     assert all(r.verification == "refined" for i, r in enumerate(results) if i in asked)
 
 
+def test_a_due_check_asks_for_an_image_only_while_a_worker_is_free():
+    free = [False]
+    pool = ManualPool()
+    session = Session(AnchoredTracker(StandInTracker(), submit=pool.submit, can_submit=lambda: free[0]))
+    cams = camera_path(40, W0)
+    results = [session.frame(i, cams[i], W0) for i in range(3)]  # anchored on the third
+    results += [session.frame(i, cams[i], W0, with_image=False) for i in range(3, 25)]
+    assert not any(r.needs_image for r in results[3:])  # due from frame 17 on, but every worker is busy
+    free[0] = True
+    assert session.frame(25, cams[25], W0, with_image=False).needs_image
+    session.frame(26, cams[26], W0)  # the image comes: the check is submitted
+    assert len(pool.jobs) == 1 and 26 not in session.loaded  # it loads the image in the worker, not here
+
+
 def test_a_frame_without_its_image_gets_no_pose_before_the_object_is_anchored():
     tracker = StandInTracker()
     session = Session(AnchoredTracker(tracker))

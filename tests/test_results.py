@@ -16,6 +16,7 @@ BENCH_OWN = {
     "loadtest",
     "loadtest_ar",
     "loadtest_ar_2proc",
+    "loadtest_ar_images",
     "loadtest_video",
     "loadtest_video_latest_only",
     "loadtest_video_processes",

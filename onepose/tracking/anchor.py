@@ -165,17 +165,21 @@ class AnchoredTracker:
     """Tracks one object through the frames of one AR stream; all state lives in the instance.
 
     submit: runs a verification in the background and returns its Future, or None when no worker is free
-    (the verification is tried again on the next frame). Without it verifications run on the frame."""
+    (the verification is tried again on the next frame). Without it verifications run on the frame.
+    can_submit: whether a worker is free now; a due check asks for an image (needs_image) only then, so
+    that a client sending images on demand does not send one per frame while every worker is busy."""
 
     def __init__(
         self,
         tracker: Tracker,
         config: AnchorConfig = AnchorConfig(),
         submit: Callable[[Callable[[], Verification]], Future | None] | None = None,
+        can_submit: Callable[[], bool] = lambda: True,
     ):
         self.tracker = tracker
         self.config = config
         self.submit = submit
+        self.can_submit = can_submit
         self.corners = tracker.corners
         self.diameter = tracker.diameter
         self.anchor: Anchor | None = None
@@ -247,6 +251,7 @@ class AnchoredTracker:
         outcome = None
         needs_image = due and self.pending is None and frame.load_image is None
         if needs_image:
+            needs_image = self.can_submit()
             self.check_now = True  # on the next frame that carries its image
         elif due and self.pending is None:
             self.check_now = False

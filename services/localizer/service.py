@@ -200,13 +200,24 @@ class Verifier:
             workers, thread_name_prefix="verify", initializer=lower_thread_priority, initargs=(nice,)
         )
         self._free = threading.BoundedSemaphore(workers)
+        self._workers, self._busy, self._lock = workers, 0, threading.Lock()
 
     def submit(self, job: Callable) -> Future | None:
         if not self._free.acquire(blocking=False):
             return None
+        with self._lock:
+            self._busy += 1
         future = self._pool.submit(job)
-        future.add_done_callback(lambda _: self._free.release())
+        future.add_done_callback(self._done)
         return future
+
+    def _done(self, _: Future) -> None:
+        with self._lock:
+            self._busy -= 1
+        self._free.release()
+
+    def has_free_worker(self) -> bool:
+        return self._busy < self._workers
 
 
 @dataclass(frozen=True)
@@ -414,7 +425,9 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             tracker = Tracker(bundle, matcher, localizer=localizer, detector=detector)
             if kind == "anchored":
                 config = AnchorConfig(verify_interval_s=mode.verify_interval_s)
-                tracker = AnchoredTracker(tracker, config, submit=self.verifier.submit)
+                tracker = AnchoredTracker(
+                    tracker, config, submit=self.verifier.submit, can_submit=self.verifier.has_free_worker
+                )
             trackers[key] = tracker
         return version, trackers[key]
 

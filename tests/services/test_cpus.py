@@ -12,6 +12,7 @@ import pytest
 
 from services.common.cpus import available_cpus, set_passive_waits
 from services.localizer.service import Verifier
+from tests.helpers.wait import wait_until
 
 AFFINITY = len(os.sched_getaffinity(0))
 
@@ -65,3 +66,14 @@ def test_background_checks_run_below_the_frames_threads():
     assert checked is not None and checked.result(timeout=10) == min(own + 5, 19)
     assert priority() == own  # the thread that submitted it (a stream's) keeps its priority
     assert Verifier(1).submit(priority).result(timeout=10) == own
+
+
+def test_the_verifier_reports_a_free_worker_until_every_one_is_busy():
+    release = threading.Event()
+    verifier = Verifier(1)
+    assert verifier.has_free_worker()
+    running = verifier.submit(release.wait)
+    assert running is not None and not verifier.has_free_worker() and verifier.submit(lambda: None) is None
+    release.set()
+    running.result(timeout=10)
+    wait_until(verifier.has_free_worker, 10, "the worker freed")
