@@ -199,13 +199,12 @@ class Verifier:
         self._pool = ThreadPoolExecutor(
             workers, thread_name_prefix="verify", initializer=lower_thread_priority, initargs=(nice,)
         )
-        self._free = threading.BoundedSemaphore(workers)
         self._workers, self._busy, self._lock = workers, 0, threading.Lock()
 
     def submit(self, job: Callable) -> Future | None:
-        if not self._free.acquire(blocking=False):
-            return None
         with self._lock:
+            if self._busy >= self._workers:
+                return None
             self._busy += 1
         future = self._pool.submit(job)
         future.add_done_callback(self._done)
@@ -214,7 +213,6 @@ class Verifier:
     def _done(self, _: Future) -> None:
         with self._lock:
             self._busy -= 1
-        self._free.release()
 
     def has_free_worker(self) -> bool:
         return self._busy < self._workers
