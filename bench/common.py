@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from onepose.core.bundle import Bundle, bundle_to_bytes, load_bundle, save_bundle
+from onepose.core.memory import DEFAULT_KEEP_MB, keep_freed_memory
 from onepose.core.scan import BoardSpec
 from onepose.core.sequence import PosedSequence
 from onepose.evaluation import metrics
@@ -32,6 +33,10 @@ from services.common import catalog
 from services.common.storage import ObjectStore
 
 REPO = Path(__file__).resolve().parents[1]
+
+# every bench process allocates as the services do (ONEPOSE_MALLOC_KEEP_MB's default), so that its timings
+# are theirs
+keep_freed_memory(int(os.environ.get("ONEPOSE_MALLOC_KEEP_MB", DEFAULT_KEEP_MB)))
 
 # LM-O protocol: test scene 2, every 4th of its first 200 frames maps, the frames 2 later query
 LMO_SCENE = 2

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from onepose.core.bundle import BundleError, load_bundle, save_bundle
+from onepose.core.memory import DEFAULT_KEEP_MB, keep_freed_memory
 from onepose.core.scan import parse_scale
 from onepose.core.sequence import DataError, PosedSequence, check_intrinsics, parse_intrinsics, read_image
 from onepose.features.extractors import FeatureConfig
@@ -347,6 +348,7 @@ def main(argv: list[str] | None = None) -> None:
     p.set_defaults(func=cmd_demo)
 
     args = parser.parse_args(argv)
+    keep_freed_memory(DEFAULT_KEEP_MB)  # the services' allocator, so that timings here match theirs
     try:
         args.func(args)
     except (DataError, BundleError, ValueError) as e:

@@ -20,6 +20,7 @@ from onepose.models.gats import (
     GATs,
     GATsConfig,
     dual_softmax,
+    dual_softmax_matches,
     load_model,
     mutual_matches,
     sample_leaves,
@@ -98,6 +99,18 @@ def test_dual_softmax_is_the_product_of_row_and_column_softmaxes():
     sim = torch.zeros(1, 5, 6)
     sim[0, 2, 4] = 10
     assert dual_softmax(sim)[0].argmax() == 2 * 6 + 4
+
+
+@pytest.mark.parametrize("shape", [(40, 70), (70, 40), (1, 5), (5, 1)])
+def test_matches_from_the_similarity_are_those_of_the_confidence_matrix(shape):
+    torch.manual_seed(0)
+    unit = torch.nn.functional.normalize
+    similarity = unit(torch.randn(shape[0], 8), dim=1) @ unit(torch.randn(shape[1], 8), dim=1).T / 0.05
+    for threshold in (0.0, 0.05, 0.3):
+        expected, expected_scores = mutual_matches(dual_softmax(similarity[None])[0], threshold)
+        matches, scores = dual_softmax_matches(similarity.clone(), threshold)
+        assert len(expected) and matches.tolist() == expected.tolist()
+        np.testing.assert_allclose(scores, expected_scores, rtol=1e-5)
 
 
 def test_mutual_matches_need_agreement_and_threshold():

@@ -64,15 +64,23 @@ class Propagation(nn.Module):
 
     def forward(self, x: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
         b, h = x.shape[0], self.num_heads
-        q = self.q(x).view(b, -1, h, x.shape[-1] // h)
-        k = self.k(source).view(b, -1, h, x.shape[-1] // h)
-        v = self.v(source).view(b, -1, h, x.shape[-1] // h)
+        # one matrix product per input instead of three small ones (a CPU runs small products poorly)
+        if source is x:
+            q, k, v = F.linear(x, torch.cat([self.q.weight, self.k.weight, self.v.weight])).chunk(3, -1)
+        else:
+            q = self.q(x)
+            k, v = F.linear(source, torch.cat([self.k.weight, self.v.weight])).chunk(2, -1)
+        q, k, v = (t.unflatten(-1, (h, x.shape[-1] // h)) for t in (q, k, v))
         message = self.norm(self.merge(self.attention(q, k, v).reshape(b, -1, x.shape[-1])))
         return x + self.mlp(torch.cat([x, message], -1))
 
 
 class Aggregation(nn.Module):
-    """Each 3D point attends over itself and its leaves (padded leaves masked out), then a residual MLP."""
+    """Each 3D point attends over itself and its leaves (padded leaves masked out), then a residual MLP.
+
+    Keys and values are linear in the nodes, so the leaves are never projected: a query is taken into the
+    leaves' space (k(leaf) . q = leaf . k^T q) and the attention-weighted sum of raw leaves is projected once.
+    The same attention as projecting every leaf, at a tenth of the work for 8 leaves."""
 
     def __init__(self, dim: int, num_heads: int):
         super().__init__()
@@ -89,14 +97,18 @@ class Aggregation(nn.Module):
         # points (B, M, D), leaves (B, M, L, D), leaf_mask (B, M, L) True for real leaves
         b, m, d = points.shape
         h = self.num_heads
-        nodes = torch.cat([points[:, :, None], leaves], 2)  # the point itself is always a valid node
-        mask = torch.cat([torch.ones_like(leaf_mask[..., :1]), leaf_mask], -1)
+        w_k, w_v = self.k.weight.view(h, d // h, d), self.v.weight.view(h, d // h, d)
         q = self.q(points).view(b, m, h, d // h)
-        k = self.k(nodes).view(b, m, -1, h, d // h)
-        v = self.v(nodes).view(b, m, -1, h, d // h)
-        scores = torch.einsum("bmhd,bmlhd->bmhl", q, k) / (d // h) ** 0.5
-        scores = scores.masked_fill(~mask[:, :, None], float("-inf"))
-        message = torch.einsum("bmhl,bmlhd->bmhd", scores.softmax(-1), v).reshape(b, m, d)
+        q_in_nodes = torch.einsum("bmhe,hed->bmhd", q, w_k) / (d // h) ** 0.5  # (B, M, H, D)
+        own = (q_in_nodes * points[:, :, None]).sum(-1, keepdim=True)  # the point itself: always valid
+        scores = torch.einsum("bmhd,bmld->bmhl", q_in_nodes, leaves)
+        scores = torch.cat([own, scores.masked_fill(~leaf_mask[:, :, None], float("-inf"))], -1)
+        weights = scores.softmax(-1)
+        # zero weight, not -inf, is what keeps a padded leaf's values out of the sum
+        nodes = weights[..., :1] * points[:, :, None] + torch.einsum(
+            "bmhl,bmld->bmhd", weights[..., 1:], leaves
+        )
+        message = torch.einsum("bmhd,hed->bmhe", nodes, w_v).reshape(b, m, d)
         return points + self.mlp(torch.cat([points, message], -1))
 
 
@@ -160,7 +172,7 @@ class GATs(nn.Module):
             x3d = first["aggregation"](x3d, leaves, leaf_mask)
         return first["self"](x3d, x3d), leaves
 
-    def forward(
+    def similarity(
         self,
         query: torch.Tensor,
         points: torch.Tensor,
@@ -170,7 +182,7 @@ class GATs(nn.Module):
     ) -> torch.Tensor:
         """query (B, N, Din) keypoint descriptors; points (B, M, Din) mean track descriptors; leaves (B, M, L,
         Din) with leaf_mask (B, M, L); encoded_map: encode_map's output for these points, if already computed.
-        Returns the (B, N, M) dual-softmax confidence matrix."""
+        Returns the (B, N, M) similarities over the temperature that the dual-softmax takes."""
         x3d, leaves = encoded_map if encoded_map is not None else self.encode_map(points, leaves, leaf_mask)
         x2d = self.input_2d(query)
         for k, stage in enumerate(self.stages):
@@ -180,9 +192,20 @@ class GATs(nn.Module):
                 x3d = stage["self"](x3d, x3d)
             x2d = stage["self"](x2d, x2d)
             x2d, x3d = stage["cross"](x2d, x3d), stage["cross"](x3d, x2d)
-        f2d = F.normalize(self.output_2d(x2d), dim=-1)
+        f2d = F.normalize(self.output_2d(x2d), dim=-1) / self.config.temperature
         f3d = F.normalize(self.output_3d(x3d), dim=-1)
-        return dual_softmax(torch.einsum("bnd,bmd->bnm", f2d, f3d) / self.config.temperature)
+        return torch.einsum("bnd,bmd->bnm", f2d, f3d)
+
+    def forward(
+        self,
+        query: torch.Tensor,
+        points: torch.Tensor,
+        leaves: torch.Tensor,
+        leaf_mask: torch.Tensor,
+        encoded_map: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """The (B, N, M) dual-softmax confidence matrix (the inputs as in `similarity`)."""
+        return dual_softmax(self.similarity(query, points, leaves, leaf_mask, encoded_map))
 
 
 def sample_leaves(
@@ -220,6 +243,26 @@ def mutual_matches(confidence: torch.Tensor, threshold: float) -> tuple[np.ndarr
     best_query = confidence.argmax(0)
     rows = torch.arange(confidence.shape[0])
     scores = confidence[rows, best_point]
+    keep = (best_query[best_point] == rows) & (scores > threshold)
+    return torch.stack([rows[keep], best_point[keep]], 1).numpy(), scores[keep].numpy()
+
+
+def dual_softmax_matches(similarity: torch.Tensor, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """`mutual_matches(dual_softmax(similarity), threshold)` for one (N, M) similarity matrix, which it
+    overwrites: without the confidence matrix, in a third of the passes over N x M values (inference).
+
+    confidence_ij = e_ij^2 / (row_i col_j) with e = exp(similarity - max), so a row's best point maximises
+    e_ij / sqrt(col_j) and a column's best keypoint e_ij / sqrt(row_i)."""
+    if similarity.numel() == 0:
+        return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
+    e = similarity.sub_(similarity.max()).exp_()
+    tiny = torch.finfo(e.dtype).tiny
+    row_sums, col_sums = e.sum(1).clamp_min_(tiny), e.sum(0).clamp_min_(tiny)
+    by_row = e * col_sums.rsqrt()[None]
+    best_point = by_row.argmax(1)
+    rows = torch.arange(e.shape[0])
+    scores = by_row[rows, best_point].square() / row_sums
+    best_query = e.mul_(row_sums.rsqrt()[:, None]).argmax(0)
     keep = (best_query[best_point] == rows) & (scores > threshold)
     return torch.stack([rows[keep], best_point[keep]], 1).numpy(), scores[keep].numpy()
 

@@ -14,6 +14,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from onepose.core.memory import DEFAULT_KEEP_MB
+
 MiB = 1024 * 1024
 _JOB_MODULES = "services."
 
@@ -118,6 +120,14 @@ class ServiceConfig:
         "torch",
         "what runs XFeat's network: `torch` or `onnxruntime` (the `onnx` extra; outputs within 2e-4 of "
         "torch's, LM-O frames 16 % faster)",
+    )
+    malloc_keep_mb: int = _setting(
+        "ONEPOSE_MALLOC_KEEP_MB",
+        str(DEFAULT_KEEP_MB),
+        "freed memory (MB per malloc arena) a process keeps instead of returning it to the kernel, so that "
+        "per-frame tensors do not page-fault on fresh pages (GATs + XFeat 20-40 % faster); 0: glibc's "
+        "defaults",
+        int,
     )
     mapping_nice: int = _setting(
         "ONEPOSE_MAPPING_NICE",

@@ -14,6 +14,8 @@ import sys
 import threading
 from pathlib import Path
 
+from onepose.core.memory import keep_freed_memory
+
 from .config import ServiceConfig
 
 log = logging.getLogger("onepose.cpus")
@@ -48,7 +50,8 @@ def lower_thread_priority(nice: int) -> None:
 
 
 def configure_cpus(config: ServiceConfig, role: str) -> int:
-    """torch intra-op threads for this process (ONEPOSE_TORCH_THREADS, else the available CPUs); mapping
+    """torch intra-op threads for this process (ONEPOSE_TORCH_THREADS, else the available CPUs) and its
+    allocator (ONEPOSE_MALLOC_KEEP_MB, onepose.core.memory); mapping
     processes ("mapper", "worker") also lower their priority by ONEPOSE_MAPPING_NICE, so that a localizer on
     the same CPUs keeps its latency. Returns the thread count."""
     import torch
@@ -57,6 +60,7 @@ def configure_cpus(config: ServiceConfig, role: str) -> int:
 
     threads = config.torch_threads or available_cpus()
     torch.set_num_threads(threads)
+    keep_freed_memory(config.malloc_keep_mb)
     set_xfeat_runtime(config.xfeat_runtime)
     nice = config.mapping_nice if role in ("mapper", "worker") else 0
     if nice:
@@ -69,6 +73,7 @@ def configure_cpus(config: ServiceConfig, role: str) -> int:
                 "torch_threads": threads,
                 "xfeat_runtime": config.xfeat_runtime,
                 "nice": os.nice(0),
+                "malloc_keep_mb": config.malloc_keep_mb,
                 "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
             }
         },

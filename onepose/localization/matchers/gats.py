@@ -14,8 +14,8 @@ from onepose.localization.matchers.base import Correspondences, PerBundleCache
 from onepose.models.gats import (
     WEIGHTS_DIR,
     GATs,
+    dual_softmax_matches,
     load_model,
-    mutual_matches,
     sample_leaves,
 )
 
@@ -47,16 +47,14 @@ class GATsMatcher:
         return inputs, self.model.encode_map(*inputs)
 
     @torch.no_grad()
-    def confidence(self, query: Features, bundle: Bundle) -> torch.Tensor:
-        inputs, encoded_map = self.inputs(bundle)
-        return self.model(
-            torch.from_numpy(query.descriptors).float()[None], *inputs, encoded_map=encoded_map
-        )[0]
-
     def __call__(self, query: Features, bundle: Bundle) -> Correspondences:
         if len(query) == 0 or len(bundle.points3d) == 0:
             return Correspondences.empty()
-        matches, scores = mutual_matches(self.confidence(query, bundle), self.threshold)
+        inputs, encoded_map = self.inputs(bundle)
+        similarity = self.model.similarity(
+            torch.from_numpy(query.descriptors).float()[None], *inputs, encoded_map=encoded_map
+        )
+        matches, scores = dual_softmax_matches(similarity[0], self.threshold)
         return Correspondences(matches[:, 0], matches[:, 1], scores)
 
 
