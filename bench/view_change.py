@@ -5,8 +5,10 @@
 Every object of LM-O scene 2 is mapped once (frames 0:200:4, XFeat, mutual-NN pairs, the default
 turned views) and queried on frames 2:200:4 with GT boxes, each frame turned about the principal point by
 --rolls degrees or downscaled by --scales (onepose.evaluation.view_change: the GT pose and K follow
-exactly). Each matcher runs twice on the same bundle: matching the scan's own descriptors only ("plain")
-and matching the view the query resembles ("views"). Per object the runs go to OUT/obj_XX.json, so an
+exactly); --whole-frame turns them onto a canvas that keeps the whole frame (a phone turned to portrait)
+instead of the frame's own, which a quarter turn partly leaves. Each matcher runs twice on the same
+bundle: matching the scan's own descriptors only ("plain") and matching the view the query resembles
+("views"). Per object the runs go to OUT/obj_XX.json, so an
 interrupted run resumes; OUT/summary.md and .json hold the mean over objects per condition.
 """
 
@@ -52,6 +54,7 @@ def run_object(
     methods: list[str],
     grid: list[tuple[float, float]],
     config: MappingConfig,
+    whole_frame: bool = False,
 ) -> dict:
     path = out / f"obj_{obj:02d}.json"
     runs = json.loads(path.read_text()) if path.is_file() else {}
@@ -66,7 +69,7 @@ def run_object(
         runs["mapping_s"] = time.perf_counter() - t0
     runs["mapping"] = bundle.mapping_stats
     for roll, scale in grid:
-        changed = change_view(query, roll, scale)
+        changed = change_view(query, roll, scale, whole_frame=whole_frame)
         for method in methods:
             for use_views in (False, True):
                 key = f"{method} {'views' if use_views else 'plain'} roll={roll:g} scale={scale:g}"
@@ -133,6 +136,9 @@ def main() -> None:
         default=[1.0],
         help="map turned views at these scales too (e.g. 1 0.5); keep --bundles apart per setting",
     )
+    parser.add_argument(
+        "--whole-frame", action="store_true", help="turn queries onto a canvas that keeps the whole frame"
+    )
     args = parser.parse_args()
     if not (args.root / "test" / f"{LMO_SCENE:06d}").is_dir():
         sys.exit(
@@ -144,11 +150,13 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     config = mapping(args.view_scales)
     per_object = {
-        obj: run_object(args.root, obj, args.out, args.bundles, methods, grid, config) for obj in objects
+        obj: run_object(args.root, obj, args.out, args.bundles, methods, grid, config, args.whole_frame)
+        for obj in objects
     }
     table, data = summarize(per_object, methods, grid)
     title = (
-        f"LM-O scene {LMO_SCENE}, GT boxes, {LMO_PROTOCOL}, queries turned / downscaled: "
+        f"LM-O scene {LMO_SCENE}, GT boxes, {LMO_PROTOCOL}, queries turned"
+        f"{' (whole frame kept)' if args.whole_frame else ''} / downscaled: "
         "plain map descriptors vs the map's augmented views"
     )
     write_results(args.out, "summary", title, table, data, data["machine"])

@@ -54,6 +54,12 @@ def add_data_args(p: argparse.ArgumentParser, query: bool) -> None:
         p.add_argument(
             "--query-scale", type=float, default=1.0, help="downscale query frames by F (K scales with them)"
         )
+        p.add_argument(
+            "--query-whole-frame",
+            action="store_true",
+            help="with --query-roll: turn onto a canvas that keeps the whole frame, as a phone turned to "
+            "portrait does (K's principal point moves with the canvas)",
+        )
 
 
 def read_data(args: argparse.Namespace, which: str) -> PosedSequence:
@@ -74,7 +80,7 @@ def read_data(args: argparse.Namespace, which: str) -> PosedSequence:
 
 def dataset_info(args: argparse.Namespace) -> dict:
     """What results.json records of the data: its source and the query's view change."""
-    keys = ("format", "scene", "object", "query_roll", "query_scale")
+    keys = ("format", "scene", "object", "query_roll", "query_scale", "query_whole_frame")
     return {key: getattr(args, key) for key in keys}
 
 
@@ -83,7 +89,7 @@ def changed_query(args: argparse.Namespace, seq: PosedSequence) -> PosedSequence
 
     try:
         roll = args.query_roll if args.query_roll == "random" else float(args.query_roll)
-        return change_view(seq, roll, args.query_scale)
+        return change_view(seq, roll, args.query_scale, whole_frame=args.query_whole_frame)
     except ValueError as e:
         raise SystemExit(f"--query-roll / --query-scale: {e}") from None
 

@@ -53,13 +53,28 @@ def dot_centres(image: np.ndarray) -> np.ndarray:
     )
 
 
-@pytest.mark.parametrize(("roll", "scale"), [(37.0, 1.0), (180.0, 1.0), (0.0, 0.5), (-75.0, 0.5)])
-def test_changed_frames_are_what_the_changed_camera_sees(tmp_path, roll, scale):
+@pytest.mark.parametrize(
+    ("roll", "scale", "whole_frame"),
+    [
+        (37.0, 1.0, False),
+        (180.0, 1.0, False),
+        (0.0, 0.5, False),
+        (-75.0, 0.5, False),
+        (90.0, 1.0, True),
+        (-75.0, 0.5, True),
+    ],
+)
+def test_changed_frames_are_what_the_changed_camera_sees(tmp_path, roll, scale, whole_frame):
     seq, xyz = dots_sequence(tmp_path)
-    changed = change_view(seq, roll, scale)
+    changed = change_view(seq, roll, scale, whole_frame=whole_frame)
     image = changed.load_image(0)
-    assert image.shape[:2] == (round(480 * scale), round(640 * scale))
     expected, depth = geometry.project(changed.K[0], changed.T_cam_obj[0], xyz)
+    if whole_frame:  # nothing turns out of the canvas: every dot of the frame is in it
+        assert (expected >= 0).all() and (expected < np.array(image.shape[1::-1]) - 1).all()
+        if roll == 90:  # portrait: the frame's 640 / fx by 480 / fy normalised extent, turned, in pixels
+            assert image.shape[:2] == (np.ceil(640 / 500 * 540), np.ceil(480 / 540 * 500))
+    else:
+        assert image.shape[:2] == (round(480 * scale), round(640 * scale))
     found = dot_centres(image)
     inside = (
         (expected >= 3).all(1) & (expected[:, 0] < image.shape[1] - 3) & (expected[:, 1] < image.shape[0] - 3)

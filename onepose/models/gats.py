@@ -252,19 +252,23 @@ def dual_softmax_matches(similarity: torch.Tensor, threshold: float) -> tuple[np
     overwrites: without the confidence matrix, in a third of the passes over N x M values (inference).
 
     confidence_ij = e_ij^2 / (row_i col_j) with e = exp(similarity - max), so a row's best point maximises
-    e_ij / sqrt(col_j) and a column's best keypoint e_ij / sqrt(row_i)."""
+    e_ij / sqrt(col_j) and a column's best keypoint e_ij / sqrt(row_i). numpy's argmax along rows and torch's
+    amax down columns are several times faster than torch's argmax on a CPU (as in views.BundleViews)."""
     if similarity.numel() == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
     e = similarity.sub_(similarity.max()).exp_()
     tiny = torch.finfo(e.dtype).tiny
     row_sums, col_sums = e.sum(1).clamp_min_(tiny), e.sum(0).clamp_min_(tiny)
     by_row = e * col_sums.rsqrt()[None]
-    best_point = by_row.argmax(1)
-    rows = torch.arange(e.shape[0])
-    scores = by_row[rows, best_point].square() / row_sums
-    best_query = e.mul_(row_sums.rsqrt()[:, None]).argmax(0)
-    keep = (best_query[best_point] == rows) & (scores > threshold)
-    return torch.stack([rows[keep], best_point[keep]], 1).numpy(), scores[keep].numpy()
+    rows = np.arange(e.shape[0])
+    best_point = by_row.numpy().argmax(1)
+    scores = by_row.numpy()[rows, best_point] ** 2 / row_sums.numpy()
+    by_column = e.mul_(row_sums.rsqrt()[:, None]).numpy()
+    mutual = by_column[rows, best_point] >= torch.amax(e, 0).numpy()[best_point]
+    keep = np.flatnonzero(mutual & (scores > threshold))
+    _, first = np.unique(best_point[keep], return_index=True)  # exact ties: a point's first keypoint
+    keep = keep[np.sort(first)]
+    return np.stack([keep, best_point[keep]], 1), scores[keep]
 
 
 def save_model(model: GATs, path: Path | str, extra: dict | None = None) -> Path:
