@@ -26,6 +26,7 @@ BENCH_OWN = {
     "map_hygiene",
     "mapping_time",
     "xfeat_runtime",
+    "xfeat_runtime_kept_memory",
     "ar_session",
     "stream_frame_cost",
     "gravity_upright",

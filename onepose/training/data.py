@@ -40,9 +40,10 @@ class TrainingDataConfig:
     n_scan: int = 30
     n_query: int = 12  # queries are cheap next to mapping: more samples per mapped object
     image_size: tuple[int, int] = (640, 480)
-    # NN-matched mapping: measured better than LighterGlue-built maps on LM-O avg-nn, and 2x faster
+    # NN-matched mapping: measured better than LighterGlue-built maps on LM-O avg-nn, and 2x faster. No
+    # turned views: the samples keep the scan's tracks only, and views change neither points nor tracks
     mapping: MappingConfig = field(
-        default_factory=lambda: MappingConfig(pair_matcher=PairMatcherConfig("nn"))
+        default_factory=lambda: MappingConfig(pair_matcher=PairMatcherConfig("nn"), views=())
     )
     query_distance: tuple[float, float] = (
         0.75,
