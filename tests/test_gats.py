@@ -27,8 +27,15 @@ from onepose.models.gats import (
     save_model,
 )
 from onepose.readers import read_scan
+from onepose.synthetic.cameras import orbit_poses
 from onepose.synthetic.render import render_demo
-from onepose.training.data import assign_ground_truth, visible_points
+from onepose.training.data import (
+    assign_ground_truth,
+    at_object_sizes,
+    jpeg_round_trip,
+    occlude,
+    visible_points,
+)
 from onepose.training.operating_point import choose_threshold, write_threshold
 from onepose.training.train import Sample, focal_loss, to_tensors
 
@@ -155,6 +162,47 @@ def test_ground_truth_assignment_on_a_known_case():
     assignment = assign_ground_truth(keypoints, uv, visible, radius=3.0)
     assert assignment.tolist() == [0, 1, 5, -1, -1]
     assert assign_ground_truth(keypoints, uv, visible, radius=2.0).tolist() == [0, 1, -1, -1, -1]
+
+
+def test_real_sized_queries_show_the_object_at_the_asked_size():
+    poses = orbit_poses(6, 0.5, (10, 40), rings=1, roll_deg=20, seed=3)  # looking at the object's centre
+    sizes = np.array([30.0, 45.0, 80.0, 120.0, 300.0, 500.0])
+    moved = at_object_sizes(poses, 600.0, 0.2, sizes)
+    np.testing.assert_allclose(600.0 * 0.2 / np.linalg.norm(moved[:, :3, 3], axis=1), sizes)
+    np.testing.assert_array_equal(moved[:, :3, :3], poses[:, :3, :3])  # same line of sight
+    K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
+    centre = np.zeros((1, 3))
+    for before, after in zip(poses, moved, strict=True):
+        np.testing.assert_allclose(
+            geometry.project(K, after, centre)[0], geometry.project(K, before, centre)[0]
+        )
+
+
+def test_occluders_hide_the_points_behind_them():
+    rng = np.random.default_rng(5)
+    image = np.full((100, 120, 3), 128, np.uint8)
+    depth = np.ones((100, 120), np.float32)
+    box = np.array([30.0, 20.0, 90.0, 80.0])
+    occluded, hidden_depth = occlude(image, depth, box, 0.3, rng)
+    changed = (occluded != image).any(-1)
+    covered = hidden_depth == 0
+    assert (changed <= covered).all() and changed.sum() > 0.9 * covered.sum()  # the texture, where depth is 0
+    assert 0.2 < covered.sum() / (60 * 60) < 0.45  # about the asked 0.3 (the polygon may leave the box)
+    ys, xs = np.nonzero(covered)
+    assert xs.min() > 0 and xs.max() < 119  # around a centre inside the box, not the whole frame
+    K = np.array([[100.0, 0, 60], [0, 100, 50], [0, 0, 1]])
+    pixels = np.array([[xs[0], ys[0]], [5, 5]], float)
+    points = np.concatenate([(pixels - [60, 50]) / 100, np.ones((2, 1))], 1)  # at depth 1 m
+    assert visible_points(points, K, np.eye(4), hidden_depth, 0.015).tolist() == [False, True]
+
+
+def test_jpeg_round_trip_degrades_like_a_client_upload():
+    rng = np.random.default_rng(2)
+    image = np.clip(rng.normal(128, 40, (64, 64, 3)), 0, 255).astype(np.uint8)
+    low, high = jpeg_round_trip(image, 30), jpeg_round_trip(image, 95)
+    assert low.shape == image.shape and low.dtype == np.uint8
+    error = [np.abs(x.astype(int) - image).mean() for x in (low, high)]
+    assert error[1] < error[0] and 0 < error[1]
 
 
 def test_focal_loss_prefers_confident_correct_matches():

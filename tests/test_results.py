@@ -27,6 +27,7 @@ BENCH_OWN = {
     "mapping_time",
     "xfeat_runtime",
     "xfeat_runtime_kept_memory",
+    "allocator",
     "ar_session",
     "stream_frame_cost",
     "gravity_upright",

@@ -1,10 +1,10 @@
 """glibc malloc settings for a process that allocates and frees tens of MB of tensors every frame.
 
-By default glibc hands large freed blocks back to the kernel (trim, munmap), so the next frame's tensors
-land on fresh pages and page-fault on first touch: about 14,000 minor faults per GATs match plus XFeat
-extraction, 20-40 % of their time on the 2-core VM of bench/results. Keeping freed memory in the process
-brings that to about 230 faults. The price is that up to `megabytes` of freed memory per malloc arena stays
-mapped after a peak.
+By default glibc hands large freed blocks back to the kernel (trim, munmap), so later tensors land on fresh
+pages and page-fault on first touch. Kept memory cuts the faults of an estimated frame tenfold
+(bench/results/allocator) and speeds an isolated loop of GATs matches and XFeat extractions by about 20 %;
+whole frames measured no faster there. The price is that up to `megabytes` of freed memory per malloc arena
+stays mapped after a peak.
 """
 
 from __future__ import annotations

@@ -13,6 +13,7 @@ import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 from tqdm import tqdm
@@ -30,6 +31,7 @@ from onepose.synthetic.render import (
     render_depth,
     render_sequence,
 )
+from onepose.synthetic.textures import make_texture
 
 # disjoint seed ranges: training, validation (model selection), held-out test objects
 SPLIT_SEEDS = {"train": 100_000, "val": 200_000, "test": 300_000}
@@ -58,6 +60,14 @@ class TrainingDataConfig:
     box_shift: float = 0.08  # fraction of the box side
     match_radius_px: float = 3.0  # crop pixels
     depth_tolerance: float = 0.015  # relative to depth: a point farther behind the rendered surface is hidden
+    # real-sized queries: each query's distance makes the object's diameter span a log-uniform number of
+    # pixels in this range (LM-O's objects: 30-100 px), instead of query_distance times the scan's
+    query_object_px: tuple[float, float] | None = None
+    jpeg_quality: tuple[int, int] | None = None  # queries JPEG-compressed at a quality in this range
+    # a query's object partly hidden by a textured polygon covering this share of its box; the points
+    # behind it get no ground truth
+    occluder_prob: float = 0.0
+    occluder_cover: tuple[float, float] = (0.1, 0.4)
 
 
 def visible_points(
@@ -98,6 +108,46 @@ def jittered_box(box: np.ndarray, rng: np.random.Generator, config: TrainingData
     return np.concatenate([centre - side / 2, centre + side / 2])
 
 
+def at_object_sizes(poses: np.ndarray, focal_px: float, diameter: float, sizes_px: np.ndarray) -> np.ndarray:
+    """`poses` (looking at the object) moved along their line of sight so that the object's diameter spans
+    sizes_px pixels at focal length focal_px."""
+    poses = poses.copy()
+    distance = np.linalg.norm(poses[:, :3, 3], axis=1)
+    poses[:, :3, 3] *= (focal_px * diameter / np.asarray(sizes_px) / distance)[:, None]
+    return poses
+
+
+def occlude(
+    image: np.ndarray, depth: np.ndarray, box: np.ndarray, cover: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """A textured polygon of about `cover` times the area of `box` pasted over the image inside it; the
+    depth is zeroed under it, so the object's points there count as hidden."""
+    h, w = depth.shape
+    x0, y0, x1, y1 = box
+    n = int(rng.integers(5, 9))  # corners around the centre, evenly spread with jitter: a blob, not a sliver
+    polygon_area = n / 2 * np.sin(2 * np.pi / n)  # of a regular n-gon of unit radius
+    radius = np.sqrt(cover * max(x1 - x0, 1) * max(y1 - y0, 1) / polygon_area)
+    centre = rng.uniform([x0, y0], [x1, y1])
+    angles = (np.arange(n) + rng.uniform(-0.3, 0.3, n)) * 2 * np.pi / n + rng.uniform(0, 2 * np.pi)
+    radii = radius * rng.uniform(0.8, 1.2, n)
+    corners = centre + radii[:, None] * np.stack([np.cos(angles), np.sin(angles)], 1)
+    mask = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(mask, [np.round(corners).astype(np.int32)], 1)
+    hidden = mask.astype(bool)
+    image, depth = image.copy(), depth.copy()
+    image[hidden] = make_texture(rng, h, w, photo_prob=0.5, text=False)[hidden]
+    depth[hidden] = 0.0
+    return image, depth
+
+
+def jpeg_round_trip(image: np.ndarray, quality: int) -> np.ndarray:
+    """An RGB image as a client's JPEG of that quality would arrive."""
+    ok, data = cv2.imencode(
+        ".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
+    )
+    return cv2.cvtColor(cv2.imdecode(data, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
 def object_seed(split: str, index: int) -> int:
     return SPLIT_SEEDS[split] + index
 
@@ -125,7 +175,14 @@ def render_object_scans(seed: int, work_dir: Path, config: TrainingDataConfig, k
         look_jitter=0.03 * obj.diameter,
         seed=seed + 1,
     )
+    if config.query_object_px is not None:  # its own generator: without the option, nothing else changes
+        sizes = np.exp(
+            np.random.default_rng([seed, 11]).uniform(*np.log(config.query_object_px), config.n_query)
+        )
+        query_poses = at_object_sizes(query_poses, K[0, 0], obj.diameter, sizes)
     backgrounds = [BackgroundConfig(kind=k) for k in rng.choice(["room", "image"], 2)]
+    if config.query_object_px is not None:  # a far camera would stand outside the room's walls
+        backgrounds[1] = BackgroundConfig(kind="image")
     scan = render_sequence(
         work_dir / "scan", obj, scan_poses, K, config.image_size, backgrounds[0], seed=2 * seed
     )
@@ -152,14 +209,24 @@ def make_training_object(
     depths = render_depth(obj, query.T_cam_obj, query.K, config.image_size)
     extractor = load_extractor(config.mapping.features)
     rng = np.random.default_rng([seed, 7])
+    degrade = np.random.default_rng([seed, 8])  # its own generator: without the options, nothing changes
     size = (config.mapping.crop_size, config.mapping.crop_size)
+    corners = query.box.corners()
     keypoints, descriptors, assignments, Ks, offsets = [], [], [], [], [0]
     for i in range(len(query)):
         box = jittered_box(object_crop_box(query.K[i], query.T_cam_obj[i], query.box), rng, config)
-        crop, K_crop, _ = geometry.crop(query.load_image(i), query.K[i], box, size)
+        image, depth = query.load_image(i), depths[i]
+        if config.occluder_prob and degrade.random() < config.occluder_prob:
+            tight = geometry.box_from_projection(query.K[i], query.T_cam_obj[i], corners)
+            image, depth = occlude(image, depth, tight, degrade.uniform(*config.occluder_cover), degrade)
+        if config.jpeg_quality is not None:
+            image = jpeg_round_trip(
+                image, int(degrade.integers(config.jpeg_quality[0], config.jpeg_quality[1] + 1))
+            )
+        crop, K_crop, _ = geometry.crop(image, query.K[i], box, size)
         features = extractor(crop)
         visible = visible_points(
-            bundle.points3d, query.K[i], query.T_cam_obj[i], depths[i], config.depth_tolerance
+            bundle.points3d, query.K[i], query.T_cam_obj[i], depth, config.depth_tolerance
         )
         projections, _ = geometry.project(K_crop, query.T_cam_obj[i], bundle.points3d)
         assignments.append(
@@ -225,11 +292,20 @@ def main() -> None:
     )
     p.add_argument("--n-query", type=int, default=TrainingDataConfig.n_query, help="query views per object")
     p.add_argument("--keep-images", action="store_true", help="keep the rendered scan/query folders")
+    p.add_argument(
+        "--query-object-px", type=float, nargs=2, metavar=("LO", "HI"), help="real-sized queries (px)"
+    )
+    p.add_argument("--jpeg-quality", type=int, nargs=2, metavar=("LO", "HI"))
+    p.add_argument("--occluder-prob", type=float, default=0.0)
     args = p.parse_args()
     i, n = (int(v) for v in args.shard.split("/"))
-    generate(
-        args.out, args.split, args.count, TrainingDataConfig(n_query=args.n_query), (i, n), args.keep_images
+    config = TrainingDataConfig(
+        n_query=args.n_query,
+        query_object_px=tuple(args.query_object_px) if args.query_object_px else None,
+        jpeg_quality=tuple(args.jpeg_quality) if args.jpeg_quality else None,
+        occluder_prob=args.occluder_prob,
     )
+    generate(args.out, args.split, args.count, config, (i, n), args.keep_images)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from onepose.features.matching import mutual_nn
 from onepose.models.gats import (
     GATs,
     GATsConfig,
+    load_model,
     mutual_matches,
     sample_leaves,
     save_model,
@@ -44,6 +45,7 @@ class TrainConfig:
     max_points: int = 1536
     val_every: int = 200
     seed: int = 0
+    init: str | None = None  # weights file to start from (fine-tuning; its architecture), else identity init
 
 
 @dataclass
@@ -180,7 +182,7 @@ def train(train_dir: Path, val_dir: Path, out_dir: Path, config: TrainConfig, de
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     train_data, val_data = TrainingObjects(train_dir), TrainingObjects(val_dir)
-    model = GATs(config.model).to(device)
+    model = (load_model(config.init) if config.init else GATs(config.model)).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     schedule = torch.optim.lr_scheduler.StepLR(optimizer, config.lr_decay_every, 0.5)
     checkpoint = out_dir / "checkpoint.pt"
@@ -285,15 +287,23 @@ def main() -> None:
         "--no-aggregation", action="store_true", help="ablation: mean descriptors + self/cross layers only"
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lr", type=float, default=TrainConfig.lr)
+    p.add_argument("--init", type=Path, help="start from these weights (fine-tuning) instead of the identity")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    model = GATsConfig(model_dim=args.model_dim, num_stages=args.stages, aggregation=not args.no_aggregation)
+    model = (
+        load_model(args.init).config
+        if args.init
+        else GATsConfig(model_dim=args.model_dim, num_stages=args.stages, aggregation=not args.no_aggregation)
+    )
     config = replace(
         TrainConfig(),
         model=model,
+        lr=args.lr,
+        init=str(args.init) if args.init else None,
         steps=args.steps,
         batch_size=args.batch_size,
         lr_decay_every=args.lr_decay_every,

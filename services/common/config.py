@@ -124,9 +124,9 @@ class ServiceConfig:
     malloc_keep_mb: int = _setting(
         "ONEPOSE_MALLOC_KEEP_MB",
         str(DEFAULT_KEEP_MB),
-        "freed memory (MB per malloc arena) a process keeps instead of returning it to the kernel, so that "
-        "per-frame tensors do not page-fault on fresh pages (GATs + XFeat 20-40 % faster); 0: glibc's "
-        "defaults",
+        "freed memory (MB per malloc arena) a process keeps instead of returning it to the kernel: a tenth "
+        "of the page faults per estimated frame (bench/results/allocator; frame time unchanged there); 0: "
+        "glibc's defaults",
         int,
     )
     mapping_nice: int = _setting(
