@@ -109,11 +109,12 @@ def change_view(
         w, h = encoded_image_size(Path(seq.image_paths[i]).read_bytes(), str(seq.image_paths[i]))
         size = (max(1, round(w * scale)), max(1, round(h * scale)))
         sizes.append(size)
-        K[i] = scaled_K[i] = scaled_intrinsics(seq.K[i], size[0] / w, size[1] / h)
+        scaled_K[i] = scaled_intrinsics(seq.K[i], size[0] / w, size[1] / h)
         R = roll_rotation(rolls[i])
-        canvases.append(size)
-        if whole_frame and rolls[i] % 360:
-            K[i], canvases[i] = turned_canvas(scaled_K[i], R, size)
+        K[i], canvas = (
+            turned_canvas(scaled_K[i], R, size) if whole_frame and rolls[i] % 360 else (scaled_K[i], size)
+        )
+        canvases.append(canvas)
         T[i, :3] = R @ T[i, :3]
         if boxes is not None and not np.isnan(seq.boxes2d[i]).any():
             x0, y0, x1, y1 = seq.boxes2d[i]

@@ -19,6 +19,13 @@ class PairMatcherConfig:
     min_confidence: float = 0.1  # lightglue: match confidence floor
 
 
+def first_per_column(rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """The rows (in their order) that are the first to pick their column: exact ties let two rows share a
+    column's maximum in a mutual check, and an argmax would keep the first."""
+    _, first = np.unique(columns, return_index=True)
+    return rows[np.sort(first)]
+
+
 def mutual_nn(
     desc0: torch.Tensor | np.ndarray,
     desc1: torch.Tensor | np.ndarray,
@@ -44,10 +51,7 @@ def mutual_nn(
         # cosine -> distance for the ratio test on unit vectors: d^2 = 2 - 2 cos
         dist = np.sqrt(np.clip(2 - 2 * top2, 0, None))
         keep &= dist[:, 0] < ratio * dist[:, 1]
-    # exact ties let two rows share a column's maximum: keep the first, as an argmax would
-    rows = idx0[keep]
-    _, first = np.unique(best01[rows], return_index=True)
-    rows = rows[np.sort(first)]
+    rows = first_per_column(idx0[keep], best01[keep])
     return np.stack([rows, best01[rows]], 1).astype(np.int64), scores[rows].astype(np.float32)
 
 

@@ -19,6 +19,8 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from onepose.features.matching import first_per_column
+
 WEIGHTS_DIR = Path(__file__).parents[1] / "weights"
 
 
@@ -266,8 +268,7 @@ def dual_softmax_matches(similarity: torch.Tensor, threshold: float) -> tuple[np
     by_column = e.mul_(row_sums.rsqrt()[:, None]).numpy()
     mutual = by_column[rows, best_point] >= torch.amax(e, 0).numpy()[best_point]
     keep = np.flatnonzero(mutual & (scores > threshold))
-    _, first = np.unique(best_point[keep], return_index=True)  # exact ties: a point's first keypoint
-    keep = keep[np.sort(first)]
+    keep = first_per_column(keep, best_point[keep])
     return np.stack([keep, best_point[keep]], 1), scores[keep]
 
 

@@ -175,14 +175,13 @@ def render_object_scans(seed: int, work_dir: Path, config: TrainingDataConfig, k
         look_jitter=0.03 * obj.diameter,
         seed=seed + 1,
     )
+    backgrounds = [BackgroundConfig(kind=k) for k in rng.choice(["room", "image"], 2)]
     if config.query_object_px is not None:  # its own generator: without the option, nothing else changes
         sizes = np.exp(
             np.random.default_rng([seed, 11]).uniform(*np.log(config.query_object_px), config.n_query)
         )
         query_poses = at_object_sizes(query_poses, K[0, 0], obj.diameter, sizes)
-    backgrounds = [BackgroundConfig(kind=k) for k in rng.choice(["room", "image"], 2)]
-    if config.query_object_px is not None:  # a far camera would stand outside the room's walls
-        backgrounds[1] = BackgroundConfig(kind="image")
+        backgrounds[1] = BackgroundConfig(kind="image")  # a far camera would stand outside the room's walls
     scan = render_sequence(
         work_dir / "scan", obj, scan_poses, K, config.image_size, backgrounds[0], seed=2 * seed
     )
