@@ -169,6 +169,32 @@ def test_wrong_estimates_do_not_take_over_a_right_track(orbit):
     assert sum(r.keyframe for r in results) >= 3
 
 
+def test_weak_estimates_add_no_points_to_the_online_map(orbit):
+    """Points triangulated between keyframes carry the keyframes' pose errors and soon outnumber the scanned
+    map's points that could correct them (a track then drifts with them): keyframes whose estimates kept fewer
+    than min_triangulation_inliers inliers extend no online map, although they still keep the track."""
+    video = orbit.video
+
+    class Weak(Localizer):
+        def __call__(self, image, K, box=None, gravity=None):
+            result = super().__call__(image, K, box, gravity)
+            if not result.success:
+                return result
+            inliers = result.inliers.copy()
+            inliers[np.flatnonzero(inliers)[20:]] = False
+            return replace(result, inliers=inliers, num_inliers=int(inliers.sum()))
+
+    def track(localizer: Localizer) -> tuple[Tracker, list]:
+        tracker = Tracker(orbit.bundle, localizer=localizer)
+        return tracker, [tracker(video.load_image(i), video.K[i]) for i in range(15)]
+
+    strong, _ = track(Localizer(orbit.bundle))
+    assert len(strong.online_xyz) > 0
+    weak, results = track(Weak(orbit.bundle))
+    assert sum(r.keyframe for r in results) >= 2 and all(r.success for r in results)
+    assert len(weak.online_xyz) == 0
+
+
 def _off_object_share(tracker: Tracker, mask: np.ndarray) -> float:
     """Share of the followed 3D points (those that enter PnP) that lie off the object's pixels."""
     known = tracker.points.point_ids >= 0

@@ -18,6 +18,8 @@ class PnPConfig:
     # with progressive sampling a right sample comes early when the scores rank right matches high: on LM-O
     # 1000 trials were as accurate as 10000 uniform ones at 1/16 of the time (bench/results/pnp)
     max_iterations: int = 1000
+    # poselib only: trials before the confidence may stop early (the estimator's PROSAC runs them all)
+    min_iterations: int = 1000
     confidence: float = 0.9999
     min_inliers: int = 6
     # poselib only: when scores are given, draw samples from the matches in decreasing score order (PROSAC)
@@ -79,7 +81,7 @@ def solve_pnp(
         ransac = {
             "max_reproj_error": config.threshold_px,
             "max_iterations": config.max_iterations,
-            "min_iterations": min(1000, config.max_iterations),
+            "min_iterations": min(config.min_iterations, config.max_iterations),
             "success_prob": config.confidence,
             "progressive_sampling": progressive,
             "max_prosac_iterations": config.max_iterations,

@@ -79,6 +79,7 @@ class TrackerConfig:
     min_object_motion_px: float = 4.0  # ... leaves when the object moved this much against the background
     # tracked pose sanity checks
     pnp_threshold_px: float = 3.0  # full-image pixels
+    pnp_min_iterations: int = 100  # RANSAC trials before its confidence may stop it (flow: few outliers)
     min_track_inliers: int = 12
     min_inlier_ratio: float = 0.5
     max_reprojection_px: float = 2.0
@@ -98,6 +99,9 @@ class TrackerConfig:
     # online map and bundle adjustment
     new_corners: int = 150  # candidate corners per keyframe inside the projected 3D box
     min_parallax_deg: float = 2.0
+    # between keyframes whose estimates both kept this many inliers; weaker estimates were 3-8 deg off at the
+    # median on the synthetic videos (0.6-1 deg from 30 inliers up)
+    min_triangulation_inliers: int = 30
     max_triangulation_px: float = 2.0
     ba_window: int = 10  # keyframes
     ba_loss_scale_px: float = 2.0  # Cauchy loss: outliers in the window barely pull
@@ -127,6 +131,11 @@ class Keyframe:
     image_size: tuple[int, int]  # (width, height)
     uv: list[np.ndarray]  # observations, full-image pixels
     point_ids: list[np.ndarray]  # ids into the tracker's map: < P bundle points, >= P online points
+
+    @property
+    def estimate_inliers(self) -> int:
+        """The estimator's inliers: the first observations."""
+        return len(self.point_ids[0])
 
 
 @dataclass
@@ -226,7 +235,10 @@ class Tracker:
             "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03),
         }
         self.track_pnp = PnPConfig(
-            threshold_px=config.pnp_threshold_px, max_iterations=1000, min_inliers=config.min_track_inliers
+            threshold_px=config.pnp_threshold_px,
+            max_iterations=1000,
+            min_iterations=config.pnp_min_iterations,
+            min_inliers=config.min_track_inliers,
         )
         self.reset()
 
@@ -733,9 +745,12 @@ class Tracker:
     def _triangulate(self, candidates: TrackedPoints, keyframe: Keyframe) -> tuple[np.ndarray, np.ndarray]:
         """Candidates followed since the previous keyframe -> online map points inside the 3D box."""
         empty = np.zeros((0, 2), np.float32), np.zeros(0, np.int64)
-        if len(self.keyframes) < 2 or not len(candidates):
+        previous = self.keyframes[-2] if len(self.keyframes) >= 2 else None
+        # points triangulated from a weak estimate's pose carry its error, and they outnumber the map's points
+        # that could correct it: the track would follow them away from the object
+        weakest = min(previous.estimate_inliers, keyframe.estimate_inliers) if previous else 0
+        if weakest < self.config.min_triangulation_inliers or not len(candidates):
             return empty
-        previous = self.keyframes[-2]
         P0, P1 = previous.K @ previous.T_cam_obj[:3], keyframe.K @ keyframe.T_cam_obj[:3]
         X = cv2.triangulatePoints(
             P0, P1, candidates.origin_uv.T.astype(np.float64), candidates.uv.T.astype(np.float64)
@@ -804,6 +819,8 @@ class Tracker:
         options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
         options.ceres.loss_function_scale = self.config.ba_loss_scale_px
         options.ceres.solver_options.max_num_iterations = 20
+        # ceres stops once an iteration improves the cost by less than this share (pycolmap sets 0: never)
+        options.ceres.solver_options.function_tolerance = 1e-6
         pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
         for image_id, kf in enumerate(self.keyframes, start=1):
             T = np.eye(4)

@@ -1,0 +1,117 @@
+"""Cost of a tracked stream, frame by frame, in one process: what a localizer spends per frame of a video.
+
+    python bench/track_cost.py [--before DIR] [--rounds 3] [--step 1 2] [--out bench/results/track_cost]
+
+The load test's hand-held video (150 frames, no cut) and its map, rendered and mapped once under
+outputs/bench-track-cost, tracked twice over in a loop (the loop's jump back is a cut) with the `avg-nn`
+estimator: wall ms per frame by kind (tracked by flow, keyframe check, re-initialisation, lost), the mean over
+all frames, the process CPU ms per frame, and 5cm5deg over the frames. --step 2 feeds every second frame (a
+15 fps stream of the 30 fps video, or a loaded server that skips). --before DIR also times the code of another
+checkout (e.g. `git worktree add /tmp/base HEAD~1`), in alternating subprocesses, round by round, so that
+both see the same machine. Run alone on the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from common import REPO, write_results
+
+from onepose.evaluation.viz import markdown_table
+
+DATA = REPO / "outputs" / "bench-track-cost"
+
+
+def worker(step: int) -> dict:
+    """Times the tracker of whichever `onepose` this process imports (PYTHONPATH decides)."""
+    from onepose.core.bundle import load_bundle, save_bundle
+    from onepose.evaluation.metrics import cmdeg_success, pose_errors
+    from onepose.mapping.build import MappingConfig, build_bundle
+    from onepose.readers import read_scan
+    from onepose.synthetic.video import VideoConfig, render_video_case
+    from onepose.tracking import Tracker
+
+    if not (DATA / "bundle.safetensors").is_file():
+        scan_dir, _ = render_video_case(DATA / "data", "box", 0, VideoConfig(frames=150, cut_at=None))
+        save_bundle(build_bundle(read_scan(scan_dir), MappingConfig()), DATA / "bundle.safetensors")
+    bundle = load_bundle(DATA / "bundle.safetensors")
+    video = read_scan(DATA / "data" / "video")
+    frames = list(range(0, len(video), step)) * 2
+    images = {i: video.load_image(i) for i in set(frames)}
+    tracker = Tracker(bundle, "avg-nn")
+    tracker(images[frames[0]], video.K[frames[0]])  # warm-up: the estimator's first call
+    tracker.reset()
+    kinds, wall, right = [], [], []
+    cpu0 = time.process_time()
+    for i in frames:
+        t0 = time.perf_counter()
+        result = tracker(images[i], video.K[i])
+        wall.append((time.perf_counter() - t0) * 1000)
+        kind = result.state if result.state in ("tracked", "lost") else "estimated"
+        kinds.append("keyframe" if result.keyframe else kind)
+        right.append(cmdeg_success(*pose_errors(result.T_cam_obj, video.T_cam_obj[i]), 5))
+    cpu_ms = (time.process_time() - cpu0) * 1000 / len(frames)
+    return {"kinds": kinds, "wall_ms": wall, "cpu_ms_per_frame": cpu_ms, "5cm5deg": float(np.mean(right))}
+
+
+def run_worker(step: int, before: Path | None) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(before)) if before else dict(os.environ)
+    out = subprocess.run(
+        [sys.executable, __file__, "--worker", str(step)], env=env, capture_output=True, text=True, check=True
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def summarize(runs: list[dict]) -> dict:
+    kinds = np.concatenate([r["kinds"] for r in runs])
+    wall = np.concatenate([r["wall_ms"] for r in runs])
+    row = {f"{k} ms p50": float(np.median(wall[kinds == k])) if (kinds == k).any() else None for k in KINDS}
+    row.update({f"{k} share": float(np.mean(kinds == k)) for k in KINDS})
+    # where a stream's time goes: each kind's ms summed over the frames, per frame
+    row.update({f"{k} ms per frame": float(wall[kinds == k].sum() / len(wall)) for k in KINDS})
+    row["ms per frame (mean)"] = float(wall.mean())
+    row["CPU ms per frame"] = float(np.mean([r["cpu_ms_per_frame"] for r in runs]))
+    row["5cm5deg"] = float(np.mean([r["5cm5deg"] for r in runs]))
+    return row
+
+
+KINDS = ("tracked", "keyframe", "estimated", "lost")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--out", type=Path, default=Path("bench/results/track_cost"))
+    parser.add_argument("--before", type=Path, help="another checkout to time against this one")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--step", type=int, nargs="+", default=[1])
+    parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker is not None:
+        print(json.dumps(worker(args.worker)))
+        return
+    versions = {"this checkout": None, **({f"before ({args.before})": args.before} if args.before else {})}
+    runs: dict[tuple[str, int], list[dict]] = {}
+    for _ in range(args.rounds):
+        for step in args.step:
+            for name, path in versions.items():
+                runs.setdefault((name, step), []).append(run_worker(step, path))
+    rows = [{"code": name, "step": step, **summarize(r)} for (name, step), r in sorted(runs.items())]
+    body = (
+        f"{args.rounds} rounds per code and step, alternating; each round tracks the video twice over.\n\n"
+        + markdown_table(rows, list(rows[0]))
+    )
+    write_results(args.out, "results", "Per-frame cost of a tracked video stream", body, {"rows": rows})
+    print(body)
+
+
+if __name__ == "__main__":
+    main()
