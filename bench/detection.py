@@ -11,8 +11,8 @@ Every frame runs every configuration, interleaved (so machine noise hits them al
   description and the best 4 described on their own at the crop scale; each scale's candidate straight
   into the estimator, stopping at the first estimate with 30 inliers (`localize_without_box`).
 - now, one level per frame (frames without the object only): what a lost stream pays per frame with the
-  tracker's `spread_detection`, one scale per frame: the mean cost over the scales (after a full round
-  the tracker scans only every 3rd lost frame; --reacquisition measures that).
+  tracker's `spread_detection`, one scale per frame: the mean cost over the scales (the tracker then waits
+  frames in proportion to each level's cost, `lost_scan_budget`; --reacquisition measures that).
 
 Data (no GT box is used, GT poses only score):
 - synthetic: the rendered videos of bench/track.py (outputs/bench-track/KIND/video, their scans' bundles;
@@ -26,8 +26,9 @@ Re-acquisition (--reacquisition): a tracked stream (the service's `Tracker`) see
 ... for each return) frames of another object's video, then its own object's video from several start
 frames: the frames it takes to report a right pose (5cm5deg) once the object is there, and the mean server
 cost of a frame while it is not, with the tracker's `spread_detection` (a full scan on the first lost
-frame, then one scale per frame, and after a round every 3rd frame) and without (every scale on every lost
-frame). Writes OUT/reacquisition.md and .json.
+frame, then one level at a time, each followed by frames that wait in proportion to its cost) and without
+(every scale on every lost frame); --service: as the localizer service tracks (one level even on the first
+lost frame; the all-scales run left out). Writes OUT/reacquisition.md (reacquisition_service.md) and .json.
 
 Metrics: detection success (IoU >= 0.5 between the detection box and the GT box, both the projected 3D box),
 5cm5deg of the final pose (no pose counts as a failure), ms per frame (detector + estimator, and the
@@ -156,11 +157,17 @@ def row(group: str, label: str, config: str, record: dict, present: bool) -> dic
 
 
 def reacquisition(
-    bundle: Bundle, video: PosedSequence, absent: PosedSequence, starts: list[int], absent_frames: int
+    bundle: Bundle,
+    video: PosedSequence,
+    absent: PosedSequence,
+    starts: list[int],
+    absent_frames: int,
+    service: bool = False,
 ) -> list[dict]:
-    """Per tracker config: frames from the object's return to a right pose, and ms per absent frame."""
+    """Per tracker config: frames from the object's return to a right pose, and ms per absent frame.
+    service: as the localizer service tracks: spread detection, one level even on the first lost frame."""
     rows = []
-    for spread in (True, False):
+    for spread in (True,) if service else (True, False):
         tracker = Tracker(bundle, config=TrackerConfig(spread_detection=spread))
         delays, absent_ms = [], []
         for k, start in enumerate(starts):
@@ -168,7 +175,8 @@ def reacquisition(
             # absences of different lengths: the object comes back at every phase of the lost-frame scans
             for i in range(absent_frames + k):
                 j = i % len(absent)
-                absent_ms.append(tracker(absent.load_image(j), absent.K[j]).timings_ms.total)
+                result = tracker(absent.load_image(j), absent.K[j], scan_all=not service)
+                absent_ms.append(result.timings_ms.total)
             delay = None
             for n, i in enumerate(range(start, min(start + 30, len(video)))):
                 result = tracker(video.load_image(i), video.K[i])
@@ -213,6 +221,11 @@ def main() -> None:
         help="the re-acquisition test instead",
     )
     parser.add_argument("--absent-frames", type=int, default=12)
+    parser.add_argument(
+        "--service",
+        action="store_true",
+        help="re-acquisition as the localizer service tracks: one level even on the first lost frame",
+    )
     args = parser.parse_args()
     if args.reacquisition:
         main_reacquisition(args)
@@ -275,15 +288,16 @@ def main_reacquisition(args: argparse.Namespace) -> None:
         bundle, video = track_video_case(args.data, name)
         _, absent = track_video_case(args.data, other)
         starts = list(range(0, len(video) - 30, 40))
-        for r in reacquisition(bundle, video, absent, starts, args.absent_frames):
+        for r in reacquisition(bundle, video, absent, starts, args.absent_frames, args.service):
             rows.append({"video": name, "absent frames from": other, **r})
     columns = [c for c in rows[0] if c != "delays"]
     body = markdown_table(rows, columns)
     print(body)
     write_results(
         args.out,
-        "reacquisition",
-        f"Re-acquisition after {args.absent_frames}+ frames without the object (tracked stream, no boxes)",
+        "reacquisition_service" if args.service else "reacquisition",
+        f"Re-acquisition after {args.absent_frames}+ frames without the object (tracked stream, no boxes"
+        + (", as the localizer service tracks)" if args.service else ")"),
         body,
         {"machine": machine_info(), "rows": rows},
     )

@@ -34,6 +34,7 @@ BENCH_OWN = {
     "registration",
     "registration_lmo",
     "sfm_features",
+    "track_cost",
 }
 
 
