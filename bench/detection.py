@@ -11,8 +11,8 @@ Every frame runs every configuration, interleaved (so machine noise hits them al
   description and the best 4 described on their own at the crop scale; each scale's candidate straight
   into the estimator, stopping at the first estimate with 30 inliers (`localize_without_box`).
 - now, one level per frame (frames without the object only): what a lost stream pays per frame with the
-  tracker's `spread_detection`, one scale per frame: the mean cost over the scales (the tracker then waits
-  frames in proportion to each level's cost, `lost_scan_budget`; --reacquisition measures that).
+  tracker's `spread_detection`, one scale per frame: the mean cost over the scales (after a full round
+  the tracker scans only every 3rd lost frame; --reacquisition measures that).
 
 Data (no GT box is used, GT poses only score):
 - synthetic: the rendered videos of bench/track.py (outputs/bench-track/KIND/video, their scans' bundles;
@@ -26,8 +26,8 @@ Re-acquisition (--reacquisition): a tracked stream (the service's `Tracker`) see
 ... for each return) frames of another object's video, then its own object's video from several start
 frames: the frames it takes to report a right pose (5cm5deg) once the object is there, and the mean server
 cost of a frame while it is not, with the tracker's `spread_detection` (a full scan on the first lost
-frame, then one level at a time, each followed by frames that wait in proportion to its cost) and without
-(every scale on every lost frame); --service: as the localizer service tracks (one level even on the first
+frame, then one scale per frame, and after a round every 3rd frame) and without (every scale on every lost
+frame); --service: as the localizer service tracks (one level even on the first
 lost frame; the all-scales run left out). Writes OUT/reacquisition.md (reacquisition_service.md) and .json.
 
 Metrics: detection success (IoU >= 0.5 between the detection box and the GT box, both the projected 3D box),

@@ -14,7 +14,7 @@ from onepose.readers import read_scan
 from onepose.synthetic.cameras import camera_matrix, orbit_poses
 from onepose.synthetic.meshes import make_object
 from onepose.synthetic.render import render_sequence
-from onepose.tracking.tracker import Tracker, TrackerConfig, frames_to_wait, pose_change
+from onepose.tracking.tracker import Tracker, TrackerConfig, pose_change
 from tests.helpers.tracking_case import tracking_case
 
 
@@ -262,43 +262,29 @@ class RecordingDetector:
         return self.detector(image, K, accept, scales)
 
 
-def test_scan_pacing_waits_for_a_scans_time():
-    assert frames_to_wait(250.0, 100.0) == 2  # the scan's frame and two more average 83 ms
-    assert frames_to_wait(100.0, 100.0) == 0
-    assert frames_to_wait(100.1, 100.0) == 1
-    assert frames_to_wait(5.0, 100.0) == 0
-
-
-def test_a_lost_stream_scans_one_detector_level_at_a_time_paced_by_its_time():
-    """Without the object, the first lost frame scans every scale, the next ones one level each (the whole
-    frame, then the finer windows), and the frames after a scan wait for its time (lost_scan_budget_ms per
-    frame on average); once the object is back it is found within a round, and the next loss starts again
-    with a full scan."""
+def test_a_lost_stream_scans_one_detector_level_per_frame_and_finds_the_object_again():
+    """Without the object, the first lost frame scans every scale, the next ones one scale each (the whole
+    frame, then the finer windows), and after a round only every lost_scan_interval-th frame; once the object
+    is back it is found within a round, and the next loss starts again with a full scan."""
     case = tracking_case()
     video = case.video
-    noise = np.random.default_rng(0).integers(0, 255, video.load_image(0).shape, dtype=np.uint8)
+    tracker = Tracker(case.bundle, config=TrackerConfig(lost_scan_interval=3))
     scanned: list = []
-    # a budget no scan exceeds: one level per frame
-    tracker = Tracker(case.bundle, config=TrackerConfig(lost_scan_budget_ms=float("inf")))
     levels = tracker.detector.levels
     tracker.detector = RecordingDetector(tracker.detector, scanned)
     assert levels == [(1.0,), (0.5,), (0.25,)]
-    lost = [tracker(noise, video.K[0]) for _ in range(5)]
-    assert [r.state for r in lost] == ["lost"] * 5
-    assert scanned == [None, *levels, levels[0]]
-    # a budget every scan exceeds by far: the frames after the first level wait
-    slow = Tracker(case.bundle, config=TrackerConfig(lost_scan_budget_ms=1e-6), localizer=tracker.localizer)
-    slow.detector = RecordingDetector(slow.detector, [])
-    ran = [slow(noise, video.K[0]).detection is not None for _ in range(5)]
-    assert ran == [True, True, False, False, False] and slow.detector.scanned == [None, levels[0]]
-    assert slow.scan_wait > 1000
+    noise = np.random.default_rng(0).integers(0, 255, video.load_image(0).shape, dtype=np.uint8)
+    lost = [tracker(noise, video.K[0]) for _ in range(9)]
+    assert [r.state for r in lost] == ["lost"] * 9
+    assert [r.detection is not None for r in lost] == [True] * 4 + [False, False, True, False, False]
+    assert scanned == [None, levels[0], levels[1], levels[2], levels[0]]
     busy = Tracker(case.bundle, localizer=tracker.localizer)
     busy.detector = RecordingDetector(busy.detector, scanned)
     busy(noise, video.K[0], scan_all=False)  # others wait for the estimator: one scale even at first
     assert scanned[-1] == levels[0]
-    back = [tracker(video.load_image(i), video.K[i]).state for i in range(1, 1 + 3)]
+    back = [tracker(video.load_image(i), video.K[i]).state for i in range(1, 1 + 3 * 3)]
     assert "estimated" in back, back
-    assert tracker.scan_level == 0 and tracker.lost_frames == 0 and tracker.scan_wait == 0
+    assert tracker.scan_level == 0 and tracker.lost_frames == 0
     full = Tracker(case.bundle, config=TrackerConfig(spread_detection=False), localizer=tracker.localizer)
     full.detector = RecordingDetector(full.detector, scanned)
     assert [full(noise, video.K[0]).detection is not None for _ in range(3)] == [True] * 3

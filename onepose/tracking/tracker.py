@@ -87,13 +87,12 @@ class TrackerConfig:
     max_jump_diameters: float = 0.25  # per frame
     # constant-velocity motion model: initial optical flow, and the box to re-estimate in after a failed frame
     max_prediction_frames: int = 5  # frames without a pose after which only the detector re-initialises
-    # a stream that stays lost after a full scan scans one of the detector's levels at a time (the whole
-    # frame, then the finer windows, ...), and after each scan lets as many frames go without one as its
-    # time needs to average `lost_scan_budget_ms` per frame: a stream that does not see the object costs
-    # about that much per frame, and finds the object again within a round of levels once it is back
-    # (bench/results/detection)
+    # a stream that stays lost after a full scan scans one of the detector's scales per frame (the whole
+    # frame, then the finer windows on the next frame, ...), and after a round of them only every
+    # `lost_scan_interval`-th frame: a stream that does not see the object costs a fraction of a full scan
+    # per frame, and finds it again a few frames after it is back (bench/results/detection)
     spread_detection: bool = True
-    lost_scan_budget_ms: float = 100.0
+    lost_scan_interval: int = 3
     # the estimate in a detection's box that ends the detector's scan; weaker ones let finer scales try
     # (the best estimate wins): on LM-O, stopping at 15 inliers lost 5cm5deg 0.125 -> 0.104
     detection_accept_inliers: int = 30
@@ -206,12 +205,6 @@ def pose_support(
     return Support(T, int(inliers.sum()), cells)
 
 
-def frames_to_wait(spent_ms: float, budget_ms: float) -> int:
-    """Frames that skip the detector after a scan that took spent_ms, so that the scan and they average
-    budget_ms per frame."""
-    return max(0, math.ceil(spent_ms / budget_ms) - 1)
-
-
 def pose_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """(rotation degrees, translation metres) between two object-to-camera poses."""
     return geometry.rotation_angle_deg(T_a[:3, :3], T_b[:3, :3]), math.dist(T_a[:3, 3], T_b[:3, 3])
@@ -262,7 +255,6 @@ class Tracker:
         self.frame_index = -1
         self.scan_level = 0  # the detector level the next lost frame scans (spread_detection)
         self.lost_frames = 0  # frames that reached the detector since the last strong estimate
-        self.scan_wait = 0  # lost frames that skip the detector before the next level (spread_detection)
         self.scan_all = True  # of the frame being tracked: its first lost frame may scan every scale
         self._new_track()
 
@@ -636,7 +628,6 @@ class Tracker:
                 estimate = self._estimate(image, K, object_crop_box(K, prediction, self.bundle.box), timings)
             scan, scales = self._detector_scan() if not self.strong(estimate) else (False, None)
             if scan:
-                t0 = time.perf_counter()
                 detection, estimate = localize_without_box(
                     self.detector,
                     lambda box: self._estimate(image, K, box, timings),
@@ -646,27 +637,24 @@ class Tracker:
                     scales,
                 )
                 timings.detect = detection.timings_ms.total
-                if scales is not None:  # a paced scan: the frames after it wait for its time
-                    spent_ms = (time.perf_counter() - t0) * 1000
-                    self.scan_wait = frames_to_wait(spent_ms, self.config.lost_scan_budget_ms)
         if not self.strong(estimate):
             return TrackState.LOST, 0, detection
-        self.scan_level = self.lost_frames = self.scan_wait = 0
+        self.scan_level = self.lost_frames = 0
         self.T_cam_obj = estimate.T_cam_obj
         return TrackState.ESTIMATED, self._add_keyframe(gray, K, estimate, timings), detection
 
     def _detector_scan(self) -> tuple[bool, tuple[float, ...] | None]:
         """(whether this lost frame runs the detector, on which scales; None: all). The first lost frame
         scans every scale unless the caller says not to (`scan_all`): after a cut or a fast move the object
-        is most likely there. With spread_detection the next ones scan one level each, and the frames after
-        a scan wait in proportion to its time (lost_scan_budget_ms)."""
+        is most likely there. With spread_detection the next ones scan one scale each, and after a full round
+        only every lost_scan_interval-th frame."""
         self.lost_frames += 1
         if not self.config.spread_detection or (self.lost_frames == 1 and self.scan_all):
             return True, None
-        if self.scan_wait > 0:
-            self.scan_wait -= 1
-            return False, None
         levels = self.detector.levels
+        after_round = self.lost_frames - 1 - len(levels)
+        if after_round > 0 and after_round % self.config.lost_scan_interval:
+            return False, None
         self.scan_level += 1
         return True, levels[(self.scan_level - 1) % len(levels)]
 
