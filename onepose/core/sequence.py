@@ -225,13 +225,15 @@ def check_pose(T: np.ndarray, where: str, tol: float = 0.02) -> np.ndarray:
     R = T[:3, :3]
     (a, b, c), (d, e, f), (g, h, i) = R.tolist()
     determinant = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-    if np.abs(R @ R.T - _IDENTITY3).max() > tol or determinant < 0:
+    orthonormality_error = np.abs(R @ R.T - _IDENTITY3).max()
+    if orthonormality_error > tol or determinant < 0:
         raise DataError(f"{where}: pose rotation is not a proper rotation (non-rigid transform)")
     if np.abs(T[3] - _LAST_ROW).max() > 1e-5:
         raise DataError(f"{where}: pose last row must be [0, 0, 0, 1]")
-    U, _, Vt = np.linalg.svd(R)
     T = T.copy()
-    T[:3, :3] = U @ Vt
+    if orthonormality_error > 1e-12:  # already a rotation to double precision: nothing an SVD would change
+        U, _, Vt = np.linalg.svd(R)
+        T[:3, :3] = U @ Vt
     return T
 
 

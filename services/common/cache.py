@@ -88,6 +88,11 @@ class LRUCache(Generic[T]):
             return True
         return False
 
+    def __contains__(self, key: Hashable) -> bool:
+        """Whether `get(key)` would answer without loading (counts no hit)."""
+        with self._lock:
+            return key in self._entries
+
     def invalidate(self, key: Hashable) -> None:
         """Forget `key`; a load in flight still answers its callers but is not kept."""
         with self._lock:
@@ -134,6 +139,14 @@ class VersionResolver:
         self._lock = threading.Lock()
         self._known: dict[str, _Known] = {}
         self._inflight: dict[str, Future[int]] = {}
+
+    def fresh(self, object_id: str) -> int | None:
+        """The known version when `current` would answer it without a fetch, else None."""
+        with self._lock:
+            known = self._known.get(object_id)
+            if known is not None and self._clock() - known.checked_at < self.ttl_s:
+                return known.version
+            return None
 
     def current(self, object_id: str) -> int:
         with self._lock:

@@ -85,16 +85,47 @@ def error_message(error: BaseException) -> str:
 
 def grpc_errors(method: Callable) -> Callable:
     """Abort with the mapped status and the error's message; unexpected errors become INTERNAL
-    (and are logged)."""
+    (and are logged). Wraps sync and async handlers, streaming or not."""
 
-    def handle(error: Exception, context: grpc.ServicerContext):
+    def status(error: Exception) -> tuple[grpc.StatusCode, str]:
         code = status_of(error)
         if code is None:
             log.exception("internal error in %s", method.__name__)
-            context.abort(grpc.StatusCode.INTERNAL, f"internal error: {type(error).__name__}")
+            return grpc.StatusCode.INTERNAL, f"internal error: {type(error).__name__}"
         message = error_message(error)
         log.info("rpc %s rejected: %s %s", method.__name__, code.name, message)
-        context.abort(code, message)
+        return code, message
+
+    def passes(error: Exception, context) -> bool:
+        """Already a status: gRPC's own error, or an abort of the handler's."""
+        return isinstance(error, grpc.RpcError) or context.code() is not None
+
+    if inspect.isasyncgenfunction(method):
+
+        @functools.wraps(method)
+        async def async_stream_wrapper(self, request, context):
+            try:
+                async for response in method(self, request, context):
+                    yield response
+            except Exception as e:  # noqa: BLE001 - mapped to a status above
+                if passes(e, context):
+                    raise
+                await context.abort(*status(e))
+
+        return async_stream_wrapper
+
+    if inspect.iscoroutinefunction(method):
+
+        @functools.wraps(method)
+        async def async_wrapper(self, request, context):
+            try:
+                return await method(self, request, context)
+            except Exception as e:  # noqa: BLE001
+                if passes(e, context):
+                    raise
+                await context.abort(*status(e))
+
+        return async_wrapper
 
     if inspect.isgeneratorfunction(method):
 
@@ -103,9 +134,9 @@ def grpc_errors(method: Callable) -> Callable:
             try:
                 yield from method(self, request, context)
             except Exception as e:  # noqa: BLE001 - mapped to a status above
-                if isinstance(e, grpc.RpcError) or context.code() is not None:
+                if passes(e, context):
                     raise
-                handle(e, context)
+                context.abort(*status(e))
 
         return stream_wrapper
 
@@ -114,8 +145,8 @@ def grpc_errors(method: Callable) -> Callable:
         try:
             return method(self, request, context)
         except Exception as e:  # noqa: BLE001
-            if isinstance(e, grpc.RpcError) or context.code() is not None:
+            if passes(e, context):
                 raise
-            handle(e, context)
+            context.abort(*status(e))
 
     return wrapper

@@ -1,16 +1,25 @@
-"""What both gRPC servers share: bearer-token auth, health + reflection, limits, metrics, logs, shutdown."""
+"""What both gRPC servers share: bearer-token auth, health + reflection, limits, metrics, logs, shutdown.
+
+The mapper runs grpc's thread-per-RPC server (`GrpcServer`). The localizer runs its asyncio server
+(`AsyncGrpcServer`): dozens of phone streams at 30 fps each hand a message to the server several hundred times
+a second, and the thread-per-RPC server, whose streams each read ahead on a thread of their own, stalled for
+hundreds of ms at that rate on 2 cores (`bench/transport.py`). The interceptors wrap sync and async handlers
+alike.
+"""
 
 from __future__ import annotations
 
+import asyncio
 import hmac
+import inspect
 import json
 import logging
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterable, Iterator
 from concurrent import futures
-from contextlib import contextmanager
+from contextlib import asynccontextmanager, contextmanager
 from dataclasses import fields
 from typing import Any
 
@@ -86,7 +95,9 @@ class BearerAuth(grpc.ServerInterceptor):
         return any(hmac.compare_digest(given, t) for t in self.tokens)
 
     def intercept_service(self, continuation, details):
-        handler = continuation(details)
+        return self.wrap(continuation(details), details)
+
+    def wrap(self, handler: grpc.RpcMethodHandler | None, details) -> grpc.RpcMethodHandler | None:
         if (
             not self.tokens
             or handler is None
@@ -119,11 +130,46 @@ def _with_behavior(handler: grpc.RpcMethodHandler, behavior: Callable) -> grpc.R
     )
 
 
+def _is_async(behavior: Callable) -> bool:
+    return inspect.iscoroutinefunction(behavior) or inspect.isasyncgenfunction(behavior)
+
+
 def _denied(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
+    if _is_async(_behavior(handler)):
+
+        async def abort_async(request, context):
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+
+        return _with_behavior(handler, abort_async)
+
     def abort(request, context):
         context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
 
     return _with_behavior(handler, abort)
+
+
+class AioInterceptor(grpc.aio.ServerInterceptor):
+    """One of this module's interceptors on an asyncio server: the same `wrap`, which handles the sync
+    handlers (run on the server's thread pool) and the async ones alike."""
+
+    def __init__(self, interceptor: BearerAuth | RpcMetrics | StreamGuard):
+        self.interceptor = interceptor
+
+    async def intercept_service(self, continuation, details):
+        return self.interceptor.wrap(await continuation(details), details)
+
+
+async def idle_limited(requests: AsyncIterator, idle_timeout_s: float) -> AsyncIterator:
+    """The requests of an async handler's client stream; StreamIdle when none arrives within the timeout."""
+    iterator = aiter(requests)
+    while True:
+        try:
+            request = await asyncio.wait_for(anext(iterator), idle_timeout_s)
+        except StopAsyncIteration:
+            return
+        except TimeoutError:
+            raise StreamIdle(idle_timeout_s) from None
+        yield request
 
 
 class IdleLimitedRequests:
@@ -194,7 +240,8 @@ def _final_code(context: grpc.ServicerContext, failed: bool) -> grpc.StatusCode:
     code = context.code()
     if code is not None:
         return code
-    if not context.is_active():
+    cancelled = context.cancelled() if hasattr(context, "cancelled") else not context.is_active()
+    if cancelled:
         return grpc.StatusCode.CANCELLED
     return grpc.StatusCode.UNKNOWN if failed else grpc.StatusCode.OK
 
@@ -204,7 +251,9 @@ class RpcMetrics(grpc.ServerInterceptor):
     (auth, stream limit) included: it runs outside the other interceptors."""
 
     def intercept_service(self, continuation, details):
-        handler = continuation(details)
+        return self.wrap(continuation(details), details)
+
+    def wrap(self, handler: grpc.RpcMethodHandler | None, details) -> grpc.RpcMethodHandler | None:
         if handler is None:
             return None
         service, _, method = details.method.lstrip("/").partition("/")
@@ -213,7 +262,29 @@ class RpcMetrics(grpc.ServerInterceptor):
         def count(context: grpc.ServicerContext, failed: bool) -> None:
             RPC_TOTAL.labels(service, method, _final_code(context, failed).name).inc()
 
-        if handler.response_streaming:
+        if inspect.isasyncgenfunction(behavior):
+
+            async def counted(request, context):
+                failed = True
+                try:
+                    async for response in behavior(request, context):
+                        yield response
+                    failed = False
+                finally:
+                    count(context, failed)
+
+        elif inspect.iscoroutinefunction(behavior):
+
+            async def counted(request, context):
+                failed = True
+                try:
+                    response = await behavior(request, context)
+                    failed = False
+                    return response
+                finally:
+                    count(context, failed)
+
+        elif handler.response_streaming:
 
             def counted(request, context):
                 failed = True
@@ -260,7 +331,9 @@ class StreamGuard(grpc.ServerInterceptor):
         return self._open
 
     def intercept_service(self, continuation, details):
-        handler = continuation(details)
+        return self.wrap(continuation(details), details)
+
+    def wrap(self, handler: grpc.RpcMethodHandler | None, details) -> grpc.RpcMethodHandler | None:
         if (
             handler is None
             or details.method.startswith(HEALTH_PREFIX)
@@ -268,13 +341,29 @@ class StreamGuard(grpc.ServerInterceptor):
         ):
             return handler
         behavior = _behavior(handler)
+        idle_limited_here = handler.request_streaming and details.method not in self.self_limited
 
         def requests_of(request, context):
-            if handler.request_streaming and details.method not in self.self_limited:
+            if idle_limited_here:
                 return IdleLimitedRequests(request, self.idle_timeout_s, context)
             return request
 
-        if handler.response_streaming:
+        if inspect.isasyncgenfunction(behavior):
+
+            async def guarded(request, context):
+                async with self._async_slot(context):
+                    requests = idle_limited(request, self.idle_timeout_s) if idle_limited_here else request
+                    async for response in behavior(requests, context):
+                        yield response
+
+        elif inspect.iscoroutinefunction(behavior):
+
+            async def guarded(request, context):
+                async with self._async_slot(context):
+                    requests = idle_limited(request, self.idle_timeout_s) if idle_limited_here else request
+                    return await behavior(requests, context)
+
+        elif handler.response_streaming:
 
             def guarded(request, context):
                 with self._slot(context):
@@ -288,24 +377,59 @@ class StreamGuard(grpc.ServerInterceptor):
 
         return _with_behavior(handler, guarded)
 
-    @contextmanager
-    def _slot(self, context: grpc.ServicerContext):
+    def _admit(self) -> bool:
         with self._lock:
             admitted = self._open < self.limit
             if admitted:
                 self._open += 1
-        if not admitted:
-            context.abort(
-                grpc.StatusCode.RESOURCE_EXHAUSTED,
-                f"the server is at its limit of {self.limit} open streams; retry later",
-            )
+        return admitted
+
+    def _release(self) -> None:
+        with self._lock:
+            self._open -= 1
+
+    def _refusal(self) -> str:
+        return f"the server is at its limit of {self.limit} open streams; retry later"
+
+    @contextmanager
+    def _slot(self, context: grpc.ServicerContext):
+        if not self._admit():
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, self._refusal())
         try:
             yield
         except StreamIdle as e:  # handlers without services.common.errors.grpc_errors (reflection)
             context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(e))
         finally:
-            with self._lock:
-                self._open -= 1
+            self._release()
+
+    @asynccontextmanager
+    async def _async_slot(self, context: grpc.aio.ServicerContext):
+        if not self._admit():
+            await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, self._refusal())
+        try:
+            yield
+        except StreamIdle as e:
+            await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(e))
+        finally:
+            self._release()
+
+
+def server_options(config: ServiceConfig) -> list[tuple[str, Any]]:
+    return [
+        ("grpc.max_receive_message_length", config.max_message_bytes),
+        ("grpc.max_send_message_length", config.max_message_bytes),
+        # (gRPC's default on Linux) the processes of one localizer replica share its port
+        ("grpc.so_reuseport", 1),
+        # long-lived streams pin to one server: make clients reconnect (and rebalance) now and then
+        ("grpc.max_connection_age_ms", 30 * 60 * 1000),
+        ("grpc.max_connection_age_grace_ms", int(config.grace_s * 1000)),
+        # ping every connection each minute: streams of a client that vanished without closing its
+        # connection end (and free their slots) within 20 s of a missed ping
+        ("grpc.keepalive_time_ms", 60 * 1000),
+        ("grpc.keepalive_timeout_ms", 20 * 1000),
+        # accept client keepalive pings down to every 10 s instead of closing the connection
+        ("grpc.http2.min_ping_interval_without_data_ms", 10 * 1000),
+    ]
 
 
 class GrpcServer:
@@ -326,41 +450,34 @@ class GrpcServer:
         self.streams = StreamGuard(
             config.max_open_streams, config.stream_idle_timeout_s, idle_limited_by_handler
         )
-        self.server = grpc.server(
+        self.service_names = service_names
+        self.ready = ready
+        self._stop = threading.Event()
+        self._monitor = threading.Thread(target=self._watch_readiness, daemon=True, name="readiness")
+        self.server = self._build_server(address)
+
+    def _build_server(self, address: str):
+        server = grpc.server(
             # every admitted stream holds a thread: the `workers` stay free for unary RPCs and health
             futures.ThreadPoolExecutor(
-                max_workers=config.workers + config.max_open_streams, thread_name_prefix="rpc"
+                max_workers=self.config.workers + self.config.max_open_streams, thread_name_prefix="rpc"
             ),
             # auth before the stream guard: a stream refused for its token takes no stream slot
-            interceptors=[RpcMetrics(), BearerAuth(config.auth_tokens), self.streams],
-            options=[
-                ("grpc.max_receive_message_length", config.max_message_bytes),
-                ("grpc.max_send_message_length", config.max_message_bytes),
-                # (gRPC's default on Linux) the processes of one localizer replica share its port
-                ("grpc.so_reuseport", 1),
-                # long-lived streams pin to one server: make clients reconnect (and rebalance) now and then
-                ("grpc.max_connection_age_ms", 30 * 60 * 1000),
-                ("grpc.max_connection_age_grace_ms", int(config.grace_s * 1000)),
-                # ping every connection each minute: streams of a client that vanished without closing its
-                # connection end (and free their slots) within 20 s of a missed ping
-                ("grpc.keepalive_time_ms", 60 * 1000),
-                ("grpc.keepalive_timeout_ms", 20 * 1000),
-                # accept client keepalive pings down to every 10 s instead of closing the connection
-                ("grpc.http2.min_ping_interval_without_data_ms", 10 * 1000),
-            ],
+            interceptors=[RpcMetrics(), BearerAuth(self.config.auth_tokens), self.streams],
+            options=server_options(self.config),
         )
         self.health = health.HealthServicer(
             experimental_non_blocking=True, experimental_thread_pool=futures.ThreadPoolExecutor(max_workers=2)
         )
-        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
-        self.service_names = service_names
+        self._add_health_and_reflection(server)
+        self.port = server.add_insecure_port(address)
+        return server
+
+    def _add_health_and_reflection(self, server) -> None:
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
         reflection.enable_server_reflection(
-            [*service_names, health.SERVICE_NAME, reflection.SERVICE_NAME], self.server
+            [*self.service_names, health.SERVICE_NAME, reflection.SERVICE_NAME], server
         )
-        self.port = self.server.add_insecure_port(address)
-        self.ready = ready
-        self._stop = threading.Event()
-        self._monitor = threading.Thread(target=self._watch_readiness, daemon=True, name="readiness")
 
     @property
     def open_streams(self) -> int:
@@ -368,10 +485,13 @@ class GrpcServer:
 
     def start(self) -> GrpcServer:
         self.server.start()
-        self.health.set(LIVENESS, health_pb2.HealthCheckResponse.SERVING)
+        self._set_health(LIVENESS, health_pb2.HealthCheckResponse.SERVING)
         self._set_readiness()
         self._monitor.start()
         return self
+
+    def _set_health(self, name: str, status) -> None:
+        self.health.set(name, status)
 
     def _set_readiness(self) -> None:
         """Readiness follows `ready()` (the store); liveness does not: cached objects still localize."""
@@ -381,7 +501,7 @@ class GrpcServer:
             ok = False
         status = health_pb2.HealthCheckResponse.SERVING if ok else health_pb2.HealthCheckResponse.NOT_SERVING
         for name in [READINESS, *self.service_names]:
-            self.health.set(name, status)
+            self._set_health(name, status)
 
     def _watch_readiness(self, period_s: float = 2.0) -> None:
         while not self._stop.wait(period_s):
@@ -401,6 +521,50 @@ class GrpcServer:
         while not done.wait(1.0):
             pass
         self.stop()
+
+
+class AsyncGrpcServer(GrpcServer):
+    """The same server on grpc's asyncio server, whose event loop runs on a thread of its own; its handlers
+    are async (the service moves their work off the loop). A stream costs no thread while it waits for
+    messages."""
+
+    def _build_server(self, address: str):
+        self.loop = asyncio.new_event_loop()
+        self._loop_thread = threading.Thread(target=self.loop.run_forever, daemon=True, name="grpc-aio")
+        self._loop_thread.start()
+        return self._on_loop(self._build_on_loop(address))
+
+    async def _build_on_loop(self, address: str):
+        server = grpc.aio.server(
+            interceptors=[
+                AioInterceptor(i) for i in (RpcMetrics(), BearerAuth(self.config.auth_tokens), self.streams)
+            ],
+            options=server_options(self.config),
+        )
+        self.health = health.aio.HealthServicer()
+        self._add_health_and_reflection(server)
+        self.port = server.add_insecure_port(address)
+        return server
+
+    def _on_loop(self, coroutine):
+        return asyncio.run_coroutine_threadsafe(coroutine, self.loop).result()
+
+    def start(self) -> AsyncGrpcServer:
+        self._on_loop(self.server.start())
+        self._set_health(LIVENESS, health_pb2.HealthCheckResponse.SERVING)
+        self._set_readiness()
+        self._monitor.start()
+        return self
+
+    def _set_health(self, name: str, status) -> None:
+        self._on_loop(self.health.set(name, status))
+
+    def stop(self, grace_s: float | None = None) -> None:
+        self._stop.set()
+        self._on_loop(self.health.enter_graceful_shutdown())
+        self._on_loop(self.server.stop(self.config.grace_s if grace_s is None else grace_s))
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._loop_thread.join(timeout=5)
 
 
 def serve(name: str, create: Callable[[ServiceConfig], tuple[GrpcServer, object]]):

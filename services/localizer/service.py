@@ -9,12 +9,13 @@ still object is held in the session's world and checked now and then, in the bac
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 import threading
 import time
 from collections import OrderedDict, deque
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -63,7 +64,6 @@ from ..common.server import (
     CACHE_BYTES,
     CACHE_EVENTS,
     FRAMES_SKIPPED,
-    IDLE_READER_THREAD,
     elapsed_ms,
     observe_stages,
 )
@@ -253,17 +253,19 @@ STREAM_POSES_METHOD = "/onepose.v1.Localizer/StreamPoses"
 
 
 class StreamInbox:
-    """A pose stream's requests, read on a thread of its own so that the handler sees every frame received
-    while it was busy: first the config, then the frames received since the handler last took them, at most
-    `keep` + 1; an older one is dropped and its id reported as skipped (keep=0: the latest frame wins).
+    """A pose stream's requests, read by a task of its own on the server's event loop, so that the handler
+    sees every frame received while it was busy: first the config, then the frames received since the
+    handler last took them, at most `keep` + 1; an older one is dropped and its id reported as skipped
+    (keep=0: the latest frame wins).
 
-    The reader never blocks and memory stays bounded however fast the client sends. A client that sends
-    nothing for `idle_timeout_s` gets StreamIdle from `config()` and `take()` (the server's StreamGuard
-    leaves this stream's idle limit to the inbox: one reader thread instead of two per stream).
+    Memory stays bounded however fast the client sends. A client that sends nothing for `idle_timeout_s`
+    gets StreamIdle from `config()` and `take()`. `take_now()` may be called from a worker thread (a frame
+    waiting for the estimator looks for newer frames): the frames sit behind a lock, not only on the loop.
     """
 
-    def __init__(self, requests: Iterator[pb.StreamPosesRequest], context, idle_timeout_s: float, keep: int):
-        self._cond = threading.Condition()
+    def __init__(self, requests: AsyncIterator[pb.StreamPosesRequest], idle_timeout_s: float, keep: int):
+        self._lock = threading.Lock()
+        self._arrived = asyncio.Event()  # set on the loop whenever the reader put something
         self._config: pb.StreamConfig | None = None
         self._pending: deque[PendingFrame] = deque()
         self._skipped: list[str] = []
@@ -272,23 +274,21 @@ class StreamInbox:
         self._idle_timeout_s = idle_timeout_s
         self._last_message = time.monotonic()
         self.keep = keep  # until the config has been read: the most any stream may keep
-        context.add_callback(self.close)
-        self._reader = threading.Thread(
-            target=self._read, args=(requests,), daemon=True, name=f"{IDLE_READER_THREAD}-poses"
-        )
-        self._reader.start()
+        self._reader = asyncio.get_running_loop().create_task(self._read(requests))
 
-    def _read(self, requests: Iterator[pb.StreamPosesRequest]) -> None:
+    async def _read(self, requests: AsyncIterator[pb.StreamPosesRequest]) -> None:
         try:
-            for n, request in enumerate(requests):
+            n = 0
+            async for request in requests:
                 self._put(n, request)
-        except grpc.RpcError:
-            pass  # the client went away: the handler sees the closed inbox / inactive context
+                n += 1
         except Exception as e:  # noqa: BLE001 - raised to the handler
-            with self._cond:
+            with self._lock:
                 self._error = e
         finally:
-            self.close()
+            with self._lock:
+                self._closed = True
+            self._arrived.set()
 
     def _put(self, n: int, request: pb.StreamPosesRequest) -> None:
         kind = request.WhichOneof("item")
@@ -296,7 +296,7 @@ class StreamInbox:
             raise DataError("the first StreamPoses message must be a config")
         if n > 0 and kind != "frame":
             raise DataError(f"message {n + 1}: only frames may follow the stream config")
-        with self._cond:
+        with self._lock:
             self._last_message = time.monotonic()
             if kind == "config":
                 self._config = request.config
@@ -304,38 +304,47 @@ class StreamInbox:
                 self._pending.append(PendingFrame(request.frame, time.perf_counter()))
                 while len(self._pending) > self.keep + 1:
                     self._skipped.append(self._pending.popleft().frame.frame_id)
-            self._cond.notify()
+        self._arrived.set()
 
     def close(self) -> None:
-        with self._cond:
-            self._closed = True
-            self._cond.notify()
-
-    def join(self, timeout: float) -> None:
-        self._reader.join(timeout)
+        """The handler is done: stop reading."""
+        self._reader.cancel()
 
     def _idle(self) -> bool:
         return time.monotonic() - self._last_message > self._idle_timeout_s
 
-    def config(self) -> pb.StreamConfig:
+    async def _wait(self, timeout: float) -> None:
+        self._arrived.clear()
+        try:
+            await asyncio.wait_for(self._arrived.wait(), timeout)
+        except TimeoutError:
+            pass
+
+    async def config(self) -> pb.StreamConfig:
         """The stream's config message, waiting for it up to the idle timeout."""
-        with self._cond:
-            while self._config is None and self._error is None and not self._closed:
+        while True:
+            with self._lock:
+                if self._error is not None:
+                    raise self._error
+                if self._config is not None:
+                    return self._config
+                if self._closed:
+                    raise DataError("the first StreamPoses message must be a config")
                 if self._idle():
                     raise StreamIdle(self._idle_timeout_s)
-                self._cond.wait(self._idle_timeout_s)
-            if self._error is not None:
-                raise self._error
-            if self._config is None:
-                raise DataError("the first StreamPoses message must be a config")
-            return self._config
+            await self._wait(self._idle_timeout_s)
 
-    def take(self, timeout: float = 1.0) -> tuple[list[str], list[PendingFrame], bool]:
+    async def take(self, timeout: float = 1.0) -> tuple[list[str], list[PendingFrame], bool]:
         """(skipped frame ids, the frames received in order, closed); waits up to timeout for something
         to happen."""
-        with self._cond:
-            if not self._pending and not self._skipped and not self._closed and self._error is None:
-                self._cond.wait(timeout)
+        with self._lock:
+            empty = not self._pending and not self._skipped and not self._closed and self._error is None
+        if empty:
+            await self._wait(timeout)
+        return self.take_now()
+
+    def take_now(self) -> tuple[list[str], list[PendingFrame], bool]:
+        with self._lock:
             if self._error is not None:
                 raise self._error
             if not self._pending and not self._closed and self._idle():
@@ -357,6 +366,10 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         slots = config.estimate_slots or max(1, cpus // (config.torch_threads or cpus))
         self.engines = SharedEngines(config.max_engines, EstimateGate(slots))
         self.verifier = Verifier(config.verify_workers, config.verify_nice)
+        # frames are worked on here, off the event loop: one batch per stream at a time, and unary calls
+        self.frame_pool = ThreadPoolExecutor(
+            config.max_open_streams + config.workers, thread_name_prefix="frames"
+        )
         self._streams = 0
         self._streams_lock = threading.Lock()
         load_extractor(FeatureConfig())  # the default model is loaded before the server reports SERVING
@@ -530,21 +543,81 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         )
 
     @grpc_errors
-    def Localize(self, request, context):
+    async def Localize(self, request, context):
+        received = time.perf_counter()
+        return await self._on_frame_pool(self._localize_one, request, received)
+
+    def _localize_one(self, request: pb.LocalizeRequest, received: float) -> pb.LocalizeResponse:
         matcher, box_source = self._options(request.options)
         response = self._localize(
-            {}, [request.object_id], matcher, box_source, PendingFrame(request.frame, time.perf_counter())
+            {}, [request.object_id], matcher, box_source, PendingFrame(request.frame, received)
         )
         return pb.LocalizeResponse(
             frame_id=response.frame_id, result=response.results[0], timings=response.timings
         )
 
     @grpc_errors
-    def StreamPoses(self, request_iterator, context):
+    async def StreamPoses(self, request_iterator, context):
+        """On the server's event loop: the stream waits for frames without a thread; each batch of frames is
+        worked on the frame pool, one batch of a stream at a time."""
         inbox = StreamInbox(
-            request_iterator, context, self.config.stream_idle_timeout_s, self.config.stream_catch_up_frames
+            request_iterator, self.config.stream_idle_timeout_s, self.config.stream_catch_up_frames
         )
-        config = inbox.config()
+        try:
+            config = await inbox.config()
+            object_ids, matcher, box_source, mode = await self._on_frame_pool(self._stream_setup, config)
+            inbox.keep = self.config.stream_catch_up_frames if mode.tracking else 0
+            with self._open_stream():
+                engines: dict = {}  # per stream: one tracker per object, gone with the stream
+                while True:
+                    skipped, pending, closed = await inbox.take()
+                    if skipped or pending:
+                        responses = await self._on_frame_pool(
+                            self._respond,
+                            inbox,
+                            engines,
+                            skipped,
+                            pending,
+                            object_ids,
+                            matcher,
+                            box_source,
+                            mode,
+                        )
+                        for response in responses:
+                            yield response
+                    elif closed:
+                        break
+        finally:
+            inbox.close()
+
+    def _image_free(
+        self,
+        engines: dict,
+        object_ids: list[str],
+        matcher: str,
+        pending: list[PendingFrame],
+        mode: StreamMode,
+    ) -> bool:
+        """Whether a batch is answered from device poses alone, with no image, storage or engine work: AR
+        frames sent without their image, for objects whose stream trackers exist, with cached bundles and
+        freshly checked versions. (A check that finds the object moved starts the image tracker on its
+        frame: rare, and a few ms.)"""
+        if not mode.anchoring or any(p.frame.image for p in pending):
+            return False
+        for object_id in object_ids:
+            version = self.versions.fresh(object_id)
+            if (
+                version is None
+                or (object_id, version) not in self.cache
+                or (object_id, version, matcher, "anchored") not in engines
+            ):
+                return False
+        return True
+
+    async def _on_frame_pool(self, work: Callable, *args):
+        return await asyncio.get_running_loop().run_in_executor(self.frame_pool, work, *args)
+
+    def _stream_setup(self, config: pb.StreamConfig) -> tuple[list[str], str, int, StreamMode]:
         object_ids = list(dict.fromkeys(config.object_ids))
         if not object_ids:
             raise DataError("stream config names no object")
@@ -557,9 +630,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         for object_id in object_ids:
             # fail fast: NOT_FOUND / FAILED_PRECONDITION / UNAVAILABLE before any frame
             self.bundle(object_id, "config.object_ids")
-        inbox.keep = self.config.stream_catch_up_frames if mode.tracking else 0
-        with self._open_stream():
-            yield from self._serve_stream(inbox, context, object_ids, matcher, box_source, mode)
+        return object_ids, matcher, box_source, mode
 
     @contextmanager
     def _open_stream(self):
@@ -581,51 +652,45 @@ class LocalizerService(pb_grpc.LocalizerServicer):
     def active_streams(self) -> int:
         return self._streams
 
-    def _serve_stream(
+    def _respond(
         self,
         inbox: StreamInbox,
-        context,
-        object_ids,
-        matcher,
-        box_source,
+        engines: dict,
+        skipped: list[str],
+        pending: list[PendingFrame],
+        object_ids: list[str],
+        matcher: str,
+        box_source: int,
         mode: StreamMode,
-    ):
-        engines: dict = {}  # per stream: one tracker per object, gone with the stream
-        while context.is_active():
-            skipped, pending, closed = inbox.take()
-            *backlog, newest = pending or [None]
-            for frame_id in skipped:
-                yield skipped_response(frame_id)
-            for frame in backlog:  # received while the stream was busy: followed by flow while a track holds
-                if any(t.tracking for t in engines.values()):
-                    yield self._localize(
-                        engines, object_ids, matcher, box_source, frame, mode, estimate=False
-                    )
-                else:
-                    yield skipped_response(frame.frame.frame_id)
-            if (
-                newest is not None
-                and self.engines.gate.busy()
-                and not any(t.tracking for t in engines.values())
-            ):
-                # no track to follow: the frame needs the estimator, which is busy. Wait for it first, then
-                # estimate the newest frame received meanwhile: one that waited in line would come out stale,
-                # too far from the frames after it for the flow to follow
-                with self.engines.gate.slot():
-                    dropped, later, _ = inbox.take(timeout=0)
-                    if later:  # the newest is estimated, the ones before it skipped
-                        older = (p.frame.frame_id for p in later[:-1])
-                        dropped = [newest.frame.frame_id, *dropped, *older]
-                        newest = later[-1]
-                    response = self._localize(engines, object_ids, matcher, box_source, newest, mode)
-                for frame_id in dropped:
-                    yield skipped_response(frame_id)
-                yield response
-            elif newest is not None:
-                yield self._localize(engines, object_ids, matcher, box_source, newest, mode)
-            elif closed:
-                break
-        inbox.join(timeout=1.0)
+    ) -> list[pb.StreamPosesResponse]:
+        """The responses to one batch of a stream's frames, in order (on the frame pool)."""
+        responses = [skipped_response(frame_id) for frame_id in skipped]
+        *backlog, newest = pending or [None]
+        for frame in backlog:  # received while the stream was busy: followed by flow while a track holds
+            if any(t.tracking for t in engines.values()):
+                responses.append(
+                    self._localize(engines, object_ids, matcher, box_source, frame, mode, estimate=False)
+                )
+            else:
+                responses.append(skipped_response(frame.frame.frame_id))
+        if newest is None:
+            return responses
+        if self.engines.gate.busy() and not any(t.tracking for t in engines.values()):
+            # no track to follow: the frame needs the estimator, which is busy. Wait for it first, then
+            # estimate the newest frame received meanwhile: one that waited in line would come out stale,
+            # too far from the frames after it for the flow to follow
+            with self.engines.gate.slot():
+                dropped, later, _ = inbox.take_now()
+                if later:  # the newest is estimated, the ones before it skipped
+                    older = (p.frame.frame_id for p in later[:-1])
+                    dropped = [newest.frame.frame_id, *dropped, *older]
+                    newest = later[-1]
+                response = self._localize(engines, object_ids, matcher, box_source, newest, mode)
+            responses.extend(skipped_response(frame_id) for frame_id in dropped)
+            responses.append(response)
+        else:
+            responses.append(self._localize(engines, object_ids, matcher, box_source, newest, mode))
+        return responses
 
 
 def skipped_response(frame_id: str) -> pb.StreamPosesResponse:

@@ -177,17 +177,26 @@ def test_idle_pose_streams_leave_health_and_localize_answering(long_idle, idle_c
     assert_healthy(s.localizer.port, "onepose.v1.Localizer")
 
 
-def test_an_open_pose_stream_reads_on_one_thread(long_idle, idle_clients):
-    """The pose stream's own inbox reads its requests and keeps the idle limit: one reader thread per stream,
-    not the guard's reader and the stream's reader handing each frame on."""
+def test_open_pose_streams_hold_no_threads(long_idle, idle_clients):
+    """The localizer's streams wait for frames on its event loop: opening several configured streams starts
+    no reader thread per stream (its frames are worked on a shared pool)."""
     s = long_idle
-    before = {t.ident for t in threading.enumerate()}
     config = pb.StreamPosesRequest(config=pb.StreamConfig(object_ids=["obj-a"]))
-    for _ in range(2):
+    idle_clients.open(s.client.localizer.StreamPoses, config, metadata=s.client.metadata)
+    wait_until(lambda: s.localizer_service.active_streams == 1, 20, "the first pose stream to be configured")
+    before = {t.ident for t in threading.enumerate()}
+    for _ in range(OPEN_STREAMS - 1):
         idle_clients.open(s.client.localizer.StreamPoses, config, metadata=s.client.metadata)
-    wait_until(lambda: s.localizer_service.active_streams == 2, 20, "the pose streams to be configured")
-    readers = [t for t in threading.enumerate() if t.ident not in before and t.name.startswith("stream-")]
-    assert len(readers) == 2, [t.name for t in readers]
+    wait_until(
+        lambda: s.localizer_service.active_streams == OPEN_STREAMS, 20, "the pose streams to be configured"
+    )
+    # the server's threads (the test's own client threads consume its request iterators)
+    started = [
+        t.name
+        for t in threading.enumerate()
+        if t.ident not in before and t.name.startswith(("frames", "rpc", IDLE_READER_THREAD))
+    ]
+    assert len(started) < OPEN_STREAMS - 1, started
 
 
 def test_unauthenticated_streams_take_no_slot(long_idle, idle_clients):
