@@ -161,11 +161,11 @@ def main() -> None:
         return
     rows = []
     for kind in args.servers:
-        server = subprocess.Popen(
-            [sys.executable, __file__, "--serve", kind, "--port", str(args.port)], cwd=REPO
-        )
+        command = [sys.executable, __file__, "--serve", kind, "--port", str(args.port)]
+        server = subprocess.Popen(command, cwd=REPO, stderr=subprocess.DEVNULL)
         try:
-            time.sleep(3)  # imports
+            with grpc.insecure_channel(f"127.0.0.1:{args.port}") as channel:
+                grpc.channel_ready_future(channel).result(timeout=120)
             for spec in args.configs:
                 streams, fps = (float(v) for v in spec.split("x"))
                 cpu_before, t_before = cpu_seconds(server.pid), time.perf_counter()

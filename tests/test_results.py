@@ -15,7 +15,6 @@ BENCH_OWN = {
     "crop_size",
     "loadtest",
     "loadtest_ar",
-    "loadtest_ar_2proc",
     "loadtest_ar_images",
     "loadtest_video",
     "loadtest_video_latest_only",
@@ -35,6 +34,7 @@ BENCH_OWN = {
     "registration_lmo",
     "sfm_features",
     "track_cost",
+    "transport",
 }
 
 

@@ -166,8 +166,9 @@ class AnchoredTracker:
 
     submit: runs a verification in the background and returns its Future, or None when no worker is free
     (the verification is tried again on the next frame). Without it verifications run on the frame.
-    can_submit: whether a worker is free now; a due check asks for an image (needs_image) only then, so
-    that a client sending images on demand does not send one per frame while every worker is busy."""
+    can_submit: whether a worker is free now (and kept for this tracker's next submit); a due check asks for
+    an image (needs_image) only then, so that a client sending images on demand does not send one per frame
+    while every worker is busy."""
 
     def __init__(
         self,

@@ -106,7 +106,8 @@ class ServiceConfig:
     workers: int = _setting(
         "ONEPOSE_GRPC_WORKERS",
         "32",
-        "gRPC server threads for unary RPCs and health (open streams get threads of their own on top)",
+        "gRPC threads for unary RPCs and health (mapper: open streams get threads of their own on top; "
+        "localizer: its frame pool has this many threads more than the open-stream limit)",
         int,
     )
     torch_threads: int = _setting(
@@ -176,8 +177,8 @@ class ServiceConfig:
     max_open_streams: int = _setting(
         "ONEPOSE_MAX_OPEN_STREAMS",
         "64",
-        "streaming RPCs a server holds open at once (each holds a thread); more are refused with "
-        "RESOURCE_EXHAUSTED",
+        "streaming RPCs a server holds open at once (on the mapper each holds a thread); more are refused "
+        "with RESOURCE_EXHAUSTED",
         int,
     )
     stream_idle_timeout_s: float = _setting(

@@ -1,10 +1,12 @@
 """What both gRPC servers share: bearer-token auth, health + reflection, limits, metrics, logs, shutdown.
 
 The mapper runs grpc's thread-per-RPC server (`GrpcServer`). The localizer runs its asyncio server
-(`AsyncGrpcServer`): dozens of phone streams at 30 fps each hand a message to the server several hundred times
-a second, and the thread-per-RPC server, whose streams each read ahead on a thread of their own, stalled for
-hundreds of ms at that rate on 2 cores (`bench/transport.py`). The interceptors wrap sync and async handlers
-alike.
+(`AsyncGrpcServer`): dozens of phone streams at 30 fps each hand the server a message several hundred times a
+second, and with a thread per stream reading ahead (its frames handed to the stream's handler thread) the
+localizer stalled at that rate on 2 cores: AR-session load at 32 x 30 held 13-15 fps per stream at a p99 of
+1.7-2.5 s, against 23-26 fps and 0.14-0.25 s on the asyncio server (`bench/loadtest.py --frames ar`, run
+alternately). `bench/transport.py` measures the transport alone. The interceptors wrap sync and async
+handlers alike.
 """
 
 from __future__ import annotations

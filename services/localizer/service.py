@@ -10,6 +10,7 @@ still object is held in the session's world and checked now and then, in the bac
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
 import threading
@@ -191,20 +192,41 @@ class SharedEngines:
 class Verifier:
     """Background checks of anchored objects, shared by the replica's streams. At most `workers` run at once
     and none waits in line: a stream whose check finds every worker busy tries again on its next frame (its
-    anchored poses go on meanwhile), so checks never delay a frame and never pile up under load."""
+    anchored poses go on meanwhile), so checks never delay a frame and never pile up under load.
 
-    def __init__(self, workers: int, nice: int = 0):
+    A stream whose client sends images on demand first claims a free worker (`claim`), then asks for the
+    image, and submits with the frame that brings it: the worker stays promised to it for `claim_s`, so that
+    when a worker frees, one client is asked for an image instead of every stream's at once."""
+
+    def __init__(self, workers: int, nice: int = 0, claim_s: float = 0.25):
         """nice: how much lower the workers' scheduling priority is, so that checks take the CPU that frames
         leave (a check is 100-300 ms of image work, a device-pose frame well under 1 ms)."""
         self._pool = ThreadPoolExecutor(
             workers, thread_name_prefix="verify", initializer=lower_thread_priority, initargs=(nice,)
         )
         self._workers, self._busy, self._lock = workers, 0, threading.Lock()
+        self.claim_s = claim_s
+        self._claims: dict[object, float] = {}  # owner -> when it claimed a worker (monotonic)
 
-    def submit(self, job: Callable) -> Future | None:
+    def _free_workers(self, owner: object) -> int:
+        """Workers neither busy nor promised to another owner (lock held); forgets expired claims."""
+        now = time.monotonic()
+        self._claims = {o: t for o, t in self._claims.items() if now - t < self.claim_s}
+        return self._workers - self._busy - sum(o is not owner for o in self._claims)
+
+    def claim(self, owner: object) -> bool:
+        """Promise a free worker to `owner` for `claim_s`; whether it has one."""
         with self._lock:
-            if self._busy >= self._workers:
+            if owner not in self._claims and self._free_workers(owner) <= 0:
+                return False
+            self._claims[owner] = time.monotonic()
+            return True
+
+    def submit(self, job: Callable, owner: object = None) -> Future | None:
+        with self._lock:
+            if self._free_workers(owner) <= 0:
                 return None
+            self._claims.pop(owner, None)
             self._busy += 1
         future = self._pool.submit(job)
         future.add_done_callback(self._done)
@@ -213,9 +235,6 @@ class Verifier:
     def _done(self, _: Future) -> None:
         with self._lock:
             self._busy -= 1
-
-    def has_free_worker(self) -> bool:
-        return self._busy < self._workers
 
 
 @dataclass(frozen=True)
@@ -436,8 +455,12 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             tracker = Tracker(bundle, matcher, localizer=localizer, detector=detector)
             if kind == "anchored":
                 config = AnchorConfig(verify_interval_s=mode.verify_interval_s)
+                owner = object()  # this stream's claim on a check worker
                 tracker = AnchoredTracker(
-                    tracker, config, submit=self.verifier.submit, can_submit=self.verifier.has_free_worker
+                    tracker,
+                    config,
+                    submit=functools.partial(self.verifier.submit, owner=owner),
+                    can_submit=functools.partial(self.verifier.claim, owner),
                 )
             trackers[key] = tracker
         return version, trackers[key]
@@ -571,22 +594,17 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 engines: dict = {}  # per stream: one tracker per object, gone with the stream
                 while True:
                     skipped, pending, closed = await inbox.take()
-                    if skipped or pending:
-                        responses = await self._on_frame_pool(
-                            self._respond,
-                            inbox,
-                            engines,
-                            skipped,
-                            pending,
-                            object_ids,
-                            matcher,
-                            box_source,
-                            mode,
-                        )
-                        for response in responses:
-                            yield response
-                    elif closed:
-                        break
+                    if not (skipped or pending):
+                        if closed:
+                            break
+                        continue
+                    work = (inbox, engines, skipped, pending, object_ids, matcher, box_source, mode)
+                    if self._image_free(engines, object_ids, matcher, pending, mode):
+                        responses = self._respond(*work)  # microseconds a frame: a thread handoff costs more
+                    else:
+                        responses = await self._on_frame_pool(self._respond, *work)
+                    for response in responses:
+                        yield response
         finally:
             inbox.close()
 

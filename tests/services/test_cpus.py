@@ -68,12 +68,26 @@ def test_background_checks_run_below_the_frames_threads():
     assert Verifier(1).submit(priority).result(timeout=10) == own
 
 
-def test_the_verifier_reports_a_free_worker_until_every_one_is_busy():
+def test_the_verifier_has_a_worker_to_claim_until_every_one_is_busy():
     release = threading.Event()
     verifier = Verifier(1)
-    assert verifier.has_free_worker()
-    running = verifier.submit(release.wait)
-    assert running is not None and not verifier.has_free_worker() and verifier.submit(lambda: None) is None
+    stream = object()
+    assert verifier.claim(stream)
+    running = verifier.submit(release.wait, owner=stream)
+    assert running is not None and not verifier.claim(stream) and verifier.submit(lambda: None) is None
     release.set()
     running.result(timeout=10)
-    wait_until(verifier.has_free_worker, 10, "the worker freed")
+    wait_until(lambda: verifier.claim(stream), 10, "the worker freed")
+
+
+def test_a_claimed_worker_waits_for_its_stream_and_only_for_a_while():
+    """When a worker frees, one stream is asked for an image to check on, not every stream at once."""
+    verifier = Verifier(1, claim_s=0.5)
+    first, second = object(), object()
+    assert verifier.claim(first)
+    assert not verifier.claim(second)  # promised to the first stream's next frame
+    assert verifier.submit(lambda: None, owner=second) is None
+    wait_until(lambda: verifier.claim(second), 10, "the unused claim to expire")
+    assert not verifier.claim(first)
+    done = verifier.submit(lambda: "checked", owner=second)
+    assert done is not None and done.result(timeout=10) == "checked"
