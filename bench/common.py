@@ -255,3 +255,13 @@ def publish_object(store: ObjectStore, object_id: str, scan: PosedSequence, bund
     )
     catalog.write_record(store, record)
     catalog.publish(store, object_id, 1, bundle_to_bytes(bundle), {})
+
+
+def proc_stat(pid: int) -> list[str]:
+    """Fields of /proc/PID/stat after the command name (field 3 on: state, ppid, ...)."""
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+
+
+def cpu_seconds(pids: list[int]) -> float:
+    """User + system CPU time of the processes so far (their threads included)."""
+    return sum(int(f[11]) + int(f[12]) for f in map(proc_stat, pids)) / os.sysconf("SC_CLK_TCK")

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import grpc
 import numpy as np
-from common import REPO, machine_info, publish_object, write_results
+from common import REPO, cpu_seconds, machine_info, proc_stat, publish_object, write_results
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from onepose.evaluation.viz import markdown_table
@@ -51,27 +51,17 @@ from services.common.api import pb
 from services.common.storage import LocalStore
 
 
-def _stat(pid: int) -> list[str]:
-    """Fields of /proc/PID/stat after the command name (field 3 on: state, ppid, ...)."""
-    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-
-
 def server_pids(pid: int) -> list[int]:
     """The server and its child processes (a localizer of several processes)."""
     children = []
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
             try:
-                if int(_stat(int(entry.name))[1]) == pid:
+                if int(proc_stat(int(entry.name))[1]) == pid:
                     children.append(int(entry.name))
             except (OSError, IndexError):  # it ended meanwhile
                 pass
     return [pid, *children]
-
-
-def cpu_seconds(pids: list[int]) -> float:
-    """User + system CPU time of the processes so far (their threads included)."""
-    return sum(int(f[11]) + int(f[12]) for f in map(_stat, pids)) / os.sysconf("SC_CLK_TCK")
 
 
 def rss_mb(pids: list[int]) -> float:

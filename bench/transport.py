@@ -29,7 +29,7 @@ from pathlib import Path
 
 import grpc
 import numpy as np
-from common import REPO, machine_info, write_results
+from common import REPO, cpu_seconds, machine_info, write_results
 
 from onepose.evaluation.viz import markdown_table
 from services.client.loadtest import StreamPlan, run_stream
@@ -140,11 +140,6 @@ def measure(port: int, streams: int, fps: float, duration_s: float) -> dict:
     }
 
 
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / 100  # utime + stime, clock ticks (USER_HZ = 100)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -168,9 +163,9 @@ def main() -> None:
                 grpc.channel_ready_future(channel).result(timeout=120)
             for spec in args.configs:
                 streams, fps = (float(v) for v in spec.split("x"))
-                cpu_before, t_before = cpu_seconds(server.pid), time.perf_counter()
+                cpu_before, t_before = cpu_seconds([server.pid]), time.perf_counter()
                 row = measure(args.port, int(streams), fps, args.duration)
-                row["server_cpu_cores"] = (cpu_seconds(server.pid) - cpu_before) / (
+                row["server_cpu_cores"] = (cpu_seconds([server.pid]) - cpu_before) / (
                     time.perf_counter() - t_before
                 )
                 rows.append({"server": kind, "streams x fps": spec, **row})
