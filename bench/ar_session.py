@@ -10,6 +10,7 @@ outputs/bench-ar-session/. `--long-seconds` adds one longer session of the first
 Per session, the same frames through:
 
 - anchored: AnchoredTracker, checks on the frame (their cost lands on the frame that asks);
+- anchored, estimator checks: the same with every check by the estimator (no flow checks);
 - anchored-background: the same with checks on one background worker, as the localizer service runs
   them, frames at the session's 30 fps: the frame's own cost, what a client waits for;
 - tracked: the flow Tracker alone (what a stream without device poses gets);
@@ -46,7 +47,7 @@ from onepose.synthetic.ar_session import (
     read_ar_session,
     render_ar_session,
 )
-from onepose.tracking.anchor import AnchoredTracker, DeviceFrame
+from onepose.tracking.anchor import AnchorConfig, AnchoredTracker, DeviceFrame
 from onepose.tracking.tracker import Tracker, TrackState
 
 FPS = 30.0
@@ -63,11 +64,12 @@ def prepare(kind: str, seconds: float, root: Path, seed: int) -> tuple[ARSession
     return read_ar_session(case / "session"), load_bundle(bundle_path)
 
 
-def run_anchored(bundle, session: ARSession, pool: ThreadPoolExecutor | None) -> list[StreamFrame]:
+def run_anchored(
+    bundle, session: ARSession, pool: ThreadPoolExecutor | None, config: AnchorConfig | None = None
+) -> list[StreamFrame]:
     localizer = Localizer(bundle, "avg-nn")
-    anchored = AnchoredTracker(
-        Tracker(bundle, localizer=localizer), submit=None if pool is None else pool.submit
-    )
+    submit = None if pool is None else pool.submit
+    anchored = AnchoredTracker(Tracker(bundle, localizer=localizer), config or AnchorConfig(), submit=submit)
     seq = session.sequence
     w, h = seq.load_image(0).shape[1::-1]
     out = []
@@ -188,7 +190,11 @@ def main() -> None:
     for kind, seconds in cases:
         session, bundle = prepare(kind, seconds, args.root, args.seed)
         label = f"{kind} {seconds:g} s"
-        runs = {"anchored": run_anchored(bundle, session, None)}
+        runs = {
+            "anchored": run_anchored(bundle, session, None),
+            # every check by the estimator, none by flow (the checks before flow checks)
+            "anchored, estimator checks": run_anchored(bundle, session, None, AnchorConfig(estimate_every=1)),
+        }
         with ThreadPoolExecutor(1) as pool:
             runs["anchored-background"] = run_anchored(bundle, session, pool)
         runs["tracked"] = run_tracked(bundle, session)

@@ -90,6 +90,10 @@ def wait_serving(address: str, timeout_s: float = 120) -> None:
     raise TimeoutError(f"localizer at {address} did not become SERVING")
 
 
+def fmt_pair(a: float | None, b: float | None) -> str:
+    return " / ".join("-" if v is None else f"{v:.1f}" for v in (a, b))
+
+
 def table_row(spec: str, processes: int, r: dict) -> dict:
     s = r["server_stage_ms_p50"]
     sent = max(1, r["sent"])
@@ -102,6 +106,13 @@ def table_row(spec: str, processes: int, r: dict) -> dict:
         "p99 ms": r["latency_ms"]["p99"],
         f"p99 ms after {SETTLED_S:g} s": r["settled_latency_ms"]["p99"],
         "p99 ms, device-pose frames": r["image_free_latency_ms"]["p99"],
+        "first pose s p50 / max": fmt_pair(r["first_pose_s"]["p50"], r["first_pose_s"]["max"]),
+        "steady from s": r["steady"]["since_s"],
+        "steady p50 / p99 ms": fmt_pair(r["steady"]["latency_ms"]["p50"], r["steady"]["latency_ms"]["p99"]),
+        "steady skipped / images %": fmt_pair(
+            100 * r["steady"]["skipped"] / max(1, r["steady"]["sent"]),
+            100 * r["steady"]["images_sent"] / max(1, r["steady"]["sent"]),
+        ),
         "skipped %": 100 * r["skipped"] / sent,
         "images sent %": 100 * r["images_sent"] / sent,
         "lost %": 100 * r["lost"] / sent,
@@ -250,7 +261,9 @@ def main() -> None:
         {"machine": machine, "duration_s": args.duration, "runs": results},
         machine,
         "Stage columns are server p50 ms per frame; "
-        "transport+queue = client p50 round trip - server p50 total.",
+        "transport+queue = client p50 round trip - server p50 total. All streams start at once, so each "
+        "first waits for an estimate behind the others' (first pose); steady columns are over the frames "
+        "sent once every stream had its first pose.",
     )
     print(table)
 

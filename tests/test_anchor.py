@@ -18,7 +18,7 @@ from onepose.core.sequence import Box3D
 from onepose.core.timings import StageTimings
 from onepose.synthetic.cameras import look_at
 from onepose.tracking.anchor import AnchorConfig, AnchoredTracker, DeviceFrame, PoseSource, blend_pose
-from onepose.tracking.tracker import TrackResult, TrackState, pose_change
+from onepose.tracking.tracker import FlowCheck, FlowReference, TrackResult, TrackState, pose_change
 
 FPS = 30.0
 K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
@@ -57,7 +57,8 @@ class StandInLocalizer:
 
 
 class StandInTracker:
-    """The interface AnchoredTracker uses, answering from the scene's true pose."""
+    """The interface AnchoredTracker uses, answering from the scene's true pose. Its flow checks follow the
+    object when it is recognisable and near where the checked pose puts it (optical flow's basin)."""
 
     def __init__(self):
         self.bundle = type("B", (), {"box": BOX})()
@@ -65,6 +66,7 @@ class StandInTracker:
         self.diameter = float(np.linalg.norm(BOX.max - BOX.min))
         self.localizer = StandInLocalizer()
         self.frames = 0  # frames the flow tracker processed
+        self.flow_checks = 0
         self.fresh = True  # the next frame starts a track (estimated), as after Tracker.reset
 
     def strong(self, estimate: Estimate) -> bool:
@@ -78,6 +80,19 @@ class StandInTracker:
 
     def reset(self) -> None:
         self.fresh = True
+
+    def flow_reference(self) -> FlowReference:
+        return FlowReference(np.zeros((1, 1), np.uint8), np.zeros((60, 2), np.float32), np.zeros((60, 3)))
+
+    def estimate_reference(self, scene: Scene, estimate: Estimate) -> FlowReference | None:
+        return self.flow_reference() if self.strong(estimate) else None
+
+    def flow_check(self, reference: FlowReference, scene: Scene, K: np.ndarray, T_cam_obj: np.ndarray):
+        self.flow_checks += 1
+        rot, trans = pose_change(scene.T_cam_obj, T_cam_obj)
+        if scene.recognisable and rot <= 10 and trans <= 0.3 * self.diameter:
+            return FlowCheck(scene.T_cam_obj.copy(), 60, reference)
+        return FlowCheck(None, 0, None)
 
     def _result(self, scene: Scene, state: TrackState) -> TrackResult:
         if not scene.recognisable:
@@ -164,7 +179,7 @@ def test_anchored_frames_compose_the_device_pose_and_load_no_image():
     # only the settling frames and the verifications (every 0.5 s = 15 frames) need the image
     verified = [i for i in session.loaded if i >= config.settle_frames]
     assert verified == [i for i in range(90) if i >= 17 and (i - 2) % 15 == 0], verified
-    assert tracker.localizer.calls == len(verified)
+    assert len(verified) == 5 and tracker.flow_checks == 4 and tracker.localizer.calls == 1  # the 4th check
     assert all(r.verification == "refined" for i, r in enumerate(results) if i in verified)
 
 
@@ -181,7 +196,7 @@ def test_frames_sent_without_their_image_stay_anchored_and_ask_for_one_when_a_ch
         results.append(session.frame(i, cams[i], W0, with_image=bool(asked) and asked[-1] == i))
     # a check falls due on an image-less frame (0.5 s = 15 frames after the last) and runs on the next one
     assert asked == [18, 34, 50] and session.loaded == [*range(settle), *asked]
-    assert tracker.localizer.calls == 3
+    assert tracker.flow_checks == 3 and tracker.localizer.calls == 0
     assert [i for i, r in enumerate(results) if r.needs_image] == [0, 1, 17, 33, 49]  # settling, checks
     for i, r in enumerate(results[settle:], settle):
         assert r.source == PoseSource.ANCHORED
@@ -373,8 +388,41 @@ def test_background_verification_never_loads_the_image_on_the_frame():
             results.append(session.frame(i, cams[i], W0 if i < 60 else W1))
             if i % 15 == 3:
                 pool.submit(lambda: None).result()  # let a pending check finish before the next frame
-    assert tracker.localizer.calls >= 6
+    assert tracker.localizer.calls + tracker.flow_checks >= 6
     moved = next(i for i, r in enumerate(results) if r.verification == "moved")
     assert 60 <= moved <= 80
     np.testing.assert_allclose(results[-1].T_world_obj, W1, atol=1e-9)
     assert results[-1].source == PoseSource.ANCHORED
+
+
+def test_flow_checks_confirm_the_anchor_between_estimator_checks():
+    tracker = StandInTracker()
+    session = Session(AnchoredTracker(tracker))
+    cams = camera_path(150, W0)
+    results = [session.frame(i, cams[i], W0) for i in range(150)]
+    checks = [i for i, r in enumerate(results) if r.verification]
+    assert len(checks) == 9 and checks[0] == 17  # every 0.5 s (15 frames, 16 when the clock rounds down)
+    assert all(b - a in (15, 16) for a, b in zip(checks, checks[1:], strict=False))
+    assert all(results[i].verification == "refined" for i in checks)
+    assert tracker.localizer.calls == 2 and tracker.flow_checks == 7  # the estimator on every 4th
+    assert "estimate" in results[checks[3]].timings_ms.measured()
+    assert "estimate" not in results[checks[0]].timings_ms.measured()
+    # estimate_every=1: the estimator checks every time, and flow never runs
+    tracker = StandInTracker()
+    session = Session(AnchoredTracker(tracker, AnchorConfig(estimate_every=1)))
+    results = [session.frame(i, cams[i], W0) for i in range(150)]
+    assert tracker.localizer.calls == 9 and tracker.flow_checks == 0
+
+
+def test_a_flow_check_that_fails_runs_the_estimator_on_the_same_frame():
+    """Moved by 16 cm and turned: the flow cannot follow the points from where the anchor puts them, so the
+    same check asks the estimator, which finds the object where it is now."""
+    tracker = StandInTracker()
+    session = Session(AnchoredTracker(tracker))
+    cams = camera_path(60, W0)
+    W1 = yaw_pose(70.0, (0.95, -0.2, 0.7))
+    results = [session.frame(i, cams[i], W0 if i < 20 else W1) for i in range(33)]
+    assert results[17].verification == "refined"  # by flow
+    assert results[32].verification == "moved"
+    np.testing.assert_allclose(results[32].T_world_obj, W1, atol=1e-9)
+    assert tracker.flow_checks == 2 and tracker.localizer.calls == 1  # the one at 32 failed: the estimator

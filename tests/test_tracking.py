@@ -8,6 +8,7 @@ import pytest
 
 from onepose.cli import main
 from onepose.core.bundle import save_bundle
+from onepose.core.geometry import object_crop_box
 from onepose.evaluation import metrics
 from onepose.evaluation.track import jitter, longest_wrong_tracked
 from onepose.readers import read_scan
@@ -178,6 +179,33 @@ def test_flow_only_frames_never_run_the_estimator():
     blank = tracker(np.zeros_like(video.load_image(5)), video.K[5], estimate=False)
     assert blank.state == "lost" and blank.detection is None and len(calls) == 2 and not tracker.tracking
     assert tracker(video.load_image(6), video.K[6]).state == "estimated"
+
+
+def test_a_flow_check_confirms_the_pose_a_reference_frame_predicts_and_not_a_moved_object():
+    """AR checks by flow: the tracked points of frame 2 are followed into frame 6 (the camera turned 10 deg
+    about the object), starting where the true pose puts their 3D points; PnP gives that pose back. In the
+    same frame with the object moved sideways (the image rolled), the pose where it was is not confirmed."""
+    case = tracking_case()
+    video = case.video
+    tracker = Tracker(case.bundle)
+    for i in range(3):
+        tracker(video.load_image(i), video.K[i])
+    reference = tracker.flow_reference()
+    assert reference is not None and len(reference.uv) >= 30
+    T_true, image = video.T_cam_obj[6], video.load_image(6)
+    check = tracker.flow_check(reference, image, video.K[6], T_true)
+    assert check.T_cam_obj is not None and check.inliers >= 0.5 * len(reference.uv)
+    t_err, R_err = metrics.pose_errors(check.T_cam_obj, T_true)
+    assert t_err < 1.0 and R_err < 2.0, (t_err, R_err)
+    assert len(check.reference.uv) == check.inliers  # the next check starts from this frame's inliers
+    for shift_px in (60, 120, 200):
+        moved = tracker.flow_check(reference, np.roll(image, shift_px, axis=1), video.K[6], T_true)
+        assert moved.T_cam_obj is None or pose_change(moved.T_cam_obj, T_true)[1] > 0.04, shift_px
+    # an estimate's inliers are a reference too
+    box = object_crop_box(video.K[6], T_true, case.bundle.box)
+    estimate = tracker.localizer(image, video.K[6], box)
+    from_estimate = tracker.estimate_reference(image, estimate)
+    assert from_estimate is not None and len(from_estimate.uv) == estimate.num_inliers
 
 
 def test_client_box_is_used_for_estimation():

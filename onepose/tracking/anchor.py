@@ -4,7 +4,10 @@ A phone running ARKit or ARCore knows its camera-to-world pose on every frame (v
 Once the object has been located and has stood still for a few frames, its world pose is held (the anchor)
 and every frame's object-to-camera pose is the device pose composed with it: no image work at all. The
 anchor is verified by the estimator now and then (every `verify_interval_s`, at once when the device pose
-jumps, e.g. a VIO relocalization, and when the object comes back into view), in the anchored pose's box:
+jumps, e.g. a VIO relocalization, and when the object comes back into view). Most checks are flow checks:
+the points of the last verified frame are followed into the frame by optical flow, starting where the anchored
+pose projects their 3D points, and PnP on them must give a pose close to the anchored one (a few ms). A flow
+check that fails, and every `estimate_every`-th check, runs the estimator in the anchored pose's box:
 
 - the estimate agrees closely: the anchor follows it a little (a first-order filter), so VIO drift is
   corrected without the box jumping;
@@ -36,7 +39,7 @@ from onepose.core import geometry
 from onepose.core.geometry import object_crop_box
 from onepose.core.timings import StageTimings
 from onepose.localization.localizer import LocalizationResult
-from onepose.tracking.tracker import Tracker, TrackResult, TrackState, pose_change
+from onepose.tracking.tracker import FlowReference, Tracker, TrackResult, TrackState, pose_change
 
 
 class PoseSource(StrEnum):
@@ -73,6 +76,9 @@ class AnchorConfig:
     recheck_deg: float = 1.5
     recheck_diameters: float = 0.03
     min_visible: float = 0.3  # share of the projected box inside the image for a verification
+    # checks by optical flow from the last verified frame (a few ms) between estimator checks (~100 ms); a
+    # flow check that fails runs the estimator at once. 1: every check runs the estimator
+    estimate_every: int = 4
     confidence_half_life_s: float = 2.0  # an anchored pose's confidence halves this long after its check
 
 
@@ -102,15 +108,19 @@ class Anchor:
 
 @dataclass
 class Verification:
-    """The estimator's check of the anchored pose on one frame (computed off the anchor's thread)."""
+    """The check of the anchored pose on one frame (computed off the anchor's thread): by optical flow from
+    the last verified frame, or by the estimator."""
 
     timestamp: float
     T_world_cam: np.ndarray
     K: np.ndarray
     image: np.ndarray
-    estimate: LocalizationResult
+    estimate: LocalizationResult | None  # None: the flow check agreed, the estimator did not run
     decision: str  # Tracker.arbitrate's: agree | estimate | tracker | unsupported
     timings_ms: StageTimings
+    T_cam_obj: np.ndarray | None  # the checking pose (flow check's or estimate's)
+    inliers: int
+    reference: FlowReference | None  # this frame's points for the next flow check
 
 
 @dataclass
@@ -184,6 +194,8 @@ class AnchoredTracker:
         self.corners = tracker.corners
         self.diameter = tracker.diameter
         self.anchor: Anchor | None = None
+        self.reference: FlowReference | None = None  # of the last verified frame (flow checks start there)
+        self.flow_checks = 0  # flow checks since the last estimator check
         self.pending: Future | None = None
         self.settling: deque[np.ndarray] = deque(maxlen=config.settle_frames)
         self.tracker_in_step = False  # the tracker saw the previous frame (else it starts afresh)
@@ -296,37 +308,73 @@ class AnchoredTracker:
             if frame.box2d is not None
             else object_crop_box(frame.K, T_cam_obj, self.tracker.bundle.box)
         )
+        reference = self.reference if self.flow_checks < self.config.estimate_every - 1 else None
 
         def verify() -> Verification:
             t0 = time.perf_counter()
             image = frame.load_image()
             timings = StageTimings(decode=(time.perf_counter() - t0) * 1000)
+            if reference is not None:
+                t_flow = time.perf_counter()
+                check = self.tracker.flow_check(reference, image, frame.K, T_cam_obj)
+                timings.flow = (time.perf_counter() - t_flow) * 1000
+                if check.T_cam_obj is not None and self._close(check.T_cam_obj, T_cam_obj):
+                    return Verification(
+                        frame.timestamp,
+                        frame.T_world_cam,
+                        frame.K,
+                        image,
+                        None,
+                        "agree",
+                        timings,
+                        check.T_cam_obj,
+                        check.inliers,
+                        check.reference,
+                    )
             estimate = self.tracker.localizer(image, frame.K, np.asarray(box, float), frame.gravity)
             timings.add(estimate.timings_ms)
             timings.estimate = estimate.timings_ms.total
             decision = self.tracker.arbitrate(T_cam_obj, estimate, frame.K)
             return Verification(
-                frame.timestamp, frame.T_world_cam, frame.K, image, estimate, decision, timings
+                frame.timestamp,
+                frame.T_world_cam,
+                frame.K,
+                image,
+                estimate,
+                decision,
+                timings,
+                estimate.T_cam_obj,
+                estimate.num_inliers,
+                self.tracker.estimate_reference(image, estimate),
             )
 
         return verify
+
+    def _close(self, T_a: np.ndarray, T_b: np.ndarray) -> bool:
+        """Within the distance an agreeing verification may move the anchor (beyond it: moved)."""
+        rot, trans = pose_change(T_a, T_b)
+        return rot <= self.config.follow_deg and trans <= self.config.follow_diameters * self.diameter
 
     def _apply(self, verification: Verification) -> tuple[str, TrackResult | None]:
         """Update the anchor from a verification: (outcome, the new track's first result when it moved)."""
         c, anchor, estimate = self.config, self.anchor, verification.estimate
         decision = verification.decision
-        if decision == "agree" and self.tracker.strong(estimate):
-            T_world_est = verification.T_world_cam @ estimate.T_cam_obj
-            rot, trans = pose_change(T_world_est, anchor.T_world_obj)
-            if rot > c.follow_deg or trans > c.follow_diameters * self.diameter:
+        self.flow_checks = self.flow_checks + 1 if estimate is None else 0
+        if verification.reference is not None and decision in ("agree", "tracker"):
+            self.reference = verification.reference
+        if decision == "agree" and (estimate is None or self.tracker.strong(estimate)):
+            T_world_est = verification.T_world_cam @ verification.T_cam_obj
+            if not self._close(T_world_est, anchor.T_world_obj):
+                # an estimate: a flow check agrees only near the anchored pose, which stays put while it runs
                 decision = "estimate"
             else:
+                rot, trans = pose_change(T_world_est, anchor.T_world_obj)
                 if rot > c.recheck_deg or trans > c.recheck_diameters * self.diameter:
                     self.check_now = True
                 anchor.T_world_obj = blend_pose(anchor.T_world_obj, T_world_est, c.smoothing)
                 anchor.verified_at, anchor.inliers, anchor.failures = (
                     verification.timestamp,
-                    estimate.num_inliers,
+                    verification.inliers,
                     0,
                 )
                 anchor.checked_at = verification.timestamp
@@ -339,7 +387,7 @@ class AnchoredTracker:
             )
             return "kept", None
         if decision == "estimate":
-            self.anchor = None
+            self.anchor, self.reference = None, None
             self.settling.clear()
             track = self.tracker.start(verification.image, verification.K, estimate)
             self.tracker_in_step = track.success
@@ -350,7 +398,7 @@ class AnchoredTracker:
         anchor.checked_at = verification.timestamp
         if anchor.failures < c.max_failed_verifications:
             return "failed", None
-        self.anchor, self.tracker_in_step = None, False
+        self.anchor, self.reference, self.tracker_in_step = None, None, False
         self.settling.clear()
         return "dropped", None
 
@@ -385,6 +433,7 @@ class AnchoredTracker:
         )
         if len(self.settling) == c.settle_frames and still:
             self.anchor = Anchor(T_world_obj.copy(), frame.timestamp, track.num_inliers)
+            self.reference, self.flow_checks = self.tracker.flow_reference(), 0
             self.tracker.reset()  # anchored frames skip the tracker: it starts afresh when needed again
             self.tracker_in_step, self.check_now = False, False
             self.was_visible = True

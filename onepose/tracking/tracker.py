@@ -205,6 +205,28 @@ def pose_support(
     return Support(T, int(inliers.sum()), cells)
 
 
+@dataclass(frozen=True)
+class FlowReference:
+    """One frame's object points with their 3D points: where a later frame's flow check starts."""
+
+    gray: np.ndarray
+    uv: np.ndarray  # (N, 2) float32, pixels of that frame
+    xyz: np.ndarray  # (N, 3) object frame
+
+
+@dataclass(frozen=True)
+class FlowCheck:
+    """A pose checked by following a reference's points into a frame by optical flow."""
+
+    T_cam_obj: np.ndarray | None  # PnP on the followed points; None: they did not support a pose
+    inliers: int
+    reference: FlowReference | None  # the frame's own inlier points: the next check's reference
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+
+
 def pose_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """(rotation degrees, translation metres) between two object-to-camera poses."""
     return geometry.rotation_angle_deg(T_a[:3, :3], T_b[:3, :3]), math.dist(T_a[:3, 3], T_b[:3, 3])
@@ -329,7 +351,7 @@ class Tracker:
         self.scan_all = scan_all
         timings = StageTimings()
         self.frame_index += 1
-        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+        gray = to_gray(image)
         state, num_inliers, detection, keyframe, restarted = TrackState.LOST, 0, None, False, False
         last_pose = self.T_cam_obj
         if self.tracking:
@@ -381,7 +403,7 @@ class Tracker:
         timings = StageTimings()
         self.reset()
         self.frame_index = 0
-        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+        gray = to_gray(image)
         state, num_inliers = TrackState.LOST, 0
         if self.strong(estimate):
             self.T_cam_obj, state = estimate.T_cam_obj, TrackState.ESTIMATED
@@ -393,6 +415,76 @@ class Tracker:
         box = geometry.box_from_projection(K, pose, self.corners) if pose is not None else self.last_box
         timings.total = (time.perf_counter() - t0) * 1000
         return TrackResult(pose, state, box, num_inliers, timings, None, len(self.online_xyz))
+
+    # ------------------------------------------------------------------------------------------
+    # flow checks: a pose checked against a reference frame (read only)
+    # ------------------------------------------------------------------------------------------
+
+    def flow_reference(self) -> FlowReference | None:
+        """The last frame's tracked points that have 3D points, as a reference for flow checks."""
+        if not self.tracking:
+            return None
+        known = self.points.point_ids >= 0
+        uv, xyz = self.points.uv[known].copy(), self.xyz(self.points.point_ids[known])
+        return FlowReference(self.prev_gray, uv, xyz)
+
+    def estimate_reference(self, image: np.ndarray, estimate: LocalizationResult) -> FlowReference | None:
+        """An estimate's PnP inliers on its image, as a reference for flow checks."""
+        if not self.strong(estimate) or estimate.inliers is None:
+            return None
+        keep = estimate.inliers
+        return FlowReference(
+            to_gray(image),
+            estimate.keypoints_image[keep].astype(np.float32),
+            self.bundle.points3d[estimate.correspondences.point_ids[keep]],
+        )
+
+    def flow_check(
+        self, reference: FlowReference, image: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray
+    ) -> FlowCheck:
+        """Follow the reference's points into `image` by pyramidal Lucas-Kanade, starting where the pose
+        T_cam_obj projects their 3D points (forward-backward checked), and solve PnP on them: the check of a
+        pose the device pose predicts, in a few ms instead of the estimator's hundred. Changes nothing."""
+        c = self.config
+        gray = to_gray(image)
+        guess, depth = geometry.project(K, T_cam_obj, reference.xyz)
+        h, w = gray.shape
+        if not len(guess) or depth.min() <= 0:
+            return FlowCheck(None, 0, None)
+        p0 = reference.uv.reshape(-1, 1, 2)
+        p1, status, _ = cv2.calcOpticalFlowPyrLK(
+            reference.gray,
+            gray,
+            p0,
+            guess.astype(np.float32).reshape(-1, 1, 2),
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+            **self.flow_params,
+        )
+        back, status_back, _ = cv2.calcOpticalFlowPyrLK(
+            gray, reference.gray, p1, p0.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self.flow_params
+        )
+        p1 = p1.reshape(-1, 2)
+        good = (
+            (status.ravel() == 1)
+            & (status_back.ravel() == 1)
+            & (np.linalg.norm(back.reshape(-1, 2) - reference.uv, axis=1) < c.max_flow_error_px)
+            & (p1[:, 0] >= 0)
+            & (p1[:, 1] >= 0)
+            & (p1[:, 0] <= w - 1)
+            & (p1[:, 1] <= h - 1)
+        )
+        result = solve_pnp(p1[good], reference.xyz[good], K, (w, h), self.track_pnp)
+        if (
+            result.T_cam_obj is None
+            or result.num_inliers < c.min_track_inliers
+            or result.num_inliers < c.min_inlier_ratio * len(reference.uv)
+            or result.reprojection_error > c.max_reprojection_px
+        ):
+            return FlowCheck(None, result.num_inliers, None)
+        inliers = np.flatnonzero(good)[result.inliers]
+        return FlowCheck(
+            result.T_cam_obj, result.num_inliers, FlowReference(gray, p1[inliers], reference.xyz[inliers])
+        )
 
     def _update_motion(self, last_pose: np.ndarray | None, state: TrackState, restarted: bool) -> None:
         if state == TrackState.LOST:  # the motion survives lost frames: the prediction extrapolates over them

@@ -8,6 +8,7 @@ cost it most of a core at a few hundred frames per second."""
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -35,6 +36,11 @@ class StreamStats:
     latencies_ms: list[float] = field(default_factory=list)
     latencies_by_source: dict[str, list[float]] = field(default_factory=dict)  # answered frames' pose source
     settled_latencies_ms: list[float] = field(default_factory=list)  # of frames sent SETTLED_S or more in
+    answered: list[tuple[float, float]] = field(default_factory=list)  # (perf_counter when sent, latency ms)
+    sent_at: list[tuple[float, bool]] = field(default_factory=list)  # (perf_counter, with image) per frame
+    skipped_sent_at: list[float] = field(default_factory=list)  # perf_counter when each skipped one was sent
+    started: float = 0.0  # perf_counter when its first frame was sent
+    first_pose_s: float | None = None  # from the stream's first frame to the receipt of its first pose
     server_ms: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in STAGES})
     errors: Counter = field(default_factory=Counter)
     sources: Counter = field(default_factory=Counter)  # pose source of each answered frame
@@ -59,7 +65,7 @@ async def run_stream(stub: pb_grpc.LocalizerStub, metadata, plan: StreamPlan, na
 
     async def paced():
         yield pb.StreamPosesRequest(config=plan.config)
-        start = time.perf_counter()
+        start = stats.started = time.perf_counter()
         n = 0
         while time.perf_counter() - start < plan.duration_s:
             index = n % len(plan.frames)
@@ -67,6 +73,7 @@ async def run_stream(stub: pb_grpc.LocalizerStub, metadata, plan: StreamPlan, na
             if plan.images_on_demand and not image_wanted:
                 request.frame.ClearField("image")
             stats.images_sent += bool(request.frame.image)
+            stats.sent_at.append((time.perf_counter(), bool(request.frame.image)))
             request.frame.frame_id = f"{name}-{n}"
             request.frame.timestamp = (
                 time.time()
@@ -83,6 +90,8 @@ async def run_stream(stub: pb_grpc.LocalizerStub, metadata, plan: StreamPlan, na
             t_sent, index, age = sent_at.pop(response.frame_id, (None, -1, 0.0))
             if response.status == pb.POSE_STATUS_SKIPPED:
                 stats.skipped += 1
+                if t_sent is not None:
+                    stats.skipped_sent_at.append(t_sent)
                 continue
             result = response.results[0]
             image_wanted = any(r.needs_image for r in response.results)
@@ -92,6 +101,9 @@ async def run_stream(stub: pb_grpc.LocalizerStub, metadata, plan: StreamPlan, na
                 stats.latencies_by_source.setdefault(source, []).append(stats.latencies_ms[-1])
                 if age >= SETTLED_S:
                     stats.settled_latencies_ms.append(stats.latencies_ms[-1])
+                stats.answered.append((t_sent, stats.latencies_ms[-1]))
+            if result.status == pb.POSE_STATUS_OK and stats.first_pose_s is None:
+                stats.first_pose_s = time.perf_counter() - stats.started
             stats.ok += result.status == pb.POSE_STATUS_OK
             stats.not_found += result.status == pb.POSE_STATUS_NOT_FOUND
             stats.poses.append(
@@ -148,6 +160,16 @@ def loadtest(
     wall = time.perf_counter() - t0
     latencies = np.array([v for r in results for v in r.latencies_ms])
     settled = [v for r in results for v in r.settled_latencies_ms]
+    # once every stream has its first pose, the replica serves a steady load: the streams' simultaneous
+    # start (every one waiting for an estimate at once) is over
+    located = [r.first_pose_s for r in results]
+    all_located_at = (
+        max(r.started + r.first_pose_s for r in results) if results and None not in located else None
+    )
+    since = math.inf if all_located_at is None else all_located_at
+    steady = [v for r in results for t, v in r.answered if t >= since]
+    steady_sent = [image for r in results for t, image in r.sent_at if t >= since]
+    steady_skipped = sum(t >= since for r in results for t in r.skipped_sent_at)
     image_free = [v for r in results for k in IMAGE_FREE_SOURCES for v in r.latencies_by_source.get(k, [])]
     processed = sum(r.ok + r.not_found for r in results)
 
@@ -179,6 +201,18 @@ def loadtest(
         "achieved_fps_total": processed / duration_s,
         "latency_ms": {"p50": pct(latencies, 50), "p95": pct(latencies, 95), "p99": pct(latencies, 99)},
         "settled_latency_ms": {"p50": pct(settled, 50), "p95": pct(settled, 95), "p99": pct(settled, 99)},
+        "first_pose_s": {
+            "p50": pct([v for v in located if v is not None], 50),
+            "max": max((v for v in located if v is not None), default=None),
+            "streams_without_pose": sum(v is None for v in located),
+        },
+        "steady": {
+            "since_s": None if all_located_at is None else all_located_at - t0,
+            "sent": len(steady_sent),
+            "images_sent": sum(steady_sent),
+            "skipped": steady_skipped,
+            "latency_ms": {"p50": pct(steady, 50), "p95": pct(steady, 95), "p99": pct(steady, 99)},
+        },
         "image_free_latency_ms": {
             "p50": pct(image_free, 50),
             "p95": pct(image_free, 95),
