@@ -193,7 +193,9 @@ def main() -> None:
         runs = {
             "anchored": run_anchored(bundle, session, None),
             # every check by the estimator, none by flow (the checks before flow checks)
-            "anchored, estimator checks": run_anchored(bundle, session, None, AnchorConfig(estimate_every=1)),
+            "anchored, estimator checks": run_anchored(
+                bundle, session, None, AnchorConfig(estimate_interval_s=0)
+            ),
         }
         with ThreadPoolExecutor(1) as pool:
             runs["anchored-background"] = run_anchored(bundle, session, pool)

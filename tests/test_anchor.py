@@ -81,17 +81,21 @@ class StandInTracker:
     def reset(self) -> None:
         self.fresh = True
 
+    def _reference(self, T_cam_obj: np.ndarray) -> FlowReference:
+        gray, uv, xyz = np.zeros((1, 1), np.uint8), np.zeros((60, 2), np.float32), np.zeros((60, 3))
+        return FlowReference(gray, uv, xyz, T_cam_obj.copy())
+
     def flow_reference(self) -> FlowReference:
-        return FlowReference(np.zeros((1, 1), np.uint8), np.zeros((60, 2), np.float32), np.zeros((60, 3)))
+        return self._reference(self.last_scene.T_cam_obj)
 
     def estimate_reference(self, scene: Scene, estimate: Estimate) -> FlowReference | None:
-        return self.flow_reference() if self.strong(estimate) else None
+        return self._reference(estimate.T_cam_obj) if self.strong(estimate) else None
 
     def flow_check(self, reference: FlowReference, scene: Scene, K: np.ndarray, T_cam_obj: np.ndarray):
         self.flow_checks += 1
         rot, trans = pose_change(scene.T_cam_obj, T_cam_obj)
         if scene.recognisable and rot <= 10 and trans <= 0.3 * self.diameter:
-            return FlowCheck(scene.T_cam_obj.copy(), 60, reference)
+            return FlowCheck(scene.T_cam_obj.copy(), 60, self._reference(scene.T_cam_obj))
         return FlowCheck(None, 0, None)
 
     def _result(self, scene: Scene, state: TrackState) -> TrackResult:
@@ -107,6 +111,7 @@ class StandInTracker:
 
     def __call__(self, scene: Scene, K: np.ndarray, box2d=None, gravity=None, estimate=True) -> TrackResult:
         self.frames += 1
+        self.last_scene = scene
         state = TrackState.ESTIMATED if self.fresh else TrackState.TRACKED
         self.fresh = not scene.recognisable
         return self._result(scene, state)
@@ -300,7 +305,10 @@ def test_a_device_jump_is_verified_at_once(jump):
     assert 25 in session.loaded
     assert results[25].verification == "moved"
     np.testing.assert_allclose(results[25].T_world_obj, jump @ W0, atol=1e-9)
-    assert [i for i in session.loaded if 3 <= i < 25] == [17]  # the fast but smooth sweep is no jump
+    # the fast but smooth sweep is no jump: as the view turns 8 deg, a flow check, each one confirming
+    sweep = [i for i in session.loaded if 3 <= i < 25]
+    assert len(sweep) >= 5 and all(results[i].verification == "refined" for i in sweep)
+    assert tracker.localizer.calls <= 2  # one estimator check 2 s after anchoring, if any, before the jump
 
 
 def test_out_of_view_predicts_and_checks_again_when_back():
@@ -404,12 +412,12 @@ def test_flow_checks_confirm_the_anchor_between_estimator_checks():
     assert len(checks) == 9 and checks[0] == 17  # every 0.5 s (15 frames, 16 when the clock rounds down)
     assert all(b - a in (15, 16) for a, b in zip(checks, checks[1:], strict=False))
     assert all(results[i].verification == "refined" for i in checks)
-    assert tracker.localizer.calls == 2 and tracker.flow_checks == 7  # the estimator on every 4th
+    assert tracker.localizer.calls == 2 and tracker.flow_checks == 7  # the estimator every 2 s
     assert "estimate" in results[checks[3]].timings_ms.measured()
     assert "estimate" not in results[checks[0]].timings_ms.measured()
-    # estimate_every=1: the estimator checks every time, and flow never runs
+    # estimate_interval_s=0: the estimator checks every time, and flow never runs
     tracker = StandInTracker()
-    session = Session(AnchoredTracker(tracker, AnchorConfig(estimate_every=1)))
+    session = Session(AnchoredTracker(tracker, AnchorConfig(estimate_interval_s=0)))
     results = [session.frame(i, cams[i], W0) for i in range(150)]
     assert tracker.localizer.calls == 9 and tracker.flow_checks == 0
 
@@ -426,3 +434,16 @@ def test_a_flow_check_that_fails_runs_the_estimator_on_the_same_frame():
     assert results[32].verification == "moved"
     np.testing.assert_allclose(results[32].T_world_obj, W1, atol=1e-9)
     assert tracker.flow_checks == 2 and tracker.localizer.calls == 1  # the one at 32 failed: the estimator
+
+
+def test_a_check_is_due_when_the_view_turned_from_the_last_verified_frame():
+    """A fast sweep (3 deg a frame): the flow would lose the points over 0.5 s, so a flow check is due each
+    time the view has turned 8 deg, i.e. every third frame, and the estimator still runs only every 2 s."""
+    tracker = StandInTracker()
+    session = Session(AnchoredTracker(tracker))
+    cams = camera_path(75, W0, deg_per_frame=3.0)
+    results = [session.frame(i, cams[i], W0) for i in range(75)]
+    checks = [i for i, r in enumerate(results) if r.verification]
+    assert checks[:3] == [5, 8, 11] and all(b - a == 3 for a, b in zip(checks, checks[1:], strict=False))
+    assert all(results[i].verification == "refined" for i in checks)
+    assert tracker.localizer.calls == 1 and tracker.flow_checks == len(checks) - 1  # the estimator at 2 s

@@ -4,10 +4,11 @@ A phone running ARKit or ARCore knows its camera-to-world pose on every frame (v
 Once the object has been located and has stood still for a few frames, its world pose is held (the anchor)
 and every frame's object-to-camera pose is the device pose composed with it: no image work at all. The
 anchor is verified by the estimator now and then (every `verify_interval_s`, at once when the device pose
-jumps, e.g. a VIO relocalization, and when the object comes back into view). Most checks are flow checks:
-the points of the last verified frame are followed into the frame by optical flow, starting where the anchored
-pose projects their 3D points, and PnP on them must give a pose close to the anchored one (a few ms). A flow
-check that fails, and every `estimate_every`-th check, runs the estimator in the anchored pose's box:
+jumps, e.g. a VIO relocalization, when the object comes back into view, and when the view of the object has
+turned by `flow_check_deg` since the last verified frame). Most checks are flow checks: the points of the last
+verified frame are followed into the frame by optical flow, starting where the anchored pose projects their 3D
+points, and PnP on them must give a pose close to the anchored one (a few ms). A flow check that fails, and a
+check `estimate_interval_s` after the last estimator check, run the estimator in the anchored pose's box:
 
 - the estimate agrees closely: the anchor follows it a little (a first-order filter), so VIO drift is
   corrected without the box jumping;
@@ -76,9 +77,13 @@ class AnchorConfig:
     recheck_deg: float = 1.5
     recheck_diameters: float = 0.03
     min_visible: float = 0.3  # share of the projected box inside the image for a verification
-    # checks by optical flow from the last verified frame (a few ms) between estimator checks (~100 ms); a
-    # flow check that fails runs the estimator at once. 1: every check runs the estimator
-    estimate_every: int = 4
+    # checks by optical flow from the last verified frame (a few ms) between estimator checks (~100 ms). The
+    # flow loses the points beyond ~10 deg of view change (hand-held sessions: 12 of 12 checks held at 4.5-6.6
+    # deg, 10 of 12 at 11 deg, 4 at 16 deg), so a check is also due once the view turned this much since
+    # that frame. A flow check that fails runs the estimator at once, and so does a check this long after the
+    # last estimator check (0: every check)
+    flow_check_deg: float = 8.0
+    estimate_interval_s: float = 2.0
     confidence_half_life_s: float = 2.0  # an anchored pose's confidence halves this long after its check
 
 
@@ -195,7 +200,7 @@ class AnchoredTracker:
         self.diameter = tracker.diameter
         self.anchor: Anchor | None = None
         self.reference: FlowReference | None = None  # of the last verified frame (flow checks start there)
-        self.flow_checks = 0  # flow checks since the last estimator check
+        self.estimated_at = 0.0  # timestamp of the last estimator check (or of anchoring)
         self.pending: Future | None = None
         self.settling: deque[np.ndarray] = deque(maxlen=config.settle_frames)
         self.tracker_in_step = False  # the tracker saw the previous frame (else it starts afresh)
@@ -258,7 +263,12 @@ class AnchoredTracker:
         since_check = frame.timestamp - (
             anchor.verified_at if anchor.checked_at is None else anchor.checked_at
         )
-        due = visible and (self.check_now or not self.was_visible or since_check >= c.verify_interval_s)
+        due = visible and (
+            self.check_now
+            or not self.was_visible
+            or since_check >= c.verify_interval_s
+            or self._turned(T_cam_obj)
+        )
         self.was_visible = visible
         timings = StageTimings()
         outcome = None
@@ -308,7 +318,8 @@ class AnchoredTracker:
             if frame.box2d is not None
             else object_crop_box(frame.K, T_cam_obj, self.tracker.bundle.box)
         )
-        reference = self.reference if self.flow_checks < self.config.estimate_every - 1 else None
+        by_flow = frame.timestamp - self.estimated_at < self.config.estimate_interval_s
+        reference = self.reference if by_flow else None
 
         def verify() -> Verification:
             t0 = time.perf_counter()
@@ -350,6 +361,13 @@ class AnchoredTracker:
 
         return verify
 
+    def _turned(self, T_cam_obj: np.ndarray) -> bool:
+        """The view of the object turned so far from the flow reference's that flow checks would soon fail."""
+        return self.reference is not None and (
+            geometry.rotation_angle_deg(T_cam_obj[:3, :3], self.reference.T_cam_obj[:3, :3])
+            >= self.config.flow_check_deg
+        )
+
     def _close(self, T_a: np.ndarray, T_b: np.ndarray) -> bool:
         """Within the distance an agreeing verification may move the anchor (beyond it: moved)."""
         rot, trans = pose_change(T_a, T_b)
@@ -359,9 +377,11 @@ class AnchoredTracker:
         """Update the anchor from a verification: (outcome, the new track's first result when it moved)."""
         c, anchor, estimate = self.config, self.anchor, verification.estimate
         decision = verification.decision
-        self.flow_checks = self.flow_checks + 1 if estimate is None else 0
-        if verification.reference is not None and decision in ("agree", "tracker"):
-            self.reference = verification.reference
+        if estimate is not None:
+            self.estimated_at = verification.timestamp
+        # none after a check that found nothing (or a move): the next check runs the estimator, and a stale
+        # reference cannot keep asking for checks as the view turns away from it
+        self.reference = verification.reference if decision in ("agree", "tracker") else None
         if decision == "agree" and (estimate is None or self.tracker.strong(estimate)):
             T_world_est = verification.T_world_cam @ verification.T_cam_obj
             if not self._close(T_world_est, anchor.T_world_obj):
@@ -433,7 +453,7 @@ class AnchoredTracker:
         )
         if len(self.settling) == c.settle_frames and still:
             self.anchor = Anchor(T_world_obj.copy(), frame.timestamp, track.num_inliers)
-            self.reference, self.flow_checks = self.tracker.flow_reference(), 0
+            self.reference, self.estimated_at = self.tracker.flow_reference(), frame.timestamp
             self.tracker.reset()  # anchored frames skip the tracker: it starts afresh when needed again
             self.tracker_in_step, self.check_now = False, False
             self.was_visible = True

@@ -212,6 +212,7 @@ class FlowReference:
     gray: np.ndarray
     uv: np.ndarray  # (N, 2) float32, pixels of that frame
     xyz: np.ndarray  # (N, 3) object frame
+    T_cam_obj: np.ndarray  # that frame's pose
 
 
 @dataclass(frozen=True)
@@ -426,7 +427,7 @@ class Tracker:
             return None
         known = self.points.point_ids >= 0
         uv, xyz = self.points.uv[known].copy(), self.xyz(self.points.point_ids[known])
-        return FlowReference(self.prev_gray, uv, xyz)
+        return FlowReference(self.prev_gray, uv, xyz, self.T_cam_obj.copy())
 
     def estimate_reference(self, image: np.ndarray, estimate: LocalizationResult) -> FlowReference | None:
         """An estimate's PnP inliers on its image, as a reference for flow checks."""
@@ -437,6 +438,7 @@ class Tracker:
             to_gray(image),
             estimate.keypoints_image[keep].astype(np.float32),
             self.bundle.points3d[estimate.correspondences.point_ids[keep]],
+            estimate.T_cam_obj.copy(),
         )
 
     def flow_check(
@@ -482,9 +484,8 @@ class Tracker:
         ):
             return FlowCheck(None, result.num_inliers, None)
         inliers = np.flatnonzero(good)[result.inliers]
-        return FlowCheck(
-            result.T_cam_obj, result.num_inliers, FlowReference(gray, p1[inliers], reference.xyz[inliers])
-        )
+        reference = FlowReference(gray, p1[inliers], reference.xyz[inliers], result.T_cam_obj)
+        return FlowCheck(result.T_cam_obj, result.num_inliers, reference)
 
     def _update_motion(self, last_pose: np.ndarray | None, state: TrackState, restarted: bool) -> None:
         if state == TrackState.LOST:  # the motion survives lost frames: the prediction extrapolates over them
