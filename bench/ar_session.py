@@ -194,7 +194,7 @@ def main() -> None:
             "anchored": run_anchored(bundle, session, None),
             # every check by the estimator, none by flow (the checks before flow checks)
             "anchored, estimator checks": run_anchored(
-                bundle, session, None, AnchorConfig(estimate_interval_s=0)
+                bundle, session, None, AnchorConfig(flow_checks=False)
             ),
         }
         with ThreadPoolExecutor(1) as pool:

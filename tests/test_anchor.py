@@ -185,7 +185,8 @@ def test_anchored_frames_compose_the_device_pose_and_load_no_image():
     verified = [i for i in session.loaded if i >= config.settle_frames]
     assert verified == [i for i in range(90) if i >= 17 and (i - 2) % 15 == 0], verified
     assert len(verified) == 5 and tracker.flow_checks == 4 and tracker.localizer.calls == 1  # the 4th check
-    assert all(r.verification == "refined" for i, r in enumerate(results) if i in verified)
+    # flow checks confirm the anchor; the estimator's refines it
+    assert [results[i].verification for i in verified] == ["kept", "kept", "kept", "refined", "kept"]
 
 
 def test_frames_sent_without_their_image_stay_anchored_and_ask_for_one_when_a_check_is_due():
@@ -206,7 +207,7 @@ def test_frames_sent_without_their_image_stay_anchored_and_ask_for_one_when_a_ch
     for i, r in enumerate(results[settle:], settle):
         assert r.source == PoseSource.ANCHORED
         np.testing.assert_allclose(r.T_cam_obj, np.linalg.inv(cams[i]) @ W0, atol=1e-9)
-    assert all(r.verification == "refined" for i, r in enumerate(results) if i in asked)
+    assert all(r.verification == "kept" for i, r in enumerate(results) if i in asked)  # by flow
 
 
 def test_a_due_check_asks_for_an_image_only_while_a_worker_is_free():
@@ -260,20 +261,30 @@ def test_verification_follows_drift_smoothly():
     """The device's world drifts 2 mm between checks (24 cm/min, far more than VIO): the anchor follows it
     half the way at each check, so it lags by one step after a check and two before the next, no more."""
     step = 0.002
-    tracker = StandInTracker()
-    session = Session(AnchoredTracker(tracker))
     cams = camera_path(150, W0)
-    results = []
-    for i in range(150):
-        drift = np.eye(4)
-        drift[0, 3] = step * (i // 15)
-        # the device reports drifted camera poses: in that world the object seems to shift
-        results.append(session.frame(i, drift @ cams[i], drift @ W0))
-    errors = np.array([abs(r.T_world_obj[0, 3] - W0[0, 3] - step * (i // 15)) for i, r in enumerate(results)])
+
+    def drifting_session(config: AnchorConfig) -> tuple[list, np.ndarray]:
+        session = Session(AnchoredTracker(StandInTracker(), config))
+        results = []
+        for i in range(150):
+            drift = np.eye(4)
+            drift[0, 3] = step * (i // 15)
+            # the device reports drifted camera poses: in that world the object seems to shift
+            results.append(session.frame(i, drift @ cams[i], drift @ W0))
+        errors = [abs(r.T_world_obj[0, 3] - W0[0, 3] - step * (i // 15)) for i, r in enumerate(results)]
+        return results, np.array(errors)
+
+    results, errors = drifting_session(AnchorConfig(flow_checks=False))  # every check by the estimator
     refined = [i for i, r in enumerate(results) if r.verification == "refined"]
     assert len(refined) >= 8
     assert errors[refined[2:]].max() <= 1.01 * step
     assert errors[refined[2] :].max() <= 2.01 * step
+    # flow checks confirm an anchor off by up to their tolerance, then the estimator follows
+    config = AnchorConfig()
+    results, errors = drifting_session(config)
+    assert "kept" in {r.verification for r in results}
+    tolerance = config.recheck_diameters * StandInTracker().diameter
+    assert errors.max() <= tolerance + 2.01 * step
 
 
 def test_a_nudged_object_is_checked_again_at_once():
@@ -307,8 +318,8 @@ def test_a_device_jump_is_verified_at_once(jump):
     np.testing.assert_allclose(results[25].T_world_obj, jump @ W0, atol=1e-9)
     # the fast but smooth sweep is no jump: as the view turns 8 deg, a flow check, each one confirming
     sweep = [i for i in session.loaded if 3 <= i < 25]
-    assert len(sweep) >= 5 and all(results[i].verification == "refined" for i in sweep)
-    assert tracker.localizer.calls <= 2  # one estimator check 2 s after anchoring, if any, before the jump
+    assert len(sweep) >= 5 and all(results[i].verification in ("kept", "refined") for i in sweep)
+    assert tracker.localizer.calls <= 1  # the 4th check, 1.5 s after anchoring, if any, before the jump
 
 
 def test_out_of_view_predicts_and_checks_again_when_back():
@@ -411,13 +422,14 @@ def test_flow_checks_confirm_the_anchor_between_estimator_checks():
     checks = [i for i, r in enumerate(results) if r.verification]
     assert len(checks) == 9 and checks[0] == 17  # every 0.5 s (15 frames, 16 when the clock rounds down)
     assert all(b - a in (15, 16) for a, b in zip(checks, checks[1:], strict=False))
-    assert all(results[i].verification == "refined" for i in checks)
-    assert tracker.localizer.calls == 2 and tracker.flow_checks == 7  # the estimator every 2 s
+    by_estimator = ["kept"] * 3 + ["refined"]  # flow checks confirm, the estimator refines
+    assert [results[i].verification for i in checks] == by_estimator * 2 + ["kept"]
+    assert tracker.localizer.calls == 2 and tracker.flow_checks == 7  # the estimator on every 4th
     assert "estimate" in results[checks[3]].timings_ms.measured()
     assert "estimate" not in results[checks[0]].timings_ms.measured()
-    # estimate_interval_s=0: the estimator checks every time, and flow never runs
+    # flow_checks=False: the estimator checks every time, and flow never runs
     tracker = StandInTracker()
-    session = Session(AnchoredTracker(tracker, AnchorConfig(estimate_interval_s=0)))
+    session = Session(AnchoredTracker(tracker, AnchorConfig(flow_checks=False)))
     results = [session.frame(i, cams[i], W0) for i in range(150)]
     assert tracker.localizer.calls == 9 and tracker.flow_checks == 0
 
@@ -430,7 +442,7 @@ def test_a_flow_check_that_fails_runs_the_estimator_on_the_same_frame():
     cams = camera_path(60, W0)
     W1 = yaw_pose(70.0, (0.95, -0.2, 0.7))
     results = [session.frame(i, cams[i], W0 if i < 20 else W1) for i in range(33)]
-    assert results[17].verification == "refined"  # by flow
+    assert results[17].verification == "kept"  # by flow
     assert results[32].verification == "moved"
     np.testing.assert_allclose(results[32].T_world_obj, W1, atol=1e-9)
     assert tracker.flow_checks == 2 and tracker.localizer.calls == 1  # the one at 32 failed: the estimator
@@ -438,12 +450,12 @@ def test_a_flow_check_that_fails_runs_the_estimator_on_the_same_frame():
 
 def test_a_check_is_due_when_the_view_turned_from_the_last_verified_frame():
     """A fast sweep (3 deg a frame): the flow would lose the points over 0.5 s, so a flow check is due each
-    time the view has turned 8 deg, i.e. every third frame, and the estimator still runs only every 2 s."""
+    time the view has turned 8 deg, i.e. every third frame, and the estimator still runs only every 1.5 s."""
     tracker = StandInTracker()
     session = Session(AnchoredTracker(tracker))
     cams = camera_path(75, W0, deg_per_frame=3.0)
     results = [session.frame(i, cams[i], W0) for i in range(75)]
     checks = [i for i, r in enumerate(results) if r.verification]
     assert checks[:3] == [5, 8, 11] and all(b - a == 3 for a, b in zip(checks, checks[1:], strict=False))
-    assert all(results[i].verification == "refined" for i in checks)
-    assert tracker.localizer.calls == 1 and tracker.flow_checks == len(checks) - 1  # the estimator at 2 s
+    assert all(results[i].verification in ("kept", "refined") for i in checks)
+    assert tracker.localizer.calls == 1 and tracker.flow_checks == len(checks) - 1  # the estimator at 1.5 s

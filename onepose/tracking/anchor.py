@@ -7,8 +7,11 @@ anchor is verified by the estimator now and then (every `verify_interval_s`, at 
 jumps, e.g. a VIO relocalization, when the object comes back into view, and when the view of the object has
 turned by `flow_check_deg` since the last verified frame). Most checks are flow checks: the points of the last
 verified frame are followed into the frame by optical flow, starting where the anchored pose projects their 3D
-points, and PnP on them must give a pose close to the anchored one (a few ms). A flow check that fails, and a
-check `estimate_interval_s` after the last estimator check, run the estimator in the anchored pose's box:
+points, and PnP on them must give a pose within `recheck_deg` / `recheck_diameters` of the anchored one (a few
+ms). Such a check confirms the anchor but does not move it: poses of points followed by flow are less accurate
+than the estimator's (on the hand-held sessions, refining from them doubled the median rotation error). A flow
+check that does not confirm, and a check `estimate_interval_s` after the last estimator check, run the
+estimator in the anchored pose's box:
 
 - the estimate agrees closely: the anchor follows it a little (a first-order filter), so VIO drift is
   corrected without the box jumping;
@@ -80,10 +83,13 @@ class AnchorConfig:
     # checks by optical flow from the last verified frame (a few ms) between estimator checks (~100 ms). The
     # flow loses the points beyond ~10 deg of view change (hand-held sessions: 12 of 12 checks held at 4.5-6.6
     # deg, 10 of 12 at 11 deg, 4 at 16 deg), so a check is also due once the view turned this much since
-    # that frame. A flow check that fails runs the estimator at once, and so does a check this long after the
-    # last estimator check (0: every check)
+    # that frame. A flow check that does not confirm runs the estimator at once, and so does every
+    # `estimate_every`-th check once `estimate_interval_s` passed since the last estimator check: a safety
+    # net, as drift beyond the flow checks' tolerance fails them anyway. False: every check by the estimator
+    flow_checks: bool = True
     flow_check_deg: float = 8.0
-    estimate_interval_s: float = 2.0
+    estimate_every: int = 4
+    estimate_interval_s: float = 1.5
     confidence_half_life_s: float = 2.0  # an anchored pose's confidence halves this long after its check
 
 
@@ -120,11 +126,9 @@ class Verification:
     T_world_cam: np.ndarray
     K: np.ndarray
     image: np.ndarray
-    estimate: LocalizationResult | None  # None: the flow check agreed, the estimator did not run
+    estimate: LocalizationResult | None  # None: a flow check confirmed the anchor
     decision: str  # Tracker.arbitrate's: agree | estimate | tracker | unsupported
     timings_ms: StageTimings
-    T_cam_obj: np.ndarray | None  # the checking pose (flow check's or estimate's)
-    inliers: int
     reference: FlowReference | None  # this frame's points for the next flow check
 
 
@@ -201,6 +205,7 @@ class AnchoredTracker:
         self.anchor: Anchor | None = None
         self.reference: FlowReference | None = None  # of the last verified frame (flow checks start there)
         self.estimated_at = 0.0  # timestamp of the last estimator check (or of anchoring)
+        self.flow_checks = 0  # flow checks since then
         self.pending: Future | None = None
         self.settling: deque[np.ndarray] = deque(maxlen=config.settle_frames)
         self.tracker_in_step = False  # the tracker saw the previous frame (else it starts afresh)
@@ -318,7 +323,11 @@ class AnchoredTracker:
             if frame.box2d is not None
             else object_crop_box(frame.K, T_cam_obj, self.tracker.bundle.box)
         )
-        by_flow = frame.timestamp - self.estimated_at < self.config.estimate_interval_s
+        c = self.config
+        since_estimate = frame.timestamp - self.estimated_at
+        by_flow = c.flow_checks and (
+            self.flow_checks < c.estimate_every - 1 or since_estimate < c.estimate_interval_s
+        )
         reference = self.reference if by_flow else None
 
         def verify() -> Verification:
@@ -329,7 +338,7 @@ class AnchoredTracker:
                 t_flow = time.perf_counter()
                 check = self.tracker.flow_check(reference, image, frame.K, T_cam_obj)
                 timings.flow = (time.perf_counter() - t_flow) * 1000
-                if check.T_cam_obj is not None and self._close(check.T_cam_obj, T_cam_obj):
+                if check.T_cam_obj is not None and self._confirms(check.T_cam_obj, T_cam_obj):
                     return Verification(
                         frame.timestamp,
                         frame.T_world_cam,
@@ -338,8 +347,6 @@ class AnchoredTracker:
                         None,
                         "agree",
                         timings,
-                        check.T_cam_obj,
-                        check.inliers,
                         check.reference,
                     )
             estimate = self.tracker.localizer(image, frame.K, np.asarray(box, float), frame.gravity)
@@ -354,8 +361,6 @@ class AnchoredTracker:
                 estimate,
                 decision,
                 timings,
-                estimate.T_cam_obj,
-                estimate.num_inliers,
                 self.tracker.estimate_reference(image, estimate),
             )
 
@@ -363,10 +368,19 @@ class AnchoredTracker:
 
     def _turned(self, T_cam_obj: np.ndarray) -> bool:
         """The view of the object turned so far from the flow reference's that flow checks would soon fail."""
-        return self.reference is not None and (
-            geometry.rotation_angle_deg(T_cam_obj[:3, :3], self.reference.T_cam_obj[:3, :3])
-            >= self.config.flow_check_deg
+        return (
+            self.config.flow_checks
+            and self.reference is not None
+            and (
+                geometry.rotation_angle_deg(T_cam_obj[:3, :3], self.reference.T_cam_obj[:3, :3])
+                >= self.config.flow_check_deg
+            )
         )
+
+    def _confirms(self, T_flow: np.ndarray, T_cam_obj: np.ndarray) -> bool:
+        """A flow check's pose this close to the anchored one confirms it (no refinement needed)."""
+        rot, trans = pose_change(T_flow, T_cam_obj)
+        return rot <= self.config.recheck_deg and trans <= self.config.recheck_diameters * self.diameter
 
     def _close(self, T_a: np.ndarray, T_b: np.ndarray) -> bool:
         """Within the distance an agreeing verification may move the anchor (beyond it: moved)."""
@@ -377,29 +391,30 @@ class AnchoredTracker:
         """Update the anchor from a verification: (outcome, the new track's first result when it moved)."""
         c, anchor, estimate = self.config, self.anchor, verification.estimate
         decision = verification.decision
-        if estimate is not None:
-            self.estimated_at = verification.timestamp
+        if estimate is None:
+            self.flow_checks += 1
+        else:
+            self.estimated_at, self.flow_checks = verification.timestamp, 0
         # none after a check that found nothing (or a move): the next check runs the estimator, and a stale
         # reference cannot keep asking for checks as the view turns away from it
         self.reference = verification.reference if decision in ("agree", "tracker") else None
-        if decision == "agree" and (estimate is None or self.tracker.strong(estimate)):
-            T_world_est = verification.T_world_cam @ verification.T_cam_obj
+        if decision == "agree" and estimate is not None and self.tracker.strong(estimate):
+            T_world_est = verification.T_world_cam @ estimate.T_cam_obj
             if not self._close(T_world_est, anchor.T_world_obj):
-                # an estimate: a flow check agrees only near the anchored pose, which stays put while it runs
                 decision = "estimate"
             else:
                 rot, trans = pose_change(T_world_est, anchor.T_world_obj)
                 if rot > c.recheck_deg or trans > c.recheck_diameters * self.diameter:
-                    self.check_now = True
+                    self.check_now, self.reference = True, None  # by the estimator: it may be picked up
                 anchor.T_world_obj = blend_pose(anchor.T_world_obj, T_world_est, c.smoothing)
                 anchor.verified_at, anchor.inliers, anchor.failures = (
                     verification.timestamp,
-                    verification.inliers,
+                    estimate.num_inliers,
                     0,
                 )
                 anchor.checked_at = verification.timestamp
                 return "refined", None
-        if decision in ("agree", "tracker"):  # the anchored pose is supported; the estimate adds nothing
+        if decision in ("agree", "tracker"):  # the anchored pose is supported (by flow, or a weak estimate)
             anchor.verified_at, anchor.checked_at, anchor.failures = (
                 verification.timestamp,
                 verification.timestamp,
@@ -454,6 +469,7 @@ class AnchoredTracker:
         if len(self.settling) == c.settle_frames and still:
             self.anchor = Anchor(T_world_obj.copy(), frame.timestamp, track.num_inliers)
             self.reference, self.estimated_at = self.tracker.flow_reference(), frame.timestamp
+            self.flow_checks = 0
             self.tracker.reset()  # anchored frames skip the tracker: it starts afresh when needed again
             self.tracker_in_step, self.check_now = False, False
             self.was_visible = True
