@@ -76,20 +76,26 @@ log = logging.getLogger("onepose.localizer")
 
 class EstimateGate:
     """At most `slots` estimator or detector runs at once in this replica, shared by every stream and unary
-    call; the others wait in line (Python's semaphore wakes waiters in the order they came, barring a thread
-    that arrives just as a slot frees). On a few cores, concurrent runs slow each other down more than they
-    gain, and a tracking stream that waits loses little: the frames it receives meanwhile are followed by
-    optical flow afterwards (`FrameBacklog`). A running track does not queue for its routine check while the
-    slots are busy: it defers the check to a later frame (up to twice its keyframe interval), so streams that
-    track stay cheap under load. A stream without a track waits for a slot before it picks its frame, and
-    then estimates the newest one."""
+    call; the others wait in line, in the order they came. On a few cores, concurrent runs slow each other
+    down more than they gain, and a tracking stream that waits loses little: the frames it receives meanwhile
+    are followed by optical flow afterwards (`FrameBacklog`). A running track does not queue for its routine
+    check while the slots are busy: it defers the check to a later frame (up to twice its keyframe interval),
+    so streams that track stay cheap under load. A stream without a track waits for a slot before it picks its
+    frame, and then estimates the newest one.
+
+    Threads marked as background (`in_background`: the anchored objects' checks, whose frames never wait for
+    them) take a slot only while no other thread waits: a stream being located goes first."""
 
     def __init__(self, slots: int):
         self._size = max(1, slots)
-        self._slots = threading.Semaphore(self._size)
-        self._count_lock = threading.Lock()
+        self._free = threading.Condition()
         self._taken = 0
-        self._local = threading.local()  # per thread: ms waited since take_waited_ms(), whether it holds one
+        self._waiting: dict[bool, deque[object]] = {False: deque(), True: deque()}  # background -> tickets
+        self._local = threading.local()  # per thread: ms waited since take_waited_ms(), held, background
+
+    def in_background(self) -> None:
+        """Mark the calling thread's runs as background work."""
+        self._local.background = True
 
     @contextmanager
     def slot(self) -> Iterator[None]:
@@ -98,21 +104,33 @@ class EstimateGate:
             yield
             return
         t0 = time.perf_counter()
-        with self._slots:
-            self._local.ms = (getattr(self._local, "ms", None) or 0.0) + elapsed_ms(t0)
-            with self._count_lock:
-                self._taken += 1
-            self._local.held = True
+        background = getattr(self._local, "background", False)
+        ticket, line = object(), self._waiting[background]
+        with self._free:
+            line.append(ticket)
             try:
-                yield
+                while not (
+                    self._taken < self._size
+                    and line[0] is ticket
+                    and not (background and self._waiting[False])
+                ):
+                    self._free.wait()
             finally:
-                self._local.held = False
-                with self._count_lock:
-                    self._taken -= 1
+                line.remove(ticket)
+            self._taken += 1
+        self._local.ms = (getattr(self._local, "ms", None) or 0.0) + elapsed_ms(t0)
+        self._local.held = True
+        try:
+            yield
+        finally:
+            self._local.held = False
+            with self._free:
+                self._taken -= 1
+                self._free.notify_all()
 
     def busy(self) -> bool:
         """Every slot is taken (a new run would wait)."""
-        with self._count_lock:
+        with self._free:
             return self._taken >= self._size
 
     def take_waited_ms(self) -> float | None:
@@ -198,12 +216,17 @@ class Verifier:
     image, and submits with the frame that brings it: the worker stays promised to it for `claim_s`, so that
     when a worker frees, one client is asked for an image instead of every stream's at once."""
 
-    def __init__(self, workers: int, nice: int = 0, claim_s: float = 0.25):
-        """nice: how much lower the workers' scheduling priority is, so that checks take the CPU that frames
-        leave (a check is 100-300 ms of image work, a device-pose frame well under 1 ms)."""
-        self._pool = ThreadPoolExecutor(
-            workers, thread_name_prefix="verify", initializer=lower_thread_priority, initargs=(nice,)
-        )
+    def __init__(self, workers: int, nice: int = 0, claim_s: float = 0.25, gate: EstimateGate | None = None):
+        """gate: the replica's estimator gate, where the workers' estimator runs give way to streams being
+        located. nice: how much lower the workers' scheduling priority is, so that checks take the CPU that
+        frames leave (a check is 5-300 ms of image work, a device-pose frame well under 1 ms)."""
+
+        def start_worker() -> None:
+            lower_thread_priority(nice)
+            if gate is not None:
+                gate.in_background()
+
+        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="verify", initializer=start_worker)
         self._workers, self._busy, self._lock = workers, 0, threading.Lock()
         self.claim_s = claim_s
         self._claims: dict[object, float] = {}  # owner -> when it claimed a worker (monotonic)
@@ -384,7 +407,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         cpus = available_cpus()
         slots = config.estimate_slots or max(1, cpus // (config.torch_threads or cpus))
         self.engines = SharedEngines(config.max_engines, EstimateGate(slots))
-        self.verifier = Verifier(config.verify_workers, config.verify_nice)
+        self.verifier = Verifier(config.verify_workers, config.verify_nice, gate=self.engines.gate)
         # frames are worked on here, off the event loop: one batch per stream at a time, and unary calls
         self.frame_pool = ThreadPoolExecutor(
             config.max_open_streams + config.workers, thread_name_prefix="frames"

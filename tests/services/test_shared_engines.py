@@ -5,13 +5,14 @@ matcher per call, re-clustering or re-encoding the map every time)."""
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import replace
 
 import pytest
 
 from onepose.core.bundle import bundle_to_bytes
 from services.common.storage import LocalStore
-from services.localizer.service import LocalizerService
+from services.localizer.service import EstimateGate, LocalizerService
 from tests.helpers.bundles import make_bundle
 from tests.helpers.services import base_config, publish_object
 
@@ -72,3 +73,29 @@ def test_engines_are_bounded_and_built_once_under_concurrency(localizer):
     for matcher in ("avg-nn", "gats", "kmeans-nn"):
         localizer._engine({}, "mug", matcher, "localizer")
     assert len(localizer.engines) == 2  # the least recently used went
+
+
+def test_the_estimator_gate_serves_waiting_streams_in_order_and_background_checks_last():
+    gate = EstimateGate(1)
+    order: list[str] = []
+    started: list[threading.Event] = []
+
+    def run(name: str, background: bool) -> None:
+        if background:
+            gate.in_background()
+        started[-1].set()
+        with gate.slot():
+            order.append(name)
+
+    threads = []
+    with gate.slot():  # every slot busy: the runs below queue, a check first
+        for name, background in [("check", True), ("stream-1", False), ("stream-2", False)]:
+            started.append(threading.Event())
+            threads.append(threading.Thread(target=run, args=(name, background)))
+            threads[-1].start()
+            started[-1].wait(5)
+            time.sleep(0.05)  # in the gate's line before the next one comes
+        assert gate.busy() and order == []
+    for thread in threads:
+        thread.join(5)
+    assert order == ["stream-1", "stream-2", "check"]
