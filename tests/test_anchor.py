@@ -316,10 +316,7 @@ def test_a_device_jump_is_verified_at_once(jump):
     assert 25 in session.loaded
     assert results[25].verification == "moved"
     np.testing.assert_allclose(results[25].T_world_obj, jump @ W0, atol=1e-9)
-    # the fast but smooth sweep is no jump: as the view turns 8 deg, a flow check, each one confirming
-    sweep = [i for i in session.loaded if 3 <= i < 25]
-    assert len(sweep) >= 5 and all(results[i].verification in ("kept", "refined") for i in sweep)
-    assert tracker.localizer.calls <= 1  # the 4th check, 1.5 s after anchoring, if any, before the jump
+    assert [i for i in session.loaded if 3 <= i < 25] == [17]  # the fast but smooth sweep is no jump
 
 
 def test_out_of_view_predicts_and_checks_again_when_back():
@@ -448,14 +445,13 @@ def test_a_flow_check_that_fails_runs_the_estimator_on_the_same_frame():
     assert tracker.flow_checks == 2 and tracker.localizer.calls == 1  # the one at 32 failed: the estimator
 
 
-def test_a_check_is_due_when_the_view_turned_from_the_last_verified_frame():
-    """A fast sweep (3 deg a frame): the flow would lose the points over 0.5 s, so a flow check is due each
-    time the view has turned 8 deg, i.e. every third frame, and the estimator still runs only every 1.5 s."""
+def test_a_view_turned_too_far_for_the_flow_is_checked_by_the_estimator():
+    """A fast sweep (3 deg a frame): over a check interval the view turns 45 deg, beyond what the flow can
+    follow, so each check runs the estimator instead of a flow check that would fail."""
     tracker = StandInTracker()
     session = Session(AnchoredTracker(tracker))
     cams = camera_path(75, W0, deg_per_frame=3.0)
     results = [session.frame(i, cams[i], W0) for i in range(75)]
     checks = [i for i, r in enumerate(results) if r.verification]
-    assert checks[:3] == [5, 8, 11] and all(b - a == 3 for a, b in zip(checks, checks[1:], strict=False))
-    assert all(results[i].verification in ("kept", "refined") for i in checks)
-    assert tracker.localizer.calls == 1 and tracker.flow_checks == len(checks) - 1  # the estimator at 1.5 s
+    assert len(checks) == 4 and all(results[i].verification == "refined" for i in checks)
+    assert tracker.flow_checks == 0 and tracker.localizer.calls == 4

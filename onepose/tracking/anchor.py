@@ -4,9 +4,9 @@ A phone running ARKit or ARCore knows its camera-to-world pose on every frame (v
 Once the object has been located and has stood still for a few frames, its world pose is held (the anchor)
 and every frame's object-to-camera pose is the device pose composed with it: no image work at all. The
 anchor is verified by the estimator now and then (every `verify_interval_s`, at once when the device pose
-jumps, e.g. a VIO relocalization, when the object comes back into view, and when the view of the object has
-turned by `flow_check_deg` since the last verified frame). Most checks are flow checks: the points of the last
-verified frame are followed into the frame by optical flow, starting where the anchored pose projects their 3D
+jumps, e.g. a VIO relocalization, and when the object comes back into view). While the view of the object has
+turned less than `max_flow_check_deg` since the last verified frame, a check is a flow check: the points of
+that frame are followed into the frame by optical flow, starting where the anchored pose projects their 3D
 points, and PnP on them must give a pose within `recheck_deg` / `recheck_diameters` of the anchored one (a few
 ms). Such a check confirms the anchor but does not move it: poses of points followed by flow are less accurate
 than the estimator's (on the hand-held sessions, refining from them doubled the median rotation error). A flow
@@ -80,14 +80,16 @@ class AnchorConfig:
     recheck_deg: float = 1.5
     recheck_diameters: float = 0.03
     min_visible: float = 0.3  # share of the projected box inside the image for a verification
-    # checks by optical flow from the last verified frame (a few ms) between estimator checks (~100 ms). The
-    # flow loses the points beyond ~10 deg of view change (hand-held sessions: 12 of 12 checks held at 4.5-6.6
-    # deg, 10 of 12 at 11 deg, 4 at 16 deg), so a check is also due once the view turned this much since
-    # that frame. A flow check that does not confirm runs the estimator at once, and so does every
-    # `estimate_every`-th check once `estimate_interval_s` passed since the last estimator check: a safety
-    # net, as drift beyond the flow checks' tolerance fails them anyway. False: every check by the estimator
+    # checks by optical flow from the last verified frame (a few ms) instead of the estimator (~100 ms), while
+    # the view turned less than `max_flow_check_deg` from that frame's: the flow loses the points beyond ~10
+    # deg (hand-held sessions: 12 of 12 checks held at 4.5-6.6 deg, 10 of 12 at 11 deg, 4 at 16 deg). A flow
+    # check that does not confirm runs the estimator at once, and so does every `estimate_every`-th check once
+    # `estimate_interval_s` passed since the last estimator check: a safety net, as drift beyond the flow
+    # checks' tolerance fails them anyway. False: every check by the estimator
     flow_checks: bool = True
-    flow_check_deg: float = 8.0
+    confirm_deg: float = 1.5  # a flow check's pose this close to the anchored one confirms it
+    confirm_diameters: float = 0.03
+    max_flow_check_deg: float = 8.0
     estimate_every: int = 4
     estimate_interval_s: float = 1.5
     confidence_half_life_s: float = 2.0  # an anchored pose's confidence halves this long after its check
@@ -268,12 +270,7 @@ class AnchoredTracker:
         since_check = frame.timestamp - (
             anchor.verified_at if anchor.checked_at is None else anchor.checked_at
         )
-        due = visible and (
-            self.check_now
-            or not self.was_visible
-            or since_check >= c.verify_interval_s
-            or self._turned(T_cam_obj)
-        )
+        due = visible and (self.check_now or not self.was_visible or since_check >= c.verify_interval_s)
         self.was_visible = visible
         timings = StageTimings()
         outcome = None
@@ -325,8 +322,12 @@ class AnchoredTracker:
         )
         c = self.config
         since_estimate = frame.timestamp - self.estimated_at
-        by_flow = c.flow_checks and (
-            self.flow_checks < c.estimate_every - 1 or since_estimate < c.estimate_interval_s
+        by_flow = (
+            c.flow_checks
+            and self.reference is not None
+            and (self.flow_checks < c.estimate_every - 1 or since_estimate < c.estimate_interval_s)
+            and geometry.rotation_angle_deg(T_cam_obj[:3, :3], self.reference.T_cam_obj[:3, :3])
+            < c.max_flow_check_deg
         )
         reference = self.reference if by_flow else None
 
@@ -366,21 +367,10 @@ class AnchoredTracker:
 
         return verify
 
-    def _turned(self, T_cam_obj: np.ndarray) -> bool:
-        """The view of the object turned so far from the flow reference's that flow checks would soon fail."""
-        return (
-            self.config.flow_checks
-            and self.reference is not None
-            and (
-                geometry.rotation_angle_deg(T_cam_obj[:3, :3], self.reference.T_cam_obj[:3, :3])
-                >= self.config.flow_check_deg
-            )
-        )
-
     def _confirms(self, T_flow: np.ndarray, T_cam_obj: np.ndarray) -> bool:
         """A flow check's pose this close to the anchored one confirms it (no refinement needed)."""
         rot, trans = pose_change(T_flow, T_cam_obj)
-        return rot <= self.config.recheck_deg and trans <= self.config.recheck_diameters * self.diameter
+        return rot <= self.config.confirm_deg and trans <= self.config.confirm_diameters * self.diameter
 
     def _close(self, T_a: np.ndarray, T_b: np.ndarray) -> bool:
         """Within the distance an agreeing verification may move the anchor (beyond it: moved)."""
@@ -395,8 +385,7 @@ class AnchoredTracker:
             self.flow_checks += 1
         else:
             self.estimated_at, self.flow_checks = verification.timestamp, 0
-        # none after a check that found nothing (or a move): the next check runs the estimator, and a stale
-        # reference cannot keep asking for checks as the view turns away from it
+        # none after a check that found nothing (or a move): the next check runs the estimator
         self.reference = verification.reference if decision in ("agree", "tracker") else None
         if decision == "agree" and estimate is not None and self.tracker.strong(estimate):
             T_world_est = verification.T_world_cam @ estimate.T_cam_obj
