@@ -68,7 +68,7 @@ def run_anchored(
     bundle, session: ARSession, pool: ThreadPoolExecutor | None, config: AnchorConfig | None = None
 ) -> list[StreamFrame]:
     localizer = Localizer(bundle, "avg-nn")
-    submit = None if pool is None else pool.submit
+    submit = None if pool is None else lambda job, kind: pool.submit(job)
     anchored = AnchoredTracker(Tracker(bundle, localizer=localizer), config or AnchorConfig(), submit=submit)
     seq = session.sequence
     w, h = seq.load_image(0).shape[1::-1]

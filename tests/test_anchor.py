@@ -17,7 +17,14 @@ from scipy.spatial.transform import Rotation
 from onepose.core.sequence import Box3D
 from onepose.core.timings import StageTimings
 from onepose.synthetic.cameras import look_at
-from onepose.tracking.anchor import AnchorConfig, AnchoredTracker, DeviceFrame, PoseSource, blend_pose
+from onepose.tracking.anchor import (
+    AnchorConfig,
+    AnchoredTracker,
+    CheckKind,
+    DeviceFrame,
+    PoseSource,
+    blend_pose,
+)
 from onepose.tracking.tracker import FlowCheck, FlowReference, TrackResult, TrackState, pose_change
 
 FPS = 30.0
@@ -213,7 +220,7 @@ def test_frames_sent_without_their_image_stay_anchored_and_ask_for_one_when_a_ch
 def test_a_due_check_asks_for_an_image_only_while_a_worker_is_free():
     free = [False]
     pool = ManualPool()
-    session = Session(AnchoredTracker(StandInTracker(), submit=pool.submit, can_submit=lambda: free[0]))
+    session = Session(AnchoredTracker(StandInTracker(), submit=pool.submit, can_submit=lambda kind: free[0]))
     cams = camera_path(40, W0)
     results = [session.frame(i, cams[i], W0) for i in range(3)]  # anchored on the third
     results += [session.frame(i, cams[i], W0, with_image=False) for i in range(3, 25)]
@@ -359,12 +366,17 @@ def test_an_occluded_object_stays_predicted_and_a_vanished_one_is_dropped():
 class ManualPool:
     """Runs submitted checks only when told: a check that is still running when something happens."""
 
-    def __init__(self):
+    def __init__(self, busy: tuple[CheckKind, ...] = ()):
         self.jobs: list[tuple] = []
+        self.busy = busy  # kinds whose workers are all busy: submit refuses them
+        self.kinds: list[CheckKind] = []  # of the checks submitted
 
-    def submit(self, job) -> Future:
+    def submit(self, job, kind: CheckKind) -> Future | None:
+        if kind in self.busy:
+            return None
         future = Future()
         self.jobs.append((job, future))
+        self.kinds.append(kind)
         return future
 
     def run(self) -> None:
@@ -396,7 +408,7 @@ def test_a_check_overtaken_by_a_device_jump_is_discarded_and_made_again():
 def test_background_verification_never_loads_the_image_on_the_frame():
     with ThreadPoolExecutor(1) as pool:
         tracker = StandInTracker()
-        session = Session(AnchoredTracker(tracker, submit=pool.submit))
+        session = Session(AnchoredTracker(tracker, submit=lambda job, kind: pool.submit(job)))
         cams = camera_path(120, W0)
         W1 = yaw_pose(70.0, (0.95, -0.2, 0.7))
         results = []
@@ -429,6 +441,42 @@ def test_flow_checks_confirm_the_anchor_between_estimator_checks():
     session = Session(AnchoredTracker(tracker, AnchorConfig(flow_checks=False)))
     results = [session.frame(i, cams[i], W0) for i in range(150)]
     assert tracker.localizer.calls == 9 and tracker.flow_checks == 0
+
+
+def test_checks_go_to_workers_of_their_kind_and_flow_stands_in_while_the_estimator_workers_are_busy():
+    """Under load the estimator's safety net gives way to a flow check rather than leaving the anchor
+    unchecked; a view the flow cannot follow waits for an estimator worker."""
+    pool = ManualPool()
+    session = Session(AnchoredTracker(StandInTracker(), submit=pool.submit))
+    cams = camera_path(150, W0)
+    results = []
+    for i in range(150):
+        results.append(session.frame(i, cams[i], W0))
+        pool.run()
+    assert pool.kinds == [CheckKind.FLOW] * 3 + [CheckKind.ESTIMATE] + [CheckKind.FLOW] * 3 + [
+        CheckKind.ESTIMATE,
+        CheckKind.FLOW,
+    ]
+    tracker = StandInTracker()
+    pool = ManualPool(busy=(CheckKind.ESTIMATE,))
+    session = Session(AnchoredTracker(tracker, submit=pool.submit))
+    results = []
+    for i in range(150):
+        results.append(session.frame(i, cams[i], W0))
+        pool.run()
+    checks = [i for i, r in enumerate(results) if r.verification]
+    assert len(checks) == 9 and pool.kinds == [CheckKind.FLOW] * 9 and tracker.localizer.calls == 0
+    assert all(results[i].verification == "kept" for i in checks)
+    assert all(r.source == PoseSource.ANCHORED for r in results[checks[0] :])
+    # a fast sweep: every check needs the estimator, none runs while its workers are busy
+    pool = ManualPool(busy=(CheckKind.ESTIMATE,))
+    session = Session(AnchoredTracker(StandInTracker(), submit=pool.submit))
+    fast = camera_path(75, W0, deg_per_frame=3.0)
+    results = []
+    for i in range(75):
+        results.append(session.frame(i, fast[i], W0))
+        pool.run()
+    assert pool.kinds == [] and results[-1].source == PoseSource.PREDICTED
 
 
 def test_a_flow_check_that_fails_runs_the_estimator_on_the_same_frame():

@@ -11,7 +11,8 @@ points, and PnP on them must give a pose within `recheck_deg` / `recheck_diamete
 ms). Such a check confirms the anchor but does not move it: poses of points followed by flow are less accurate
 than the estimator's (on the hand-held sessions, refining from them doubled the median rotation error). A flow
 check that does not confirm, and a check `estimate_interval_s` after the last estimator check, run the
-estimator in the anchored pose's box:
+estimator in the anchored pose's box (the latter only when an estimator check can run now: under load flow
+checks go on in its place, so the anchor stays checked):
 
 - the estimate agrees closely: the anchor follows it a little (a first-order filter), so VIO drift is
   corrected without the box jumping;
@@ -44,6 +45,13 @@ from onepose.core.geometry import object_crop_box
 from onepose.core.timings import StageTimings
 from onepose.localization.localizer import LocalizationResult
 from onepose.tracking.tracker import FlowReference, Tracker, TrackResult, TrackState, pose_change
+
+
+class CheckKind(StrEnum):
+    """How a check of the anchor is made; checks run on workers of their kind (`AnchoredTracker.submit`)."""
+
+    FLOW = "flow"  # optical flow from the last verified frame, a few ms (the estimator when it fails)
+    ESTIMATE = "estimate"  # the estimator in the anchored pose's box, ~100 ms
 
 
 class PoseSource(StrEnum):
@@ -185,18 +193,18 @@ def visible_share(K: np.ndarray, T_cam_obj: np.ndarray, corners: np.ndarray, ima
 class AnchoredTracker:
     """Tracks one object through the frames of one AR stream; all state lives in the instance.
 
-    submit: runs a verification in the background and returns its Future, or None when no worker is free
-    (the verification is tried again on the next frame). Without it verifications run on the frame.
-    can_submit: whether a worker is free now (and kept for this tracker's next submit); a due check asks for
-    an image (needs_image) only then, so that a client sending images on demand does not send one per frame
-    while every worker is busy."""
+    submit: runs a verification of a kind in the background and returns its Future, or None when no worker of
+    that kind is free (the verification is tried again on the next frame). Without it verifications run on
+    the frame. can_submit: whether a worker of a kind is free now (and kept for this tracker's next submit);
+    a due check asks for an image (needs_image) only then, so that a client sending images on demand does not
+    send one per frame while every worker is busy."""
 
     def __init__(
         self,
         tracker: Tracker,
         config: AnchorConfig = AnchorConfig(),
-        submit: Callable[[Callable[[], Verification]], Future | None] | None = None,
-        can_submit: Callable[[], bool] = lambda: True,
+        submit: Callable[[Callable[[], Verification], CheckKind], Future | None] | None = None,
+        can_submit: Callable[[CheckKind], bool] = lambda kind: True,
     ):
         self.tracker = tracker
         self.config = config
@@ -209,6 +217,7 @@ class AnchoredTracker:
         self.estimated_at = 0.0  # timestamp of the last estimator check (or of anchoring)
         self.flow_checks = 0  # flow checks since then
         self.pending: Future | None = None
+        self.claimed: CheckKind | None = None  # the kind of worker kept for the image asked for
         self.settling: deque[np.ndarray] = deque(maxlen=config.settle_frames)
         self.tracker_in_step = False  # the tracker saw the previous frame (else it starts afresh)
         self.last_T_world_cam: np.ndarray | None = None
@@ -274,14 +283,16 @@ class AnchoredTracker:
         self.was_visible = visible
         timings = StageTimings()
         outcome = None
-        needs_image = due and self.pending is None and frame.load_image is None
-        if needs_image:
-            needs_image = self.can_submit()
+        needs_image = False
+        kinds = self._check_kinds(T_cam_obj, frame.timestamp) if due and self.pending is None else ()
+        if kinds and frame.load_image is None:
+            self.claimed = next((kind for kind in kinds if self.can_submit(kind)), None)
+            needs_image = self.claimed is not None
             self.check_now = True  # on the next frame that carries its image
-        elif due and self.pending is None:
+        elif kinds:
             self.check_now = False
-            job = self._verification_job(frame, T_cam_obj)
             if self.submit is None:
+                job = self._verification_job(frame, T_cam_obj, kinds[0])
                 verification = job()
                 timings.add(verification.timings_ms)
                 outcome, track = self._apply(verification)
@@ -294,8 +305,14 @@ class AnchoredTracker:
                 T_cam_obj = geometry.inverse(frame.T_world_cam) @ anchor.T_world_obj
                 age = frame.timestamp - anchor.verified_at
             else:
-                self.pending = self.submit(job)
-                self.check_now = self.check_now or self.pending is None  # every worker busy: next frame
+                if self.claimed in kinds:  # the kind of worker kept for this image first
+                    kinds = (self.claimed, *(kind for kind in kinds if kind != self.claimed))
+                self.claimed = None
+                for kind in kinds:
+                    self.pending = self.submit(self._verification_job(frame, T_cam_obj, kind), kind)
+                    if self.pending is not None:
+                        break
+                self.check_now = self.pending is None  # every worker busy: the next frame
         recent = anchor.failures == 0 and age <= 2 * c.verify_interval_s
         confidence = inlier_confidence(anchor.inliers, c.min_anchor_inliers) * 0.5 ** (
             max(age, 0.0) / c.confidence_half_life_s
@@ -313,23 +330,35 @@ class AnchoredTracker:
             needs_image=needs_image,
         )
 
-    def _verification_job(self, frame: DeviceFrame, T_cam_obj: np.ndarray) -> Callable[[], Verification]:
+    def _check_kinds(self, T_cam_obj: np.ndarray, timestamp: float) -> tuple[CheckKind, ...]:
+        """The kinds of check that suit the anchored pose T_cam_obj now, the preferred first."""
+        c = self.config
+        by_flow = (
+            c.flow_checks
+            and self.reference is not None
+            and geometry.rotation_angle_deg(T_cam_obj[:3, :3], self.reference.T_cam_obj[:3, :3])
+            < c.max_flow_check_deg
+        )
+        if not by_flow:
+            return (CheckKind.ESTIMATE,)
+        if (
+            self.flow_checks >= c.estimate_every - 1
+            and timestamp - self.estimated_at >= c.estimate_interval_s
+        ):
+            # the estimator's safety net, or a flow check while every estimator worker is busy (under load)
+            return CheckKind.ESTIMATE, CheckKind.FLOW
+        return (CheckKind.FLOW,)
+
+    def _verification_job(
+        self, frame: DeviceFrame, T_cam_obj: np.ndarray, kind: CheckKind
+    ) -> Callable[[], Verification]:
         """The check of the anchored pose T_cam_obj on `frame`: reads the tracker, changes nothing."""
         box = (
             frame.box2d
             if frame.box2d is not None
             else object_crop_box(frame.K, T_cam_obj, self.tracker.bundle.box)
         )
-        c = self.config
-        since_estimate = frame.timestamp - self.estimated_at
-        by_flow = (
-            c.flow_checks
-            and self.reference is not None
-            and (self.flow_checks < c.estimate_every - 1 or since_estimate < c.estimate_interval_s)
-            and geometry.rotation_angle_deg(T_cam_obj[:3, :3], self.reference.T_cam_obj[:3, :3])
-            < c.max_flow_check_deg
-        )
-        reference = self.reference if by_flow else None
+        reference = self.reference if kind == CheckKind.FLOW else None
 
         def verify() -> Verification:
             t0 = time.perf_counter()

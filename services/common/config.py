@@ -163,8 +163,17 @@ class ServiceConfig:
     verify_workers: int = _setting(
         "ONEPOSE_VERIFY_WORKERS",
         "1",
-        "localizer: background checks of anchored objects (AR streams) that run at once; a stream whose "
-        "check finds them busy tries again on its next frame, so under load objects are checked less often",
+        "localizer: background estimator checks of anchored objects (AR streams) that run at once; a stream "
+        "whose check finds them busy tries again on its next frame (a flow check instead where one suits), "
+        "so under load objects are checked less often",
+        int,
+    )
+    flow_check_workers: int = _setting(
+        "ONEPOSE_FLOW_CHECK_WORKERS",
+        "1",
+        "localizer: background flow checks of anchored objects (a few ms each) that run at once, apart from "
+        "the estimator checks of ONEPOSE_VERIFY_WORKERS so that they do not wait behind those; 0: they share "
+        "those workers",
         int,
     )
     verify_nice: int = _setting(

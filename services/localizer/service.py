@@ -35,6 +35,7 @@ from onepose.tracking.anchor import (
     AnchorConfig,
     AnchoredTracker,
     AnchorResult,
+    CheckKind,
     DeviceFrame,
     PoseSource,
     inlier_confidence,
@@ -208,15 +209,20 @@ class SharedEngines:
 
 
 class Verifier:
-    """Background checks of anchored objects, shared by the replica's streams. At most `workers` run at once
-    and none waits in line: a stream whose check finds every worker busy tries again on its next frame (its
-    anchored poses go on meanwhile), so checks never delay a frame and never pile up under load.
+    """Background checks of anchored objects, shared by the replica's streams, on workers of the check's kind
+    (`lanes`: kind -> workers; a flow check takes a few ms, an estimator check ~100 ms, so flow checks do not
+    wait behind estimates; a kind with no workers runs on the first lane's). At most that many of a kind run
+    at once and none waits in line: a stream whose
+    check finds every worker of its kinds busy tries again on its next frame (its anchored poses go on
+    meanwhile), so checks never delay a frame and never pile up under load.
 
     A stream whose client sends images on demand first claims a free worker (`claim`), then asks for the
     image, and submits with the frame that brings it: the worker stays promised to it for `claim_s`, so that
     when a worker frees, one client is asked for an image instead of every stream's at once."""
 
-    def __init__(self, workers: int, nice: int = 0, claim_s: float = 0.25, gate: EstimateGate | None = None):
+    def __init__(
+        self, lanes: dict[str, int], nice: int = 0, claim_s: float = 0.25, gate: EstimateGate | None = None
+    ):
         """gate: the replica's estimator gate, where the workers' estimator runs give way to streams being
         located. nice: how much lower the workers' scheduling priority is, so that checks take the CPU that
         frames leave (a check is 5-300 ms of image work, a device-pose frame well under 1 ms)."""
@@ -226,38 +232,53 @@ class Verifier:
             if gate is not None:
                 gate.in_background()
 
-        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="verify", initializer=start_worker)
-        self._workers, self._busy, self._lock = workers, 0, threading.Lock()
+        self._pools = {
+            kind: ThreadPoolExecutor(n, thread_name_prefix=f"verify-{kind}", initializer=start_worker)
+            for kind, n in lanes.items()
+            if n > 0
+        }
+        self._workers = {kind: n for kind, n in lanes.items() if n > 0}
+        if not self._workers:
+            raise ValueError(f"no check workers in {lanes}: at least one lane needs one")
+        first = next(iter(self._workers))
+        self._lane = {kind: kind if kind in self._workers else first for kind in lanes}
+        self._busy = dict.fromkeys(self._workers, 0)
+        self._lock = threading.Lock()
         self.claim_s = claim_s
-        self._claims: dict[object, float] = {}  # owner -> when it claimed a worker (monotonic)
+        self._claims: dict[tuple[object, str], float] = {}  # (owner, kind) -> when it claimed (monotonic)
 
-    def _free_workers(self, owner: object) -> int:
-        """Workers neither busy nor promised to another owner (lock held); forgets expired claims."""
+    def _free_workers(self, owner: object, kind: str) -> int:
+        """Workers of lane `kind` neither busy nor promised to another owner (lock held); forgets expired
+        claims."""
         now = time.monotonic()
-        self._claims = {o: t for o, t in self._claims.items() if now - t < self.claim_s}
-        return self._workers - self._busy - sum(o is not owner for o in self._claims)
+        self._claims = {c: t for c, t in self._claims.items() if now - t < self.claim_s}
+        promised = sum(o is not owner and k == kind for o, k in self._claims)
+        return self._workers[kind] - self._busy[kind] - promised
 
-    def claim(self, owner: object) -> bool:
-        """Promise a free worker to `owner` for `claim_s`; whether it has one."""
+    def claim(self, owner: object, kind: str) -> bool:
+        """Promise a free worker of `kind` to `owner` for `claim_s`; whether it has one."""
+        kind = self._lane[kind]
         with self._lock:
-            if owner not in self._claims and self._free_workers(owner) <= 0:
+            if (owner, kind) not in self._claims and self._free_workers(owner, kind) <= 0:
                 return False
-            self._claims[owner] = time.monotonic()
+            self._claims[owner, kind] = time.monotonic()
             return True
 
-    def submit(self, job: Callable, owner: object = None) -> Future | None:
+    def submit(self, job: Callable, kind: str, owner: object = None) -> Future | None:
+        kind = self._lane[kind]
         with self._lock:
-            if self._free_workers(owner) <= 0:
+            if self._free_workers(owner, kind) <= 0:
                 return None
-            self._claims.pop(owner, None)
-            self._busy += 1
-        future = self._pool.submit(job)
-        future.add_done_callback(self._done)
+            for claimed in [c for c in self._claims if c[0] is owner]:
+                del self._claims[claimed]
+            self._busy[kind] += 1
+        future = self._pools[kind].submit(job)
+        future.add_done_callback(functools.partial(self._done, kind))
         return future
 
-    def _done(self, _: Future) -> None:
+    def _done(self, kind: str, _: Future) -> None:
         with self._lock:
-            self._busy -= 1
+            self._busy[kind] -= 1
 
 
 @dataclass(frozen=True)
@@ -407,7 +428,11 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         cpus = available_cpus()
         slots = config.estimate_slots or max(1, cpus // (config.torch_threads or cpus))
         self.engines = SharedEngines(config.max_engines, EstimateGate(slots))
-        self.verifier = Verifier(config.verify_workers, config.verify_nice, gate=self.engines.gate)
+        self.verifier = Verifier(
+            {CheckKind.ESTIMATE: config.verify_workers, CheckKind.FLOW: config.flow_check_workers},
+            config.verify_nice,
+            gate=self.engines.gate,
+        )
         # frames are worked on here, off the event loop: one batch per stream at a time, and unary calls
         self.frame_pool = ThreadPoolExecutor(
             config.max_open_streams + config.workers, thread_name_prefix="frames"

@@ -62,32 +62,46 @@ def test_background_checks_run_below_the_frames_threads():
         return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
 
     own = priority()
-    checked = Verifier(1, nice=5).submit(priority)
+    checked = Verifier({"estimate": 1}, nice=5).submit(priority, "estimate")
     assert checked is not None and checked.result(timeout=10) == min(own + 5, 19)
     assert priority() == own  # the thread that submitted it (a stream's) keeps its priority
-    assert Verifier(1).submit(priority).result(timeout=10) == own
+    assert Verifier({"estimate": 1}).submit(priority, "estimate").result(timeout=10) == own
 
 
 def test_the_verifier_has_a_worker_to_claim_until_every_one_is_busy():
     release = threading.Event()
-    verifier = Verifier(1)
+    verifier = Verifier({"estimate": 1, "flow": 1})
     stream = object()
-    assert verifier.claim(stream)
-    running = verifier.submit(release.wait, owner=stream)
-    assert running is not None and not verifier.claim(stream) and verifier.submit(lambda: None) is None
+    assert verifier.claim(stream, "estimate")
+    running = verifier.submit(release.wait, "estimate", owner=stream)
+    assert running is not None and not verifier.claim(stream, "estimate")
+    assert verifier.submit(lambda: None, "estimate") is None
+    flow = verifier.submit(lambda: "flow", "flow")  # flow checks do not wait behind an estimator check
+    assert flow is not None and flow.result(timeout=10) == "flow"
     release.set()
     running.result(timeout=10)
-    wait_until(lambda: verifier.claim(stream), 10, "the worker freed")
+    wait_until(lambda: verifier.claim(stream, "estimate"), 10, "the worker freed")
+
+
+def test_a_kind_of_check_without_workers_of_its_own_runs_on_the_first_lane():
+    release = threading.Event()
+    verifier = Verifier({"estimate": 1, "flow": 0})
+    running = verifier.submit(release.wait, "flow")
+    assert running is not None and verifier.submit(lambda: None, "estimate") is None
+    release.set()
+    running.result(timeout=10)
+    with pytest.raises(ValueError, match="no check workers"):
+        Verifier({"estimate": 0, "flow": 0})
 
 
 def test_a_claimed_worker_waits_for_its_stream_and_only_for_a_while():
     """When a worker frees, one stream is asked for an image to check on, not every stream at once."""
-    verifier = Verifier(1, claim_s=0.5)
+    verifier = Verifier({"estimate": 1}, claim_s=0.5)
     first, second = object(), object()
-    assert verifier.claim(first)
-    assert not verifier.claim(second)  # promised to the first stream's next frame
-    assert verifier.submit(lambda: None, owner=second) is None
-    wait_until(lambda: verifier.claim(second), 10, "the unused claim to expire")
-    assert not verifier.claim(first)
-    done = verifier.submit(lambda: "checked", owner=second)
+    assert verifier.claim(first, "estimate")
+    assert not verifier.claim(second, "estimate")  # promised to the first stream's next frame
+    assert verifier.submit(lambda: None, "estimate", owner=second) is None
+    wait_until(lambda: verifier.claim(second, "estimate"), 10, "the unused claim to expire")
+    assert not verifier.claim(first, "estimate")
+    done = verifier.submit(lambda: "checked", "estimate", owner=second)
     assert done is not None and done.result(timeout=10) == "checked"
