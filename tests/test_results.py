@@ -16,6 +16,7 @@ BENCH_OWN = {
     "loadtest",
     "loadtest_ar",
     "loadtest_ar_images",
+    "loadtest_ar_check_lanes",
     "loadtest_video",
     "loadtest_video_latest_only",
     "loadtest_video_processes",
@@ -41,7 +42,7 @@ BENCH_OWN = {
 def eval_results_files() -> list[tuple[Path, type]]:
     files = []
     for path in sorted(RESULTS.glob("**/results.json")):
-        if path.parent.name in BENCH_OWN:
+        if BENCH_OWN & set(path.relative_to(RESULTS).parts[:-1]):
             continue
         files.append((path, TrackResults if "runs" in json.loads(path.read_text()) else EvalResults))
     return files
