@@ -2,7 +2,8 @@
 
 The tracker and estimator are stand-ins that see the true pose in the "image" (or nothing, when the scene
 says so): what is tested is the anchor's arithmetic and decisions, not the vision. The real tracker runs on
-rendered AR sessions in tests/test_ar_stream.py and bench/ar_session.py.
+rendered AR sessions in tests/services/test_services.py (streams through the localizer) and
+bench/ar_session.py.
 """
 
 from __future__ import annotations
