@@ -170,10 +170,11 @@ class ServiceConfig:
     )
     flow_check_workers: int = _setting(
         "ONEPOSE_FLOW_CHECK_WORKERS",
-        "1",
+        "2",
         "localizer: background flow checks of anchored objects (a few ms each) that run at once, apart from "
-        "the estimator checks of ONEPOSE_VERIFY_WORKERS so that they do not wait behind those; 0: they share "
-        "those workers",
+        "the estimator checks of ONEPOSE_VERIFY_WORKERS so that they do not wait behind those (a worker "
+        "promised to a stream waits for its image: 2 check 1.6-2.4x as often as 1, bench/results/"
+        "loadtest_ar_check_lanes); 0: they share those workers",
         int,
     )
     verify_nice: int = _setting(
