@@ -12,8 +12,9 @@
   (JPEG, quality 90, no boxes: the localizer detects, then tracks; each stream loops over the video).
   ar: AR-session streams, each a still phone (one JPEG frame with its device pose, stamped with the send
   time): after three frames the object is anchored and frames need no image work, and checks run on the
-  localizer's background verifier (ONEPOSE_VERIFY_WORKERS). --ar-images on-demand: a frame carries its image
-  only when the last result asked for it (PoseResult.needs_image), as a bandwidth-minded AR client sends.
+  localizer's background check workers (ONEPOSE_FLOW_CHECK_WORKERS, ONEPOSE_VERIFY_WORKERS).
+  --ar-images on-demand: a frame carries its image only when the last result asked for it
+  (PoseResult.needs_image), as a bandwidth-minded AR client sends.
 
 Renders and maps the demo object once (library), publishes it into a local store, starts the localizer
 as a separate process (`python -m services.localizer`), then runs `services.client.loadtest` for each
