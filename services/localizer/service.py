@@ -212,9 +212,9 @@ class Verifier:
     """Background checks of anchored objects, shared by the replica's streams, on workers of the check's kind
     (`lanes`: kind -> workers; a flow check takes a few ms, an estimator check ~100 ms, so flow checks do not
     wait behind estimates; a kind with no workers runs on the first lane's). At most that many of a kind run
-    at once and none waits in line: a stream whose
-    check finds every worker of its kinds busy tries again on its next frame (its anchored poses go on
-    meanwhile), so checks never delay a frame and never pile up under load.
+    at once and none waits in line: a stream whose check finds every worker of its kinds busy tries again on
+    its next frame (its anchored poses go on meanwhile), so checks never delay a frame and never pile up
+    under load.
 
     A stream whose client sends images on demand first claims a free worker (`claim`), then asks for the
     image, and submits with the frame that brings it: the worker stays promised to it for `claim_s`, so that
@@ -232,14 +232,13 @@ class Verifier:
             if gate is not None:
                 gate.in_background()
 
-        self._pools = {
-            kind: ThreadPoolExecutor(n, thread_name_prefix=f"verify-{kind}", initializer=start_worker)
-            for kind, n in lanes.items()
-            if n > 0
-        }
         self._workers = {kind: n for kind, n in lanes.items() if n > 0}
         if not self._workers:
             raise ValueError(f"no check workers in {lanes}: at least one lane needs one")
+        self._pools = {
+            kind: ThreadPoolExecutor(n, thread_name_prefix=f"verify-{kind}", initializer=start_worker)
+            for kind, n in self._workers.items()
+        }
         first = next(iter(self._workers))
         self._lane = {kind: kind if kind in self._workers else first for kind in lanes}
         self._busy = dict.fromkeys(self._workers, 0)
