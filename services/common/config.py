@@ -173,8 +173,8 @@ class ServiceConfig:
         "2",
         "localizer: background flow checks of anchored objects (a few ms each) that run at once, apart from "
         "the estimator checks of ONEPOSE_VERIFY_WORKERS so that they do not wait behind those (a worker "
-        "promised to a stream waits for its image: 2 check 1.6-2.4x as often as 1, bench/results/"
-        "loadtest_ar_check_lanes); 0: they share those workers",
+        "promised to a stream waits for its image: 2 checked 1.6-1.7x as often as 1 at 16 x 30, "
+        "bench/results/loadtest_ar_check_lanes); 0: they share those workers",
         int,
     )
     verify_nice: int = _setting(
