@@ -118,6 +118,7 @@ class EstimateGate:
                     self._free.wait()
             finally:
                 line.remove(ticket)
+                self._free.notify_all()  # the next in line may take a slot that is free already
             self._taken += 1
         self._local.ms = (getattr(self._local, "ms", None) or 0.0) + elapsed_ms(t0)
         self._local.held = True
