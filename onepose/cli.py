@@ -13,7 +13,7 @@ from onepose.core.bundle import BundleError, load_bundle, save_bundle
 from onepose.core.memory import DEFAULT_KEEP_MB, keep_freed_memory
 from onepose.core.scan import parse_scale
 from onepose.core.sequence import DataError, PosedSequence, check_intrinsics, parse_intrinsics, read_image
-from onepose.features.extractors import FeatureConfig
+from onepose.features.extractors import XFEAT_RUNTIMES, FeatureConfig, set_xfeat_runtime
 from onepose.features.matching import PairMatcherConfig
 from onepose.localization.guided import GuidedConfig
 from onepose.localization.localizer import LocalizeConfig, Localizer
@@ -284,6 +284,13 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="onepose", description="One-shot object pose estimation without CAD models"
     )
+    parser.add_argument(
+        "--xfeat-runtime",
+        choices=XFEAT_RUNTIMES,
+        default="auto",
+        help="what runs XFeat's network (auto: ONNX Runtime where the onnx extra is installed, as in the "
+        "services)",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("map", help="build a bundle from a posed scan, or from a plain video (--format video)")
@@ -354,7 +361,9 @@ def main(argv: list[str] | None = None) -> None:
     p.set_defaults(func=cmd_demo)
 
     args = parser.parse_args(argv)
-    keep_freed_memory(DEFAULT_KEEP_MB)  # the services' allocator, so that timings here match theirs
+    # the services' allocator and feature runtime, so that timings here match theirs
+    keep_freed_memory(DEFAULT_KEEP_MB)
+    set_xfeat_runtime(args.xfeat_runtime)
     try:
         args.func(args)
     except (DataError, BundleError, ValueError) as e:

@@ -3,6 +3,8 @@ from pathlib import Path
 
 import pytest
 
+from onepose.features.extractors import set_xfeat_runtime, xfeat_runtime
+
 _REPO = Path(__file__).resolve().parents[1]
 
 
@@ -27,3 +29,12 @@ def lmo_root(shared_data: Path) -> Path:
     if not (root / "test" / "000002").is_dir():
         pytest.skip(f"LM-O scene 2 not found under {root}")
     return root
+
+
+@pytest.fixture(autouse=True)
+def torch_xfeat_runtime():
+    """Tests expect torch's features; one that runs the CLI (which picks the fastest runtime, as the services
+    do) must not hand its runtime to the next."""
+    yield
+    if xfeat_runtime() != "torch":
+        set_xfeat_runtime("torch")

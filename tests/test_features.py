@@ -1,3 +1,5 @@
+import importlib.util
+
 import cv2
 import numpy as np
 import pytest
@@ -115,6 +117,32 @@ def test_xfeat_under_onnxruntime_agrees_with_torch(onnx_runtime):
     same = np.all(np.abs(onnx_features.keypoints - torch_features.keypoints) < 1e-3, axis=1)
     assert same.mean() > 0.95
     np.testing.assert_allclose(onnx_features.descriptors[same], torch_features.descriptors[same], atol=1e-3)
+
+
+def test_auto_runs_xfeat_on_onnxruntime_where_the_onnx_extra_is_installed_else_on_torch(monkeypatch):
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    assert set_xfeat_runtime("auto") == "onnxruntime"
+    assert load_extractor(FeatureConfig()).runtime == "onnxruntime"
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *args: None if name == "onnx" else find_spec(name, *args)
+    )
+    assert set_xfeat_runtime("auto") == "torch"  # ONNX Runtime without the exporter: torch
+    assert load_extractor(FeatureConfig()).runtime == "torch"
+
+
+def test_extractors_share_one_onnx_session_per_size_made_ready_by_prepare(onnx_runtime):
+    few, many = (
+        load_extractor(FeatureConfig(max_keypoints=256)),
+        load_extractor(FeatureConfig(max_keypoints=512)),
+    )
+    assert few.network is many.network
+    few.prepare(96, 128)
+    assert (96, 128) in many.network.sessions
+    session = many.network.sessions[(96, 128)]
+    many(np.zeros((96, 128, 3), np.uint8))
+    assert many.network.sessions[(96, 128)] is session  # the image used the prepared session
 
 
 def test_unknown_xfeat_runtime_is_refused():

@@ -118,9 +118,9 @@ class ServiceConfig:
     )
     xfeat_runtime: str = _setting(
         "ONEPOSE_XFEAT_RUNTIME",
-        "torch",
-        "what runs XFeat's network: `torch` or `onnxruntime` (the `onnx` extra; outputs within 2e-4 of "
-        "torch's, LM-O frames 16 % faster)",
+        "auto",
+        "what runs XFeat's network: `torch`, `onnxruntime` (the `onnx` extra; outputs within 2e-4 of "
+        "torch's, LM-O frames 16 % faster) or `auto`: onnxruntime where that extra is installed, else torch",
     )
     malloc_keep_mb: int = _setting(
         "ONEPOSE_MALLOC_KEEP_MB",

@@ -61,7 +61,7 @@ def configure_cpus(config: ServiceConfig, role: str) -> int:
     threads = config.torch_threads or available_cpus()
     torch.set_num_threads(threads)
     keep_freed_memory(config.malloc_keep_mb)
-    set_xfeat_runtime(config.xfeat_runtime)
+    xfeat_runtime = set_xfeat_runtime(config.xfeat_runtime)
     nice = config.mapping_nice if role in ("mapper", "worker") else 0
     if nice:
         os.nice(nice)
@@ -71,7 +71,7 @@ def configure_cpus(config: ServiceConfig, role: str) -> int:
             "fields": {
                 "role": role,
                 "torch_threads": threads,
-                "xfeat_runtime": config.xfeat_runtime,
+                "xfeat_runtime": xfeat_runtime,
                 "nice": os.nice(0),
                 "malloc_keep_mb": config.malloc_keep_mb,
                 "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),

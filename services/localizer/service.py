@@ -29,7 +29,13 @@ from onepose.core.sequence import DataError
 from onepose.core.timings import StageTimings
 from onepose.features.extractors import FeatureConfig, load_extractor
 from onepose.localization.detection import Detector, localize_without_box
-from onepose.localization.localizer import LocalizationResult, Localizer, LocalizeStatus, full_frame_box
+from onepose.localization.localizer import (
+    LocalizationResult,
+    LocalizeConfig,
+    Localizer,
+    LocalizeStatus,
+    full_frame_box,
+)
 from onepose.localization.matchers import MATCHERS
 from onepose.tracking.anchor import (
     AnchorConfig,
@@ -439,7 +445,10 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         )
         self._streams = 0
         self._streams_lock = threading.Lock()
-        load_extractor(FeatureConfig())  # the default model is loaded before the server reports SERVING
+        # the default model is loaded, and made ready for the estimator's crops, before the server reports
+        # SERVING
+        crop = LocalizeConfig().crop_size
+        load_extractor(FeatureConfig()).prepare(crop, crop)
 
     def ready(self) -> bool:
         self.store.ping()

@@ -56,6 +56,29 @@ def test_mapping_processes_run_at_a_lower_priority_with_the_configured_threads(r
     assert out.stdout.split() == ["1", "1", str(lowered)], out.stderr
 
 
+@pytest.mark.parametrize(
+    ("setting", "runtime", "sessions"), [("auto", "onnxruntime", "[(512, 512)]"), ("torch", "torch", "[]")]
+)
+def test_a_localizer_runs_xfeat_on_onnxruntime_by_default_with_its_crop_size_exported_before_serving(
+    tmp_path, setting, runtime, sessions
+):
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    code = (
+        "from services.common.config import ServiceConfig; from services.common.cpus import configure_cpus; "
+        "from services.common.storage import LocalStore; "
+        "from services.localizer.service import LocalizerService; "
+        "from onepose.features.extractors import onnx_network, xfeat_runtime; config = ServiceConfig(); "
+        f"configure_cpus(config, 'localizer'); LocalizerService(config, LocalStore({str(tmp_path)!r})); "
+        "print(xfeat_runtime(), sorted(onnx_network().sessions) if xfeat_runtime() == 'onnxruntime' else [])"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "ONEPOSE_XFEAT_RUNTIME"}
+    if setting != "auto":
+        env["ONEPOSE_XFEAT_RUNTIME"] = setting
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == f"{runtime} {sessions}", out.stderr
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread priorities are Linux's")
 def test_background_checks_run_below_the_frames_threads():
     def priority() -> int:
