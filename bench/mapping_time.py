@@ -59,18 +59,19 @@ def main() -> None:
     parser.add_argument("--root", type=Path, default=default_root())
     parser.add_argument("--object", type=int, default=5)
     parser.add_argument("--frames", default="0:200:2")
-    parser.add_argument("--compare", default="lighterglue", help="another pair matcher to map with")
+    parser.add_argument(
+        "--compare", default="lighterglue", help="another pair matcher to map with ('': none)"
+    )
     parser.add_argument(
         "--runtimes", nargs="+", choices=XFEAT_RUNTIMES, default=["torch"], help="what runs XFeat's network"
     )
     parser.add_argument("--out", type=Path, default=Path("bench/results/mapping_time"))
     args = parser.parse_args()
     seq = read_bop_scene(args.root, LMO_SCENE, args.object, parse_slice(args.frames))
-    configs = {
-        "default (mutual NN pairs, views)": MappingConfig(),
-        f"{args.compare} pairs, views": MappingConfig(pair_matcher=PairMatcherConfig(args.compare)),
-        "mutual NN pairs, no views": MappingConfig(views=()),
-    }
+    configs = {"default (mutual NN pairs, views)": MappingConfig()}
+    if args.compare:
+        configs[f"{args.compare} pairs, views"] = MappingConfig(pair_matcher=PairMatcherConfig(args.compare))
+    configs["mutual NN pairs, no views"] = MappingConfig(views=())
     rows = []
     for n, runtime in enumerate(args.runtimes):
         set_xfeat_runtime(runtime)

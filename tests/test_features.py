@@ -1,4 +1,5 @@
 import importlib.util
+import time
 
 import cv2
 import numpy as np
@@ -110,9 +111,10 @@ def test_xfeat_under_onnxruntime_agrees_with_torch(onnx_runtime):
     image = cv2.resize(textured_image(5, 256), (512, 512), interpolation=cv2.INTER_LINEAR)
     extractor = load_extractor(FeatureConfig(max_keypoints=1024))
     assert extractor.runtime == "onnxruntime"
+    extractor.prepare(512, 512)  # else the first image of a size runs on torch while the export runs
     onnx_features = extractor(image)
     torch_features = XFeatExtractor(FeatureConfig(max_keypoints=1024))
-    torch_features.network = torch_features.model.net
+    torch_features.onnx = None
     torch_features = torch_features(image)
     same = np.all(np.abs(onnx_features.keypoints - torch_features.keypoints) < 1e-3, axis=1)
     assert same.mean() > 0.95
@@ -137,12 +139,30 @@ def test_extractors_share_one_onnx_session_per_size_made_ready_by_prepare(onnx_r
         load_extractor(FeatureConfig(max_keypoints=256)),
         load_extractor(FeatureConfig(max_keypoints=512)),
     )
-    assert few.network is many.network
+    assert few.onnx is many.onnx
     few.prepare(96, 128)
-    assert (96, 128) in many.network.sessions
-    session = many.network.sessions[(96, 128)]
-    many(np.zeros((96, 128, 3), np.uint8))
-    assert many.network.sessions[(96, 128)] is session  # the image used the prepared session
+    assert many.onnx.ready_session(96, 128) is not None
+
+
+def test_an_image_of_a_new_size_runs_on_torch_while_its_export_runs_in_the_background(
+    onnx_runtime, monkeypatch
+):
+    extractor = load_extractor(FeatureConfig(max_keypoints=256))
+    torch_runs = []
+    forward = extractor.model.net.forward
+    monkeypatch.setattr(
+        extractor.model.net, "forward", lambda x: torch_runs.append(x.shape[2:]) or forward(x)
+    )
+    image = np.tile(textured_image(3, 64), (1, 2, 1))  # 64 x 128
+    first = extractor(image)
+    assert torch_runs == [(64, 128)]  # the frame did not wait for the export
+    deadline = time.monotonic() + 120
+    while extractor.onnx.sessions.get((64, 128)) is None:
+        assert time.monotonic() < deadline, "the export never finished"
+        time.sleep(0.05)
+    again = extractor(image)
+    assert torch_runs == [(64, 128)]  # the next image of that size ran on ONNX Runtime
+    np.testing.assert_allclose(again.scores[:10], first.scores[:10], atol=1e-3)
 
 
 def test_unknown_xfeat_runtime_is_refused():

@@ -46,6 +46,9 @@ class Extractor(Protocol):
 
     def __call__(self, image: np.ndarray) -> Features: ...
 
+    def prepare(self, height: int, width: int) -> None:
+        """Do now what the first image of this size would otherwise wait for."""
+
 
 class DescribingExtractor(Extractor, Protocol):
     """An extractor that can also describe given positions (what map-time view augmentation needs)."""
@@ -95,17 +98,20 @@ def xfeat_runtime() -> str:
 
 
 class OnnxNetwork:
-    """XFeat's network under ONNX Runtime: exported from the torch module once per input size (the export
-    needs fixed sides: XFeat's unfold does not export with dynamic ones; about 1-2 s each), in memory, with
-    as many threads as torch uses and no spinning. Outputs agree with torch's within 2e-4
+    """XFeat's network under ONNX Runtime: exported from its own copy of the torch module once per input size
+    (the export needs fixed sides: XFeat's unfold does not export with dynamic ones; 1-3 s each), in memory,
+    with as many threads as torch uses and no spinning. Outputs agree with torch's within 2e-4
     (bench/results/xfeat_runtime). One per process (`onnx_network`): every extractor shares its sessions."""
 
     def __init__(self, net: torch.nn.Module):
         self.net = net
         self.sessions: dict[tuple[int, int], object] = {}
-        self.lock = threading.Lock()
+        self.exporting: set[tuple[int, int]] = set()
+        self.lock = threading.Lock()  # one export at a time
+        self.exporting_lock = threading.Lock()
 
-    def session(self, height: int, width: int):
+    def session(self, height: int, width: int, threads: int | None = None):
+        """The session for inputs of this size, exported now when missing."""
         import onnxruntime
 
         with self.lock:
@@ -120,7 +126,7 @@ class OnnxNetwork:
                     input_names=["image"],
                 )
                 options = onnxruntime.SessionOptions()
-                options.intra_op_num_threads = torch.get_num_threads()
+                options.intra_op_num_threads = threads or torch.get_num_threads()
                 # idle threads that spin take the CPU from torch's matching and PnP right after
                 options.add_session_config_entry("session.intra_op.allow_spinning", "0")
                 self.sessions[(height, width)] = onnxruntime.InferenceSession(
@@ -128,9 +134,25 @@ class OnnxNetwork:
                 )
             return self.sessions[(height, width)]
 
-    def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        outputs = self.session(*x.shape[2:]).run(None, {"image": x.numpy()})
-        return tuple(torch.from_numpy(o) for o in outputs)
+    def ready_session(self, height: int, width: int):
+        """The session for this size if it is exported; else None, with its export started in the
+        background (the caller runs torch meanwhile: a new image size makes no frame wait for its export)."""
+        session = self.sessions.get((height, width))
+        if session is None:
+            with self.exporting_lock:
+                if (height, width) not in self.exporting:
+                    self.exporting.add((height, width))
+                    threading.Thread(
+                        target=self.session,
+                        args=(height, width, torch.get_num_threads()),
+                        name="onnx-export",
+                        daemon=True,
+                    ).start()
+        return session
+
+    @staticmethod
+    def run(session, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return tuple(torch.from_numpy(o) for o in session.run(None, {"image": x.numpy()}))
 
 
 def xfeat_network() -> torch.nn.Module:
@@ -170,12 +192,12 @@ class XFeatExtractor:
         self.nearest, self.bilinear = InterpolateSparse2d("nearest"), InterpolateSparse2d("bilinear")
         self.peak_kernel = np.ones((5, 5), np.uint8)
         self.runtime = _xfeat_runtime
-        self.network = onnx_network() if self.runtime == "onnxruntime" else self.model.net
+        self.onnx = onnx_network() if self.runtime == "onnxruntime" else None
 
     def prepare(self, height: int, width: int) -> None:
-        """Make ready what the first image of this size would otherwise wait for (the ONNX export)."""
-        if self.runtime == "onnxruntime":
-            self.network.session(height, width)
+        """Export the network for images of this size now (onnxruntime), so that the first one runs on it."""
+        if self.onnx is not None:
+            self.onnx.session(height, width)
 
     def _network(self, image: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, np.ndarray]:
         """(unit descriptor map, keypoint logits, reliability map, input-pixels-per-network-pixel (x, y))."""
@@ -184,7 +206,10 @@ class XFeatExtractor:
             x, rh, rw = self.model.preprocess_tensor(image)
         else:
             x, rh, rw = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float(), 1.0, 1.0
-        descriptors, logits, reliability = self.network(x)
+        session = self.onnx.ready_session(*x.shape[2:]) if self.onnx is not None else None
+        descriptors, logits, reliability = (
+            OnnxNetwork.run(session, x) if session is not None else self.model.net(x)
+        )
         return torch.nn.functional.normalize(descriptors, dim=1), logits, reliability, np.array([rw, rh])
 
     @torch.inference_mode()
@@ -232,6 +257,9 @@ class SiftExtractor:
         threshold = 0.04 if config.detection_threshold is None else config.detection_threshold
         self.sift = cv2.SIFT_create(nfeatures=config.max_keypoints, contrastThreshold=threshold)
 
+    def prepare(self, height: int, width: int) -> None:
+        pass  # nothing to make ready per image size
+
     def __call__(self, image: np.ndarray) -> Features:
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         kps, desc = self.sift.detectAndCompute(gray, None)
@@ -270,6 +298,9 @@ class AlikedExtractor:
         self.model.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
         self.model.eval()
         self.descriptor_dim = 64 if config.name == "aliked-t16" else 128
+
+    def prepare(self, height: int, width: int) -> None:
+        pass  # nothing to make ready per image size
 
     @torch.inference_mode()
     def __call__(self, image: np.ndarray) -> Features:

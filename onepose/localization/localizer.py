@@ -117,6 +117,7 @@ class Localizer:
         self.method = method
         self.config = config
         self.extractor = load_extractor(FeatureConfig(**bundle.feature_settings))
+        self.extractor.prepare(config.crop_size, config.crop_size)  # e.g. the ONNX export, once per process
         self.matcher = load_matcher(method, bundle.feature_name)
         self.views = BundleViews(bundle) if config.use_views and len(bundle.views) else None
         roll, spread = map_up_roll(bundle)
