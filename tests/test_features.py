@@ -1,4 +1,7 @@
 import importlib.util
+import os
+import sys
+import threading
 import time
 
 import cv2
@@ -153,6 +156,14 @@ def test_an_image_of_a_new_size_runs_on_torch_while_its_export_runs_in_the_backg
     monkeypatch.setattr(
         extractor.model.net, "forward", lambda x: torch_runs.append(x.shape[2:]) or forward(x)
     )
+    export_priorities = []
+    export = extractor.onnx.session
+
+    def session(*args):
+        export_priorities.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+        return export(*args)
+
+    monkeypatch.setattr(extractor.onnx, "session", session)
     image = np.tile(textured_image(3, 64), (1, 2, 1))  # 64 x 128
     first = extractor(image)
     assert torch_runs == [(64, 128)]  # the frame did not wait for the export
@@ -162,6 +173,8 @@ def test_an_image_of_a_new_size_runs_on_torch_while_its_export_runs_in_the_backg
         time.sleep(0.05)
     again = extractor(image)
     assert torch_runs == [(64, 128)]  # the next image of that size ran on ONNX Runtime
+    if sys.platform.startswith("linux"):  # the export ran below the frame's thread
+        assert export_priorities == [min(19, os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) + 10)]
     np.testing.assert_allclose(again.scores[:10], first.scores[:10], atol=1e-3)
 
 

@@ -18,6 +18,8 @@ import cv2
 import numpy as np
 import torch
 
+from onepose.core.threads import lower_thread_priority
+
 
 @dataclass
 class Features:
@@ -97,6 +99,9 @@ def xfeat_runtime() -> str:
     return _xfeat_runtime
 
 
+EXPORT_NICE = 10  # priority below the calling threads' of a background ONNX export
+
+
 class OnnxNetwork:
     """XFeat's network under ONNX Runtime: exported from its own copy of the torch module once per input size
     (the export needs fixed sides: XFeat's unfold does not export with dynamic ones; 1-3 s each), in memory,
@@ -143,12 +148,16 @@ class OnnxNetwork:
                 if (height, width) not in self.exporting:
                     self.exporting.add((height, width))
                     threading.Thread(
-                        target=self.session,
+                        target=self._export_in_background,
                         args=(height, width, torch.get_num_threads()),
                         name="onnx-export",
                         daemon=True,
                     ).start()
         return session
+
+    def _export_in_background(self, height: int, width: int, threads: int) -> None:
+        lower_thread_priority(EXPORT_NICE)  # seconds of CPU that must not delay the frames being served
+        self.session(height, width, threads)
 
     @staticmethod
     def run(session, x: torch.Tensor) -> tuple[torch.Tensor, ...]:

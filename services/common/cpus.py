@@ -10,8 +10,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import sys
-import threading
 from pathlib import Path
 
 from onepose.core.memory import keep_freed_memory
@@ -39,14 +37,6 @@ def available_cpus(cpu_max: Path = CGROUP_CPU_MAX) -> int:
     except (OSError, ValueError):  # no cgroup v2 here, or an unexpected format: the affinity stands
         pass
     return cpus
-
-
-def lower_thread_priority(nice: int) -> None:
-    """Lowers the calling thread's scheduling priority by `nice` (Linux schedules threads on their own;
-    elsewhere this would lower the whole process, so it does nothing there)."""
-    if nice and sys.platform.startswith("linux"):
-        tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + nice)
 
 
 def configure_cpus(config: ServiceConfig, role: str) -> int:

@@ -26,6 +26,7 @@ import numpy as np
 
 from onepose.core.bundle import Bundle, bundle_from_bytes
 from onepose.core.sequence import DataError
+from onepose.core.threads import lower_thread_priority
 from onepose.core.timings import StageTimings
 from onepose.features.extractors import FeatureConfig, load_extractor
 from onepose.localization.detection import Detector, localize_without_box
@@ -64,7 +65,7 @@ from ..common.api import (
 )
 from ..common.cache import LRUCache, VersionResolver
 from ..common.config import ServiceConfig
-from ..common.cpus import available_cpus, lower_thread_priority
+from ..common.cpus import available_cpus
 from ..common.errors import LimitExceeded, StreamIdle, grpc_errors
 from ..common.messages import echo
 from ..common.server import (
