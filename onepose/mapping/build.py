@@ -103,6 +103,8 @@ def extract_mapping_images(
     seq: PosedSequence, config: MappingConfig, progress: Progress | None = None
 ) -> list[MappingImage]:
     extractor = load_extractor(config.features)
+    # e.g. the ONNX export, before the first crop: else it runs beside the first crops, which run on torch
+    extractor.prepare(config.crop_size, config.crop_size)
     images = []
     for i in tqdm(range(len(seq)), desc="features", unit="img", leave=False):
         _report(progress, "features", i, len(seq))
