@@ -119,8 +119,9 @@ class ServiceConfig:
     xfeat_runtime: str = _setting(
         "ONEPOSE_XFEAT_RUNTIME",
         "auto",
-        "what runs XFeat's network: `torch`, `onnxruntime` (the `onnx` extra; outputs within 2e-4 of "
-        "torch's, LM-O frames 16 % faster) or `auto`: onnxruntime where that extra is installed, else torch",
+        "what runs XFeat's network: `torch`, `onnxruntime` (the `onnx` extra, which the services extra "
+        "pulls; outputs within 2e-4 of torch's, estimated LM-O frames 74.6 -> 54.7 ms p50 at the same "
+        "accuracy, bench/results/xfeat_runtime) or `auto`: onnxruntime where installed, else torch",
     )
     malloc_keep_mb: int = _setting(
         "ONEPOSE_MALLOC_KEEP_MB",
