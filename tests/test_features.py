@@ -7,6 +7,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from onepose.features.extractors import FeatureConfig, XFeatExtractor, load_extractor, set_xfeat_runtime
 from onepose.features.matching import PairMatcher, PairMatcherConfig, mutual_nn
@@ -176,6 +177,22 @@ def test_an_image_of_a_new_size_runs_on_torch_while_its_export_runs_in_the_backg
     if sys.platform.startswith("linux"):  # the export ran below the frame's thread
         assert export_priorities == [min(19, os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) + 10)]
     np.testing.assert_allclose(again.scores[:10], first.scores[:10], atol=1e-3)
+
+
+def test_a_size_the_exporter_cannot_take_runs_on_torch_and_says_why(onnx_runtime, monkeypatch, caplog):
+    extractor = load_extractor(FeatureConfig(max_keypoints=256))
+
+    def export(*args, **kwargs):
+        raise RuntimeError("unsupported operator")
+
+    monkeypatch.setattr(torch.onnx, "export", export)
+    extractor.prepare(32, 96)  # a service that prepares its crop size still starts
+    assert "does not run on ONNX Runtime at 96x32, torch runs it: unsupported operator" in caplog.text
+    features = extractor(np.tile(textured_image(4, 32), (1, 3, 1)))
+    assert len(features) > 0
+    assert (
+        extractor.onnx.ready_session(32, 96) is None and (32, 96) not in extractor.onnx.exporting
+    )  # no retry
 
 
 def test_unknown_xfeat_runtime_is_refused():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib.util
 import io
+import logging
 import threading
 from dataclasses import dataclass
 from functools import lru_cache
@@ -19,6 +20,8 @@ import numpy as np
 import torch
 
 from onepose.core.threads import lower_thread_priority
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -116,34 +119,45 @@ class OnnxNetwork:
         self.exporting_lock = threading.Lock()
 
     def session(self, height: int, width: int, threads: int | None = None):
-        """The session for inputs of this size, exported now when missing."""
-        import onnxruntime
-
+        """The session for inputs of this size, exported now when missing; None where the export failed
+        (torch runs that size)."""
         with self.lock:
             if (height, width) not in self.sessions:
-                buffer = io.BytesIO()
-                torch.onnx.export(
-                    self.net,
-                    (torch.zeros(1, 3, height, width),),
-                    buffer,
-                    opset_version=17,
-                    dynamo=False,
-                    input_names=["image"],
-                )
-                options = onnxruntime.SessionOptions()
-                options.intra_op_num_threads = threads or torch.get_num_threads()
-                # idle threads that spin take the CPU from torch's matching and PnP right after
-                options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-                self.sessions[(height, width)] = onnxruntime.InferenceSession(
-                    buffer.getvalue(), options, providers=["CPUExecutionProvider"]
-                )
+                try:
+                    self.sessions[(height, width)] = self._export(height, width, threads)
+                except Exception as error:  # an exporter or runtime that cannot take the network: torch does
+                    log.warning(
+                        "XFeat's network does not run on ONNX Runtime at %dx%d, torch runs it: %s",
+                        width,
+                        height,
+                        error,
+                    )
+                    self.sessions[(height, width)] = None
             return self.sessions[(height, width)]
+
+    def _export(self, height: int, width: int, threads: int | None):
+        import onnxruntime
+
+        buffer = io.BytesIO()
+        torch.onnx.export(
+            self.net,
+            (torch.zeros(1, 3, height, width),),
+            buffer,
+            opset_version=17,
+            dynamo=False,
+            input_names=["image"],
+        )
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = threads or torch.get_num_threads()
+        # idle threads that spin take the CPU from torch's matching and PnP right after
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        return onnxruntime.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
 
     def ready_session(self, height: int, width: int):
         """The session for this size if it is exported; else None, with its export started in the
         background (the caller runs torch meanwhile: a new image size makes no frame wait for its export)."""
         session = self.sessions.get((height, width))
-        if session is None:
+        if session is None and (height, width) not in self.sessions:
             with self.exporting_lock:
                 if (height, width) not in self.exporting:
                     self.exporting.add((height, width))
