@@ -99,3 +99,47 @@ def test_the_estimator_gate_serves_waiting_streams_in_order_and_background_check
     for thread in threads:
         thread.join(5)
     assert order == ["stream-1", "stream-2", "check"]
+
+
+def test_with_two_slots_freed_at_once_both_waiters_run_at_once():
+    """The first in line leaving the line wakes the next: a waiter that was woken by a release, found
+    itself second and went back to waiting must not sit out a slot that is free (it did, in about 1 of 7
+    rounds, until the next release)."""
+    gate = EstimateGate(2)
+    hold_s = 0.15
+
+    def one_round() -> float:
+        release, holding = threading.Event(), [threading.Event(), threading.Event()]
+        ran_at: dict[str, float] = {}
+
+        def holder(i: int) -> None:
+            with gate.slot():
+                holding[i].set()
+                release.wait(5)
+
+        def waiter(name: str) -> None:
+            with gate.slot():
+                ran_at[name] = time.monotonic()
+                time.sleep(hold_s)  # the other waiter must get the second slot meanwhile
+
+        holders = [threading.Thread(target=holder, args=(i,)) for i in range(2)]
+        for thread in holders:
+            thread.start()
+        for event in holding:
+            assert event.wait(5)
+        waiters = [threading.Thread(target=waiter, args=(name,)) for name in ("first", "second")]
+        for n, thread in enumerate(waiters, 1):
+            thread.start()
+            deadline = time.monotonic() + 5
+            while len(gate._waiting[False]) < n:  # in line, in this order
+                assert time.monotonic() < deadline
+                time.sleep(0.001)
+        with gate._free:  # both slots are released while neither waiter can run yet
+            release.set()
+            time.sleep(0.02)
+        for thread in holders + waiters:
+            thread.join(5)
+        return abs(ran_at["first"] - ran_at["second"])
+
+    gaps = [one_round() for _ in range(40)]
+    assert max(gaps) < hold_s * 0.66, sorted(gaps)[-3:]
