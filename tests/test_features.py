@@ -1,5 +1,6 @@
 import importlib.util
 import os
+import subprocess
 import sys
 import threading
 import time
@@ -177,6 +178,29 @@ def test_an_image_of_a_new_size_runs_on_torch_while_its_export_runs_in_the_backg
     if sys.platform.startswith("linux"):  # the export ran below the frame's thread
         assert export_priorities == [min(19, os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) + 10)]
     np.testing.assert_allclose(again.scores[:10], first.scores[:10], atol=1e-3)
+
+
+def test_a_process_that_exits_while_an_export_runs_in_the_background_exits_cleanly():
+    """A CLI run or a service that stops right after its first image of a new size: the interpreter's exit
+    must not kill the export thread inside torch (that aborted the process, exit status 134)."""
+    pytest.importorskip("onnxruntime")
+    script = (
+        "import threading\n"
+        "import numpy as np\n"
+        "import torch\n"
+        "from onepose.features.extractors import FeatureConfig, load_extractor, set_xfeat_runtime\n"
+        "exporting = threading.Event()\n"
+        "export = torch.onnx.export\n"
+        "torch.onnx.export = lambda *a, **k: exporting.set() or export(*a, **k)\n"
+        "set_xfeat_runtime('onnxruntime')\n"
+        "extractor = load_extractor(FeatureConfig(max_keypoints=64))\n"
+        "extractor(np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8))\n"
+        "assert exporting.wait(60)\n"
+        "print('done', flush=True)\n"
+    )
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.strip() == "done"
 
 
 def test_a_size_the_exporter_cannot_take_runs_on_torch_and_says_why(onnx_runtime, monkeypatch, caplog):

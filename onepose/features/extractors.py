@@ -165,7 +165,9 @@ class OnnxNetwork:
                         target=self._export_in_background,
                         args=(height, width, torch.get_num_threads()),
                         name="onnx-export",
-                        daemon=True,
+                        # the interpreter's exit waits for it (1-3 s): a daemon thread killed inside
+                        # torch aborts the process
+                        daemon=False,
                     ).start()
         return session
 
