@@ -3,6 +3,7 @@
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from onepose.core import geometry
 from onepose.features.matching import mutual_nn
@@ -102,7 +103,17 @@ def test_window_matches_are_the_mutual_nearest_neighbours_of_the_window_alone():
     frame_desc, point_desc = unit(300), unit(120)
     similarity = frame_desc @ point_desc.T
     nearest = similarity.argmax(1)
-    frame = DescribedFrame(None, None, None, None, similarity, nearest, None)
+    frame = DescribedFrame(
+        None,
+        torch.from_numpy(frame_desc),
+        torch.from_numpy(point_desc),
+        None,
+        None,
+        None,
+        similarity,
+        nearest,
+        None,
+    )
     for inside in (np.arange(300), np.sort(rng.choice(300, 80, replace=False)), np.arange(10, 40)):
         keypoints, points = mutual_matches(frame, inside)
         expected, _ = mutual_nn(frame_desc[inside], point_desc)

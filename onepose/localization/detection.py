@@ -110,6 +110,8 @@ class DescribedFrame:
     """The frame resized to one resolution, described, and compared with every 3D point once."""
 
     features: Features
+    descriptors: torch.Tensor  # of the features
+    point_descriptors: torch.Tensor  # of the 3D points
     keypoints: np.ndarray  # of the features, in image pixels
     K: np.ndarray  # of the resized frame
     size: tuple[int, int]
@@ -123,11 +125,12 @@ def mutual_matches(frame: DescribedFrame, inside: np.ndarray) -> tuple[np.ndarra
     indices into the frame, point indices). A keypoint's nearest point does not depend on the window;
     whether the point's nearest keypoint is this one does."""
     nearest = frame.nearest[inside]
-    best = frame.similarity[inside, nearest]
-    # per point, the best similarity of any window keypoint, over the columns that some keypoint chose
     columns, column_of = np.unique(nearest, return_inverse=True)
-    column_max = frame.similarity[np.ix_(inside, columns)].max(0)
-    keep = best >= column_max[column_of]
+    # the window's similarities to the points its keypoints chose, computed again: a small matmul is
+    # several times faster than gathering them from the frame's (keypoints, points) matrix
+    similarity = (frame.descriptors[inside] @ frame.point_descriptors[columns].T).numpy()
+    best = similarity[np.arange(len(inside)), column_of]
+    keep = best >= similarity.max(0)[column_of]
     # exact ties let two keypoints share a point's maximum: keep the first
     _, first = np.unique(nearest[keep], return_index=True)
     kept = np.flatnonzero(keep)[first]
@@ -173,7 +176,8 @@ class Detector:
         size = (max(1, round(w * s)), max(1, round(h * s)))
         frame, K_frame, A = geometry.crop(image, K, np.array([-0.5, -0.5, w - 0.5, h - 0.5]), size)
         features = self.extractors[resolution](frame)
-        similarity = (torch.from_numpy(features.descriptors) @ self.point_descriptors.T).numpy()
+        descriptors = torch.from_numpy(np.ascontiguousarray(features.descriptors, np.float32))
+        similarity = (descriptors @ self.point_descriptors.T).numpy()
         if len(features) == 0 or similarity.shape[1] == 0:
             nearest, best = np.zeros(len(features), np.int64), np.zeros(len(features), np.float32)
         else:
@@ -183,7 +187,17 @@ class Detector:
             best >= np.quantile(best, self.config.resemblance_quantile) if len(best) else best.astype(bool)
         )
         keypoints = (features.keypoints - A[:2, 2]) / np.diag(A)[:2]
-        return DescribedFrame(features, keypoints, K_frame, size, similarity, nearest, resembles)
+        return DescribedFrame(
+            features,
+            descriptors,
+            self.point_descriptors,
+            keypoints,
+            K_frame,
+            size,
+            similarity,
+            nearest,
+            resembles,
+        )
 
     def __call__(
         self,
