@@ -3,16 +3,18 @@
     python bench/detection.py --out bench/results/detection [--synthetic-step 8] [--lmo-step 2]
 
 Every frame runs every configuration, interleaved (so machine noise hits them alike):
-- before: the detector as it was: every scale described at the crop scale (the frame resized to 512, 1024
-  and 2048 px), every window matched and through PnP, stop at the first scale with a 40-inlier pose; then
-  the estimator in the best box.
-- now: the frame described at most at 1536 px (512 and 1024 px for scales 1 and 1/2: their 6 windows with
-  the most keypoints that resemble the map); the 1/4 windows ranked by their coarse poses on the 1536 px
-  description and the best 4 described on their own at the crop scale; each scale's candidate straight
-  into the estimator, stopping at the first estimate with 30 inliers (`localize_without_box`).
-- now, one level per frame (frames without the object only): what a lost stream pays per frame with the
-  tracker's `spread_detection`, one scale per frame: the mean cost over the scales (after a full round
-  the tracker scans only every 3rd lost frame; --reacquisition measures that).
+- before: the detector configuration of 6685c7b (run on this revision's code): the frame described at 512, 1024 and 1536 px (scales 1 and 1/2 at
+  their crop scale, their 6 windows with the most keypoints that resemble the map; the 1/4 windows ranked
+  by their coarse poses on the 1536 px description, the best 4 described on their own at the crop scale),
+  PnP RANSAC of 1000 trials;
+- now: the default `DetectorConfig`: described at 512 and 1536 px only (the 1/2 windows matched on the
+  1536 px description, 1.5x their crop scale), PnP RANSAC of 200 trials.
+Both send each scale's candidate straight into the estimator, stopping at the first estimate with 30
+inliers (`localize_without_box`).
+- before / now, one level per frame (frames without the object only): what a lost stream pays per frame with the
+  tracker's `spread_detection`, one level (the scales that share a description) per frame: the mean cost
+  over the levels (after a full round the tracker scans only every 3rd lost frame; --reacquisition
+  measures that).
 
 Data (no GT box is used, GT poses only score):
 - synthetic: the rendered videos of bench/track.py (outputs/bench-track/KIND/video, their scans' bundles;
@@ -61,16 +63,18 @@ from onepose.core.sequence import PosedSequence
 from onepose.evaluation import metrics
 from onepose.evaluation.track import gt_box
 from onepose.evaluation.viz import markdown_table
+from onepose.features.extractors import XFEAT_RUNTIMES, set_xfeat_runtime
 from onepose.localization.detection import Detector, DetectorConfig, box_iou, localize_without_box
 from onepose.localization.localizer import Localizer
+from onepose.localization.pnp import PnPConfig
 from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import list_bop_objects
 from onepose.tracking.tracker import Tracker, TrackerConfig, TrackState
 
 ABSENT = {"box": "cylinder", "cylinder": "composite", "composite": "box", "held-box": "turntable-cylinder"}
-BEFORE = DetectorConfig(max_resolution=2048, max_windows=None)
+BEFORE = DetectorConfig(resolutions=(512, 1024, 1536), pnp=PnPConfig(max_iterations=1000))
 CONFIGS = ("before", "now")
-SPREAD = "now, one level per frame"
+SPREAD = ", one level per frame"
 
 
 def lmo_case(root: Path, bundles: Path, obj: int) -> tuple[Bundle, PosedSequence]:
@@ -87,8 +91,11 @@ class Engines:
 
     def __init__(self, bundle: Bundle):
         self.localizer = Localizer(bundle)
-        self.before = Detector(bundle, BEFORE)
-        self.now = Detector(bundle)
+        self.detectors = {"before": Detector(bundle, BEFORE), "now": Detector(bundle)}
+
+    def prepare(self, image_shape: tuple[int, ...]) -> None:
+        for detector in self.detectors.values():
+            detector.prepare(*image_shape[:2])
 
 
 def run_frame(engines: Engines, config: str, image: np.ndarray, K: np.ndarray) -> tuple:
@@ -97,21 +104,18 @@ def run_frame(engines: Engines, config: str, image: np.ndarray, K: np.ndarray) -
     def estimate(box: np.ndarray):
         return engines.localizer(image, K, box)
 
+    detector = engines.detectors[config.removesuffix(SPREAD)]
     t0 = time.perf_counter()
-    if config == "before":
-        detection = engines.before(image, K)
-        result = estimate(detection.box) if detection.success else None
-        ms = (time.perf_counter() - t0) * 1000
-    elif config == "now":
-        detection, result = localize_without_box(engines.now, estimate, image, K)
+    if not config.endswith(SPREAD):
+        detection, result = localize_without_box(detector, estimate, image, K)
         ms = (time.perf_counter() - t0) * 1000
     else:
         # each level on its own, as consecutive lost frames scan them: the cost is their mean, and any pose
         # a level returns is a false one
         ms_levels, found = [], None
-        for scales in engines.now.levels:
+        for scales in detector.levels:
             t = time.perf_counter()
-            detection, r = localize_without_box(engines.now, estimate, image, K, scales=scales)
+            detection, r = localize_without_box(detector, estimate, image, K, scales=scales)
             ms_levels.append((time.perf_counter() - t) * 1000)
             found = found or (r if r is not None and r.success else None)
         result, ms = found, float(np.mean(ms_levels))
@@ -122,7 +126,8 @@ def run_frame(engines: Engines, config: str, image: np.ndarray, K: np.ndarray) -
 def evaluate(
     engines: Engines, query: PosedSequence, frames: list[int], present: bool, label: str
 ) -> dict[str, dict]:
-    configs = CONFIGS if present else (*CONFIGS, SPREAD)
+    configs = CONFIGS if present else (*CONFIGS, *(c + SPREAD for c in CONFIGS))
+    engines.prepare(query.load_image(frames[0]).shape)
     keys = ("ious", "poses", "ms", "detect_ms", "truth")
     out: dict[str, dict] = {c: {k: [] for k in keys} for c in configs}
     for i in tqdm(frames, desc=label, unit="frame", leave=False):
@@ -226,7 +231,11 @@ def main() -> None:
         action="store_true",
         help="re-acquisition as the localizer service tracks: one level even on the first lost frame",
     )
+    parser.add_argument(
+        "--xfeat-runtime", choices=XFEAT_RUNTIMES, default="auto", help="as the services run (default auto)"
+    )
     args = parser.parse_args()
+    print(f"XFeat runs on {set_xfeat_runtime(args.xfeat_runtime)}")
     if args.reacquisition:
         main_reacquisition(args)
         return

@@ -221,8 +221,8 @@ class XFeatExtractor:
 
     def prepare(self, height: int, width: int) -> None:
         """Export the network for images of this size now (onnxruntime), so that the first one runs on it."""
-        if self.onnx is not None:
-            self.onnx.session(height, width)
+        if self.onnx is not None:  # the network's input: the image resized to multiples of 32 (`_network`)
+            self.onnx.session(height // 32 * 32, width // 32 * 32)
 
     def _network(self, image: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, np.ndarray]:
         """(unit descriptor map, keypoint logits, reliability map, input-pixels-per-network-pixel (x, y))."""

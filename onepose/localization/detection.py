@@ -2,13 +2,13 @@
 
 No per-object training. Windows of one scale tile the frame (the whole frame first, then overlapping finer
 windows: a small object vanishes when the whole frame is resized to one crop, and its inliers drown among
-the whole frame's wrong matches). Each window is matched at the estimator's crop scale: the frame is
-described once per scale, resized so that a window has the crop's scale, up to `max_resolution`. Finer
-windows would need a description of the whole frame at 4x the crop scale (1.2-1.7 s on 2 CPU cores);
-instead they are ranked by their coarse poses on the description at the cap, and only the best are cropped
-and described on their own. At the other scales, the windows with the most keypoints that resemble some 3D
-point are matched to the bundle (mutual nearest neighbours of the points' mean descriptors) and go through
-PnP. The pose with the most inliers is the scale's candidate.
+the whole frame's wrong matches). Each window is matched at (at least) the estimator's crop scale: the
+frame is described at a few `resolutions`, and a scale's windows use the smallest that gives them the
+crop's scale. Finer windows would need a description of the whole frame at 4x the crop scale (1.2-1.7 s
+on 2 CPU cores); instead they are ranked by their coarse poses on the largest description, and only the
+best are cropped and described on their own. At the other scales, the windows with the most keypoints
+that resemble some 3D point are matched to the bundle (mutual nearest neighbours of the points' mean
+descriptors) and go through PnP. The pose with the most inliers is the scale's candidate.
 Scanning stops at the first scale whose candidate is confident, or that the caller accepts (`accept`: e.g.
 the estimator found a pose in the candidate's box), and the box is the pose's projected 3D box.
 """
@@ -37,13 +37,15 @@ class DetectorConfig:
     # adding 0.25 raised detection success on 4 objects from 0.46 / 0.08 / 0 / 0 to 0.85 / 0.42 / 0.25 / 0.23
     window_scales: tuple[float, ...] = (1.0, 0.5, 0.25)
     overlap: float = 0.5  # of neighbouring windows at one scale
-    # cap on the described frame's longer side, pixels; windows that would need more are ranked on a
-    # description at the cap and the best are cropped and described one by one (`max_window_crops`).
-    # On 640 x 480 frames, 2048 described every scale at its crop scale: 1.2 s a frame on 2 CPU cores.
-    # 1024 (the 1/4 windows ranked at half their crop scale) cost 2/3 of 1536 but lost the smallest LM-O
-    # objects (5cm5deg on a sample of ape, cat, eggbox, glue 0.067 -> 0.0, 1536: 0.067). On all of LM-O,
-    # 1536 gives 0.204 against 2048's 0.208 at 0.8x the time (bench/results/detection)
-    max_resolution: int = 1536
+    # the longer sides the frame is described at, pixels. A scale's windows are matched on the smallest
+    # description at least at their crop scale (crop_size / scale); scales finer than the largest are
+    # ranked on it and the best windows cropped and described one by one (`max_window_crops`).
+    # On 640 x 480 LM-O frames: describing every scale at its crop scale (2048) cost 1.2 s a frame on 2 CPU
+    # cores; ranking the 1/4 windows on 1536 gave 0.204 5cm5deg against 2048's 0.208 at 0.8x the time, on
+    # 1280 or 1024 it lost a fifth to a half of the detections. The 1/2 windows matched on the 1536
+    # description (1.5x their crop scale) rather than on one of their own at 1024 found as many objects
+    # for 3/4 of the time (bench/results/detection)
+    resolutions: tuple[int, ...] = (512, 1536)
     keypoints_per_crop: int | None = (
         None  # per crop_size^2 of resized frame; None: the bundle's extraction budget
     )
@@ -57,9 +59,10 @@ class DetectorConfig:
     min_inliers: int = 12  # a coarse pose with fewer inliers is no detection
     confident_inliers: int = 40  # stop at the first scale that reaches this many
     max_box_scale: float = 1.5  # reject boxes larger than this times the image's longer side
-    # windows without the object give few inliers among many matches: a RANSAC that gives up sooner;
+    # windows without the object give few inliers among many matches: a RANSAC that gives up sooner (on
+    # LM-O 200 trials found the same boxes and poses as 1000 at 0.85x the time; bench/results/detection);
     # the threshold is in resized-frame pixels, i.e. crop pixels
-    pnp: PnPConfig = field(default_factory=lambda: PnPConfig(max_iterations=1000))
+    pnp: PnPConfig = field(default_factory=lambda: PnPConfig(max_iterations=200))
 
 
 @dataclass
@@ -92,6 +95,13 @@ def windows(image_shape: tuple[int, ...], scale: float, overlap: float) -> list[
         )
 
     return [np.array([x, y, x + side, y + side]) for y in starts(h) for x in starts(w)]
+
+
+def resized(image_shape: tuple[int, ...], resolution: int) -> tuple[int, int]:
+    """(width, height) of the image resized to `resolution` pixels on its longer side."""
+    h, w = image_shape[:2]
+    s = resolution / max(h, w)
+    return max(1, round(w * s)), max(1, round(h * s))
 
 
 def plausible_box(
@@ -148,11 +158,13 @@ class Detector:
         self.config = config
         self.corners = bundle.box.corners()
         self.crop_size = crop_size
+        described = sorted(config.resolutions)
+        needed = {scale: round(crop_size / scale) for scale in config.window_scales}
         self.resolutions = {
-            scale: min(config.max_resolution, round(crop_size / scale)) for scale in config.window_scales
+            scale: next((r for r in described if r >= n), described[-1]) for scale, n in needed.items()
         }
         # scales whose windows are described one by one at the crop scale (ranked on the shared description)
-        self.cropped = {s for s in config.window_scales if round(crop_size / s) > config.max_resolution}
+        self.cropped = {s for s, n in needed.items() if n > described[-1]}
         # scales that share a description, coarse to fine: what one lost frame of a stream scans (the tracker)
         self.levels: list[tuple[float, ...]] = []
         for scale in config.window_scales:
@@ -169,11 +181,18 @@ class Detector:
         }
         self.point_descriptors = torch.from_numpy(np.ascontiguousarray(bundle.point_descriptors, np.float32))
 
+    def prepare(self, height: int, width: int) -> None:
+        """Do now what the first frame of this size would otherwise wait for (the extractors' runtimes)."""
+        for resolution in set(self.resolutions.values()):
+            w, h = resized((height, width), resolution)
+            self.extractors[resolution].prepare(h, w)
+        if self.cropped:
+            self.extractors[self.crop_size].prepare(self.crop_size, self.crop_size)
+
     def describe(self, image: np.ndarray, K: np.ndarray, resolution: int) -> DescribedFrame:
         """The frame resized to `resolution` (longer side), its features, their similarity to the points."""
         h, w = image.shape[:2]
-        s = resolution / max(h, w)
-        size = (max(1, round(w * s)), max(1, round(h * s)))
+        size = resized((h, w), resolution)
         frame, K_frame, A = geometry.crop(image, K, np.array([-0.5, -0.5, w - 0.5, h - 0.5]), size)
         features = self.extractors[resolution](frame)
         descriptors = torch.from_numpy(np.ascontiguousarray(features.descriptors, np.float32))
