@@ -3,18 +3,17 @@
     python bench/detection.py --out bench/results/detection [--synthetic-step 8] [--lmo-step 2]
 
 Every frame runs every configuration, interleaved (so machine noise hits them alike):
-- before: the detector configuration of 6685c7b (run on this revision's code): the frame described at 512, 1024 and 1536 px (scales 1 and 1/2 at
-  their crop scale, their 6 windows with the most keypoints that resemble the map; the 1/4 windows ranked
-  by their coarse poses on the 1536 px description, the best 4 described on their own at the crop scale),
-  PnP RANSAC of 1000 trials;
-- now: the default `DetectorConfig`: described at 512 and 1536 px only (the 1/2 windows matched on the
-  1536 px description, 1.5x their crop scale), PnP RANSAC of 200 trials.
+- before: the detector configuration of 6685c7b (run on this revision's code): the frame described at
+  512, 1024 and 1536 px (scales 1 and 1/2 at their crop scale, their 6 windows with the most keypoints
+  that resemble the map; the 1/4 windows ranked by their coarse poses on the 1536 px description, the
+  best 4 described on their own at the crop scale), PnP RANSAC of 1000 trials;
+- now: the default `DetectorConfig`: the same descriptions, PnP RANSAC of 200 trials.
 Both send each scale's candidate straight into the estimator, stopping at the first estimate with 30
 inliers (`localize_without_box`).
-- before / now, one level per frame (frames without the object only): what a lost stream pays per frame with the
-  tracker's `spread_detection`, one level (the scales that share a description) per frame: the mean cost
-  over the levels (after a full round the tracker scans only every 3rd lost frame; --reacquisition
-  measures that).
+- before / now, one level per frame (frames without the object only): what a lost stream pays per frame
+  with the tracker's `spread_detection`, one level (the scales that share a description) per frame: the
+  mean cost over the levels (after a full round the tracker scans only every 3rd lost frame;
+  --reacquisition measures that).
 
 Data (no GT box is used, GT poses only score):
 - synthetic: the rendered videos of bench/track.py (outputs/bench-track/KIND/video, their scans' bundles;

@@ -11,7 +11,6 @@ from onepose.core.bundle import save_bundle
 from onepose.core.geometry import object_crop_box
 from onepose.evaluation import metrics
 from onepose.evaluation.track import jitter, longest_wrong_tracked
-from onepose.localization.detection import DetectorConfig
 from onepose.readers import read_scan
 from onepose.synthetic.cameras import camera_matrix, orbit_poses
 from onepose.synthetic.meshes import make_object
@@ -297,9 +296,7 @@ def test_a_lost_stream_scans_one_detector_level_per_frame_and_finds_the_object_a
     is back it is found within a round, and the next loss starts again with a full scan."""
     case = tracking_case()
     video = case.video
-    # three levels: a description per scale (the default shares one between the two finer scales)
-    detector = DetectorConfig(resolutions=(512, 1024, 1536))
-    tracker = Tracker(case.bundle, config=TrackerConfig(lost_scan_interval=3, detector=detector))
+    tracker = Tracker(case.bundle, config=TrackerConfig(lost_scan_interval=3))
     scanned: list = []
     levels = tracker.detector.levels
     tracker.detector = RecordingDetector(tracker.detector, scanned)

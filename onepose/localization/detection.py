@@ -38,14 +38,15 @@ class DetectorConfig:
     window_scales: tuple[float, ...] = (1.0, 0.5, 0.25)
     overlap: float = 0.5  # of neighbouring windows at one scale
     # the longer sides the frame is described at, pixels. A scale's windows are matched on the smallest
-    # description at least at their crop scale (crop_size / scale); scales finer than the largest are
-    # ranked on it and the best windows cropped and described one by one (`max_window_crops`).
-    # On 640 x 480 LM-O frames: describing every scale at its crop scale (2048) cost 1.2 s a frame on 2 CPU
-    # cores; ranking the 1/4 windows on 1536 gave 0.204 5cm5deg against 2048's 0.208 at 0.8x the time, on
-    # 1280 or 1024 it lost a fifth to a half of the detections. The 1/2 windows matched on the 1536
-    # description (1.5x their crop scale) rather than on one of their own at 1024 found as many objects
-    # for 3/4 of the time (bench/results/detection)
-    resolutions: tuple[int, ...] = (512, 1536)
+    # description at least at their crop scale (crop_size / scale); scales finer than the largest are ranked
+    # on it and the best windows cropped and described one by one (`max_window_crops`). On 640 x 480 LM-O
+    # frames: describing every scale at its crop scale (2048) cost 1.2 s a frame on 2 CPU cores; ranking the
+    # 1/4 windows on 1536 gave 0.204 5cm5deg against 2048's 0.208 at 0.8x the time, on 1280 or 1024 it lost a
+    # fifth to a half of the detections (scratch runs, 96 LM-O frames). Matching the 1/2 windows on the 1536
+    # description too (512 and 1536 only) took LM-O box-free from 1,180 to 860 ms p50 but 5cm5deg from 0.250
+    # to 0.234, and the synthetic videos (their objects found at 1/2) from 181 to 313 ms
+    # (bench/results/detection/shared_1536)
+    resolutions: tuple[int, ...] = (512, 1024, 1536)
     keypoints_per_crop: int | None = (
         None  # per crop_size^2 of resized frame; None: the bundle's extraction budget
     )
