@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from onepose.core import geometry
+from onepose.features.extractors import set_xfeat_runtime
 from onepose.features.matching import mutual_nn
 from onepose.localization.detection import (
     DescribedFrame,
@@ -142,3 +143,22 @@ def test_box_free_estimation_stops_at_the_first_accepted_estimate():
     _, best = localize_without_box(detector, estimate, image, K, accept_inliers=10**6)
     assert len(boxes) == len(detector.config.window_scales)
     assert best.num_inliers >= result.num_inliers
+
+
+def test_prepare_makes_ready_every_network_input_a_frame_of_that_size_needs():
+    """Under ONNX Runtime, a detector prepared for a frame size runs its first frame of that size on no
+    size that is still to be exported (frame sides that are no multiples of 32 included)."""
+    pytest.importorskip("onnxruntime")
+    set_xfeat_runtime("onnxruntime")
+    case = tracking_case()
+    # small descriptions and crops keep the exports short: 64 / 128 px, the 1/4 windows cropped at 64 px
+    detector = Detector(case.bundle, DetectorConfig(resolutions=(64, 128)), crop_size=64)
+    image = cv2.resize(case.video.load_image(0), (130, 90), interpolation=cv2.INTER_AREA)
+    K = case.video.K[0] * np.array([[130 / 640], [90 / 480], [1]])
+    network = detector.extractors[64].onnx
+    detector.prepare(*image.shape[:2])
+    expected = {(32, 64), (64, 128), (64, 64)}  # 64 x 44 and 128 x 89 frames, 64 x 64 crops
+    assert expected <= {size for size, session in network.sessions.items() if session is not None}
+    exporting = set(network.exporting)
+    detector(image, K)
+    assert network.exporting == exporting  # nothing was left to export in the background
