@@ -27,6 +27,7 @@ from common import REPO, write_results
 from onepose.evaluation.viz import markdown_table
 
 DATA = REPO / "outputs" / "bench-track-cost"
+KINDS = ("tracked", "keyframe", "estimated", "lost")
 
 
 def worker(step: int) -> dict:
@@ -81,8 +82,6 @@ def summarize(runs: list[dict]) -> dict:
     row["5cm5deg"] = float(np.mean([r["5cm5deg"] for r in runs]))
     return row
 
-
-KINDS = ("tracked", "keyframe", "estimated", "lost")
 
 
 def main() -> None:
