@@ -83,7 +83,6 @@ def summarize(runs: list[dict]) -> dict:
     return row
 
 
-
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
