@@ -167,6 +167,9 @@ def test_an_image_of_a_new_size_runs_on_torch_while_its_export_runs_in_the_backg
 
     monkeypatch.setattr(extractor.onnx, "session", session)
     image = np.tile(textured_image(3, 64), (1, 2, 1))  # 64 x 128
+    # the process's network is shared: a size another test exported is made new again
+    monkeypatch.delitem(extractor.onnx.sessions, (64, 128), raising=False)
+    monkeypatch.setattr(extractor.onnx, "exporting", extractor.onnx.exporting - {(64, 128)})
     first = extractor(image)
     assert torch_runs == [(64, 128)]  # the frame did not wait for the export
     deadline = time.monotonic() + 120
@@ -210,6 +213,7 @@ def test_a_size_the_exporter_cannot_take_runs_on_torch_and_says_why(onnx_runtime
         raise RuntimeError("unsupported operator")
 
     monkeypatch.setattr(torch.onnx, "export", export)
+    monkeypatch.delitem(extractor.onnx.sessions, (32, 96), raising=False)  # a size no other test exported
     extractor.prepare(32, 96)  # a service that prepares its crop size still starts
     assert "does not run on ONNX Runtime at 96x32, torch runs it: unsupported operator" in caplog.text
     features = extractor(np.tile(textured_image(4, 32), (1, 3, 1)))
