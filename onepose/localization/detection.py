@@ -61,8 +61,8 @@ class DetectorConfig:
     confident_inliers: int = 40  # stop at the first scale that reaches this many
     max_box_scale: float = 1.5  # reject boxes larger than this times the image's longer side
     # windows without the object give few inliers among many matches: a RANSAC that gives up sooner (on
-    # LM-O 200 trials found the same boxes and poses as 1000 at 0.85x the time; bench/results/detection);
-    # the threshold is in resized-frame pixels, i.e. crop pixels
+    # LM-O 200 trials against 1000: 5cm5deg 0.256 / 0.250, boxes found 0.453 / 0.473, at 0.88x the time;
+    # bench/results/detection); the threshold is in resized-frame pixels, i.e. crop pixels
     pnp: PnPConfig = field(default_factory=lambda: PnPConfig(max_iterations=200))
 
 
