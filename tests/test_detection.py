@@ -111,16 +111,17 @@ def test_window_matches_are_the_mutual_nearest_neighbours_of_the_window_alone():
         None,
         None,
         None,
-        similarity,
         nearest,
         None,
     )
     for inside in (np.arange(300), np.sort(rng.choice(300, 80, replace=False)), np.arange(10, 40)):
-        keypoints, points = mutual_matches(frame, inside)
-        expected, _ = mutual_nn(frame_desc[inside], point_desc)
+        keypoints, points, scores = mutual_matches(frame, inside)
+        expected, expected_scores = mutual_nn(frame_desc[inside], point_desc)
         assert sorted(zip(keypoints.tolist(), points.tolist(), strict=True)) == sorted(
             zip(inside[expected[:, 0]].tolist(), expected[:, 1].tolist(), strict=True)
         )
+        order, expected_order = np.argsort(keypoints), np.argsort(expected[:, 0])
+        np.testing.assert_allclose(scores[order], expected_scores[expected_order], atol=1e-6)
 
 
 def test_box_free_estimation_stops_at_the_first_accepted_estimate():

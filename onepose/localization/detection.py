@@ -126,15 +126,14 @@ class DescribedFrame:
     keypoints: np.ndarray  # of the features, in image pixels
     K: np.ndarray  # of the resized frame
     size: tuple[int, int]
-    similarity: np.ndarray  # (keypoints, points) cosine
     nearest: np.ndarray  # (keypoints,) index of the most similar point
     resembles: np.ndarray  # (keypoints,) bool: that similarity is in the frame's top quantile
 
 
-def mutual_matches(frame: DescribedFrame, inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def mutual_matches(frame: DescribedFrame, inside: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mutual nearest neighbours between the keypoints `inside` a window and the 3D points: (keypoint
-    indices into the frame, point indices). A keypoint's nearest point does not depend on the window;
-    whether the point's nearest keypoint is this one does."""
+    indices into the frame, point indices, their similarities). A keypoint's nearest point does not depend
+    on the window; whether the point's nearest keypoint is this one does."""
     nearest = frame.nearest[inside]
     columns, column_of = np.unique(nearest, return_inverse=True)
     # the window's similarities to the points its keypoints chose, computed again: a small matmul is
@@ -145,7 +144,7 @@ def mutual_matches(frame: DescribedFrame, inside: np.ndarray) -> tuple[np.ndarra
     # exact ties let two keypoints share a point's maximum: keep the first
     _, first = np.unique(nearest[keep], return_index=True)
     kept = np.flatnonzero(keep)[first]
-    return inside[kept], nearest[kept]
+    return inside[kept], nearest[kept], best[kept]
 
 
 class Detector:
@@ -214,7 +213,6 @@ class Detector:
             keypoints,
             K_frame,
             size,
-            similarity,
             nearest,
             resembles,
         )
@@ -250,10 +248,9 @@ class Detector:
             coarse_inliers: list[tuple[int, np.ndarray]] = []
             for window, inside in ranked[: None if scale in self.cropped else self.config.max_windows]:
                 tm = time.perf_counter()
-                keypoint_ids, point_ids = mutual_matches(frame, inside)
+                keypoint_ids, point_ids, scores = mutual_matches(frame, inside)
                 matching_ms += (time.perf_counter() - tm) * 1000
                 uv, xyz = frame.features.keypoints[keypoint_ids], self.bundle.points3d[point_ids]
-                scores = frame.similarity[keypoint_ids, point_ids]
                 tried += len(uv) >= self.config.min_inliers
                 found = self.window_pose(uv, xyz, scores, frame.K, frame.size, K, image.shape)
                 coarse_inliers.append((0 if found is None else found.num_inliers, window))
