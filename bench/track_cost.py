@@ -1,14 +1,18 @@
 """Cost of a tracked stream, frame by frame, in one process: what a localizer spends per frame of a video.
 
-    python bench/track_cost.py [--before DIR] [--rounds 3] [--step 1 2] [--out bench/results/track_cost]
+    python bench/track_cost.py [--before DIR] [--rounds 3] [--step 1 2] [--keyframes on-frame background]
+        [--xfeat-runtime auto] [--out bench/results/track_cost]
 
 The load test's hand-held video (150 frames, no cut) and its map, rendered and mapped once under
 outputs/bench-track-cost, tracked twice over in a loop (the loop's jump back is a cut) with the `avg-nn`
 estimator: wall ms per frame by kind (tracked by flow, keyframe check, re-initialisation, lost), the mean over
 all frames, the process CPU ms per frame, and 5cm5deg over the frames. --step 2 feeds every second frame (a
-15 fps stream of the 30 fps video, or a loaded server that skips). --before DIR also times the code of another
-checkout (e.g. `git worktree add /tmp/base HEAD~1`), in alternating subprocesses, round by round, so that
-both see the same machine. Run alone on the machine.
+15 fps stream of the 30 fps video, or a loaded server that skips). --keyframes: where the tracker's keyframe
+checks run: on their frame, or in the background (one worker thread, as the localizer's keyframe workers;
+frames then come at the video's pace, 30 fps / step, so that the background has the time a stream leaves
+it; the wall ms are the frame's own, the CPU ms include the background's). --before DIR also times the code
+of another checkout (e.g. `git worktree add /tmp/base HEAD~1`), in alternating subprocesses, round by round,
+so that both see the same machine. Run alone on the machine.
 """
 
 from __future__ import annotations
@@ -19,21 +23,25 @@ import os
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 from common import REPO, write_results
 
 from onepose.evaluation.viz import markdown_table
+from onepose.features.extractors import XFEAT_RUNTIMES
 
 DATA = REPO / "outputs" / "bench-track-cost"
 KINDS = ("tracked", "keyframe", "estimated", "lost")
+KEYFRAMES = ("on-frame", "background")
 
 
-def worker(step: int) -> dict:
+def worker(step: int, keyframes: str, runtime: str) -> dict:
     """Times the tracker of whichever `onepose` this process imports (PYTHONPATH decides)."""
     from onepose.core.bundle import load_bundle, save_bundle
     from onepose.evaluation.metrics import cmdeg_success, pose_errors
+    from onepose.features.extractors import set_xfeat_runtime
     from onepose.mapping.build import MappingConfig, build_bundle
     from onepose.readers import read_scan
     from onepose.synthetic.video import VideoConfig, render_video_case
@@ -42,16 +50,23 @@ def worker(step: int) -> dict:
     if not (DATA / "bundle.safetensors").is_file():
         scan_dir, _ = render_video_case(DATA / "data", "box", 0, VideoConfig(frames=150, cut_at=None))
         save_bundle(build_bundle(read_scan(scan_dir), MappingConfig()), DATA / "bundle.safetensors")
+    set_xfeat_runtime(runtime)
     bundle = load_bundle(DATA / "bundle.safetensors")
     video = read_scan(DATA / "data" / "video")
     frames = list(range(0, len(video), step)) * 2
     images = {i: video.load_image(i) for i in set(frames)}
-    tracker = Tracker(bundle, "avg-nn")
+    background = ThreadPoolExecutor(1) if keyframes == "background" else None
+    tracker = Tracker(bundle, "avg-nn", **({"submit": background.submit} if background else {}))
     tracker(images[frames[0]], video.K[frames[0]])  # warm-up: the estimator's first call
+    tracker.detector.prepare(*images[frames[0]].shape[:2])  # no frame runs torch while its export runs
     tracker.reset()
     kinds, wall, right = [], [], []
+    period = step / 30.0
     cpu0 = time.process_time()
-    for i in frames:
+    start = time.perf_counter()
+    for n, i in enumerate(frames):
+        if background:  # the stream's pace
+            time.sleep(max(0.0, start + n * period - time.perf_counter()))
         t0 = time.perf_counter()
         result = tracker(images[i], video.K[i])
         wall.append((time.perf_counter() - t0) * 1000)
@@ -62,11 +77,10 @@ def worker(step: int) -> dict:
     return {"kinds": kinds, "wall_ms": wall, "cpu_ms_per_frame": cpu_ms, "5cm5deg": float(np.mean(right))}
 
 
-def run_worker(step: int, before: Path | None) -> dict:
+def run_worker(step: int, keyframes: str, runtime: str, before: Path | None) -> dict:
     env = dict(os.environ, PYTHONPATH=str(before)) if before else dict(os.environ)
-    out = subprocess.run(
-        [sys.executable, __file__, "--worker", str(step)], env=env, capture_output=True, text=True, check=True
-    )
+    command = [sys.executable, __file__, "--worker", str(step), keyframes, runtime]
+    out = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -91,21 +105,31 @@ def main() -> None:
     parser.add_argument("--before", type=Path, help="another checkout to time against this one")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--step", type=int, nargs="+", default=[1])
-    parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--keyframes", nargs="+", choices=KEYFRAMES, default=["on-frame"])
+    parser.add_argument(
+        "--xfeat-runtime", choices=XFEAT_RUNTIMES, default="auto", help="as the services run (default auto)"
+    )
+    parser.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
-        print(json.dumps(worker(args.worker)))
+        step, keyframes, runtime = args.worker
+        print(json.dumps(worker(int(step), keyframes, runtime)))
         return
     versions = {"this checkout": None, **({f"before ({args.before})": args.before} if args.before else {})}
-    runs: dict[tuple[str, int], list[dict]] = {}
+    runs: dict[tuple[str, int, str], list[dict]] = {}
     for _ in range(args.rounds):
         for step in args.step:
-            for name, path in versions.items():
-                runs.setdefault((name, step), []).append(run_worker(step, path))
-    rows = [{"code": name, "step": step, **summarize(r)} for (name, step), r in sorted(runs.items())]
+            for keyframes in args.keyframes:
+                for name, path in versions.items():
+                    run = run_worker(step, keyframes, args.xfeat_runtime, path)
+                    runs.setdefault((name, step, keyframes), []).append(run)
+    rows = [
+        {"code": name, "step": step, "keyframes": keyframes, **summarize(r)}
+        for (name, step, keyframes), r in sorted(runs.items())
+    ]
     body = (
-        f"{args.rounds} rounds per code and step, alternating; each round tracks the video twice over.\n\n"
-        + markdown_table(rows, list(rows[0]))
+        f"{args.rounds} rounds per code, step and keyframe mode, alternating; each round tracks the video"
+        f" twice over. XFeat on {args.xfeat_runtime}.\n\n" + markdown_table(rows, list(rows[0]))
     )
     write_results(args.out, "results", "Per-frame cost of a tracked video stream", body, {"rows": rows})
     print(body)

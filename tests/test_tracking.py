@@ -2,6 +2,7 @@
 re-initialisation after occlusion and cut, no drift."""
 
 import json
+from concurrent.futures import Future
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from onepose.readers import read_scan
 from onepose.synthetic.cameras import camera_matrix, orbit_poses
 from onepose.synthetic.meshes import make_object
 from onepose.synthetic.render import render_sequence
-from onepose.tracking.tracker import Tracker, TrackerConfig, pose_change
+from onepose.tracking.tracker import PendingKeyframe, Tracker, TrackerConfig, pose_change, to_gray
 from tests.helpers.tracking_case import tracking_case
 
 
@@ -317,3 +318,101 @@ def test_a_lost_stream_scans_one_detector_level_per_frame_and_finds_the_object_a
     full.detector = RecordingDetector(full.detector, scanned)
     assert [full(noise, video.K[0]).detection is not None for _ in range(3)] == [True] * 3
     assert scanned[-3:] == [None] * 3  # every level on every frame
+
+
+class HeldJobs:
+    """A `submit` for the tracker whose jobs run only when the test says so (a busy background worker)."""
+
+    def __init__(self, accept: bool = True):
+        self.accept = accept
+        self.jobs: list[tuple[Future, object]] = []
+
+    def __call__(self, job):
+        if not self.accept:
+            return None
+        future = Future()
+        self.jobs.append((future, job))
+        return future
+
+    def run(self) -> None:
+        for future, job in self.jobs:
+            future.set_result(job())
+        self.jobs.clear()
+
+
+def test_a_background_keyframe_check_lets_the_frames_go_on_and_is_checked_on_the_frame_it_is_ready():
+    """With a `submit`, the due keyframe estimate runs in the background: its frame and the next ones come
+    back tracked by flow, the estimator never runs on a frame, and the first frame after the estimate is
+    ready checks the track with it, carried there by flow: a keyframe, accurate, that refreshes the track."""
+    case = tracking_case()
+    video = case.video
+    jobs = HeldJobs()
+    tracker = Tracker(case.bundle, config=TrackerConfig(keyframe_interval=2, min_keyframe_gap=1), submit=jobs)
+    on_frame = []
+    estimator = tracker.localizer
+    assert tracker(video.load_image(0), video.K[0]).state == "estimated"  # no track: found on the frame
+    tracker.localizer = lambda *a, **kw: on_frame.append(1) or estimator(*a, **kw)
+    waiting = [tracker(video.load_image(i), video.K[i]) for i in (1, 2, 3, 4)]
+    assert [r.state for r in waiting] == ["tracked"] * 4 and not any(r.keyframe for r in waiting)
+    assert len(jobs.jobs) == 1 and tracker.pending.frame_index == 2  # asked on frame 2, once
+    assert not on_frame and all("estimate" not in r.timings_ms.measured() for r in waiting)
+    jobs.run()  # the estimator runs, on frame 2's image
+    assert len(on_frame) == 1
+    checked = tracker(video.load_image(5), video.K[5])
+    assert checked.keyframe and checked.state == "estimated" and tracker.pending is None
+    assert len(on_frame) == 1 and "estimate" not in checked.timings_ms.measured()
+    rot, trans = pose_change(checked.T_cam_obj, video.T_cam_obj[5])
+    assert rot < 2.0 and trans < 0.01, (rot, trans)
+    assert tracker.frames_since_keyframe == 0 and len(tracker.keyframes) == 2
+    assert tracker(video.load_image(6), video.K[6]).state == "tracked"
+
+
+def test_a_carried_estimate_keeps_its_matches_on_the_same_frame_and_is_stale_where_they_cannot_follow():
+    case = tracking_case()
+    video = case.video
+    tracker = Tracker(case.bundle)
+    image = video.load_image(3)
+    gray = to_gray(image)
+    estimate = tracker.localizer(
+        image, video.K[3], object_crop_box(video.K[3], video.T_cam_obj[3], case.bundle.box)
+    )
+    assert tracker.strong(estimate)
+    pending = PendingKeyframe(None, gray, estimate.T_cam_obj, 3)
+    same = tracker._carried(estimate, pending, gray, video.K[3], estimate.T_cam_obj, inliers_only=False)
+    assert same.num_inliers == estimate.num_inliers and len(same.correspondences) == len(
+        estimate.correspondences
+    )
+    assert np.abs(same.keypoints_image - estimate.keypoints_image).max() < 0.05
+    assert pose_change(same.T_cam_obj, estimate.T_cam_obj)[0] < 0.1
+    inliers = tracker._carried(estimate, pending, gray, video.K[3], estimate.T_cam_obj, inliers_only=True)
+    assert len(inliers.correspondences) == estimate.num_inliers and inliers.inliers.all()
+    blank = np.zeros_like(gray)
+    assert (
+        tracker._carried(estimate, pending, blank, video.K[3], estimate.T_cam_obj, inliers_only=False) is None
+    )
+
+
+def test_a_busy_background_makes_the_keyframe_check_on_the_frame_once_it_is_overdue():
+    """A submit that cannot take the check (every worker busy): the frames go on by flow until the check is
+    overdue (twice the keyframe interval), then it is made on the frame, as without a background."""
+    case = tracking_case()
+    video = case.video
+    tracker = Tracker(case.bundle, config=TrackerConfig(keyframe_interval=3), submit=HeldJobs(accept=False))
+    results = [tracker(video.load_image(i), video.K[i]) for i in range(8)]
+    keyframes = [i for i, r in enumerate(results) if r.keyframe]
+    assert keyframes and keyframes[0] == 6, ([r.state for r in results], [r.num_inliers for r in results])
+
+
+def test_a_background_check_of_a_track_that_was_lost_meanwhile_is_dropped():
+    case = tracking_case()
+    video = case.video
+    jobs = HeldJobs()
+    tracker = Tracker(case.bundle, config=TrackerConfig(keyframe_interval=2, min_keyframe_gap=1), submit=jobs)
+    for i in range(3):
+        tracker(video.load_image(i), video.K[i])
+    assert tracker.pending is not None
+    lost = tracker(np.zeros_like(video.load_image(3)), video.K[3], estimate=False)
+    assert lost.state == "lost" and tracker.pending is None
+    jobs.run()
+    assert tracker(video.load_image(4), video.K[4]).state == "estimated"  # a new track, not the old check
+    assert tracker.pending is None

@@ -8,7 +8,9 @@ Points whose motion since the keyframe is the background's (a similarity fitted 
 object's box) while the object moved are dropped: with a still camera and a moving object, points stuck
 on the background would otherwise hold the pose still while the object turns.
 
-Every few frames the estimator runs in the tracked pose's box. When its pose agrees with the tracked one, its
+Every few frames the estimator runs in the tracked pose's box (in the background when the tracker is given a
+`submit`: the frames go on by flow meanwhile, and the estimate is carried by optical flow to the frame where
+it is ready and checked there). When its pose agrees with the tracked one, its
 inliers, the tracked points that still fit and points triangulated between the last two keyframes inside the
 object's 3D box go into a sliding-window bundle adjustment (pycolmap; bundle points fixed, so the object frame
 cannot drift); online points that stop fitting leave. When they disagree, both poses are scored on the
@@ -26,7 +28,9 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import cv2
@@ -39,6 +43,7 @@ from onepose.core.geometry import object_crop_box
 from onepose.core.timings import StageTimings
 from onepose.localization.detection import Detection, Detector, DetectorConfig, localize_without_box
 from onepose.localization.localizer import LocalizationResult, LocalizeConfig, Localizer
+from onepose.localization.matchers.base import Correspondences
 from onepose.localization.pnp import PnPConfig, solve_pnp
 
 
@@ -57,6 +62,9 @@ class TrackerConfig:
     keyframe_interval: int = 10  # tracked frames between estimator keyframes
     refresh_below_inliers: int = 30  # ... or fewer when the flow's PnP keeps fewer inliers than this
     min_keyframe_gap: int = 2  # tracked frames between two estimator runs at least
+    # a background keyframe estimate counts when at least this share of its matches follow by flow to the
+    # frame where it is ready (else it is stale: the track moved too far meanwhile, and a new one is asked)
+    min_carried_share: float = 0.5
     min_keyframe_inliers: int = 15  # estimator poses with fewer inliers start or refresh no track
     # an estimate this close to the tracked pose is a keyframe of the track; a farther one is arbitrated
     keyframe_agree_deg: float = 10.0
@@ -160,6 +168,16 @@ class TrackedPoints:
 
 
 @dataclass(frozen=True)
+class PendingKeyframe:
+    """A keyframe check running in the background: the estimate of frame `frame_index` of the track."""
+
+    estimate: Future  # of a LocalizationResult
+    gray: np.ndarray  # that frame
+    T_tracked: np.ndarray  # its tracked pose
+    frame_index: int
+
+
+@dataclass(frozen=True)
 class Support:
     """How well the estimator's 2D-3D matches of one frame support a pose."""
 
@@ -243,11 +261,15 @@ class Tracker:
         config: TrackerConfig = TrackerConfig(),
         localizer: Localizer | None = None,
         detector: Detector | None = None,
+        submit: Callable[[Callable[[], LocalizationResult]], Future | None] | None = None,
     ):
         """localizer, detector: shared instances for this bundle and method (a service shares them between
-        streams); built from config when not given."""
+        streams); built from config when not given. submit: runs a keyframe estimate in the background and
+        returns its Future, or None when it cannot now (the check is tried on a later frame, and made on the
+        frame once it is overdue); without it keyframe checks run on their frame."""
         self.bundle = bundle
         self.config = config
+        self.submit = submit
         self.localizer = localizer or Localizer(bundle, method, config.localize)
         self.detector = detector or Detector(bundle, config.detector, config.localize.crop_size)
         self.corners = bundle.box.corners()
@@ -288,6 +310,7 @@ class Tracker:
         self.online_xyz = np.zeros((0, 3))
         self.frames_since_keyframe = 0
         self.next_keyframe = self.config.keyframe_interval  # frames_since_keyframe that asks for one
+        self.pending: PendingKeyframe | None = None  # the keyframe check running in the background
         self.rejected: tuple[int, np.ndarray] | None = None  # (frame, pose) of the last estimate that lost
         self.background = np.zeros((0, 2), np.float32)  # corners outside the box, in the last frame
         self.background_motion: np.ndarray | None = None  # (2, 3) similarity since the keyframe
@@ -357,23 +380,30 @@ class Tracker:
         last_pose = self.T_cam_obj
         if self.tracking:
             T, num_inliers = self._track(gray, K, timings)
-            if T is not None:
+            if T is None:
+                self.pending = None  # its track is gone
+            else:
                 self.T_cam_obj, state = T, TrackState.TRACKED
                 self.frames_since_keyframe += 1
-                if (
+                low = num_inliers < self.config.refresh_below_inliers
+                due = (
                     estimate
-                    and (
-                        self.frames_since_keyframe >= self.next_keyframe
-                        or num_inliers < self.config.refresh_below_inliers
-                    )
+                    and (self.frames_since_keyframe >= self.next_keyframe or low)
                     and self.frames_since_keyframe >= self.config.min_keyframe_gap
-                ):
+                )
+                overdue = low or self.frames_since_keyframe >= 2 * self.config.keyframe_interval
+                if estimate and self.pending is not None and self.pending.estimate.done():
                     keyframe = True
-                    state, num_inliers, restarted = self._keyframe(
-                        image, gray, K, box2d, T, num_inliers, timings
-                    )
-                    if state == TrackState.LOST:  # the health check dropped the track: no stale prediction
-                        self.velocity = None
+                    state, num_inliers, restarted = self._pending_keyframe(gray, K, T, num_inliers, timings)
+                elif due and self.pending is None:
+                    started = self.submit is not None and self._submit_keyframe(image, gray, K, box2d, T)
+                    if not started and (self.submit is None or overdue):  # on this frame: it cannot wait
+                        keyframe = True
+                        state, num_inliers, restarted = self._keyframe(
+                            image, gray, K, box2d, T, num_inliers, timings
+                        )
+                if keyframe and state == TrackState.LOST:  # the health check dropped it: no stale prediction
+                    self.velocity = None
         if state == TrackState.LOST and estimate:
             state, num_inliers, detection = self._reinitialise(image, gray, K, box2d, timings)
             restarted = True
@@ -685,8 +715,138 @@ class Tracker:
         timings: StageTimings,
     ) -> tuple[TrackState, int, bool]:
         """Check the running track with the estimator: (state, inliers, whether a new track started)."""
-        box = box2d if box2d is not None else object_crop_box(K, T_tracked, self.bundle.box)
-        estimate = self._estimate(image, K, np.asarray(box, float), timings)
+        estimate = self._estimate(image, K, self._keyframe_box(K, box2d, T_tracked), timings)
+        return self._check(gray, K, T_tracked, tracked_inliers, estimate, timings)
+
+    def _keyframe_box(self, K: np.ndarray, box2d: np.ndarray | None, T_tracked: np.ndarray) -> np.ndarray:
+        return np.asarray(
+            box2d if box2d is not None else object_crop_box(K, T_tracked, self.bundle.box), float
+        )
+
+    def _submit_keyframe(
+        self,
+        image: np.ndarray,
+        gray: np.ndarray,
+        K: np.ndarray,
+        box2d: np.ndarray | None,
+        T_tracked: np.ndarray,
+    ) -> bool:
+        """Start this frame's keyframe estimate in the background; whether it started."""
+        box, gravity, localizer = self._keyframe_box(K, box2d, T_tracked), self.gravity, self.localizer
+        future = self.submit(lambda: localizer(image, K, box, gravity))
+        if future is None:
+            return False
+        self.last_box = box
+        self.pending = PendingKeyframe(future, gray, T_tracked.copy(), self.frame_index)
+        return True
+
+    def _pending_keyframe(
+        self,
+        gray: np.ndarray,
+        K: np.ndarray,
+        T_tracked: np.ndarray,
+        tracked_inliers: int,
+        timings: StageTimings,
+    ) -> tuple[TrackState, int, bool]:
+        """Check the running track with the background estimate that is ready, carried to this frame: its
+        inliers first, which is all that an agreeing estimate needs; all of its matches when the check must
+        score both poses on them."""
+        pending, self.pending = self.pending, None
+        t0 = time.perf_counter()
+        try:
+            made = pending.estimate.result()
+        except Exception:  # the estimator failed on that frame: as for a stale estimate, ask again soon
+            made = None
+        estimate = (
+            None if made is None else self._carried(made, pending, gray, K, T_tracked, inliers_only=True)
+        )
+        if estimate is not None and not (
+            self.strong(estimate) and self._agrees(estimate.T_cam_obj, T_tracked)
+        ):
+            estimate = self._carried(made, pending, gray, K, T_tracked, inliers_only=False)
+        timings.flow = (timings.flow or 0.0) + (time.perf_counter() - t0) * 1000
+        if estimate is None:
+            self.next_keyframe = self.frames_since_keyframe + self.config.retry_after_frames
+            return TrackState.TRACKED, tracked_inliers, False
+        return self._check(gray, K, T_tracked, tracked_inliers, estimate, timings)
+
+    def _carried(
+        self,
+        estimate: LocalizationResult,
+        pending: PendingKeyframe,
+        gray: np.ndarray,
+        K: np.ndarray,
+        T_tracked: np.ndarray,
+        inliers_only: bool,
+    ) -> LocalizationResult | None:
+        """An estimate of an earlier frame of the track as if made on this one: its matched keypoints (or its
+        inliers only) followed by pyramidal Lucas-Kanade (forward-backward checked), its pose moved by the
+        track's motion since then and refined on the inliers that followed. None when too few of them follow
+        (stale)."""
+        matches = estimate.correspondences
+        if matches is None or not len(matches):
+            return estimate  # nothing to carry: the check sees an unsupported estimate, as on its frame
+        inliers = estimate.inliers if estimate.inliers is not None else np.zeros(len(matches), bool)
+        carry = inliers if inliers_only else np.ones(len(matches), bool)
+        p0 = estimate.keypoints_image[carry].astype(np.float32)
+        if not len(p0):
+            return None
+        p1, status, _ = cv2.calcOpticalFlowPyrLK(
+            pending.gray, gray, p0.reshape(-1, 1, 2), None, **self.flow_params
+        )
+        back, status_back, _ = cv2.calcOpticalFlowPyrLK(gray, pending.gray, p1, None, **self.flow_params)
+        p1 = p1.reshape(-1, 2)
+        h, w = gray.shape
+        followed = (
+            (status.ravel() == 1)
+            & (status_back.ravel() == 1)
+            & (np.linalg.norm(back.reshape(-1, 2) - p0, axis=1) < self.config.max_flow_error_px)
+            & (p1[:, 0] >= 0)
+            & (p1[:, 1] >= 0)
+            & (p1[:, 0] <= w - 1)
+            & (p1[:, 1] <= h - 1)
+        )
+        if followed.sum() < self.config.min_carried_share * len(followed):
+            return None
+        keep = np.flatnonzero(carry)[followed]
+        uv, inliers = p1[followed], inliers[keep]
+        T = None
+        if estimate.success:
+            T = T_tracked @ geometry.inverse(pending.T_tracked) @ estimate.T_cam_obj
+            if inliers.sum() >= 6:
+                rvec, tvec = cv2.solvePnPRefineLM(
+                    self.bundle.points3d[matches.point_ids[keep][inliers]].astype(np.float64),
+                    uv[inliers].astype(np.float64),
+                    K,
+                    None,
+                    cv2.Rodrigues(T[:3, :3])[0],
+                    T[:3, 3].reshape(3, 1).copy(),  # (3, 1), or LM does not run
+                )
+                T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        shift = np.median(uv - p0[followed], axis=0)
+        return replace(
+            estimate,
+            T_cam_obj=T,
+            num_matches=len(keep),
+            num_inliers=int(inliers.sum()) if T is not None else 0,
+            crop_box=estimate.crop_box + np.tile(shift, 2),
+            correspondences=Correspondences(
+                matches.keypoint_ids[keep], matches.point_ids[keep], matches.scores[keep]
+            ),
+            keypoints_image=uv,
+            inliers=inliers,
+        )
+
+    def _check(
+        self,
+        gray: np.ndarray,
+        K: np.ndarray,
+        T_tracked: np.ndarray,
+        tracked_inliers: int,
+        estimate: LocalizationResult,
+        timings: StageTimings,
+    ) -> tuple[TrackState, int, bool]:
+        """The track against an estimate of this frame: (state, inliers, whether a new track started)."""
         decision = self.arbitrate(T_tracked, estimate, K)
         if decision == "agree":
             self.rejected = None

@@ -178,6 +178,15 @@ class ServiceConfig:
         "bench/results/loadtest_ar_check_lanes); 0: they share those workers",
         int,
     )
+    keyframe_workers: int = _setting(
+        "ONEPOSE_KEYFRAME_WORKERS",
+        "1",
+        "localizer: background keyframe checks of tracking streams that run at once (the estimator in the "
+        "tracked pose's box while the stream's frames go on by optical flow; the estimate is carried to the "
+        "frame where it is ready); a stream whose check finds them busy tries on later frames, and makes "
+        "it on its frame once overdue. 0: every check runs on its frame (the stream waits for it)",
+        int,
+    )
     verify_nice: int = _setting(
         "ONEPOSE_VERIFY_NICE",
         "10",

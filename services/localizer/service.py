@@ -81,6 +81,8 @@ from ..common.storage import KeyNotFound, ObjectStore
 
 log = logging.getLogger("onepose.localizer")
 
+KEYFRAME_LANE = "keyframe"  # the check workers of tracking streams' background keyframe estimates
+
 
 class EstimateGate:
     """At most `slots` estimator or detector runs at once in this replica, shared by every stream and unary
@@ -217,12 +219,12 @@ class SharedEngines:
 
 
 class Verifier:
-    """Background checks of anchored objects, shared by the replica's streams, on workers of the check's kind
-    (`lanes`: kind -> workers; a flow check takes a few ms, an estimator check ~100 ms, so flow checks do not
-    wait behind estimates; a kind with no workers runs on the first lane's). At most that many of a kind run
-    at once and none waits in line: a stream whose check finds every worker of its kinds busy tries again on
-    its next frame (its anchored poses go on meanwhile), so checks never delay a frame and never pile up
-    under load.
+    """Background checks of anchored objects and tracking streams' keyframe estimates, shared by the replica's
+    streams, on workers of the check's kind (`lanes`: kind -> workers; a flow check takes a few ms, an
+    estimator check ~100 ms, so flow checks do not wait behind estimates; a kind with no workers runs on the
+    first lane's). At most that many of a kind run at once and none waits in line: a stream whose check finds
+    every worker of its kinds busy tries again on a later frame (its anchored or tracked poses go on
+    meanwhile), so checks never delay a frame and never pile up under load.
 
     A stream whose client sends images on demand first claims a free worker (`claim`), then asks for the
     image, and submits with the frame that brings it: the worker stays promised to it for `claim_s`, so that
@@ -436,7 +438,11 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         slots = config.estimate_slots or max(1, cpus // (config.torch_threads or cpus))
         self.engines = SharedEngines(config.max_engines, EstimateGate(slots))
         self.verifier = Verifier(
-            {CheckKind.ESTIMATE: config.verify_workers, CheckKind.FLOW: config.flow_check_workers},
+            {
+                CheckKind.ESTIMATE: config.verify_workers,
+                CheckKind.FLOW: config.flow_check_workers,
+                KEYFRAME_LANE: config.keyframe_workers,
+            },
             config.verify_nice,
             gate=self.engines.gate,
         )
@@ -510,10 +516,15 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 del trackers[stale]
             localizer = self.engines.get(object_id, version, bundle, matcher, "localizer")
             detector = self.engines.get(object_id, version, bundle, matcher, "detector")
-            tracker = Tracker(bundle, matcher, localizer=localizer, detector=detector)
+            owner = object()  # this stream's claim on a check worker
+            submit = (
+                functools.partial(self.verifier.submit, kind=KEYFRAME_LANE, owner=owner)
+                if self.config.keyframe_workers > 0
+                else None
+            )
+            tracker = Tracker(bundle, matcher, localizer=localizer, detector=detector, submit=submit)
             if kind == "anchored":
                 config = AnchorConfig(verify_interval_s=mode.verify_interval_s)
-                owner = object()  # this stream's claim on a check worker
                 tracker = AnchoredTracker(
                     tracker,
                     config,
@@ -569,7 +580,11 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 version, anchored = self._engine(engines, object_id, matcher, "anchored", mode, looked_up)
                 # the client's clock orders an AR session's frames; the server's when it sends none
                 timestamp = frame.timestamp or pending.received
-                may_estimate = estimate and not (busy and anchored.tracking and not anchored.keyframe_overdue)
+                # a busy replica defers a check on the frame; the image tracker's background check (an
+                # object not anchored: no device pose, or not yet) waits for its worker instead
+                background = anchored.anchor is None and anchored.tracker.submit is not None
+                deferred = busy and not background and anchored.tracking and not anchored.keyframe_overdue
+                may_estimate = estimate and not deferred
                 load = None if imageless else image.get
                 anchor: AnchorResult = anchored(
                     DeviceFrame(timestamp, K, size, device_pose, load, box, gravity, may_estimate)
@@ -582,7 +597,11 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 continue
             if mode.tracking:
                 version, tracker = self._engine(engines, object_id, matcher, "tracker", looked_up=looked_up)
-                may_estimate = estimate and not (busy and tracker.tracking and not tracker.keyframe_overdue)
+                # a busy replica defers a check on the frame; one in the background waits for its worker
+                deferred = (
+                    busy and tracker.submit is None and tracker.tracking and not tracker.keyframe_overdue
+                )
+                may_estimate = estimate and not deferred
                 # a lost stream scans one detector scale per frame, even the first: the replica's streams
                 # share one estimator, and a full scan at every loss holds the others back (the best load
                 # test run was one scale per lost frame; the runs vary widely: bench/results/loadtest_video)

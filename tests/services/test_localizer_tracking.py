@@ -16,11 +16,24 @@ from tests.helpers.services import TOKEN, Services, base_config, pose_error_cm, 
 from tests.helpers.tracking_case import tracking_case
 
 
-@pytest.fixture
-def tracking_services(tmp_path):
-    s = Services(base_config("file://" + str(tmp_path / "store")))
+def started_services(tmp_path, **config):
+    s = Services(base_config("file://" + str(tmp_path / "store"), **config))
     case = tracking_case()
     publish_object(s.mapper_service.store, "obj-t", bundle_to_bytes(case.bundle), case.bundle.box)
+    return s, case
+
+
+@pytest.fixture
+def tracking_services(tmp_path):
+    s, case = started_services(tmp_path)
+    yield s, case
+    s.stop()
+
+
+@pytest.fixture
+def checks_on_the_frame(tmp_path):
+    """Keyframe checks run on their frame (ONEPOSE_KEYFRAME_WORKERS=0)."""
+    s, case = started_services(tmp_path, keyframe_workers=0)
     yield s, case
     s.stop()
 
@@ -165,11 +178,12 @@ def hold_the_estimator(services, seconds: float) -> None:
     assert held.wait(10)
 
 
-def test_running_tracks_defer_their_check_while_the_estimator_is_busy(tracking_services):
-    """While another caller holds every estimator slot, a running track is not queued behind it for its
-    routine keyframe check (every 10 frames): frames keep coming back tracked by flow alone until the check
-    is overdue (20 frames, or too few inliers left); only then does a frame wait for the slot."""
-    services, case = tracking_services
+def test_running_tracks_defer_their_check_while_the_estimator_is_busy(checks_on_the_frame):
+    """Checks on the frame: while another caller holds every estimator slot, a running track is not queued
+    behind it for its routine keyframe check (every 10 frames): frames keep coming back tracked by flow alone
+    until the check is overdue (20 frames, or too few inliers left); only then does a frame wait for the
+    slot."""
+    services, case = checks_on_the_frame
     frames = list(sequence_frames(case.video, with_pose=False, with_box=True))[:30]
     turn = threading.Semaphore(1)
 
@@ -193,6 +207,41 @@ def test_running_tracks_defer_their_check_while_the_estimator_is_busy(tracking_s
     before = answers[1:first_wait]
     assert all(a.results[0].track_state == pb.TRACK_STATE_TRACKED for a in before)
     assert all(a.timings.features_ms == 0 and a.timings.wait_ms == 0 for a in before)
+
+
+def test_a_background_keyframe_check_waits_for_the_estimator_while_no_frame_does(tracking_services):
+    """The default: a track's keyframe check runs on a background worker. While another caller holds the
+    estimator, no frame waits for it, not even once the check is overdue; once the estimator is free the
+    check runs and a later frame applies it (estimated, with no feature work of its own)."""
+    services, case = tracking_services
+    video = list(sequence_frames(case.video, with_pose=False, with_box=True))
+    forth = list(range(18))  # the frames before the occlusion, forth, back and forth again
+    frames = [video[i] for i in (*forth, *forth[-2::-1], *forth[1:])]
+    turn = threading.Semaphore(1)
+
+    def requests():
+        options = pb.LocalizeOptions(matcher="avg-nn", box_source=pb.BOX_SOURCE_FRAME)
+        yield pb.StreamPosesRequest(config=pb.StreamConfig(object_ids=["obj-t"], options=options))
+        for n, frame in enumerate(frames):
+            turn.acquire()
+            if n == 1:  # the first frame was estimated; from now on another caller holds the estimator
+                hold_the_estimator(services, 1.5)
+            time.sleep(0.05)
+            yield pb.StreamPosesRequest(frame=frame)
+
+    answers = []
+    for response in services.client.localizer.StreamPoses(requests(), metadata=services.client.metadata):
+        answers.append(response)
+        turn.release()
+    states = [a.results[0].track_state for a in answers]
+    assert len(answers) == len(frames) and states[0] == pb.TRACK_STATE_ESTIMATED
+    seen = [(round(a.timings.wait_ms), a.results[0].detail, round(a.timings.features_ms)) for a in answers]
+    assert all(a.timings.wait_ms < 100 for a in answers), seen
+    assert all(a.timings.features_ms == 0 for a in answers[1:]), seen
+    checked = [n for n, state in enumerate(states) if n > 0 and state == pb.TRACK_STATE_ESTIMATED]
+    assert checked and checked[0] > 15, states  # after the hold (1.5 s: 20+ frames)
+    for a in answers:
+        assert pose_error_cm(a.results[0].pose, case.video.T_cam_obj[int(a.frame_id)]) < 3
 
 
 def test_a_stream_without_a_track_estimates_the_newest_frame_once_the_estimator_is_free(tracking_services):
