@@ -416,3 +416,24 @@ def test_a_background_check_of_a_track_that_was_lost_meanwhile_is_dropped():
     jobs.run()
     assert tracker(video.load_image(4), video.K[4]).state == "estimated"  # a new track, not the old check
     assert tracker.pending is None
+
+
+def test_a_background_keyframe_estimate_that_fails_leaves_the_track_and_asks_again_soon():
+    case = tracking_case()
+    video = case.video
+    config = TrackerConfig(keyframe_interval=2, min_keyframe_gap=1, retry_after_frames=3)
+    jobs = HeldJobs()
+    tracker = Tracker(case.bundle, config=config, submit=jobs)
+    for i in range(3):
+        tracker(video.load_image(i), video.K[i])
+    ((future, _),) = jobs.jobs
+    jobs.jobs.clear()
+    future.set_exception(RuntimeError("the estimator failed"))
+    after = tracker(video.load_image(3), video.K[3])
+    assert after.state == "tracked" and after.keyframe and tracker.pending is None
+    assert pose_change(after.T_cam_obj, video.T_cam_obj[3])[0] < 5.0
+    assert tracker.next_keyframe == tracker.frames_since_keyframe + 3
+    assert not jobs.jobs
+    for i in (4, 5, 6):
+        tracker(video.load_image(i), video.K[i])
+    assert len(jobs.jobs) == 1  # asked again three frames later

@@ -12,8 +12,10 @@ import pytest
 from onepose.core.bundle import bundle_to_bytes
 from services.client.client import sequence_frames
 from services.common.api import pb
+from services.localizer.service import KEYFRAME_LANE
 from tests.helpers.services import TOKEN, Services, base_config, pose_error_cm, publish_object
 from tests.helpers.tracking_case import tracking_case
+from tests.helpers.wait import wait_until
 
 
 def started_services(tmp_path, **config):
@@ -266,3 +268,42 @@ def test_a_stream_without_a_track_estimates_the_newest_frame_once_the_estimator_
     last = answers[-1]
     assert last.results[0].track_state == pb.TRACK_STATE_ESTIMATED and last.timings.wait_ms > 800
     assert pose_error_cm(last.results[0].pose, case.video.T_cam_obj[5]) < 3
+
+
+def test_a_stream_cancelled_while_its_background_check_waits_frees_the_worker_and_the_server_serves_on(
+    tracking_services,
+):
+    """A client that goes away mid-stream while its keyframe check waits for the estimator: the check runs to
+    its end without a stream to apply it to, the keyframe worker frees, and the next stream is tracked as
+    usual."""
+    services, case = tracking_services
+    frames = list(sequence_frames(case.video, with_pose=False, with_box=True))[:14]
+    verifier = services.localizer_service.verifier
+    turn = threading.Semaphore(1)
+
+    def requests():
+        options = pb.LocalizeOptions(matcher="avg-nn", box_source=pb.BOX_SOURCE_FRAME)
+        yield pb.StreamPosesRequest(config=pb.StreamConfig(object_ids=["obj-t"], options=options))
+        for n, frame in enumerate(frames):
+            turn.acquire()
+            if n == 1:
+                hold_the_estimator(services, 1.5)
+            yield pb.StreamPosesRequest(frame=frame)
+        time.sleep(60)  # never ends by itself: the client cancels it
+
+    call = services.client.localizer.StreamPoses(requests(), metadata=services.client.metadata)
+    answers = []
+    for response in call:
+        answers.append(response)
+        turn.release()
+        if len(answers) == len(frames):
+            break
+    assert verifier._busy[KEYFRAME_LANE] == 1  # the check of frame 10 waits for the held estimator
+    call.cancel()
+    wait_until(lambda: verifier._busy[KEYFRAME_LANE] == 0, 30, "the orphaned check to finish")
+    again = stream(services, frames, pb.BOX_SOURCE_FRAME)
+    states = [a.results[0].track_state for a in again]
+    assert states[0] == pb.TRACK_STATE_ESTIMATED and states.count(pb.TRACK_STATE_TRACKED) >= 10, states
+    for a in again:
+        assert pose_error_cm(a.results[0].pose, case.video.T_cam_obj[int(a.frame_id)]) < 3
+    wait_until(lambda: verifier._busy[KEYFRAME_LANE] == 0, 30, "the new stream's check to finish")
