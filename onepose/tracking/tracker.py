@@ -246,6 +246,30 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
 
 
+def consistent_flow(
+    p0: np.ndarray,
+    p1: np.ndarray,
+    found: np.ndarray,
+    back: np.ndarray,
+    found_back: np.ndarray,
+    image_shape: tuple[int, ...],
+    max_error_px: float,
+) -> np.ndarray:
+    """(N,) bool: the points p0 -> p1 that the forward flow and the backward one (to `back`) both found, that
+    came back within max_error_px of where they started, and that stay inside the image."""
+    h, w = image_shape[:2]
+    p0, p1, back = p0.reshape(-1, 2), p1.reshape(-1, 2), back.reshape(-1, 2)
+    return (
+        (found.ravel() == 1)
+        & (found_back.ravel() == 1)
+        & (np.linalg.norm(back - p0, axis=1) < max_error_px)
+        & (p1[:, 0] >= 0)
+        & (p1[:, 1] >= 0)
+        & (p1[:, 0] <= w - 1)
+        & (p1[:, 1] <= h - 1)
+    )
+
+
 def pose_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """(rotation degrees, translation metres) between two object-to-camera poses."""
     return geometry.rotation_angle_deg(T_a[:3, :3], T_b[:3, :3]), math.dist(T_a[:3, 3], T_b[:3, 3])
@@ -496,15 +520,7 @@ class Tracker:
             gray, reference.gray, p1, p0.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self.flow_params
         )
         p1 = p1.reshape(-1, 2)
-        good = (
-            (status.ravel() == 1)
-            & (status_back.ravel() == 1)
-            & (np.linalg.norm(back.reshape(-1, 2) - reference.uv, axis=1) < c.max_flow_error_px)
-            & (p1[:, 0] >= 0)
-            & (p1[:, 1] >= 0)
-            & (p1[:, 0] <= w - 1)
-            & (p1[:, 1] <= h - 1)
-        )
+        good = consistent_flow(reference.uv, p1, status, back, status_back, gray.shape, c.max_flow_error_px)
         result = solve_pnp(p1[good], reference.xyz[good], K, (w, h), self.track_pnp)
         if (
             result.T_cam_obj is None
@@ -550,17 +566,10 @@ class Tracker:
         back, status_back, _ = cv2.calcOpticalFlowPyrLK(
             gray, self.prev_gray, p1.reshape(-1, 1, 2), None, **self.flow_params
         )
-        back = back.reshape(-1, 2)
-        h, w = gray.shape
-        good = (
-            status
-            & (status_back.ravel() == 1)
-            & (np.linalg.norm(back - self.points.uv, axis=1) < self.config.max_flow_error_px)
-            & (p1[:, 0] >= 0)
-            & (p1[:, 1] >= 0)
-            & (p1[:, 0] <= w - 1)
-            & (p1[:, 1] <= h - 1)
+        good = consistent_flow(
+            self.points.uv, p1, status, back, status_back, gray.shape, self.config.max_flow_error_px
         )
+        h, w = gray.shape
         timings.flow = (time.perf_counter() - t0) * 1000
         points = self.points.select(good)
         points.uv = p1[good]
@@ -796,15 +805,8 @@ class Tracker:
         )
         back, status_back, _ = cv2.calcOpticalFlowPyrLK(gray, pending.gray, p1, None, **self.flow_params)
         p1 = p1.reshape(-1, 2)
-        h, w = gray.shape
-        followed = (
-            (status.ravel() == 1)
-            & (status_back.ravel() == 1)
-            & (np.linalg.norm(back.reshape(-1, 2) - p0, axis=1) < self.config.max_flow_error_px)
-            & (p1[:, 0] >= 0)
-            & (p1[:, 1] >= 0)
-            & (p1[:, 0] <= w - 1)
-            & (p1[:, 1] <= h - 1)
+        followed = consistent_flow(
+            p0, p1, status, back, status_back, gray.shape, self.config.max_flow_error_px
         )
         if followed.sum() < self.config.min_carried_share * len(followed):
             return None
