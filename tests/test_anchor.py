@@ -117,7 +117,9 @@ class StandInTracker:
         self.fresh = False
         return self._result(scene, TrackState.ESTIMATED)
 
-    def __call__(self, scene: Scene, K: np.ndarray, box2d=None, gravity=None, estimate=True) -> TrackResult:
+    def __call__(
+        self, scene: Scene, K: np.ndarray, box2d=None, gravity=None, estimate=True, scan_all=True
+    ) -> TrackResult:
         self.frames += 1
         self.last_scene = scene
         state = TrackState.ESTIMATED if self.fresh else TrackState.TRACKED

@@ -116,6 +116,7 @@ class DeviceFrame:
     box2d: np.ndarray | None = None  # the client's box of the object, if any
     gravity: np.ndarray | None = None  # unit, down, in the camera frame
     estimate: bool = True  # False: image tracking by optical flow only (a frame a busy stream catches up on)
+    scan_all: bool = True  # False: a lost frame scans one of the detector's levels (`Tracker.__call__`)
 
 
 @dataclass
@@ -466,7 +467,9 @@ class AnchoredTracker:
         t_decode = time.perf_counter()
         image = frame.load_image()
         decode_ms = (time.perf_counter() - t_decode) * 1000
-        track = self.tracker(image, frame.K, frame.box2d, frame.gravity, estimate=frame.estimate)
+        track = self.tracker(
+            image, frame.K, frame.box2d, frame.gravity, estimate=frame.estimate, scan_all=frame.scan_all
+        )
         self.tracker_in_step = True
         timings = StageTimings(decode=decode_ms)
         self._settle(frame, track)

@@ -586,8 +586,9 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 deferred = busy and not background and anchored.tracking and not anchored.keyframe_overdue
                 may_estimate = estimate and not deferred
                 load = None if imageless else image.get
+                # a lost frame scans one detector level (scan_all False), as in the tracking branch below
                 anchor: AnchorResult = anchored(
-                    DeviceFrame(timestamp, K, size, device_pose, load, box, gravity, may_estimate)
+                    DeviceFrame(timestamp, K, size, device_pose, load, box, gravity, may_estimate, False)
                 )
                 timings.add(anchor.timings_ms)
                 results.append(anchor_pose_result(object_id, version, anchor))

@@ -7,10 +7,12 @@ import threading
 import time
 from collections import Counter
 
+import numpy as np
 import pytest
 
 from onepose.core.bundle import bundle_to_bytes
-from services.client.client import sequence_frames
+from onepose.localization.detection import Detector
+from services.client.client import encode_image, sequence_frames
 from services.common.api import pb
 from services.localizer.service import KEYFRAME_LANE
 from tests.helpers.services import TOKEN, Services, base_config, pose_error_cm, publish_object
@@ -40,15 +42,16 @@ def checks_on_the_frame(tmp_path):
     s.stop()
 
 
-def stream(services, frames, box_source, disable_tracking=False):
+def stream(services, frames, box_source, disable_tracking=False, anchoring=pb.ANCHORING_MODE_UNSPECIFIED):
     """Lockstep StreamPoses (the next frame goes when the previous answer came): no frame is skipped."""
     turn = threading.Semaphore(1)
 
     def requests():
         options = pb.LocalizeOptions(matcher="avg-nn", box_source=box_source)
-        yield pb.StreamPosesRequest(
-            config=pb.StreamConfig(object_ids=["obj-t"], options=options, disable_tracking=disable_tracking)
+        config = pb.StreamConfig(
+            object_ids=["obj-t"], options=options, disable_tracking=disable_tracking, anchoring=anchoring
         )
+        yield pb.StreamPosesRequest(config=config)
         for frame in frames:
             turn.acquire()
             yield pb.StreamPosesRequest(frame=frame)
@@ -307,3 +310,32 @@ def test_a_stream_cancelled_while_its_background_check_waits_frees_the_worker_an
     for a in again:
         assert pose_error_cm(a.results[0].pose, case.video.T_cam_obj[int(a.frame_id)]) < 3
     wait_until(lambda: verifier._busy[KEYFRAME_LANE] == 0, 30, "the new stream's check to finish")
+
+
+@pytest.mark.parametrize("anchoring", [pb.ANCHORING_MODE_UNSPECIFIED, pb.ANCHORING_MODE_OFF])
+def test_a_stream_that_loses_its_object_scans_one_detector_level_per_frame(
+    tracking_services, monkeypatch, anchoring
+):
+    """Streams share the replica's estimator, so a lost stream scans one of the detector's levels per frame,
+    even its first lost frame, whatever the stream's anchoring mode (the default one included: frames without
+    a device pose are tracked by image there too)."""
+    services, case = tracking_services
+    scanned = []
+    detect = Detector.__call__
+
+    def spy(self, image, K, accept=None, scales=None):
+        scanned.append(scales)
+        return detect(self, image, K, accept, scales)
+
+    monkeypatch.setattr(Detector, "__call__", spy)
+    frames = list(sequence_frames(case.video, with_pose=False, with_box=False))[:6]
+    for n, frame in enumerate(frames[3:]):  # the object is gone: blank frames
+        blank = pb.Frame()
+        blank.CopyFrom(frame)
+        blank.frame_id = f"blank-{n}"
+        blank.image = encode_image(np.zeros_like(case.video.load_image(0)))
+        frames.append(blank)
+    answers = stream(services, frames, pb.BOX_SOURCE_DETECT, anchoring=anchoring)
+    states = [a.results[0].track_state for a in answers]
+    assert pb.TRACK_STATE_LOST not in states[:6] and states[6:] == [pb.TRACK_STATE_LOST] * 3, states
+    assert scanned and all(scales is not None and len(scales) == 1 for scales in scanned), scanned
