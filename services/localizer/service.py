@@ -586,9 +586,9 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 deferred = busy and not background and anchored.tracking and not anchored.keyframe_overdue
                 may_estimate = estimate and not deferred
                 load = None if imageless else image.get
-                # a lost frame scans one detector level (scan_all False), as in the tracking branch below
+                # a lost frame of a busy replica scans one detector level, as in the tracking branch below
                 anchor: AnchorResult = anchored(
-                    DeviceFrame(timestamp, K, size, device_pose, load, box, gravity, may_estimate, False)
+                    DeviceFrame(timestamp, K, size, device_pose, load, box, gravity, may_estimate, not busy)
                 )
                 timings.add(anchor.timings_ms)
                 results.append(anchor_pose_result(object_id, version, anchor))
@@ -603,11 +603,11 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                     busy and tracker.submit is None and tracker.tracking and not tracker.keyframe_overdue
                 )
                 may_estimate = estimate and not deferred
-                # a lost stream scans one detector scale per frame, even the first: the replica's streams
-                # share one estimator, and a full scan at every loss holds the others back (the best load
-                # test run was one scale per lost frame; the runs vary widely: bench/results/loadtest_video)
+                # while the estimator is busy a lost stream scans one detector level per frame, even the
+                # first: the replica's streams share one estimator, and a full scan at every loss holds the
+                # others back (bench/results/loadtest_video); alone, its first lost frame scans them all
                 track: TrackResult = tracker(
-                    image.get(), K, box, gravity, estimate=may_estimate, scan_all=False
+                    image.get(), K, box, gravity, estimate=may_estimate, scan_all=not busy
                 )
                 timings.add(track.timings_ms)
                 results.append(track_pose_result(object_id, version, track, device_pose))

@@ -313,12 +313,14 @@ def test_a_stream_cancelled_while_its_background_check_waits_frees_the_worker_an
 
 
 @pytest.mark.parametrize("anchoring", [pb.ANCHORING_MODE_UNSPECIFIED, pb.ANCHORING_MODE_OFF])
-def test_a_stream_that_loses_its_object_scans_one_detector_level_per_frame(
-    tracking_services, monkeypatch, anchoring
+@pytest.mark.parametrize("estimator", ["free", "busy"])
+def test_a_stream_that_loses_its_object_scans_one_detector_level_per_frame_while_the_estimator_is_busy(
+    tracking_services, monkeypatch, anchoring, estimator
 ):
-    """Streams share the replica's estimator, so a lost stream scans one of the detector's levels per frame,
-    even its first lost frame, whatever the stream's anchoring mode (the default one included: frames without
-    a device pose are tracked by image there too)."""
+    """Streams share the replica's estimator: while it is busy a lost stream scans one of the detector's
+    levels per frame, even its first lost frame; alone, the first lost frame scans every level (the object
+    is most likely still there, e.g. after a cut). Whatever the stream's anchoring mode: frames without a
+    device pose are tracked by image in the default one too."""
     services, case = tracking_services
     scanned = []
     detect = Detector.__call__
@@ -329,13 +331,34 @@ def test_a_stream_that_loses_its_object_scans_one_detector_level_per_frame(
 
     monkeypatch.setattr(Detector, "__call__", spy)
     frames = list(sequence_frames(case.video, with_pose=False, with_box=False))[:6]
-    for n, frame in enumerate(frames[3:]):  # the object is gone: blank frames
+    for n, frame in enumerate(frames[:3]):  # then the object is gone: blank frames
         blank = pb.Frame()
         blank.CopyFrom(frame)
         blank.frame_id = f"blank-{n}"
         blank.image = encode_image(np.zeros_like(case.video.load_image(0)))
         frames.append(blank)
-    answers = stream(services, frames, pb.BOX_SOURCE_DETECT, anchoring=anchoring)
+    hold = threading.Semaphore(0)
+    first_blank = threading.Event()
+
+    def holder() -> None:  # another caller takes the estimator while the stream sees its first blank frame
+        first_blank.wait(30)
+        with services.localizer_service.engines.gate.slot():
+            hold.release()
+            time.sleep(1.0)
+
+    if estimator == "busy":
+        threading.Thread(target=holder, daemon=True).start()
+
+    def sent():  # the stream's frames, lazily: the first blank one waits until the holder holds the estimator
+        for n, frame in enumerate(frames):
+            if n == 6 and estimator == "busy":
+                first_blank.set()
+                assert hold.acquire(timeout=30)
+            yield frame
+
+    answers = stream(services, sent(), pb.BOX_SOURCE_DETECT, anchoring=anchoring)
     states = [a.results[0].track_state for a in answers]
     assert pb.TRACK_STATE_LOST not in states[:6] and states[6:] == [pb.TRACK_STATE_LOST] * 3, states
-    assert scanned and all(scales is not None and len(scales) == 1 for scales in scanned), scanned
+    lost_scans = scanned[-3:]  # one detector run per blank frame
+    assert all(scales is not None and len(scales) == 1 for scales in lost_scans[1:]), scanned
+    assert (lost_scans[0] is None) == (estimator == "free"), scanned
