@@ -28,8 +28,9 @@ Re-acquisition (--reacquisition): a tracked stream (the service's `Tracker`) see
 frames: the frames it takes to report a right pose (5cm5deg) once the object is there, and the mean server
 cost of a frame while it is not, with the tracker's `spread_detection` (a full scan on the first lost
 frame, then one scale per frame, and after a round every 3rd frame) and without (every scale on every lost
-frame); --service: as the localizer service tracks (one level even on the first
-lost frame; the all-scales run left out). Writes OUT/reacquisition.md (reacquisition_service.md) and .json.
+frame); --service: as the localizer service tracks while its estimator is busy (one level even on the
+first lost frame; the all-scales run left out). Writes OUT/reacquisition.md (reacquisition_service.md) and
+.json.
 
 Metrics: detection success (IoU >= 0.5 between the detection box and the GT box, both the projected 3D box),
 5cm5deg of the final pose (no pose counts as a failure), ms per frame (detector + estimator, and the
@@ -169,7 +170,7 @@ def reacquisition(
     service: bool = False,
 ) -> list[dict]:
     """Per tracker config: frames from the object's return to a right pose, and ms per absent frame.
-    service: as the localizer service tracks: spread detection, one level even on the first lost frame."""
+    service: as a busy localizer service tracks: spread detection, one level even on the first lost frame."""
     rows = []
     for spread in (True,) if service else (True, False):
         tracker = Tracker(bundle, config=TrackerConfig(spread_detection=spread))
@@ -228,7 +229,7 @@ def main() -> None:
     parser.add_argument(
         "--service",
         action="store_true",
-        help="re-acquisition as the localizer service tracks: one level even on the first lost frame",
+        help="re-acquisition as a busy localizer service tracks: one level even on the first lost frame",
     )
     parser.add_argument(
         "--xfeat-runtime", choices=XFEAT_RUNTIMES, default="auto", help="as the services run (default auto)"
