@@ -20,6 +20,8 @@ BENCH_OWN = {
     "loadtest_video",
     "loadtest_video_latest_only",
     "loadtest_video_processes",
+    "loadtest_video_keyframes",
+    "loadtest_video_scan_levels",
     "soak",
     "matcher_speed",
     "robustness",
@@ -35,6 +37,7 @@ BENCH_OWN = {
     "registration_lmo",
     "sfm_features",
     "track_cost",
+    "track_cost_keyframes",
     "transport",
 }
 
