@@ -6,6 +6,7 @@ import json
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -43,7 +44,8 @@ def checks_on_the_frame(tmp_path):
 
 
 def stream(services, frames, box_source, disable_tracking=False, anchoring=pb.ANCHORING_MODE_UNSPECIFIED):
-    """Lockstep StreamPoses (the next frame goes when the previous answer came): no frame is skipped."""
+    """Lockstep StreamPoses (the next frame is taken from `frames`, which may be lazy, once the previous
+    answer came): no frame is skipped."""
     turn = threading.Semaphore(1)
 
     def requests():
@@ -52,8 +54,8 @@ def stream(services, frames, box_source, disable_tracking=False, anchoring=pb.AN
             object_ids=["obj-t"], options=options, disable_tracking=disable_tracking, anchoring=anchoring
         )
         yield pb.StreamPosesRequest(config=config)
-        for frame in frames:
-            turn.acquire()
+        remaining = iter(frames)
+        while turn.acquire() and (frame := next(remaining, None)) is not None:
             yield pb.StreamPosesRequest(frame=frame)
 
     answers = []
@@ -183,6 +185,16 @@ def hold_the_estimator(services, seconds: float) -> None:
     assert held.wait(10)
 
 
+def held_after_the_first(services, frames, seconds: float, gap_s: float = 0.0) -> Iterator:
+    """The frames, lazily for `stream`: the first one is estimated; from the second one on another caller
+    holds the estimator for `seconds`. gap_s: a pause before each frame (the client's pace)."""
+    for n, frame in enumerate(frames):
+        if n == 1:
+            hold_the_estimator(services, seconds)
+        time.sleep(gap_s)
+        yield frame
+
+
 def test_running_tracks_defer_their_check_while_the_estimator_is_busy(checks_on_the_frame):
     """Checks on the frame: while another caller holds every estimator slot, a running track is not queued
     behind it for its routine keyframe check (every 10 frames): frames keep coming back tracked by flow alone
@@ -190,21 +202,7 @@ def test_running_tracks_defer_their_check_while_the_estimator_is_busy(checks_on_
     slot."""
     services, case = checks_on_the_frame
     frames = list(sequence_frames(case.video, with_pose=False, with_box=True))[:30]
-    turn = threading.Semaphore(1)
-
-    def requests():
-        options = pb.LocalizeOptions(matcher="avg-nn", box_source=pb.BOX_SOURCE_FRAME)
-        yield pb.StreamPosesRequest(config=pb.StreamConfig(object_ids=["obj-t"], options=options))
-        for n, frame in enumerate(frames):
-            turn.acquire()
-            if n == 1:  # the first frame was estimated; from now on another caller holds the estimator
-                hold_the_estimator(services, 3.0)
-            yield pb.StreamPosesRequest(frame=frame)
-
-    answers = []
-    for response in services.client.localizer.StreamPoses(requests(), metadata=services.client.metadata):
-        answers.append(response)
-        turn.release()
+    answers = stream(services, held_after_the_first(services, frames, 3.0), pb.BOX_SOURCE_FRAME)
     assert len(answers) == len(frames) and answers[0].results[0].track_state == pb.TRACK_STATE_ESTIMATED
     first_wait = next(n for n, a in enumerate(answers) if a.timings.wait_ms > 100)  # for the holder
     # the routine check of frame 10 was deferred: the frames before the first wait came back by flow alone
@@ -222,22 +220,7 @@ def test_a_background_keyframe_check_waits_for_the_estimator_while_no_frame_does
     video = list(sequence_frames(case.video, with_pose=False, with_box=True))
     forth = list(range(18))  # the frames before the occlusion, forth, back and forth again
     frames = [video[i] for i in (*forth, *forth[-2::-1], *forth[1:])]
-    turn = threading.Semaphore(1)
-
-    def requests():
-        options = pb.LocalizeOptions(matcher="avg-nn", box_source=pb.BOX_SOURCE_FRAME)
-        yield pb.StreamPosesRequest(config=pb.StreamConfig(object_ids=["obj-t"], options=options))
-        for n, frame in enumerate(frames):
-            turn.acquire()
-            if n == 1:  # the first frame was estimated; from now on another caller holds the estimator
-                hold_the_estimator(services, 1.5)
-            time.sleep(0.05)
-            yield pb.StreamPosesRequest(frame=frame)
-
-    answers = []
-    for response in services.client.localizer.StreamPoses(requests(), metadata=services.client.metadata):
-        answers.append(response)
-        turn.release()
+    answers = stream(services, held_after_the_first(services, frames, 1.5, gap_s=0.05), pb.BOX_SOURCE_FRAME)
     states = [a.results[0].track_state for a in answers]
     assert len(answers) == len(frames) and states[0] == pb.TRACK_STATE_ESTIMATED
     seen = [(round(a.timings.wait_ms), a.results[0].detail, round(a.timings.features_ms)) for a in answers]
