@@ -3,6 +3,7 @@ re-initialisation after occlusion and cut, no drift."""
 
 import json
 from concurrent.futures import Future
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from onepose.core.bundle import save_bundle
 from onepose.core.geometry import object_crop_box
 from onepose.evaluation import metrics
 from onepose.evaluation.track import jitter, longest_wrong_tracked
+from onepose.localization.matchers.base import Correspondences
 from onepose.readers import read_scan
 from onepose.synthetic.cameras import camera_matrix, orbit_poses
 from onepose.synthetic.meshes import make_object
@@ -352,9 +354,11 @@ def test_a_background_keyframe_check_lets_the_frames_go_on_and_is_checked_on_the
     estimator = tracker.localizer
     assert tracker(video.load_image(0), video.K[0]).state == "estimated"  # no track: found on the frame
     tracker.localizer = lambda *a, **kw: on_frame.append(1) or estimator(*a, **kw)
-    waiting = [tracker(video.load_image(i), video.K[i]) for i in (1, 2, 3, 4)]
+    waiting = [tracker(video.load_image(1), video.K[1])]
+    assert not jobs.jobs  # not due yet
+    waiting += [tracker(video.load_image(i), video.K[i]) for i in (2, 3, 4)]
     assert [r.state for r in waiting] == ["tracked"] * 4 and not any(r.keyframe for r in waiting)
-    assert len(jobs.jobs) == 1 and tracker.pending.frame_index == 2  # asked on frame 2, once
+    assert len(jobs.jobs) == 1 and tracker.pending is not None  # asked on frame 2, once
     assert not on_frame and all("estimate" not in r.timings_ms.measured() for r in waiting)
     jobs.run()  # the estimator runs, on frame 2's image
     assert len(on_frame) == 1
@@ -377,7 +381,7 @@ def test_a_carried_estimate_keeps_its_matches_on_the_same_frame_and_is_stale_whe
         image, video.K[3], object_crop_box(video.K[3], video.T_cam_obj[3], case.bundle.box)
     )
     assert tracker.strong(estimate)
-    pending = PendingKeyframe(None, gray, estimate.T_cam_obj, 3)
+    pending = PendingKeyframe(None, gray, estimate.T_cam_obj)
     same = tracker._carried(estimate, pending, gray, video.K[3], estimate.T_cam_obj, inliers_only=False)
     assert same.num_inliers == estimate.num_inliers and len(same.correspondences) == len(
         estimate.correspondences
@@ -437,3 +441,30 @@ def test_a_background_keyframe_estimate_that_fails_leaves_the_track_and_asks_aga
     for i in (4, 5, 6):
         tracker(video.load_image(i), video.K[i])
     assert len(jobs.jobs) == 1  # asked again three frames later
+
+
+def test_a_background_estimate_without_a_pose_whose_matches_contradict_the_track_drops_it():
+    """The health check works from the background too: an estimate that found no pose still brings its
+    matches, and a tracked pose they do not support is dropped, as it is when the check runs on the frame."""
+    case = tracking_case()
+    video = case.video
+    jobs = HeldJobs()
+    tracker = Tracker(case.bundle, config=TrackerConfig(keyframe_interval=2, min_keyframe_gap=1), submit=jobs)
+    for i in range(3):
+        tracker(video.load_image(i), video.K[i])
+    ((future, job),) = jobs.jobs
+    jobs.jobs.clear()
+    made = job()
+    matches = made.correspondences
+    wrong = np.random.default_rng(0).permutation(matches.point_ids)  # matched to the wrong 3D points
+    future.set_result(
+        replace(
+            made,
+            T_cam_obj=None,
+            num_inliers=0,
+            inliers=np.zeros(len(matches), bool),
+            correspondences=Correspondences(matches.keypoint_ids, wrong, matches.scores),
+        )
+    )
+    checked = tracker(video.load_image(3), video.K[3], estimate=True)
+    assert checked.keyframe and checked.state != "tracked", checked.state

@@ -169,12 +169,11 @@ class TrackedPoints:
 
 @dataclass(frozen=True)
 class PendingKeyframe:
-    """A keyframe check running in the background: the estimate of frame `frame_index` of the track."""
+    """A keyframe check running in the background: the estimate of an earlier frame of the track."""
 
     estimate: Future  # of a LocalizationResult
     gray: np.ndarray  # that frame
     T_tracked: np.ndarray  # its tracked pose
-    frame_index: int
 
 
 @dataclass(frozen=True)
@@ -746,7 +745,7 @@ class Tracker:
         if future is None:
             return False
         self.last_box = box
-        self.pending = PendingKeyframe(future, gray, T_tracked.copy(), self.frame_index)
+        self.pending = PendingKeyframe(future, gray, T_tracked.copy())
         return True
 
     def _pending_keyframe(
@@ -766,12 +765,16 @@ class Tracker:
             made = pending.estimate.result()
         except Exception:  # the estimator failed on that frame: as for a stale estimate, ask again soon
             made = None
-        estimate = (
-            None if made is None else self._carried(made, pending, gray, K, T_tracked, inliers_only=True)
-        )
-        if estimate is not None and not (
-            self.strong(estimate) and self._agrees(estimate.T_cam_obj, T_tracked)
-        ):
+        estimate = None
+        if made is not None and self.strong(made):
+            estimate = self._carried(made, pending, gray, K, T_tracked, inliers_only=True)
+            if estimate is not None and not (
+                self.strong(estimate) and self._agrees(estimate.T_cam_obj, T_tracked)
+            ):
+                estimate = None  # the check scores both poses on all of the matches
+        if (
+            estimate is None and made is not None
+        ):  # also an estimate without a pose: its matches check the track
             estimate = self._carried(made, pending, gray, K, T_tracked, inliers_only=False)
         timings.flow = (timings.flow or 0.0) + (time.perf_counter() - t0) * 1000
         if estimate is None:
