@@ -2,6 +2,7 @@
 re-initialisation after occlusion and cut, no drift."""
 
 import json
+import threading
 from concurrent.futures import Future
 from dataclasses import replace
 
@@ -468,3 +469,77 @@ def test_a_background_estimate_without_a_pose_whose_matches_contradict_the_track
     )
     checked = tracker(video.load_image(3), video.K[3], estimate=True)
     assert checked.keyframe and checked.state != "tracked", checked.state
+
+
+def test_a_lost_track_is_searched_in_the_background_and_followed_to_the_frame_where_it_is_found():
+    """With a `search`, a stream that loses its object after the first frame is answered at once while the
+    search runs: lost (searching), no estimator or detector on its frames. The first frame after the search is
+    done starts the track on the searched frame and follows it by flow through the frames received since: an
+    accurate pose on that frame, and tracking from there."""
+    case = tracking_case()
+    video, cut = case.video, case.events["cut"]
+    searches = HeldJobs()
+    tracker = Tracker(case.bundle, search=searches)
+    on_frame = []
+    estimator = tracker.localizer
+    assert tracker(video.load_image(0), video.K[0]).state == "estimated"  # the first frame: on the frame
+    assert tracker.searches_in_background and not searches.jobs
+    for i in range(1, cut):  # through the occlusion: its searches done at once
+        tracker(video.load_image(i), video.K[i])
+        searches.run()
+    assert tracker.tracking
+    tracker.localizer = lambda *a, **kw: on_frame.append(1) or estimator(*a, **kw)
+    waiting = [tracker(video.load_image(i), video.K[i]) for i in range(cut, cut + 4)]
+    assert [r.state for r in waiting] == ["lost"] * 4 and all(r.searching for r in waiting)
+    assert len(searches.jobs) == 1 and not on_frame  # searched once, in the background
+    assert all("estimate" not in r.timings_ms.measured() and r.detection is None for r in waiting)
+    assert max(r.timings_ms.total for r in waiting) < 50
+    searches.run()  # the search runs on the cut frame's image
+    assert on_frame
+    found = tracker(video.load_image(cut + 4), video.K[cut + 4])
+    assert found.state == "estimated" and not found.searching and tracker.searching is None
+    rot, trans = pose_change(found.T_cam_obj, video.T_cam_obj[cut + 4])
+    assert rot < 2.0 and trans < 0.01, (rot, trans)
+    assert tracker.frames_since_keyframe == 4  # the keyframe is the searched frame, four frames back
+    assert tracker(video.load_image(cut + 5), video.K[cut + 5]).state == "tracked"
+
+
+def test_a_frame_too_many_frames_behind_its_search_waits_for_it_and_one_that_finds_nothing_searches_again():
+    case = tracking_case()
+    video = case.video
+    searches = HeldJobs()
+    tracker = Tracker(case.bundle, config=TrackerConfig(max_search_frames=3), search=searches)
+    tracker(video.load_image(0), video.K[0])
+    noise = np.random.default_rng(0).integers(0, 255, video.load_image(0).shape, dtype=np.uint8)
+    kept = [tracker(noise, video.K[0]) for _ in range(4)]  # the search's frame and three kept
+    assert all(r.searching for r in kept) and len(searches.jobs) == 1 and len(tracker.searching.since) == 3
+    behind = []
+    waiting = threading.Thread(target=lambda: behind.append(tracker(noise, video.K[0])))
+    waiting.start()
+    waiting.join(0.3)
+    assert waiting.is_alive()  # the fourth frame behind waits for the search
+    searches.jobs[0][0].set_result(None)  # which found nothing
+    searches.jobs.clear()
+    waiting.join(10)
+    (after,) = behind
+    assert after.timings_ms.wait >= 250
+    assert after.state == "lost" and after.searching and len(searches.jobs) == 1  # a new search, this frame
+    ((future, _),) = searches.jobs
+    searches.jobs.clear()
+    future.set_exception(RuntimeError("the estimator failed"))
+    assert tracker(noise, video.K[0]).searching and len(searches.jobs) == 1  # and again
+
+
+def test_a_search_the_background_cannot_take_is_asked_on_the_next_frame_without_work_on_the_frame():
+    case = tracking_case()
+    video = case.video
+    busy = HeldJobs(accept=False)
+    tracker = Tracker(case.bundle, search=busy)
+    tracker(video.load_image(0), video.K[0])
+    noise = np.random.default_rng(0).integers(0, 255, video.load_image(0).shape, dtype=np.uint8)
+    results = [tracker(noise, video.K[0]) for _ in range(3)]
+    assert [r.state for r in results] == ["lost"] * 3 and not any(r.searching for r in results)
+    assert all(r.detection is None and "estimate" not in r.timings_ms.measured() for r in results)
+    assert tracker.lost_frames == 0 and tracker.scan_level == 0  # no level went by unscanned
+    busy.accept = True
+    assert tracker(noise, video.K[0]).searching and len(busy.jobs) == 1

@@ -235,6 +235,16 @@ class AnchoredTracker:
         return self.anchor is not None or (self.tracker_in_step and self.tracker.tracking)
 
     @property
+    def searching(self) -> bool:
+        """The image tracker searches for the object in the background: its next frames are kept for it."""
+        return self.tracker_in_step and self.tracker.searching is not None
+
+    @property
+    def searches_in_background(self) -> bool:
+        """A frame without a track is answered at once: the image tracker searches in the background."""
+        return self.tracker_in_step and self.tracker.searches_in_background
+
+    @property
     def keyframe_overdue(self) -> bool:
         return self.anchor is None and self.tracker.keyframe_overdue
 

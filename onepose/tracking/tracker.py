@@ -20,7 +20,10 @@ unless the tracked pose is clearly better supported. A tracked pose that the bun
 support (the health check) is dropped at once. Sanity checks on every tracked frame (inliers, reprojection
 error, pose jump) and dropped tracks send the tracker back to the estimator: in the client's box when sent,
 else in the box of the constant-velocity prediction (for a few frames after the last pose), then in the box of
-the bundle-only detector. The same prediction seeds the optical flow.
+the bundle-only detector. The same prediction seeds the optical flow. Given a `search`, the searches of a
+stream that lost its track run in the background: its frames are answered at once (lost) meanwhile, and once
+an estimate is found the new track is followed by flow from the frame it was made on through the frames
+received since, to the frame where it is ready.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import Future, wait
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
@@ -65,6 +68,9 @@ class TrackerConfig:
     # a background keyframe estimate counts when at least this share of its matches follow by flow to the
     # frame where it is ready (else it is stale: the track moved too far meanwhile, and a new one is asked)
     min_carried_share: float = 0.5
+    # frames answered lost while a background search runs, at most: the next one waits for it. The track it
+    # finds is followed by flow through them (one step per frame) to the frame where it is ready
+    max_search_frames: int = 15
     min_keyframe_inliers: int = 15  # estimator poses with fewer inliers start or refresh no track
     # an estimate this close to the tracked pose is a keyframe of the track; a farther one is arbitrated
     keyframe_agree_deg: float = 10.0
@@ -126,6 +132,7 @@ class TrackResult:
     detection: Detection | None = None  # when the detector ran on this frame
     num_map_points: int = 0  # online map points triangulated in this track
     keyframe: bool = False  # the estimator ran to check a running track (whatever it decided)
+    searching: bool = False  # lost, while a search for the object runs in the background
 
     @property
     def success(self) -> bool:
@@ -174,6 +181,16 @@ class PendingKeyframe:
     estimate: Future  # of a LocalizationResult
     gray: np.ndarray  # that frame
     T_tracked: np.ndarray  # its tracked pose
+
+
+@dataclass(frozen=True)
+class Search:
+    """A search for a lost object running in the background, and the frames received since it started."""
+
+    found: Future  # of the LocalizationResult found (None: nowhere)
+    gray: np.ndarray  # the frame it searches
+    K: np.ndarray
+    since: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (gray, K) of later frames
 
 
 @dataclass(frozen=True)
@@ -285,14 +302,19 @@ class Tracker:
         localizer: Localizer | None = None,
         detector: Detector | None = None,
         submit: Callable[[Callable[[], LocalizationResult]], Future | None] | None = None,
+        search: Callable[[Callable[[], LocalizationResult | None]], Future | None] | None = None,
     ):
         """localizer, detector: shared instances for this bundle and method (a service shares them between
         streams); built from config when not given. submit: runs a keyframe estimate in the background and
         returns its Future, or None when it cannot now (the check is tried on a later frame, and made on the
-        frame once it is overdue); without it keyframe checks run on their frame."""
+        frame once it is overdue); without it keyframe checks run on their frame. search: likewise for the
+        search of a lost object after the first frame (the first frame of a stream is answered with its
+        estimate); a search it cannot take now is tried on the next frame; without it searches run on their
+        frame."""
         self.bundle = bundle
         self.config = config
         self.submit = submit
+        self.search = search
         self.localizer = localizer or Localizer(bundle, method, config.localize)
         self.detector = detector or Detector(bundle, config.detector, config.localize.crop_size)
         self.corners = bundle.box.corners()
@@ -324,6 +346,7 @@ class Tracker:
         self.scan_level = 0  # the detector level the next lost frame scans (spread_detection)
         self.lost_frames = 0  # frames that reached the detector since the last strong estimate
         self.scan_all = True  # of the frame being tracked: its first lost frame may scan every scale
+        self.searching: Search | None = None  # the background search for the lost object
         self._new_track()
 
     def _new_track(self) -> None:
@@ -347,6 +370,11 @@ class Tracker:
             and self.prev_gray is not None
             and len(self.points) > 0
         )
+
+    @property
+    def searches_in_background(self) -> bool:
+        """A frame without a track is answered at once: its search runs in the background (or is running)."""
+        return self.search is not None and self.frame_index >= 0
 
     @property
     def keyframe_overdue(self) -> bool:
@@ -427,9 +455,15 @@ class Tracker:
                         )
                 if keyframe and state == TrackState.LOST:  # the health check dropped it: no stale prediction
                     self.velocity = None
-        if state == TrackState.LOST and estimate:
-            state, num_inliers, detection = self._reinitialise(image, gray, K, box2d, timings)
-            restarted = True
+        elif self.searching is not None:
+            state, num_inliers = self._searched(gray, K, timings)
+            restarted = state != TrackState.LOST
+        if state == TrackState.LOST and estimate and self.searching is None:
+            if self.search is not None and self.frame_index > 0:
+                self._submit_search(image, gray, K, box2d)
+            else:
+                state, num_inliers, detection = self._reinitialise(image, gray, K, box2d, timings)
+                restarted = True
         self._update_motion(last_pose, state, restarted)
         self.prev_gray = gray
         self.track_inliers = num_inliers if state != TrackState.LOST else 0
@@ -448,6 +482,7 @@ class Tracker:
             detection,
             len(self.online_xyz),
             keyframe,
+            state == TrackState.LOST and self.searching is not None,
         )
 
     def start(self, image: np.ndarray, K: np.ndarray, estimate: LocalizationResult) -> TrackResult:
@@ -900,6 +935,80 @@ class Tracker:
         self.scan_level = self.lost_frames = 0
         self.T_cam_obj = estimate.T_cam_obj
         return TrackState.ESTIMATED, self._add_keyframe(gray, K, estimate, timings), detection
+
+    def _submit_search(
+        self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, box2d: np.ndarray | None
+    ) -> None:
+        """Start the search of this frame in the background, as `_reinitialise` would make it on the frame:
+        in the client's box, else the predicted pose's box, then the detector's scan (if this lost frame
+        scans). Nothing starts when the frame has nowhere to look, or `search` cannot take it now."""
+        prediction = self.predicted_pose()
+        box = (
+            np.asarray(box2d, float)
+            if box2d is not None
+            else None
+            if prediction is None
+            else object_crop_box(K, prediction, self.bundle.box)
+        )
+        before = self.lost_frames, self.scan_level
+        scan, scales = self._detector_scan() if box2d is None else (False, None)
+        if box is None and not scan:
+            return
+        localizer, detector, gravity = self.localizer, self.detector, self.gravity
+        accept, strong = self.config.detection_accept_inliers, self.strong
+
+        def search() -> LocalizationResult | None:
+            estimate = None if box is None else localizer(image, K, box, gravity)
+            if strong(estimate) or not scan:
+                return estimate
+            return localize_without_box(
+                detector, lambda crop: localizer(image, K, crop, gravity), image, K, accept, scales
+            )[1]
+
+        found = self.search(search)
+        if found is None:  # not scanned: the next frame scans this level
+            self.lost_frames, self.scan_level = before
+            return
+        self._new_track()
+        self.searching = Search(found, gray, K.copy())
+
+    def _searched(self, gray: np.ndarray, K: np.ndarray, timings: StageTimings) -> tuple[TrackState, int]:
+        """A frame while the background search runs: kept (lost) until it is done, or waiting for it once
+        max_search_frames were kept; then the track it found starts on the frame it searched and is followed
+        by flow through the frames kept since, to this one."""
+        search = self.searching
+        if not search.found.done() and len(search.since) < self.config.max_search_frames:
+            search.since.append((gray, K.copy()))
+            return TrackState.LOST, 0
+        if not search.found.done():  # too many frames behind: this one waits for it
+            t_wait = time.perf_counter()
+            wait([search.found])
+            timings.wait = (time.perf_counter() - t_wait) * 1000
+        self.searching = None
+        try:
+            estimate = search.found.result()
+        except Exception:  # the estimator failed on that frame: this frame searches again
+            estimate = None
+        if estimate is not None:
+            self.last_box = estimate.crop_box
+        if not self.strong(estimate):
+            return TrackState.LOST, 0
+        t0 = time.perf_counter()
+        self.scan_level = self.lost_frames = 0
+        self.velocity = None  # the old track's: the new one is followed from where it was found
+        self.T_cam_obj = estimate.T_cam_obj
+        self._add_keyframe(search.gray, search.K, estimate, timings)
+        self.prev_gray, num_inliers = search.gray, estimate.num_inliers
+        for later_gray, later_K in [*search.since, (gray, K)]:
+            T, num_inliers = self._track(later_gray, later_K, timings)
+            if T is None:
+                self._new_track()
+                return TrackState.LOST, 0
+            self.T_cam_obj, self.prev_gray = T, later_gray
+            self.frames_since_keyframe += 1
+        # the whole catch-up is the frame's flow: its hops' flow and PnP, without the keyframe's own work
+        timings.flow, timings.pnp = (time.perf_counter() - t0) * 1000 - timings.keyframe, None
+        return TrackState.ESTIMATED, num_inliers
 
     def _detector_scan(self) -> tuple[bool, tuple[float, ...] | None]:
         """(whether this lost frame runs the detector, on which scales; None: all). The first lost frame

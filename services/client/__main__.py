@@ -143,7 +143,12 @@ def cmd_stream(client: OnePoseClient, args) -> None:
         responses = (
             response
             for response, _ in client.stream_poses_lockstep(
-                [args.object_id], frames, args.matcher, BOX_SOURCES[args.box], **options
+                [args.object_id],
+                frames,
+                args.matcher,
+                BOX_SOURCES[args.box],
+                lockstep=session is None,  # a session's frames come at its pace: live
+                **options,
             )
         )
     else:

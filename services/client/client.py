@@ -324,6 +324,7 @@ class OnePoseClient:
         anchoring: int = pb.ANCHORING_MODE_UNSPECIFIED,
         verify_interval_s: float = 0.0,
         disable_tracking: bool = False,
+        lockstep: bool = False,
     ) -> Iterator[pb.StreamPosesResponse]:
         """Responses as they come: one per processed frame, plus SKIPPED ones for frames the server
         dropped (it was busy, and no track could follow them)."""
@@ -336,6 +337,7 @@ class OnePoseClient:
                     anchoring=anchoring,
                     verify_interval_s=verify_interval_s,
                     disable_tracking=disable_tracking,
+                    lockstep=lockstep,
                 )
             )
             for frame in frames:
@@ -354,7 +356,9 @@ class OnePoseClient:
         """(response, round trip ms) for every frame: the next frame is taken from `frames` and sent once the
         previous answer arrived and the caller has seen it, so none is dropped (a recorded video processed
         offline; a live camera uses `stream_poses`), and a frame may depend on the last answer (an AR client
-        sending the image only when asked)."""
+        sending the image only when asked). The stream says so (`lockstep`, unless told otherwise: frames
+        released at a camera's pace are live): the server searches for a lost object on its frame."""
+        stream_options.setdefault("lockstep", True)
         turn, ended = threading.Semaphore(1), threading.Event()
         sent: dict[str, float] = {}
 

@@ -187,6 +187,16 @@ class ServiceConfig:
         "it on its frame once overdue. 0: every check runs on its frame (the stream waits for it)",
         int,
     )
+    search_workers: int = _setting(
+        "ONEPOSE_SEARCH_WORKERS",
+        "1",
+        "localizer: background searches of tracking streams that lost their object after their first frame "
+        "(the estimator in the predicted box, then the detector) that run at once; the stream's frames are "
+        "answered lost meanwhile, and the track found is followed by optical flow to the frame where it is "
+        "ready. A stream whose search finds them busy asks again on its next frame. 0: every search runs on "
+        "its frame (the stream waits for it)",
+        int,
+    )
     verify_nice: int = _setting(
         "ONEPOSE_VERIFY_NICE",
         "10",

@@ -82,6 +82,7 @@ from ..common.storage import KeyNotFound, ObjectStore
 log = logging.getLogger("onepose.localizer")
 
 KEYFRAME_LANE = "keyframe"  # the check workers of tracking streams' background keyframe estimates
+SEARCH_LANE = "search"  # ... and of their background searches for a lost object
 
 
 class EstimateGate:
@@ -297,6 +298,7 @@ class StreamMode:
     tracking: bool = False  # else every frame is estimated from scratch
     anchoring: bool = False  # frames with a device pose anchor located objects in the world (tracking only)
     verify_interval_s: float = AnchorConfig.verify_interval_s
+    lockstep: bool = False  # searches for a lost object run on their frame (StreamConfig.lockstep)
 
 
 class LazyImage:
@@ -442,6 +444,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 CheckKind.ESTIMATE: config.verify_workers,
                 CheckKind.FLOW: config.flow_check_workers,
                 KEYFRAME_LANE: config.keyframe_workers,
+                SEARCH_LANE: config.search_workers,
             },
             config.verify_nice,
             gate=self.engines.gate,
@@ -517,12 +520,16 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             localizer = self.engines.get(object_id, version, bundle, matcher, "localizer")
             detector = self.engines.get(object_id, version, bundle, matcher, "detector")
             owner = object()  # this stream's claim on a check worker
-            submit = (
-                functools.partial(self.verifier.submit, kind=KEYFRAME_LANE, owner=owner)
-                if self.config.keyframe_workers > 0
-                else None
+            submit, search = (
+                functools.partial(self.verifier.submit, kind=lane, owner=owner) if workers > 0 else None
+                for lane, workers in (
+                    (KEYFRAME_LANE, self.config.keyframe_workers),
+                    (SEARCH_LANE, 0 if mode.lockstep else self.config.search_workers),
+                )
             )
-            tracker = Tracker(bundle, matcher, localizer=localizer, detector=detector, submit=submit)
+            tracker = Tracker(
+                bundle, matcher, localizer=localizer, detector=detector, submit=submit, search=search
+            )
             if kind == "anchored":
                 config = AnchorConfig(verify_interval_s=mode.verify_interval_s)
                 tracker = AnchoredTracker(
@@ -597,7 +604,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 results.append(image_needed_result(object_id, looked_up[0]))
                 continue
             if mode.tracking:
-                version, tracker = self._engine(engines, object_id, matcher, "tracker", looked_up=looked_up)
+                version, tracker = self._engine(engines, object_id, matcher, "tracker", mode, looked_up)
                 # a busy replica defers a check on the frame; one in the background waits for its worker
                 deferred = (
                     busy and tracker.submit is None and tracker.tracking and not tracker.keyframe_overdue
@@ -633,7 +640,9 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 result = localizer(image.get(), K, box, gravity)
                 timings.add(result.timings_ms)
             results.append(pose_result(object_id, version, result, T_world_cam))
-        timings.wait = self.engines.gate.take_waited_ms()
+        waited = self.engines.gate.take_waited_ms()  # for the estimator; a tracker's for its search is in
+        if waited is not None:
+            timings.wait = (timings.wait or 0.0) + waited
         timings.total = elapsed_ms(pending.received)
         observe_stages(timings)
         return pb.StreamPosesResponse(
@@ -763,7 +772,8 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         responses = [skipped_response(frame_id) for frame_id in skipped]
         *backlog, newest = pending or [None]
         for frame in backlog:  # received while the stream was busy: followed by flow while a track holds
-            if any(t.tracking for t in engines.values()):
+            # (or kept for the flow of the track that a background search may find)
+            if any(t.tracking or t.searching for t in engines.values()):
                 responses.append(
                     self._localize(engines, object_ids, matcher, box_source, frame, mode, estimate=False)
                 )
@@ -771,10 +781,12 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 responses.append(skipped_response(frame.frame.frame_id))
         if newest is None:
             return responses
-        if self.engines.gate.busy() and not any(t.tracking for t in engines.values()):
-            # no track to follow: the frame needs the estimator, which is busy. Wait for it first, then
-            # estimate the newest frame received meanwhile: one that waited in line would come out stale,
-            # too far from the frames after it for the flow to follow
+        if self.engines.gate.busy() and not any(
+            t.tracking or t.searches_in_background for t in engines.values()
+        ):
+            # no track to follow, and the frame searches on the frame: it needs the estimator, which is busy.
+            # Wait for it first, then estimate the newest frame received meanwhile: one that waited in line
+            # would come out stale, too far from the frames after it for the flow to follow
             with self.engines.gate.slot():
                 dropped, later, _ = inbox.take_now()
                 if later:  # the newest is estimated, the ones before it skipped
@@ -811,7 +823,7 @@ def stream_mode(config: pb.StreamConfig) -> StreamMode:
         )
     tracking = not config.disable_tracking
     anchoring = tracking and config.anchoring != pb.ANCHORING_MODE_OFF
-    return StreamMode(tracking, anchoring, interval)
+    return StreamMode(tracking, anchoring, interval, config.lockstep)
 
 
 def with_pose(
@@ -863,7 +875,7 @@ def track_pose_result(
         object_version=version,
         status=TRACK_POSE_STATUS[track.state],
         num_inliers=track.num_inliers,
-        detail=track.state,
+        detail=f"{track.state} (searching)" if track.searching else track.state,
         track_state=TRACK_STATE[track.state],
         confidence=inlier_confidence(track.num_inliers) if track.success else 0.0,
     )
@@ -883,7 +895,14 @@ def anchor_pose_result(object_id: str, version: int, anchor: AnchorResult) -> pb
         status=TRACK_POSE_STATUS[state],
         num_inliers=anchor.num_inliers,
         detail=" ".join(
-            filter(None, [anchor.source or "lost", anchor.verification and f"(check: {anchor.verification})"])
+            filter(
+                None,
+                [
+                    anchor.source or "lost",
+                    anchor.track is not None and anchor.track.searching and "(searching)",
+                    anchor.verification and f"(check: {anchor.verification})",
+                ],
+            )
         ),
         track_state=TRACK_STATE[state],
         confidence=anchor.confidence,

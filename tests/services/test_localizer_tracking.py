@@ -37,21 +37,32 @@ def tracking_services(tmp_path):
 
 @pytest.fixture
 def checks_on_the_frame(tmp_path):
-    """Keyframe checks run on their frame (ONEPOSE_KEYFRAME_WORKERS=0)."""
-    s, case = started_services(tmp_path, keyframe_workers=0)
+    """Keyframe checks and searches run on their frame (ONEPOSE_KEYFRAME_WORKERS=0 and _SEARCH_WORKERS=0)."""
+    s, case = started_services(tmp_path, keyframe_workers=0, search_workers=0)
     yield s, case
     s.stop()
 
 
-def stream(services, frames, box_source, disable_tracking=False, anchoring=pb.ANCHORING_MODE_UNSPECIFIED):
+def stream(
+    services,
+    frames,
+    box_source,
+    disable_tracking=False,
+    anchoring=pb.ANCHORING_MODE_UNSPECIFIED,
+    lockstep=False,
+):
     """Lockstep StreamPoses (the next frame is taken from `frames`, which may be lazy, once the previous
-    answer came): no frame is skipped."""
+    answer came): no frame is skipped. lockstep: whether the stream says so (else it looks live)."""
     turn = threading.Semaphore(1)
 
     def requests():
         options = pb.LocalizeOptions(matcher="avg-nn", box_source=box_source)
         config = pb.StreamConfig(
-            object_ids=["obj-t"], options=options, disable_tracking=disable_tracking, anchoring=anchoring
+            object_ids=["obj-t"],
+            options=options,
+            disable_tracking=disable_tracking,
+            anchoring=anchoring,
+            lockstep=lockstep,
         )
         yield pb.StreamPosesRequest(config=config)
         remaining = iter(frames)
@@ -97,15 +108,23 @@ def test_stream_without_tracking_and_client_boxes(tracking_services):
     assert all(a.results[0].track_state == pb.TRACK_STATE_UNSPECIFIED for a in untracked)
     assert all(a.results[0].status == pb.POSE_STATUS_OK for a in untracked)
     # a tracking stream honours the client's box: a wrong box finds nothing, the right one re-initialises
+    # (searched in the background after the first frame: a frame or two later)
     wrong = pb.Frame()
     wrong.CopyFrom(frames[0])
     wrong.box.CopyFrom(pb.Box2D(x0=0, y0=0, x1=20, y1=20))
-    answers = stream(services, [wrong, frames[1]], pb.BOX_SOURCE_FRAME)
+    later = list(sequence_frames(case.video, with_pose=False, with_box=True))[1:10]
+    answers = stream(services, paced([wrong, *later], 1 / 15), pb.BOX_SOURCE_FRAME)
     assert (
         answers[0].results[0].track_state == pb.TRACK_STATE_LOST
         and answers[0].results[0].status == pb.POSE_STATUS_NOT_FOUND
     )
-    assert answers[1].results[0].track_state == pb.TRACK_STATE_ESTIMATED
+    states = [a.results[0].track_state for a in answers]
+    assert answers[1].results[0].detail == "lost (searching)" and pb.TRACK_STATE_ESTIMATED in states[2:], (
+        states
+    )
+    found = states.index(pb.TRACK_STATE_ESTIMATED)
+    for a in answers[found:]:
+        assert pose_error_cm(a.results[0].pose, case.video.T_cam_obj[int(a.frame_id)]) < 3
 
 
 def test_client_cli_streams_a_video_without_boxes(tracking_services, tmp_path, capsys):
@@ -295,16 +314,91 @@ def test_a_stream_cancelled_while_its_background_check_waits_frees_the_worker_an
     wait_until(lambda: verifier._busy[KEYFRAME_LANE] == 0, 30, "the new stream's check to finish")
 
 
+@pytest.fixture
+def searches_on_the_frame(tmp_path):
+    """Searches for a lost object run on their frame (ONEPOSE_SEARCH_WORKERS=0)."""
+    s, case = started_services(tmp_path, search_workers=0)
+    yield s, case
+    s.stop()
+
+
+def with_blank_frames(case, frames: list, at: int, count: int) -> list:
+    """The frames with `count` blank ones (the object gone) inserted before frame `at`."""
+    blanks = []
+    for n in range(count):
+        blank = pb.Frame()
+        blank.CopyFrom(frames[0])
+        blank.frame_id = f"blank-{n}"
+        blank.image = encode_image(np.zeros_like(case.video.load_image(0)))
+        blanks.append(blank)
+    return [*frames[:at], *blanks, *frames[at:]]
+
+
+def paced(frames, gap_s: float) -> Iterator:
+    for frame in frames:
+        time.sleep(gap_s)
+        yield frame
+
+
+@pytest.mark.parametrize("anchoring", [pb.ANCHORING_MODE_UNSPECIFIED, pb.ANCHORING_MODE_OFF])
+def test_a_stream_that_loses_its_object_is_answered_at_once_while_the_search_runs_and_finds_it_again(
+    tracking_services, anchoring
+):
+    """The default: after the first frame, a stream that loses its object searches for it in the background.
+    Its frames are answered at once meanwhile (lost, searching; no feature or detector work and no wait on
+    the frame), and once the object is back and found, the frame where the search is ready comes back with
+    an accurate pose, followed there from the searched frame, and tracking goes on. Fails with searches on
+    the frame (ONEPOSE_SEARCH_WORKERS=0): the lost frames run the detector."""
+    services, case = tracking_services
+    video = list(sequence_frames(case.video, with_pose=False, with_box=False))
+    forth = list(range(18))  # the frames before the occlusion, forth, back and forth again
+    frames = with_blank_frames(case, [video[i] for i in (*forth, *forth[-2::-1], *forth[1:])], 6, 3)
+    answers = stream(services, paced(frames, 1 / 15), pb.BOX_SOURCE_DETECT, anchoring=anchoring)
+    results = [a.results[0] for a in answers]
+    states = [r.track_state for r in results]
+    assert len(answers) == len(frames) and pb.TRACK_STATE_LOST not in states[:6], states
+    lost = [n for n, state in enumerate(states) if state == pb.TRACK_STATE_LOST]
+    seen = [
+        (results[n].detail, round(answers[n].timings.features_ms), round(answers[n].timings.detect_ms))
+        for n in lost
+    ]
+    assert lost[0] == 6 and "searching" in results[6].detail, seen
+    assert all(answers[n].timings.features_ms == 0 and answers[n].timings.detect_ms == 0 for n in lost), seen
+    assert all(answers[n].timings.wait_ms == 0 for n in lost), seen
+    found = next(n for n in range(9, len(states)) if states[n] == pb.TRACK_STATE_ESTIMATED)
+    assert found < 9 + 30, states  # found again within 2 s of stream time
+    assert pb.TRACK_STATE_LOST not in states[found:], states
+    assert states[found + 1 :].count(pb.TRACK_STATE_TRACKED) >= 0.8 * len(states[found + 1 :]), states
+    for a in answers[found:]:
+        assert pose_error_cm(a.results[0].pose, case.video.T_cam_obj[int(a.frame_id)]) < 3
+
+
+def test_a_lockstep_stream_searches_on_the_frame_and_answers_no_frame_before_its_search(tracking_services):
+    """A client that processes a recorded video (StreamConfig.lockstep) waits for every answer anyway: its
+    lost frames run their search on the frame, and the first frame where the object is back is found."""
+    services, case = tracking_services
+    video = list(sequence_frames(case.video, with_pose=False, with_box=False))
+    frames = with_blank_frames(case, video[:12], 6, 2)
+    answers = stream(services, frames, pb.BOX_SOURCE_DETECT, lockstep=True)
+    results = [a.results[0] for a in answers]
+    assert [r.track_state for r in results[6:9]] == [pb.TRACK_STATE_LOST] * 2 + [pb.TRACK_STATE_ESTIMATED]
+    assert all(r.detail == "lost" for r in results[6:8]) and all(
+        a.timings.detect_ms > 0 for a in answers[6:8]
+    )
+    for a in answers[8:]:
+        assert pose_error_cm(a.results[0].pose, case.video.T_cam_obj[int(a.frame_id)]) < 3
+
+
 @pytest.mark.parametrize("anchoring", [pb.ANCHORING_MODE_UNSPECIFIED, pb.ANCHORING_MODE_OFF])
 @pytest.mark.parametrize("estimator", ["free", "busy"])
 def test_a_stream_that_loses_its_object_scans_one_detector_level_per_frame_while_the_estimator_is_busy(
-    tracking_services, monkeypatch, anchoring, estimator
+    searches_on_the_frame, monkeypatch, anchoring, estimator
 ):
-    """Streams share the replica's estimator: while it is busy a lost stream scans one of the detector's
-    levels per frame, even its first lost frame; alone, the first lost frame scans every level (the object
-    is most likely still there, e.g. after a cut). Whatever the stream's anchoring mode: frames without a
-    device pose are tracked by image in the default one too."""
-    services, case = tracking_services
+    """Searches on the frame: streams share the replica's estimator, and while it is busy a lost stream scans
+    one of the detector's levels per frame, even its first lost frame; alone, the first lost frame scans every
+    level (the object is most likely still there, e.g. after a cut). Whatever the stream's anchoring mode:
+    frames without a device pose are tracked by image in the default one too."""
+    services, case = searches_on_the_frame
     scanned = []
     detect = Detector.__call__
 
@@ -313,13 +407,8 @@ def test_a_stream_that_loses_its_object_scans_one_detector_level_per_frame_while
         return detect(self, image, K, accept, scales)
 
     monkeypatch.setattr(Detector, "__call__", spy)
-    frames = list(sequence_frames(case.video, with_pose=False, with_box=False))[:6]
-    for n, frame in enumerate(frames[:3]):  # then the object is gone: blank frames
-        blank = pb.Frame()
-        blank.CopyFrom(frame)
-        blank.frame_id = f"blank-{n}"
-        blank.image = encode_image(np.zeros_like(case.video.load_image(0)))
-        frames.append(blank)
+    video = list(sequence_frames(case.video, with_pose=False, with_box=False))
+    frames = with_blank_frames(case, video[:6], 6, 3)  # then the object is gone
     hold = threading.Semaphore(0)
     first_blank = threading.Event()
 
