@@ -22,7 +22,8 @@ STREAMSxFPS configuration (STREAMSxFPS:estimate: every frame estimated, no track
 process count of --processes. Every stream has a connection of its own, as phones do, and all start at
 once; "p99 after 2 s" leaves out the frames of each stream's first 2 s (locating the object). Answered poses
 are scored against the frames' true poses (5cm5deg over answered frames; a frame answered without a pose
-counts as wrong); the localizer's CPU (cores busy) and RSS are read from /proc. Prints a markdown table
+counts as wrong; "of sent": right poses among the frames sent, and those answered within 100 ms, what a live
+client can use); the localizer's CPU (cores busy) and RSS are read from /proc. Prints a markdown table
 and writes OUT/results.json with the machine info.
 """
 
@@ -47,7 +48,7 @@ from onepose.readers import read_scan
 from onepose.synthetic.render import render_demo
 from onepose.synthetic.video import VideoConfig, render_video_case
 from services.client.client import OnePoseClient, make_frame, sequence_frames
-from services.client.loadtest import SETTLED_S, loadtest
+from services.client.loadtest import SETTLED_S, TIMELY_MS, loadtest
 from services.common.api import pb
 from services.common.storage import LocalStore
 
@@ -118,6 +119,10 @@ def table_row(spec: str, processes: int, r: dict) -> dict:
         "images sent %": 100 * r["images_sent"] / sent,
         "lost %": 100 * r["lost"] / sent,
         "5cm5deg": (r["accuracy"] or {}).get("5cm5deg"),
+        "5cm5deg of sent": (r["accuracy"] or {}).get("5cm5deg_of_sent"),
+        f"5cm5deg of sent within {TIMELY_MS} ms": (r["accuracy"] or {}).get(
+            f"5cm5deg_of_sent_within_{TIMELY_MS}ms"
+        ),
         "server p50 ms": r["server_total_ms"]["p50"],
         "server p99 ms": r["server_total_ms"]["p99"],
         "sources": ", ".join(f"{k} {v}" for k, v in sorted(r["sources"].items())),

@@ -483,11 +483,11 @@ def test_a_lost_track_is_searched_in_the_background_and_followed_to_the_frame_wh
     on_frame = []
     estimator = tracker.localizer
     assert tracker(video.load_image(0), video.K[0]).state == "estimated"  # the first frame: on the frame
-    assert tracker.searches_in_background and not searches.jobs
+    assert not tracker.searches_in_background and not searches.jobs
     for i in range(1, cut):  # through the occlusion: its searches done at once
         tracker(video.load_image(i), video.K[i])
         searches.run()
-    assert tracker.tracking
+    assert tracker.tracking and tracker.searches_in_background
     tracker.localizer = lambda *a, **kw: on_frame.append(1) or estimator(*a, **kw)
     waiting = [tracker(video.load_image(i), video.K[i]) for i in range(cut, cut + 4)]
     assert [r.state for r in waiting] == ["lost"] * 4 and all(r.searching for r in waiting)
@@ -509,7 +509,8 @@ def test_a_frame_too_many_frames_behind_its_search_waits_for_it_and_one_that_fin
     video = case.video
     searches = HeldJobs()
     tracker = Tracker(case.bundle, config=TrackerConfig(max_search_frames=3), search=searches)
-    tracker(video.load_image(0), video.K[0])
+    for i in range(6):  # a track that the flow follows: the stream's searches run in the background
+        tracker(video.load_image(i), video.K[i])
     noise = np.random.default_rng(0).integers(0, 255, video.load_image(0).shape, dtype=np.uint8)
     kept = [tracker(noise, video.K[0]) for _ in range(4)]  # the search's frame and three kept
     assert all(r.searching for r in kept) and len(searches.jobs) == 1 and len(tracker.searching.since) == 3
@@ -535,7 +536,8 @@ def test_a_search_the_background_cannot_take_is_asked_on_the_next_frame_without_
     video = case.video
     busy = HeldJobs(accept=False)
     tracker = Tracker(case.bundle, search=busy)
-    tracker(video.load_image(0), video.K[0])
+    for i in range(6):
+        tracker(video.load_image(i), video.K[i])
     noise = np.random.default_rng(0).integers(0, 255, video.load_image(0).shape, dtype=np.uint8)
     results = [tracker(noise, video.K[0]) for _ in range(3)]
     assert [r.state for r in results] == ["lost"] * 3 and not any(r.searching for r in results)
@@ -543,3 +545,31 @@ def test_a_search_the_background_cannot_take_is_asked_on_the_next_frame_without_
     assert tracker.lost_frames == 0 and tracker.scan_level == 0  # no level went by unscanned
     busy.accept = True
     assert tracker(noise, video.K[0]).searching and len(busy.jobs) == 1
+
+
+def test_a_stream_whose_frames_the_flow_cannot_follow_searches_on_the_frame():
+    """Searches run in the background only where the track they find can be followed to a later frame: not in
+    a stream that never tracked (a few frames per second, views that jump), and no longer once a found track
+    could not be followed to the frame where it was ready; there each lost frame is searched on the frame."""
+    case = tracking_case()
+    video = case.video
+    searches = HeldJobs()
+    tracker = Tracker(case.bundle, search=searches)
+    jumps = [tracker(video.load_image(i), video.K[i]) for i in (0, 10, 30)]  # 10-20 frames apart
+    assert not searches.jobs and not any(r.searching for r in jumps)
+    assert [r.state for r in jumps] == ["estimated"] * 3
+    for i in range(31, 37):  # a followed track: now lost frames search in the background
+        tracker(video.load_image(i), video.K[i])
+    assert tracker.followable
+    noise = np.random.default_rng(0).integers(0, 255, video.load_image(0).shape, dtype=np.uint8)
+    assert tracker(noise, video.K[0]).searching  # the object gone: searched on this frame's image, nothing
+    ((future, _),) = searches.jobs
+    searches.jobs.clear()
+    found = tracker.localizer(
+        video.load_image(5), video.K[5], object_crop_box(video.K[5], video.T_cam_obj[5], case.bundle.box)
+    )
+    # a search that found the object on a frame the next one cannot be followed from (5 and 37 are far apart)
+    object.__setattr__(tracker.searching, "gray", to_gray(video.load_image(5)))
+    future.set_result(found)
+    assert tracker(video.load_image(37), video.K[37]).state == "estimated"  # lost, and searched on the frame
+    assert not tracker.followable and not searches.jobs

@@ -71,6 +71,10 @@ class TrackerConfig:
     # frames answered lost while a background search runs, at most: the next one waits for it. The track it
     # finds is followed by flow through them (one step per frame) to the frame where it is ready
     max_search_frames: int = 15
+    # searches run in the background only in a stream whose frames the flow can follow: its last track held
+    # this many frames by flow (and no track found since failed to follow); else the frames are too far
+    # apart (a few frames per second, views that jump) for a search's track to be followed to a later frame
+    min_followed_frames: int = 5
     min_keyframe_inliers: int = 15  # estimator poses with fewer inliers start or refresh no track
     # an estimate this close to the tracked pose is a keyframe of the track; a farther one is arbitrated
     keyframe_agree_deg: float = 10.0
@@ -347,6 +351,7 @@ class Tracker:
         self.lost_frames = 0  # frames that reached the detector since the last strong estimate
         self.scan_all = True  # of the frame being tracked: its first lost frame may scan every scale
         self.searching: Search | None = None  # the background search for the lost object
+        self.followable = False  # the stream's frames are close enough for the flow (min_followed_frames)
         self._new_track()
 
     def _new_track(self) -> None:
@@ -356,6 +361,7 @@ class Tracker:
         self.online_xyz = np.zeros((0, 3))
         self.frames_since_keyframe = 0
         self.next_keyframe = self.config.keyframe_interval  # frames_since_keyframe that asks for one
+        self.followed_frames = 0
         self.pending: PendingKeyframe | None = None  # the keyframe check running in the background
         self.rejected: tuple[int, np.ndarray] | None = None  # (frame, pose) of the last estimate that lost
         self.background = np.zeros((0, 2), np.float32)  # corners outside the box, in the last frame
@@ -374,7 +380,7 @@ class Tracker:
     @property
     def searches_in_background(self) -> bool:
         """A frame without a track is answered at once: its search runs in the background (or is running)."""
-        return self.search is not None and self.frame_index >= 0
+        return self.search is not None and (self.followable or self.searching is not None)
 
     @property
     def keyframe_overdue(self) -> bool:
@@ -435,6 +441,8 @@ class Tracker:
                 self.pending = None  # its track is gone
             else:
                 self.T_cam_obj, state = T, TrackState.TRACKED
+                self.followed_frames += 1
+                self.followable |= self.followed_frames >= self.config.min_followed_frames
                 self.frames_since_keyframe += 1
                 low = num_inliers < self.config.refresh_below_inliers
                 due = (
@@ -459,7 +467,7 @@ class Tracker:
             state, num_inliers = self._searched(gray, K, timings)
             restarted = state != TrackState.LOST
         if state == TrackState.LOST and estimate and self.searching is None:
-            if self.search is not None and self.frame_index > 0:
+            if self.search is not None and self.followable:
                 self._submit_search(image, gray, K, box2d)
             else:
                 state, num_inliers, detection = self._reinitialise(image, gray, K, box2d, timings)
@@ -1001,8 +1009,9 @@ class Tracker:
         self.prev_gray, num_inliers = search.gray, estimate.num_inliers
         for later_gray, later_K in [*search.since, (gray, K)]:
             T, num_inliers = self._track(later_gray, later_K, timings)
-            if T is None:
+            if T is None:  # the frames are too far apart for the flow: the next searches run on their frame
                 self._new_track()
+                self.followable = False
                 return TrackState.LOST, 0
             self.T_cam_obj, self.prev_gray = T, later_gray
             self.frames_since_keyframe += 1

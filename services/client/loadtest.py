@@ -23,6 +23,7 @@ from .client import OnePoseClient, pose_matrix
 
 SETTLED_S = 2.0  # a stream's first seconds locate the object (estimates queued behind every other stream's)
 IMAGE_FREE_SOURCES = ("anchored", "predicted")  # poses from the device pose alone: no image work on the frame
+TIMELY_MS = 100  # a pose that comes later than this is of little use to a live client (the p99 goal)
 STAGES = ("decode", "wait", "features", "matching", "pnp", "flow", "total")  # server stages reported
 
 
@@ -44,7 +45,8 @@ class StreamStats:
     server_ms: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in STAGES})
     errors: Counter = field(default_factory=Counter)
     sources: Counter = field(default_factory=Counter)  # pose source of each answered frame
-    poses: list[tuple[int, np.ndarray | None]] = field(default_factory=list)  # (frame index, pose or None)
+    # (frame index, pose or None, round trip ms or None) of each answered frame
+    poses: list[tuple[int, np.ndarray | None, float | None]] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -107,7 +109,11 @@ async def run_stream(stub: pb_grpc.LocalizerStub, metadata, plan: StreamPlan, na
             stats.ok += result.status == pb.POSE_STATUS_OK
             stats.not_found += result.status == pb.POSE_STATUS_NOT_FOUND
             stats.poses.append(
-                (index, pose_matrix(result.pose) if result.status == pb.POSE_STATUS_OK else None)
+                (
+                    index,
+                    pose_matrix(result.pose) if result.status == pb.POSE_STATUS_OK else None,
+                    stats.latencies_ms[-1] if t_sent is not None else None,
+                )
             )
             stats.sources[source] += 1
             t = response.timings
@@ -179,9 +185,19 @@ def loadtest(
     server = {k: pct([v for r in results for v in r.server_ms[k]], 50) for k in STAGES}
     accuracy = None
     if truth is not None:
-        answered = [(i, T) for r in results for i, T in r.poses if i >= 0]
-        right = [cmdeg_success(*pose_errors(T, truth[i]), 5) for i, T in answered]
-        accuracy = {"frames": len(answered), "5cm5deg": float(np.mean(right)) if right else None}
+        answered = [(i, T, ms) for r in results for i, T, ms in r.poses if i >= 0]
+        right = [cmdeg_success(*pose_errors(T, truth[i]), 5) for i, T, _ in answered]
+        sent = max(1, sum(r.sent for r in results))
+        # what a live client can use: right poses among the frames it sent, and those that came in time
+        timely = [
+            ok and ms is not None and ms <= TIMELY_MS for ok, (_, _, ms) in zip(right, answered, strict=True)
+        ]
+        accuracy = {
+            "frames": len(answered),
+            "5cm5deg": float(np.mean(right)) if right else None,
+            "5cm5deg_of_sent": sum(right) / sent,
+            f"5cm5deg_of_sent_within_{TIMELY_MS}ms": sum(timely) / sent,
+        }
     totals = [v for r in results for v in r.server_ms["total"]]
     return {
         "streams": streams,

@@ -189,7 +189,7 @@ class ServiceConfig:
     )
     search_workers: int = _setting(
         "ONEPOSE_SEARCH_WORKERS",
-        "1",
+        "2",
         "localizer: background searches of tracking streams that lost their object after their first frame "
         "(the estimator in the predicted box, then the detector) that run at once; the stream's frames are "
         "answered lost meanwhile, and the track found is followed by optical flow to the frame where it is "

@@ -16,7 +16,7 @@ import math
 import threading
 import time
 from collections import OrderedDict, deque
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -232,13 +232,22 @@ class Verifier:
     when a worker frees, one client is asked for an image instead of every stream's at once."""
 
     def __init__(
-        self, lanes: dict[str, int], nice: int = 0, claim_s: float = 0.25, gate: EstimateGate | None = None
+        self,
+        lanes: dict[str, int],
+        nice: int = 0,
+        claim_s: float = 0.25,
+        gate: EstimateGate | None = None,
+        urgent: Iterable[str] = (),
     ):
         """gate: the replica's estimator gate, where the workers' estimator runs give way to streams being
         located. nice: how much lower the workers' scheduling priority is, so that checks take the CPU that
-        frames leave (a check is 5-300 ms of image work, a device-pose frame well under 1 ms)."""
+        frames leave (a check is 5-300 ms of image work, a device-pose frame well under 1 ms). urgent: lanes
+        whose work is a stream's only way to a pose (the search for a lost object): their workers keep the
+        frames' priority and take the estimator in line with the streams."""
 
-        def start_worker() -> None:
+        def start_worker(kind: str) -> None:
+            if kind in urgent:
+                return
             lower_thread_priority(nice)
             if gate is not None:
                 gate.in_background()
@@ -247,7 +256,9 @@ class Verifier:
         if not self._workers:
             raise ValueError(f"no check workers in {lanes}: at least one lane needs one")
         self._pools = {
-            kind: ThreadPoolExecutor(n, thread_name_prefix=f"verify-{kind}", initializer=start_worker)
+            kind: ThreadPoolExecutor(
+                n, thread_name_prefix=f"verify-{kind}", initializer=start_worker, initargs=(kind,)
+            )
             for kind, n in self._workers.items()
         }
         first = next(iter(self._workers))
@@ -448,6 +459,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             },
             config.verify_nice,
             gate=self.engines.gate,
+            urgent=(SEARCH_LANE,),
         )
         # frames are worked on here, off the event loop: one batch per stream at a time, and unary calls
         self.frame_pool = ThreadPoolExecutor(

@@ -11,7 +11,7 @@ import threading
 import pytest
 
 from services.common.cpus import available_cpus, set_passive_waits
-from services.localizer.service import Verifier
+from services.localizer.service import EstimateGate, Verifier
 from tests.helpers.wait import wait_until
 
 AFFINITY = len(os.sched_getaffinity(0))
@@ -89,6 +89,16 @@ def test_background_checks_run_below_the_frames_threads():
     assert checked is not None and checked.result(timeout=10) == min(own + 5, 19)
     assert priority() == own  # the thread that submitted it (a stream's) keeps its priority
     assert Verifier({"estimate": 1}).submit(priority, "estimate").result(timeout=10) == own
+    # a lost stream's search is its only way to a pose: it keeps the frames' priority, and the estimator's
+    # gate takes it in line with the streams, not behind them
+    gate = EstimateGate(1)
+    lanes = Verifier({"estimate": 1, "search": 1}, nice=5, gate=gate, urgent=("search",))
+
+    def priority_and_background() -> tuple[int, bool]:
+        return priority(), getattr(gate._local, "background", False)
+
+    assert lanes.submit(priority_and_background, "search").result(timeout=10) == (own, False)
+    assert lanes.submit(priority_and_background, "estimate").result(timeout=10) == (min(own + 5, 19), True)
 
 
 def test_the_verifier_has_a_worker_to_claim_until_every_one_is_busy():

@@ -108,23 +108,16 @@ def test_stream_without_tracking_and_client_boxes(tracking_services):
     assert all(a.results[0].track_state == pb.TRACK_STATE_UNSPECIFIED for a in untracked)
     assert all(a.results[0].status == pb.POSE_STATUS_OK for a in untracked)
     # a tracking stream honours the client's box: a wrong box finds nothing, the right one re-initialises
-    # (searched in the background after the first frame: a frame or two later)
+    # (on its frame: a stream that never tracked searches on the frame)
     wrong = pb.Frame()
     wrong.CopyFrom(frames[0])
     wrong.box.CopyFrom(pb.Box2D(x0=0, y0=0, x1=20, y1=20))
-    later = list(sequence_frames(case.video, with_pose=False, with_box=True))[1:10]
-    answers = stream(services, paced([wrong, *later], 1 / 15), pb.BOX_SOURCE_FRAME)
+    answers = stream(services, [wrong, frames[1]], pb.BOX_SOURCE_FRAME)
     assert (
         answers[0].results[0].track_state == pb.TRACK_STATE_LOST
         and answers[0].results[0].status == pb.POSE_STATUS_NOT_FOUND
     )
-    states = [a.results[0].track_state for a in answers]
-    assert answers[1].results[0].detail == "lost (searching)" and pb.TRACK_STATE_ESTIMATED in states[2:], (
-        states
-    )
-    found = states.index(pb.TRACK_STATE_ESTIMATED)
-    for a in answers[found:]:
-        assert pose_error_cm(a.results[0].pose, case.video.T_cam_obj[int(a.frame_id)]) < 3
+    assert answers[1].results[0].track_state == pb.TRACK_STATE_ESTIMATED
 
 
 def test_client_cli_streams_a_video_without_boxes(tracking_services, tmp_path, capsys):

@@ -635,7 +635,11 @@ def test_loadtest_reports(ready, scans):
     assert result["errors"] == {} and result["processed"] >= 2
     assert result["sent"] == result["processed"] + result["skipped"]
     assert result["latency_ms"]["p50"] > 0 and result["latency_ms"]["p99"] >= result["latency_ms"]["p50"]
-    assert result["accuracy"]["frames"] == result["processed"] and result["accuracy"]["5cm5deg"] > 0.5
+    accuracy = result["accuracy"]
+    assert accuracy["frames"] == result["processed"] and accuracy["5cm5deg"] > 0.5
+    of_sent = accuracy["5cm5deg"] * accuracy["frames"] / result["sent"]
+    assert accuracy["5cm5deg_of_sent"] == pytest.approx(of_sent)
+    assert 0 <= accuracy["5cm5deg_of_sent_within_100ms"] <= accuracy["5cm5deg_of_sent"]
     json.dumps(result)
     # scored against the wrong truth, the same poses are wrong; untracked streams are estimated
     wrong = [T @ np.diag([1.0, -1.0, -1.0, 1.0]) for T in truth]
