@@ -435,6 +435,7 @@ class Tracker:
         gray = to_gray(image)
         state, num_inliers, detection, keyframe, restarted = TrackState.LOST, 0, None, False, False
         last_pose = self.T_cam_obj
+        counted = True  # the frame counts as one without a pose for the prediction
         if self.tracking:
             T, num_inliers = self._track(gray, K, timings)
             if T is None:
@@ -466,13 +467,16 @@ class Tracker:
         elif self.searching is not None:
             state, num_inliers = self._searched(gray, K, timings)
             restarted = state != TrackState.LOST
+            # a frame kept while the search runs is not looked at, as a frame skipped while a search on the
+            # frame runs: the prediction's next search extrapolates as far as it would have
+            counted = self.searching is None
         if state == TrackState.LOST and estimate and self.searching is None:
             if self.search is not None and self.followable:
-                self._submit_search(image, gray, K, box2d)
+                counted = self._submit_search(image, gray, K, box2d)
             else:
                 state, num_inliers, detection = self._reinitialise(image, gray, K, box2d, timings)
                 restarted = True
-        self._update_motion(last_pose, state, restarted)
+        self._update_motion(last_pose, state, restarted, counted)
         self.prev_gray = gray
         self.track_inliers = num_inliers if state != TrackState.LOST else 0
         box = (
@@ -575,9 +579,11 @@ class Tracker:
         reference = FlowReference(gray, p1[inliers], reference.xyz[inliers], result.T_cam_obj)
         return FlowCheck(result.T_cam_obj, result.num_inliers, reference)
 
-    def _update_motion(self, last_pose: np.ndarray | None, state: TrackState, restarted: bool) -> None:
+    def _update_motion(
+        self, last_pose: np.ndarray | None, state: TrackState, restarted: bool, counted: bool = True
+    ) -> None:
         if state == TrackState.LOST:  # the motion survives lost frames: the prediction extrapolates over them
-            self.frames_without_pose += 1
+            self.frames_without_pose += counted
             return
         # a velocity only from consecutive frames of one track: a new track may follow a cut or a wrong pose
         self.velocity = None if restarted or last_pose is None else self.T_cam_obj @ np.linalg.inv(last_pose)
@@ -946,10 +952,10 @@ class Tracker:
 
     def _submit_search(
         self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, box2d: np.ndarray | None
-    ) -> None:
+    ) -> bool:
         """Start the search of this frame in the background, as `_reinitialise` would make it on the frame:
         in the client's box, else the predicted pose's box, then the detector's scan (if this lost frame
-        scans). Nothing starts when the frame has nowhere to look, or `search` cannot take it now."""
+        scans). Nothing starts when `search` cannot take it now; whether the frame was looked at."""
         prediction = self.predicted_pose()
         box = (
             np.asarray(box2d, float)
@@ -961,7 +967,7 @@ class Tracker:
         before = self.lost_frames, self.scan_level
         scan, scales = self._detector_scan() if box2d is None else (False, None)
         if box is None and not scan:
-            return
+            return True
         localizer, detector, gravity = self.localizer, self.detector, self.gravity
         accept, strong = self.config.detection_accept_inliers, self.strong
 
@@ -976,9 +982,10 @@ class Tracker:
         found = self.search(search)
         if found is None:  # not scanned: the next frame scans this level
             self.lost_frames, self.scan_level = before
-            return
+            return False
         self._new_track()
         self.searching = Search(found, gray, K.copy())
+        return True
 
     def _searched(self, gray: np.ndarray, K: np.ndarray, timings: StageTimings) -> tuple[TrackState, int]:
         """A frame while the background search runs: kept (lost) until it is done, or waiting for it once

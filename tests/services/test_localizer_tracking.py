@@ -308,9 +308,9 @@ def test_a_stream_cancelled_while_its_background_check_waits_frees_the_worker_an
 
 
 @pytest.fixture
-def searches_on_the_frame(tmp_path):
-    """Searches for a lost object run on their frame (ONEPOSE_SEARCH_WORKERS=0)."""
-    s, case = started_services(tmp_path, search_workers=0)
+def searches_in_the_background(tmp_path):
+    """Searches for a lost object run on background workers (ONEPOSE_SEARCH_WORKERS=2)."""
+    s, case = started_services(tmp_path, search_workers=2)
     yield s, case
     s.stop()
 
@@ -335,14 +335,14 @@ def paced(frames, gap_s: float) -> Iterator:
 
 @pytest.mark.parametrize("anchoring", [pb.ANCHORING_MODE_UNSPECIFIED, pb.ANCHORING_MODE_OFF])
 def test_a_stream_that_loses_its_object_is_answered_at_once_while_the_search_runs_and_finds_it_again(
-    tracking_services, anchoring
+    searches_in_the_background, anchoring
 ):
-    """The default: after the first frame, a stream that loses its object searches for it in the background.
+    """With search workers, a stream that loses its object after a track searches for it in the background.
     Its frames are answered at once meanwhile (lost, searching; no feature or detector work and no wait on
     the frame), and once the object is back and found, the frame where the search is ready comes back with
     an accurate pose, followed there from the searched frame, and tracking goes on. Fails with searches on
-    the frame (ONEPOSE_SEARCH_WORKERS=0): the lost frames run the detector."""
-    services, case = tracking_services
+    the frame (ONEPOSE_SEARCH_WORKERS=0, the default): the lost frames run the detector."""
+    services, case = searches_in_the_background
     video = list(sequence_frames(case.video, with_pose=False, with_box=False))
     forth = list(range(18))  # the frames before the occlusion, forth, back and forth again
     frames = with_blank_frames(case, [video[i] for i in (*forth, *forth[-2::-1], *forth[1:])], 6, 3)
@@ -366,10 +366,13 @@ def test_a_stream_that_loses_its_object_is_answered_at_once_while_the_search_run
         assert pose_error_cm(a.results[0].pose, case.video.T_cam_obj[int(a.frame_id)]) < 3
 
 
-def test_a_lockstep_stream_searches_on_the_frame_and_answers_no_frame_before_its_search(tracking_services):
-    """A client that processes a recorded video (StreamConfig.lockstep) waits for every answer anyway: its
-    lost frames run their search on the frame, and the first frame where the object is back is found."""
-    services, case = tracking_services
+def test_a_lockstep_stream_searches_on_the_frame_and_answers_no_frame_before_its_search(
+    searches_in_the_background,
+):
+    """A client that processes a recorded video (StreamConfig.lockstep) waits for every answer anyway: even
+    with search workers, its lost frames run their search on the frame, and the first frame where the object
+    is back is found."""
+    services, case = searches_in_the_background
     video = list(sequence_frames(case.video, with_pose=False, with_box=False))
     frames = with_blank_frames(case, video[:12], 6, 2)
     answers = stream(services, frames, pb.BOX_SOURCE_DETECT, lockstep=True)
@@ -385,13 +388,13 @@ def test_a_lockstep_stream_searches_on_the_frame_and_answers_no_frame_before_its
 @pytest.mark.parametrize("anchoring", [pb.ANCHORING_MODE_UNSPECIFIED, pb.ANCHORING_MODE_OFF])
 @pytest.mark.parametrize("estimator", ["free", "busy"])
 def test_a_stream_that_loses_its_object_scans_one_detector_level_per_frame_while_the_estimator_is_busy(
-    searches_on_the_frame, monkeypatch, anchoring, estimator
+    tracking_services, monkeypatch, anchoring, estimator
 ):
-    """Searches on the frame: streams share the replica's estimator, and while it is busy a lost stream scans
-    one of the detector's levels per frame, even its first lost frame; alone, the first lost frame scans every
-    level (the object is most likely still there, e.g. after a cut). Whatever the stream's anchoring mode:
-    frames without a device pose are tracked by image in the default one too."""
-    services, case = searches_on_the_frame
+    """Searches on the frame (the default): streams share the replica's estimator, and while it is busy a lost
+    stream scans one of the detector's levels per frame, even its first lost frame; alone, the first lost
+    frame scans every level (the object is most likely still there, e.g. after a cut). Whatever the stream's
+    anchoring mode: frames without a device pose are tracked by image in the default one too."""
+    services, case = tracking_services
     scanned = []
     detect = Detector.__call__
 
