@@ -22,6 +22,7 @@ BENCH_OWN = {
     "loadtest_video_processes",
     "loadtest_video_keyframes",
     "loadtest_video_scan_levels",
+    "loadtest_video_search",
     "soak",
     "matcher_speed",
     "robustness",
