@@ -979,11 +979,11 @@ class Tracker:
                 detector, lambda crop: localizer(image, K, crop, gravity), image, K, accept, scales
             )[1]
 
+        self._new_track()  # the lost track is gone, searched or not (a frame not counted stays lost)
         found = self.search(search)
         if found is None:  # not scanned: the next frame scans this level
             self.lost_frames, self.scan_level = before
             return False
-        self._new_track()
         self.searching = Search(found, gray, K.copy())
         return True
 
