@@ -312,9 +312,9 @@ class Tracker:
         streams); built from config when not given. submit: runs a keyframe estimate in the background and
         returns its Future, or None when it cannot now (the check is tried on a later frame, and made on the
         frame once it is overdue); without it keyframe checks run on their frame. search: likewise for the
-        search of a lost object after the first frame (the first frame of a stream is answered with its
-        estimate); a search it cannot take now is tried on the next frame; without it searches run on their
-        frame."""
+        search of a lost object, in a stream whose frames the flow follows (min_followed_frames; others search
+        on the frame); a search it cannot take now is tried on the next frame; without it searches run on
+        their frame."""
         self.bundle = bundle
         self.config = config
         self.submit = submit
