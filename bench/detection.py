@@ -12,8 +12,8 @@ Both send each scale's candidate straight into the estimator, stopping at the fi
 inliers (`localize_without_box`).
 - before / now, one level per frame (frames without the object only): what a lost stream pays per frame
   with the tracker's `spread_detection`, one level (the scales that share a description) per frame: the
-  mean cost over the levels (after a full round the tracker scans only every 3rd lost frame;
-  --reacquisition measures that).
+  mean cost over the levels (after a full round the tracker scans the next level once its budget,
+  `TrackerConfig.lost_scan_ms` per frame, pays for it; --reacquisition measures that).
 
 Data (no GT box is used, GT poses only score):
 - synthetic: the rendered videos of bench/track.py (outputs/bench-track/KIND/video, their scans' bundles;
@@ -27,10 +27,12 @@ Re-acquisition (--reacquisition): a tracked stream (the service's `Tracker`) see
 ... for each return) frames of another object's video, then its own object's video from several start
 frames: the frames it takes to report a right pose (5cm5deg) once the object is there, and the mean server
 cost of a frame while it is not, with the tracker's `spread_detection` (a full scan on the first lost
-frame, then one scale per frame, and after a round every 3rd frame) and without (every scale on every lost
-frame); --service: as the localizer service tracks while its estimator is busy (one level even on the
-first lost frame; the all-scales run left out). Writes OUT/reacquisition.md (reacquisition_service.md) and
-.json.
+frame, then one level per frame, and after that round the next level once the budget of --lost-scan-ms per
+lost frame pays for its last scan) and without (every scale on every lost frame); --service: as the localizer
+service tracks while its estimator is busy (one level even on the first lost frame; the all-scales run left
+out). --return-scale F: the object comes back F times smaller, its video's frames scaled about their centre
+onto the absent video's frames (K scaled exactly): at 0.4 the objects' 250-420 px become 100-170 px, LM-O's
+larger ones. Writes OUT/reacquisition.md (reacquisition_service.md, or --name) and .json.
 
 Metrics: detection success (IoU >= 0.5 between the detection box and the GT box, both the projected 3D box),
 5cm5deg of the final pose (no pose counts as a failure), ms per frame (detector + estimator, and the
@@ -44,6 +46,7 @@ import argparse
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 from common import (
     LMO_SCENE,
@@ -161,19 +164,46 @@ def row(group: str, label: str, config: str, record: dict, present: bool) -> dic
     return r
 
 
+class Shrunk:
+    """A video's frames scaled by `scale` about their centre onto another video's frames of the same size:
+    the object smaller in the frame amid clutter, its pose unchanged (K scaled exactly)."""
+
+    def __init__(self, video: PosedSequence, canvas: PosedSequence, scale: float):
+        self.video, self.canvas, self.scale = video, canvas, scale
+        h, w = video.load_image(0).shape[:2]
+        offset = ((1 - scale) * (w - 1) / 2, (1 - scale) * (h - 1) / 2)
+        self.A = np.array([[scale, 0, offset[0]], [0, scale, offset[1]]])
+        self.K, self.T_cam_obj = np.vstack([self.A, [0, 0, 1]]) @ video.K, video.T_cam_obj
+
+    def __len__(self) -> int:
+        return len(self.video)
+
+    def load_image(self, i: int) -> np.ndarray:
+        image = self.canvas.load_image(i % len(self.canvas))
+        h, w = image.shape[:2]
+        frame = cv2.warpAffine(self.video.load_image(i), self.A, (w, h), flags=cv2.INTER_AREA)
+        inside = cv2.warpAffine(np.ones((h, w), np.uint8), self.A, (w, h), flags=cv2.INTER_NEAREST) > 0
+        image[inside] = frame[inside]
+        return image
+
+
 def reacquisition(
     bundle: Bundle,
-    video: PosedSequence,
+    video: PosedSequence | Shrunk,
     absent: PosedSequence,
     starts: list[int],
     absent_frames: int,
     service: bool = False,
+    budgets: tuple[float, ...] = (TrackerConfig.lost_scan_ms,),
 ) -> list[dict]:
     """Per tracker config: frames from the object's return to a right pose, and ms per absent frame.
-    service: as a busy localizer service tracks: spread detection, one level even on the first lost frame."""
+    service: as a busy localizer service tracks: spread detection, one level even on the first lost frame.
+    budgets: the tracker's `lost_scan_ms` values to run (spread detection)."""
     rows = []
-    for spread in (True,) if service else (True, False):
-        tracker = Tracker(bundle, config=TrackerConfig(spread_detection=spread))
+    configs = [TrackerConfig(lost_scan_ms=ms) for ms in budgets]
+    for config in configs if service else [*configs, TrackerConfig(spread_detection=False)]:
+        spread = config.spread_detection
+        tracker = Tracker(bundle, config=config)
         delays, absent_ms = [], []
         for k, start in enumerate(starts):
             tracker.reset()
@@ -195,6 +225,7 @@ def reacquisition(
         rows.append(
             {
                 "spread_detection": spread,
+                "lost_scan_ms": config.lost_scan_ms if spread else None,
                 "returns": len(delays),
                 "found within 30 frames": len(found) / len(delays),
                 "frames to a right pose, mean": float(np.mean(found)) if found else None,
@@ -226,11 +257,26 @@ def main() -> None:
         help="the re-acquisition test instead",
     )
     parser.add_argument("--absent-frames", type=int, default=12)
+    parser.add_argument("--start-step", type=int, default=40, help="frames between the returns' starts")
+    parser.add_argument(
+        "--return-scale",
+        type=float,
+        default=1.0,
+        help="the object comes back this much smaller, amid the absent video's frames",
+    )
+    parser.add_argument(
+        "--lost-scan-ms",
+        type=float,
+        nargs="+",
+        default=[TrackerConfig.lost_scan_ms],
+        help="the tracker's lost_scan_ms values to run",
+    )
     parser.add_argument(
         "--service",
         action="store_true",
         help="re-acquisition as a busy localizer service tracks: one level even on the first lost frame",
     )
+    parser.add_argument("--name", help="results file stem (default reacquisition[_service])")
     parser.add_argument(
         "--xfeat-runtime", choices=XFEAT_RUNTIMES, default="auto", help="as the services run (default auto)"
     )
@@ -296,15 +342,18 @@ def main_reacquisition(args: argparse.Namespace) -> None:
             continue
         bundle, video = track_video_case(args.data, name)
         _, absent = track_video_case(args.data, other)
-        starts = list(range(0, len(video) - 30, 40))
-        for r in reacquisition(bundle, video, absent, starts, args.absent_frames, args.service):
-            rows.append({"video": name, "absent frames from": other, **r})
+        starts = list(range(0, len(video) - 30, args.start_step))
+        returning = video if args.return_scale == 1 else Shrunk(video, absent, args.return_scale)
+        for r in reacquisition(
+            bundle, returning, absent, starts, args.absent_frames, args.service, tuple(args.lost_scan_ms)
+        ):
+            rows.append({"video": name, "absent frames from": other, "return scale": args.return_scale, **r})
     columns = [c for c in rows[0] if c != "delays"]
     body = markdown_table(rows, columns)
     print(body)
     write_results(
         args.out,
-        "reacquisition_service" if args.service else "reacquisition",
+        args.name or ("reacquisition_service" if args.service else "reacquisition"),
         f"Re-acquisition after {args.absent_frames}+ frames without the object (tracked stream, no boxes"
         + (", as the localizer service tracks)" if args.service else ")"),
         body,

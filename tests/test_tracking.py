@@ -3,6 +3,7 @@ re-initialisation after occlusion and cut, no drift."""
 
 import json
 import threading
+import time
 from concurrent.futures import Future
 from dataclasses import replace
 
@@ -12,14 +13,23 @@ import pytest
 from onepose.cli import main
 from onepose.core.bundle import save_bundle
 from onepose.core.geometry import object_crop_box
+from onepose.core.timings import StageTimings
 from onepose.evaluation import metrics
 from onepose.evaluation.track import jitter, longest_wrong_tracked
+from onepose.localization.detection import Detection
 from onepose.localization.matchers.base import Correspondences
 from onepose.readers import read_scan
 from onepose.synthetic.cameras import camera_matrix, orbit_poses
 from onepose.synthetic.meshes import make_object
 from onepose.synthetic.render import render_sequence
-from onepose.tracking.tracker import PendingKeyframe, Tracker, TrackerConfig, pose_change, to_gray
+from onepose.tracking.tracker import (
+    LostScans,
+    PendingKeyframe,
+    Tracker,
+    TrackerConfig,
+    pose_change,
+    to_gray,
+)
 from tests.helpers.tracking_case import tracking_case
 
 
@@ -295,32 +305,68 @@ class RecordingDetector:
 
 
 def test_a_lost_stream_scans_one_detector_level_per_frame_and_finds_the_object_again():
-    """Without the object, the first lost frame scans every scale, the next ones one scale each (the whole
-    frame, then the finer windows), and after a round only every lost_scan_interval-th frame; once the object
+    """Without the object, the first lost frame scans every scale, the next ones one level each (the whole
+    frame, then the finer windows); after that round the levels come round in turn as the budget allows (a
+    budget far above their cost: one on every frame; one below it: none); once the object
     is back it is found within a round, and the next loss starts again with a full scan."""
     case = tracking_case()
     video = case.video
-    tracker = Tracker(case.bundle, config=TrackerConfig(lost_scan_interval=3))
+    tracker = Tracker(case.bundle, config=TrackerConfig(lost_scan_ms=1e9))
     scanned: list = []
     levels = tracker.detector.levels
     tracker.detector = RecordingDetector(tracker.detector, scanned)
     assert levels == [(1.0,), (0.5,), (0.25,)]
     noise = np.random.default_rng(0).integers(0, 255, video.load_image(0).shape, dtype=np.uint8)
-    lost = [tracker(noise, video.K[0]) for _ in range(9)]
-    assert [r.state for r in lost] == ["lost"] * 9
-    assert [r.detection is not None for r in lost] == [True] * 4 + [False, False, True, False, False]
-    assert scanned == [None, levels[0], levels[1], levels[2], levels[0]]
+    lost = [tracker(noise, video.K[0]) for _ in range(6)]
+    assert [r.state for r in lost] == ["lost"] * 6 and all(r.detection is not None for r in lost)
+    assert scanned == [None, *levels, levels[0], levels[1]]
+    starved = Tracker(case.bundle, config=TrackerConfig(lost_scan_ms=1e-6), localizer=tracker.localizer)
+    starved.detector = RecordingDetector(starved.detector, scanned)
+    assert [starved(noise, video.K[0]).detection is not None for _ in range(6)] == [True] * 4 + [False] * 2
     busy = Tracker(case.bundle, localizer=tracker.localizer)
     busy.detector = RecordingDetector(busy.detector, scanned)
     busy(noise, video.K[0], scan_all=False)  # others wait for the estimator: one scale even at first
     assert scanned[-1] == levels[0]
-    back = [tracker(video.load_image(i), video.K[i]).state for i in range(1, 1 + 3 * 3)]
+    back = [tracker(video.load_image(i), video.K[i]).state for i in range(1, 1 + 3)]
     assert "estimated" in back, back
-    assert tracker.scan_level == 0 and tracker.lost_frames == 0
+    assert tracker.scans == LostScans()
     full = Tracker(case.bundle, config=TrackerConfig(spread_detection=False), localizer=tracker.localizer)
     full.detector = RecordingDetector(full.detector, scanned)
     assert [full(noise, video.K[0]).detection is not None for _ in range(3)] == [True] * 3
     assert scanned[-3:] == [None] * 3  # every level on every frame
+
+
+class SlowDetector:
+    """A detector that finds nothing and takes `seconds[i]` to scan level i."""
+
+    def __init__(self, levels: list, seconds: list[float], scanned: list):
+        self.levels, self.seconds, self.scanned = levels, seconds, scanned
+
+    def __call__(self, image, K, accept=None, scales=None):
+        self.scanned.append(scales)
+        time.sleep(sum(self.seconds) if scales is None else self.seconds[self.levels.index(scales)])
+        return Detection(None, None, 0, 0, StageTimings())
+
+
+def test_a_lost_stream_spends_its_scan_budget_on_the_levels_in_turn():
+    """After the first round each lost frame adds `lost_scan_ms` to the budget and the next level scans once
+    the budget pays for its last scan: on 30 ms a frame, a level that costs 100 ms waits 2-3 frames, the
+    cheap ones none; the levels come round equally often, and a lost frame costs the budget on average."""
+    case = tracking_case()
+    tracker = Tracker(case.bundle, config=TrackerConfig(lost_scan_ms=30.0))
+    levels, scanned = tracker.detector.levels, []
+    tracker.detector = SlowDetector(levels, [0.0, 0.0, 0.1], scanned)
+    noise = np.random.default_rng(0).integers(0, 255, case.video.load_image(0).shape, dtype=np.uint8)
+    results, slow = [], []  # frames that scanned the slow level
+    for frame in range(4 + 40):
+        before = len(scanned)
+        results.append(tracker(noise, case.video.K[0]))
+        slow += [frame] * (len(scanned) > before and scanned[-1] == levels[2])
+    assert scanned[:4] == [None, *levels] and slow[0] == 3
+    counts = [scanned[4:].count(level) for level in levels]
+    assert max(counts) - min(counts) <= 1 and 8 <= min(counts), counts
+    assert all(b - a >= 3 for a, b in zip(slow, slow[1:], strict=False)), slow
+    assert 20.0 <= sum(r.timings_ms.total for r in results[4:]) / 40 <= 30.0
 
 
 class HeldJobs:
@@ -542,7 +588,7 @@ def test_a_search_the_background_cannot_take_is_asked_on_the_next_frame_without_
     results = [tracker(noise, video.K[0]) for _ in range(3)]
     assert [r.state for r in results] == ["lost"] * 3 and not any(r.searching for r in results)
     assert all(r.detection is None and "estimate" not in r.timings_ms.measured() for r in results)
-    assert tracker.lost_frames == 0 and tracker.scan_level == 0  # no level went by unscanned
+    assert tracker.scans == LostScans()  # no level went by unscanned
     busy.accept = True
     assert tracker(noise, video.K[0]).searching and len(busy.jobs) == 1
 

@@ -105,12 +105,16 @@ class TrackerConfig:
     max_jump_diameters: float = 0.25  # per frame
     # constant-velocity motion model: initial optical flow, and the box to re-estimate in after a failed frame
     max_prediction_frames: int = 5  # frames without a pose after which only the detector re-initialises
-    # a stream that stays lost after a full scan scans one of the detector's scales per frame (the whole
-    # frame, then the finer windows on the next frame, ...), and after a round of them only every
-    # `lost_scan_interval`-th frame: a stream that does not see the object costs a fraction of a full scan
-    # per frame, and finds it again a few frames after it is back (bench/results/detection)
+    # a stream that stays lost after a full scan scans one of the detector's levels per frame (the whole
+    # frame, then the finer windows on the next frame, ...), and after that round goes on round the levels
+    # as a budget allows: each lost frame adds `lost_scan_ms` to it and a level scans once it holds what
+    # that level's last scan cost (the detector and the estimates in its boxes). A stream that does not see
+    # the object costs about that much per frame on average, whatever the machine, and every level comes
+    # round equally often: a budget shared out per level instead (the cheap whole-frame level most often)
+    # found large objects sooner but small ones later, 1 in 6 of them not within 30 frames at 60 ms
+    # (bench/results/detection/reacquisition_budget)
     spread_detection: bool = True
-    lost_scan_interval: int = 3
+    lost_scan_ms: float = 60.0
     # the estimate in a detection's box that ends the detector's scan; weaker ones let finer scales try
     # (the best estimate wins): on LM-O, stopping at 15 inliers lost 5cm5deg 0.125 -> 0.104
     detection_accept_inliers: int = 30
@@ -195,6 +199,24 @@ class Search:
     gray: np.ndarray  # the frame it searches
     K: np.ndarray
     since: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (gray, K) of later frames
+
+
+@dataclass
+class LostScans:
+    """Where a lost stream stands in its detector scans (`TrackerConfig.spread_detection`)."""
+
+    frames: int = 0  # lost frames that reached the detector since the last strong estimate
+    levels_scanned: int = 0  # scans of one level so far: the next one scans level levels_scanned % levels
+    budget_ms: float = 0.0  # what the frames after the first round have added and their scans not spent
+    cost_ms: dict[int, float] = field(default_factory=dict)  # per level: what its last scan cost
+
+    def copy(self) -> LostScans:
+        return replace(self, cost_ms=dict(self.cost_ms))
+
+    def scanned(self, level: int | None, ms: float) -> None:
+        """A scan of `level` (None: every level at once, no cost of one level) took `ms`."""
+        if level is not None:
+            self.cost_ms[level] = ms
 
 
 @dataclass(frozen=True)
@@ -347,8 +369,7 @@ class Tracker:
         self.last_box: np.ndarray | None = None
         self.gravity: np.ndarray | None = None  # of the frame being tracked
         self.frame_index = -1
-        self.scan_level = 0  # the detector level the next lost frame scans (spread_detection)
-        self.lost_frames = 0  # frames that reached the detector since the last strong estimate
+        self.scans = LostScans()
         self.scan_all = True  # of the frame being tracked: its first lost frame may scan every scale
         self.searching: Search | None = None  # the background search for the lost object
         self.followable = False  # the stream's frames are close enough for the flow (min_followed_frames)
@@ -933,20 +954,22 @@ class Tracker:
         else:
             if prediction is not None:
                 estimate = self._estimate(image, K, object_crop_box(K, prediction, self.bundle.box), timings)
-            scan, scales = self._detector_scan() if not self.strong(estimate) else (False, None)
+            scan, level = self._detector_scan() if not self.strong(estimate) else (False, None)
             if scan:
+                t_scan = time.perf_counter()
                 detection, estimate = localize_without_box(
                     self.detector,
                     lambda box: self._estimate(image, K, box, timings),
                     image,
                     K,
                     self.config.detection_accept_inliers,
-                    scales,
+                    self._scales(level),
                 )
+                self.scans.scanned(level, (time.perf_counter() - t_scan) * 1000)
                 timings.detect = detection.timings_ms.total
         if not self.strong(estimate):
             return TrackState.LOST, 0, detection
-        self.scan_level = self.lost_frames = 0
+        self.scans = LostScans()
         self.T_cam_obj = estimate.T_cam_obj
         return TrackState.ESTIMATED, self._add_keyframe(gray, K, estimate, timings), detection
 
@@ -964,25 +987,28 @@ class Tracker:
             if prediction is None
             else object_crop_box(K, prediction, self.bundle.box)
         )
-        before = self.lost_frames, self.scan_level
-        scan, scales = self._detector_scan() if box2d is None else (False, None)
+        before = self.scans.copy()
+        scan, level = self._detector_scan() if box2d is None else (False, None)
         if box is None and not scan:
             return True
-        localizer, detector, gravity = self.localizer, self.detector, self.gravity
-        accept, strong = self.config.detection_accept_inliers, self.strong
+        localizer, detector, gravity, scans = self.localizer, self.detector, self.gravity, self.scans
+        accept, strong, scales = self.config.detection_accept_inliers, self.strong, self._scales(level)
 
         def search() -> LocalizationResult | None:
             estimate = None if box is None else localizer(image, K, box, gravity)
             if strong(estimate) or not scan:
                 return estimate
-            return localize_without_box(
+            t_scan = time.perf_counter()
+            found = localize_without_box(
                 detector, lambda crop: localizer(image, K, crop, gravity), image, K, accept, scales
             )[1]
+            scans.scanned(level, (time.perf_counter() - t_scan) * 1000)
+            return found
 
         self._new_track()  # the lost track is gone, searched or not (a frame not counted stays lost)
         found = self.search(search)
         if found is None:  # not scanned: the next frame scans this level
-            self.lost_frames, self.scan_level = before
+            self.scans = before
             return False
         self.searching = Search(found, gray, K.copy())
         return True
@@ -1009,7 +1035,7 @@ class Tracker:
         if not self.strong(estimate):
             return TrackState.LOST, 0
         t0 = time.perf_counter()
-        self.scan_level = self.lost_frames = 0
+        self.scans = LostScans()
         self.velocity = None  # the old track's: the new one is followed from where it was found
         self.T_cam_obj = estimate.T_cam_obj
         self._add_keyframe(search.gray, search.K, estimate, timings)
@@ -1026,20 +1052,30 @@ class Tracker:
         timings.flow, timings.pnp = (time.perf_counter() - t0) * 1000 - timings.keyframe, None
         return TrackState.ESTIMATED, num_inliers
 
-    def _detector_scan(self) -> tuple[bool, tuple[float, ...] | None]:
-        """(whether this lost frame runs the detector, on which scales; None: all). The first lost frame
-        scans every scale unless the caller says not to (`scan_all`): after a cut or a fast move the object
-        is most likely there. With spread_detection the next ones scan one scale each, and after a full round
-        only every lost_scan_interval-th frame."""
-        self.lost_frames += 1
-        if not self.config.spread_detection or (self.lost_frames == 1 and self.scan_all):
+    def _detector_scan(self) -> tuple[bool, int | None]:
+        """(whether this lost frame runs the detector, on which of its levels; None: all). The first lost
+        frame scans every level unless the caller says not to (`scan_all`): after a cut or a fast move the
+        object is most likely there. With spread_detection the next ones scan one level each, coarse to fine,
+        and after that round the next level once the budget (`lost_scan_ms` per frame) pays for its last
+        scan."""
+        scans = self.scans
+        scans.frames += 1
+        if not self.config.spread_detection or (scans.frames == 1 and self.scan_all):
             return True, None
-        levels = self.detector.levels
-        after_round = self.lost_frames - 1 - len(levels)
-        if after_round > 0 and after_round % self.config.lost_scan_interval:
-            return False, None
-        self.scan_level += 1
-        return True, levels[(self.scan_level - 1) % len(levels)]
+        levels = len(self.detector.levels)
+        level = scans.levels_scanned % levels
+        if scans.levels_scanned >= levels:
+            scans.budget_ms += self.config.lost_scan_ms
+            cost = scans.cost_ms.get(level, 0.0)
+            if scans.budget_ms < cost:
+                return False, None
+            scans.budget_ms -= cost
+        scans.levels_scanned += 1
+        return True, level
+
+    def _scales(self, level: int | None) -> tuple[float, ...] | None:
+        """The detector's scales of one of its levels (None: all)."""
+        return None if level is None else self.detector.levels[level]
 
     def _add_keyframe(
         self, gray: np.ndarray, K: np.ndarray, estimate: LocalizationResult, timings: StageTimings

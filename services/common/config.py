@@ -198,6 +198,15 @@ class ServiceConfig:
         "search runs on its frame (the stream waits for it, and then goes on from its newest frame)",
         int,
     )
+    lost_scan_ms: float = _setting(
+        "ONEPOSE_LOST_SCAN_MS",
+        "60",
+        "localizer: detector time a tracking stream that lost its object spends per frame on average, once "
+        "a round of the detector's levels (one per frame) found nothing: each lost frame adds this to the "
+        "stream's budget, and the next level scans once the budget pays for what its last scan cost "
+        "(bench/results/detection/reacquisition_budget)",
+        float,
+    )
     verify_nice: int = _setting(
         "ONEPOSE_VERIFY_NICE",
         "10",

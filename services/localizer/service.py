@@ -47,7 +47,7 @@ from onepose.tracking.anchor import (
     PoseSource,
     inlier_confidence,
 )
-from onepose.tracking.tracker import Tracker, TrackResult, TrackState
+from onepose.tracking.tracker import Tracker, TrackerConfig, TrackResult, TrackState
 
 from ..common import catalog
 from ..common.api import (
@@ -540,7 +540,13 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 )
             )
             tracker = Tracker(
-                bundle, matcher, localizer=localizer, detector=detector, submit=submit, search=search
+                bundle,
+                matcher,
+                TrackerConfig(lost_scan_ms=self.config.lost_scan_ms),
+                localizer=localizer,
+                detector=detector,
+                submit=submit,
+                search=search,
             )
             if kind == "anchored":
                 config = AnchorConfig(verify_interval_s=mode.verify_interval_s)

@@ -430,3 +430,20 @@ def test_a_stream_that_loses_its_object_scans_one_detector_level_per_frame_while
     lost_scans = scanned[-3:]  # one detector run per blank frame
     assert all(scales is not None and len(scales) == 1 for scales in lost_scans[1:]), scanned
     assert (lost_scans[0] is None) == (estimator == "free"), scanned
+
+
+def test_a_lost_stream_scans_within_its_detector_budget(tmp_path):
+    """ONEPOSE_LOST_SCAN_MS reaches the streams' trackers: with a budget far below any scan, a stream whose
+    object is gone runs the detector on its first lost frame (every level) and then once per level, and on
+    none of its frames after that round."""
+    s, case = started_services(tmp_path, lost_scan_ms=1e-6)
+    try:
+        video = list(sequence_frames(case.video, with_pose=False, with_box=False))
+        frames = with_blank_frames(case, video[:6], 3, 8)
+        answers = stream(s, frames, pb.BOX_SOURCE_DETECT, lockstep=True)
+        states = [a.results[0].track_state for a in answers]
+        assert states[3:11] == [pb.TRACK_STATE_LOST] * 8, states
+        scanned = [a.timings.detect_ms > 0 for a in answers[3:11]]
+        assert scanned == [True] * 4 + [False] * 4, [round(a.timings.detect_ms) for a in answers[3:11]]
+    finally:
+        s.stop()
