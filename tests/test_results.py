@@ -23,6 +23,7 @@ BENCH_OWN = {
     "loadtest_video_keyframes",
     "loadtest_video_scan_levels",
     "loadtest_video_search",
+    "loadtest_video_lost_budget",
     "soak",
     "matcher_speed",
     "robustness",
