@@ -70,7 +70,10 @@ def test_longest_wrong_tracked_run_counts_only_consecutive_wrong_tracked_frames(
 def test_tracker_follows_video_and_reinitialises_after_occlusion_and_cut():
     case = tracking_case()
     video, events = case.video, case.events
-    tracker = Tracker(case.bundle)
+    # a scan budget that pays for every scan: one detector level per lost frame, whatever the machine. On
+    # the default budget the next level may wait for what the finest one cost (400 ms here), so when the
+    # object comes back depends on the machine's speed (test_a_lost_stream_spends_its_scan_budget_...)
+    tracker = Tracker(case.bundle, config=TrackerConfig(lost_scan_ms=1e9))
     results = [tracker(video.load_image(i), video.K[i]) for i in range(len(video))]
     states = [r.state for r in results]
     hidden = {i for i, share in enumerate(events["occluded_share"]) if share >= 1.0}
@@ -80,7 +83,7 @@ def test_tracker_follows_video_and_reinitialises_after_occlusion_and_cut():
     assert states.count("tracked") >= 0.5 * len(states), states
     # the occluded object is noticed: no pose while it is fully hidden, for at least one frame
     assert any(states[i] == "lost" for i in hidden), states
-    # ... and found again, from the estimator, within 3 frames of reappearing
+    # ... and found again, from the estimator, within 3 frames of reappearing (every level finds it)
     back = max(hidden) + 1
     assert "estimated" in states[back : back + 4], states[back - 2 : back + 6]
     # across the cut the flow cannot follow: the cut frame is re-estimated (or lost), never "tracked"
