@@ -353,22 +353,25 @@ class SlowDetector:
 
 def test_a_lost_stream_spends_its_scan_budget_on_the_levels_in_turn():
     """After the first round each lost frame adds `lost_scan_ms` to the budget and the next level scans once
-    the budget pays for its last scan: on 30 ms a frame, a level that costs 100 ms waits 2-3 frames, the
-    cheap ones none; the levels come round equally often, and a lost frame costs the budget on average."""
+    the budget pays for a level's mean cost: on 30 ms a frame, with levels of 0, 0 and 150 ms, a scan every
+    1-2 frames (the cheap levels never wait for what the slow one costs), the slow level every 5th; the
+    levels come round equally often, and a lost frame costs the budget on average."""
     case = tracking_case()
     tracker = Tracker(case.bundle, config=TrackerConfig(lost_scan_ms=30.0))
     levels, scanned = tracker.detector.levels, []
-    tracker.detector = SlowDetector(levels, [0.0, 0.0, 0.1], scanned)
+    tracker.detector = SlowDetector(levels, [0.0, 0.0, 0.15], scanned)
     noise = np.random.default_rng(0).integers(0, 255, case.video.load_image(0).shape, dtype=np.uint8)
-    results, slow = [], []  # frames that scanned the slow level
+    results, slow, idle = [], [], []  # frames that scanned the slow level, frames that scanned none
     for frame in range(4 + 40):
         before = len(scanned)
         results.append(tracker(noise, case.video.K[0]))
         slow += [frame] * (len(scanned) > before and scanned[-1] == levels[2])
+        idle += [frame] * (len(scanned) == before)
     assert scanned[:4] == [None, *levels] and slow[0] == 3
     counts = [scanned[4:].count(level) for level in levels]
-    assert max(counts) - min(counts) <= 1 and 8 <= min(counts), counts
-    assert all(b - a >= 3 for a, b in zip(slow, slow[1:], strict=False)), slow
+    assert max(counts) - min(counts) <= 1 and 7 <= min(counts), counts
+    assert all(b - a in (4, 5, 6) for a, b in zip(slow, slow[1:], strict=False)), slow
+    assert all(b - a > 1 for a, b in zip(idle, idle[1:], strict=False)), idle
     assert 20.0 <= sum(r.timings_ms.total for r in results[4:]) / 40 <= 30.0
 
 

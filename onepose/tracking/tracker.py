@@ -107,11 +107,13 @@ class TrackerConfig:
     max_prediction_frames: int = 5  # frames without a pose after which only the detector re-initialises
     # a stream that stays lost after a full scan scans one of the detector's levels per frame (the whole
     # frame, then the finer windows on the next frame, ...), and after that round goes on round the levels
-    # as a budget allows: each lost frame adds `lost_scan_ms` to it and a level scans once it holds what
-    # that level's last scan cost (the detector and the estimates in its boxes). A stream that does not see
-    # the object costs about that much per frame on average, whatever the machine, and every level comes
-    # round equally often: a budget shared out per level instead (the cheap whole-frame level most often)
-    # found large objects sooner but small ones later, 1 in 6 of them not within 30 frames at 60 ms
+    # as a budget allows: each lost frame adds `lost_scan_ms` to it and the next level scans once it holds
+    # what one level's scan costs on average (the levels' last scans: the detector and the estimates in its
+    # boxes). A stream that does not see the object costs about that much per frame on average, whatever
+    # the machine; every level comes round equally often, and the scans evenly spaced: waiting for what each
+    # level's own scan cost left the cheap whole-frame level waiting behind the dear finest one (a large
+    # object found 2.9 frames after its return instead of 2.1), and a budget shared out per level (the cheap
+    # level most often) found small objects later, 1 in 6 not within 30 frames at 60 ms
     # (bench/results/detection/reacquisition_budget)
     spread_detection: bool = True
     lost_scan_ms: float = 60.0
@@ -1056,8 +1058,8 @@ class Tracker:
         """(whether this lost frame runs the detector, on which of its levels; None: all). The first lost
         frame scans every level unless the caller says not to (`scan_all`): after a cut or a fast move the
         object is most likely there. With spread_detection the next ones scan one level each, coarse to fine,
-        and after that round the next level once the budget (`lost_scan_ms` per frame) pays for its last
-        scan."""
+        and after that round the next level once the budget (`lost_scan_ms` per frame) pays for a level's mean
+        cost."""
         scans = self.scans
         scans.frames += 1
         if not self.config.spread_detection or (scans.frames == 1 and self.scan_all):
@@ -1066,7 +1068,9 @@ class Tracker:
         level = scans.levels_scanned % levels
         if scans.levels_scanned >= levels:
             scans.budget_ms += self.config.lost_scan_ms
-            cost = scans.cost_ms.get(level, 0.0)
+            # what one scan costs on average: the scans come evenly spaced, a cheap level never waits for
+            # what a dear one costs, and a round of all of them costs what it costs
+            cost = sum(scans.cost_ms.values()) / max(len(scans.cost_ms), 1)
             if scans.budget_ms < cost:
                 return False, None
             scans.budget_ms -= cost

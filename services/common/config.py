@@ -203,7 +203,8 @@ class ServiceConfig:
         "60",
         "localizer: detector time a tracking stream that lost its object spends per frame on average, once "
         "a round of the detector's levels (one per frame) found nothing: each lost frame adds this to the "
-        "stream's budget, and the next level scans once the budget pays for what its last scan cost "
+        "stream's budget, and the next level scans once the budget pays for what one scan of a level cost on "
+        "average (its last scans): the scans come evenly spaced "
         "(bench/results/detection/reacquisition_budget)",
         float,
     )
