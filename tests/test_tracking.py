@@ -362,17 +362,18 @@ def test_a_lost_stream_spends_its_scan_budget_on_the_levels_in_turn():
     tracker.detector = SlowDetector(levels, [0.0, 0.0, 0.15], scanned)
     noise = np.random.default_rng(0).integers(0, 255, case.video.load_image(0).shape, dtype=np.uint8)
     results, slow, idle = [], [], []  # frames that scanned the slow level, frames that scanned none
-    for frame in range(4 + 40):
+    for frame in range(4 + 80):
         before = len(scanned)
         results.append(tracker(noise, case.video.K[0]))
         slow += [frame] * (len(scanned) > before and scanned[-1] == levels[2])
         idle += [frame] * (len(scanned) == before)
     assert scanned[:4] == [None, *levels] and slow[0] == 3
     counts = [scanned[4:].count(level) for level in levels]
-    assert max(counts) - min(counts) <= 1 and 7 <= min(counts), counts
+    assert max(counts) - min(counts) <= 1 and 14 <= min(counts), counts
     assert all(b - a in (4, 5, 6) for a, b in zip(slow, slow[1:], strict=False)), slow
     assert all(b - a > 1 for a, b in zip(idle, idle[1:], strict=False)), idle
-    assert 20.0 <= sum(r.timings_ms.total for r in results[4:]) / 40 <= 30.0
+    # the budget, give or take a scan of the slow level in the window (150 / 80 ms)
+    assert 27.0 <= sum(r.timings_ms.total for r in results[4:]) / 80 <= 33.0
 
 
 class HeldJobs:
