@@ -194,6 +194,15 @@ class PendingKeyframe:
 
 
 @dataclass(frozen=True)
+class SearchPlan:
+    """Where a frame without a track looks for the object (`Tracker._plan_search`)."""
+
+    box: np.ndarray | None  # the estimator's first box: the client's, else the predicted pose's
+    scan: bool  # then the detector's scan, unless the estimate in the box is strong
+    level: int | None  # of the detector's levels, the one it scans (None: all)
+
+
+@dataclass(frozen=True)
 class Search:
     """A search for a lost object running in the background, and the frames received since it started."""
 
@@ -946,29 +955,14 @@ class Tracker:
         box2d: np.ndarray | None,
         timings: StageTimings,
     ) -> tuple[TrackState, int, Detection | None]:
-        """A fresh track from the estimator: the client's box, else the predicted pose's box,
-        else a detection."""
-        prediction = self.predicted_pose()
+        """A fresh track from the estimator, searched on this frame (`_plan_search`)."""
+        plan = self._plan_search(K, box2d)
         self._new_track()
-        estimate, detection = None, None
-        if box2d is not None:
-            estimate = self._estimate(image, K, np.asarray(box2d, float), timings)
-        else:
-            if prediction is not None:
-                estimate = self._estimate(image, K, object_crop_box(K, prediction, self.bundle.box), timings)
-            scan, level = self._detector_scan() if not self.strong(estimate) else (False, None)
-            if scan:
-                t_scan = time.perf_counter()
-                detection, estimate = localize_without_box(
-                    self.detector,
-                    lambda box: self._estimate(image, K, box, timings),
-                    image,
-                    K,
-                    self.config.detection_accept_inliers,
-                    self._scales(level),
-                )
-                self.scans.scanned(level, (time.perf_counter() - t_scan) * 1000)
-                timings.detect = detection.timings_ms.total
+        detection, estimate = self._run_search(
+            plan, image, K, lambda box: self._estimate(image, K, box, timings), self.scans
+        )
+        if detection is not None:
+            timings.detect = detection.timings_ms.total
         if not self.strong(estimate):
             return TrackState.LOST, 0, detection
         self.scans = LostScans()
@@ -978,34 +972,17 @@ class Tracker:
     def _submit_search(
         self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, box2d: np.ndarray | None
     ) -> bool:
-        """Start the search of this frame in the background, as `_reinitialise` would make it on the frame:
-        in the client's box, else the predicted pose's box, then the detector's scan (if this lost frame
-        scans). Nothing starts when `search` cannot take it now; whether the frame was looked at."""
-        prediction = self.predicted_pose()
-        box = (
-            np.asarray(box2d, float)
-            if box2d is not None
-            else None
-            if prediction is None
-            else object_crop_box(K, prediction, self.bundle.box)
-        )
+        """Start the search of this frame (`_plan_search`) in the background. Nothing starts when `search`
+        cannot take it now; whether the frame was looked at."""
         before = self.scans.copy()
-        scan, level = self._detector_scan() if box2d is None else (False, None)
-        if box is None and not scan:
+        plan = self._plan_search(K, box2d)
+        if plan.box is None and not plan.scan:
             return True
-        localizer, detector, gravity, scans = self.localizer, self.detector, self.gravity, self.scans
-        accept, strong, scales = self.config.detection_accept_inliers, self.strong, self._scales(level)
+        # what the search reads of this frame, fixed now: the stream's next frames change the tracker's
+        localizer, gravity, scans = self.localizer, self.gravity, self.scans
 
         def search() -> LocalizationResult | None:
-            estimate = None if box is None else localizer(image, K, box, gravity)
-            if strong(estimate) or not scan:
-                return estimate
-            t_scan = time.perf_counter()
-            found = localize_without_box(
-                detector, lambda crop: localizer(image, K, crop, gravity), image, K, accept, scales
-            )[1]
-            scans.scanned(level, (time.perf_counter() - t_scan) * 1000)
-            return found
+            return self._run_search(plan, image, K, lambda box: localizer(image, K, box, gravity), scans)[1]
 
         self._new_track()  # the lost track is gone, searched or not (a frame not counted stays lost)
         found = self.search(search)
@@ -1014,6 +991,35 @@ class Tracker:
             return False
         self.searching = Search(found, gray, K.copy())
         return True
+
+    def _plan_search(self, K: np.ndarray, box2d: np.ndarray | None) -> SearchPlan:
+        """Where a frame without a track looks for the object: in the client's box, else in the predicted
+        pose's box and, unless its estimate is strong, on the detector's scales if this lost frame scans."""
+        if box2d is not None:
+            return SearchPlan(np.asarray(box2d, float), False, None)
+        prediction = self.predicted_pose()
+        box = None if prediction is None else object_crop_box(K, prediction, self.bundle.box)
+        return SearchPlan(box, *self._detector_scan())
+
+    def _run_search(
+        self,
+        plan: SearchPlan,
+        image: np.ndarray,
+        K: np.ndarray,
+        estimate: Callable[[np.ndarray], LocalizationResult],
+        scans: LostScans,
+    ) -> tuple[Detection | None, LocalizationResult | None]:
+        """(the scan's detection, the best estimate) of a plan, `estimate(box)` making the estimates; what the
+        scan cost goes to `scans`, the stream's when the search was planned."""
+        found = None if plan.box is None else estimate(plan.box)
+        if self.strong(found) or not plan.scan:
+            return None, found
+        t_scan = time.perf_counter()
+        detection, found = localize_without_box(
+            self.detector, estimate, image, K, self.config.detection_accept_inliers, self._scales(plan.level)
+        )
+        scans.scanned(plan.level, (time.perf_counter() - t_scan) * 1000)
+        return detection, found
 
     def _searched(self, gray: np.ndarray, K: np.ndarray, timings: StageTimings) -> tuple[TrackState, int]:
         """A frame while the background search runs: kept (lost) until it is done, or waiting for it once
