@@ -404,10 +404,10 @@ def test_a_background_keyframe_check_lets_the_frames_go_on_and_is_checked_on_the
     video = case.video
     jobs = HeldJobs()
     tracker = Tracker(case.bundle, config=TrackerConfig(keyframe_interval=2, min_keyframe_gap=1), submit=jobs)
-    on_frame = []
+    on_frame = []  # the images the estimator saw
     estimator = tracker.localizer
     assert tracker(video.load_image(0), video.K[0]).state == "estimated"  # no track: found on the frame
-    tracker.localizer = lambda *a, **kw: on_frame.append(1) or estimator(*a, **kw)
+    tracker.localizer = lambda image, *a, **kw: on_frame.append(image) or estimator(image, *a, **kw)
     waiting = [tracker(video.load_image(1), video.K[1])]
     assert not jobs.jobs  # not due yet
     waiting += [tracker(video.load_image(i), video.K[i]) for i in (2, 3, 4)]
@@ -533,7 +533,7 @@ def test_a_lost_track_is_searched_in_the_background_and_followed_to_the_frame_wh
     video, cut = case.video, case.events["cut"]
     searches = HeldJobs()
     tracker = Tracker(case.bundle, search=searches)
-    on_frame = []
+    on_frame = []  # the images the estimator saw
     estimator = tracker.localizer
     assert tracker(video.load_image(0), video.K[0]).state == "estimated"  # the first frame: on the frame
     assert not tracker.searches_in_background and not searches.jobs
@@ -541,39 +541,55 @@ def test_a_lost_track_is_searched_in_the_background_and_followed_to_the_frame_wh
         tracker(video.load_image(i), video.K[i])
         searches.run()
     assert tracker.tracking and tracker.searches_in_background
-    tracker.localizer = lambda *a, **kw: on_frame.append(1) or estimator(*a, **kw)
+    tracker.localizer = lambda image, *a, **kw: on_frame.append(image) or estimator(image, *a, **kw)
     waiting = [tracker(video.load_image(i), video.K[i]) for i in range(cut, cut + 4)]
     assert [r.state for r in waiting] == ["lost"] * 4 and all(r.searching for r in waiting)
     assert len(searches.jobs) == 1 and not on_frame  # searched once, in the background
     assert all("estimate" not in r.timings_ms.measured() and r.detection is None for r in waiting)
     assert max(r.timings_ms.total for r in waiting) < 50
-    searches.run()  # the search runs on the cut frame's image
-    assert on_frame
+    searches.run()  # the search starts now, asked on the cut frame: it looks at the newest frame
+    assert on_frame and all(np.array_equal(image, video.load_image(cut + 3)) for image in on_frame)
     found = tracker(video.load_image(cut + 4), video.K[cut + 4])
     assert found.state == "estimated" and not found.searching and tracker.searching is None
     rot, trans = pose_change(found.T_cam_obj, video.T_cam_obj[cut + 4])
     assert rot < 2.0 and trans < 0.01, (rot, trans)
-    assert tracker.frames_since_keyframe == 4  # the keyframe is the searched frame, four frames back
+    assert tracker.frames_since_keyframe == 1  # the keyframe is the searched frame, one frame back
     assert tracker(video.load_image(cut + 5), video.K[cut + 5]).state == "tracked"
 
 
 def test_a_frame_too_many_frames_behind_its_search_waits_for_it_and_one_that_finds_nothing_searches_again():
+    """A search that waits for a worker keeps only the newest frame, which it looks at when it starts; once it
+    runs, the stream's frames wait for it when max_search_frames came after the frame it looks at."""
     case = tracking_case()
     video = case.video
     searches = HeldJobs()
     tracker = Tracker(case.bundle, config=TrackerConfig(max_search_frames=3), search=searches)
+    estimator, free = tracker.localizer, threading.Event()
+    free.set()
+    tracker.localizer = lambda *a, **kw: free.wait(10) and estimator(*a, **kw)
     for i in range(6):  # a track that the flow follows: the stream's searches run in the background
         tracker(video.load_image(i), video.K[i])
     noise = np.random.default_rng(0).integers(0, 255, video.load_image(0).shape, dtype=np.uint8)
-    kept = [tracker(noise, video.K[0]) for _ in range(4)]  # the search's frame and three kept
-    assert all(r.searching for r in kept) and len(searches.jobs) == 1 and len(tracker.searching.since) == 3
+    queued = [tracker(noise, video.K[0]) for _ in range(6)]  # the search's frame and five before it starts
+    assert all(r.searching for r in queued) and len(searches.jobs) == 1
+    assert len(tracker.searching.frames) == 1 and max(r.timings_ms.total for r in queued[1:]) < 50
+    ((future, job),) = searches.jobs
+    searches.jobs.clear()
+    free.clear()  # the search's estimates wait until the test lets them go
+    worker = threading.Thread(target=lambda: future.set_result(job()))
+    worker.start()
+    deadline = time.monotonic() + 10
+    while not tracker.searching.started and time.monotonic() < deadline:
+        time.sleep(0.01)
+    kept = [tracker(noise, video.K[0]) for _ in range(3)]  # three frames after the one searched
+    assert all(r.searching for r in kept) and len(tracker.searching.frames) == 4
     behind = []
     waiting = threading.Thread(target=lambda: behind.append(tracker(noise, video.K[0])))
     waiting.start()
     waiting.join(0.3)
     assert waiting.is_alive()  # the fourth frame behind waits for the search
-    searches.jobs[0][0].set_result(None)  # which found nothing
-    searches.jobs.clear()
+    free.set()  # which finds nothing in the noise
+    worker.join(10)
     waiting.join(10)
     (after,) = behind
     assert after.timings_ms.wait >= 250

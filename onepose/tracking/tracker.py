@@ -29,6 +29,7 @@ received since, to the frame where it is ready.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -68,8 +69,9 @@ class TrackerConfig:
     # a background keyframe estimate counts when at least this share of its matches follow by flow to the
     # frame where it is ready (else it is stale: the track moved too far meanwhile, and a new one is asked)
     min_carried_share: float = 0.5
-    # frames answered lost while a background search runs, at most: the next one waits for it. The track it
-    # finds is followed by flow through them (one step per frame) to the frame where it is ready
+    # frames answered lost after the one a background search looks at (the newest when it starts), at most:
+    # the next one waits for it. The track it finds is followed by flow through them (one step per frame)
+    # to the frame where it is ready
     max_search_frames: int = 15
     # searches run in the background only in a stream whose frames the flow can follow: its last track held
     # this many frames by flow (and no track found since failed to follow); else the frames are too far
@@ -202,14 +204,34 @@ class SearchPlan:
     level: int | None  # of the detector's levels, the one it scans (None: all)
 
 
-@dataclass(frozen=True)
 class Search:
-    """A search for a lost object running in the background, and the frames received since it started."""
+    """A search for a lost object in the background. It looks at the stream's newest frame when it starts (a
+    search that waited for a worker looks at the present, not at the frame it was asked on); the frames
+    received after that one are kept, for the flow to follow the track it finds to the present."""
 
-    found: Future  # of the LocalizationResult found (None: nowhere)
-    gray: np.ndarray  # the frame it searches
-    K: np.ndarray
-    since: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (gray, K) of later frames
+    def __init__(self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, gravity: np.ndarray | None):
+        self.found: Future | None = None  # of the LocalizationResult found (None: nowhere)
+        self.lock = threading.Lock()  # the stream's thread keeps frames while a worker takes one
+        self.started = False
+        self.newest: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = (image, K.copy(), gravity)
+        self.frames: list[tuple[np.ndarray, np.ndarray]] = [(gray, K.copy())]  # (gray, K): searched, later
+
+    def take(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(image, K, gravity) of the frame to search: the newest, when the search starts."""
+        with self.lock:
+            self.started = True
+            image, K, gravity = self.newest
+            self.newest = None
+            return image, K, gravity
+
+    def keep(self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, gravity: np.ndarray | None) -> int:
+        """A frame received while the search waits or runs; how many came after the searched one now."""
+        with self.lock:
+            if not self.started:  # the search will look at this one
+                self.newest, self.frames = (image, K.copy(), gravity), [(gray, K.copy())]
+            else:
+                self.frames.append((gray, K.copy()))
+            return len(self.frames) - 1
 
 
 @dataclass
@@ -497,7 +519,7 @@ class Tracker:
                 if keyframe and state == TrackState.LOST:  # the health check dropped it: no stale prediction
                     self.velocity = None
         elif self.searching is not None:
-            state, num_inliers = self._searched(gray, K, timings)
+            state, num_inliers = self._searched(image, gray, K, timings)
             restarted = state != TrackState.LOST
             # a frame kept while the search runs is not looked at, as a frame skipped while a search on the
             # frame runs: the prediction's next search extrapolates as far as it would have
@@ -978,18 +1000,19 @@ class Tracker:
         plan = self._plan_search(K, box2d)
         if plan.box is None and not plan.scan:
             return True
-        # what the search reads of this frame, fixed now: the stream's next frames change the tracker's
-        localizer, gravity, scans = self.localizer, self.gravity, self.scans
+        searching, localizer, scans = Search(image, gray, K, self.gravity), self.localizer, self.scans
 
         def search() -> LocalizationResult | None:
+            # the plan's box, made for the frame asked on, still holds the object a few frames later
+            image, K, gravity = searching.take()
             return self._run_search(plan, image, K, lambda box: localizer(image, K, box, gravity), scans)[1]
 
         self._new_track()  # the lost track is gone, searched or not (a frame not counted stays lost)
-        found = self.search(search)
-        if found is None:  # not scanned: the next frame scans this level
+        searching.found = self.search(search)
+        if searching.found is None:  # not scanned: the next frame scans this level
             self.scans = before
             return False
-        self.searching = Search(found, gray, K.copy())
+        self.searching = searching
         return True
 
     def _plan_search(self, K: np.ndarray, box2d: np.ndarray | None) -> SearchPlan:
@@ -1021,15 +1044,17 @@ class Tracker:
         scans.scanned(plan.level, (time.perf_counter() - t_scan) * 1000)
         return detection, found
 
-    def _searched(self, gray: np.ndarray, K: np.ndarray, timings: StageTimings) -> tuple[TrackState, int]:
-        """A frame while the background search runs: kept (lost) until it is done, or waiting for it once
-        max_search_frames were kept; then the track it found starts on the frame it searched and is followed
-        by flow through the frames kept since, to this one."""
+    def _searched(
+        self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, timings: StageTimings
+    ) -> tuple[TrackState, int]:
+        """A frame while the background search waits or runs: kept (lost) until it is done, or waiting for it
+        once max_search_frames came after the frame it searched; then the track it found starts on that frame
+        and is followed by flow through the frames kept since, to this one."""
         search = self.searching
-        if not search.found.done() and len(search.since) < self.config.max_search_frames:
-            search.since.append((gray, K.copy()))
-            return TrackState.LOST, 0
-        if not search.found.done():  # too many frames behind: this one waits for it
+        if not search.found.done():
+            if search.keep(image, gray, K, self.gravity) <= self.config.max_search_frames:
+                return TrackState.LOST, 0
+            search.frames.pop()  # too many frames behind: this one waits for it, and is followed last
             t_wait = time.perf_counter()
             wait([search.found])
             timings.wait = (time.perf_counter() - t_wait) * 1000
@@ -1046,9 +1071,10 @@ class Tracker:
         self.scans = LostScans()
         self.velocity = None  # the old track's: the new one is followed from where it was found
         self.T_cam_obj = estimate.T_cam_obj
-        self._add_keyframe(search.gray, search.K, estimate, timings)
-        self.prev_gray, num_inliers = search.gray, estimate.num_inliers
-        for later_gray, later_K in [*search.since, (gray, K)]:
+        (searched_gray, searched_K), *later = search.frames
+        self._add_keyframe(searched_gray, searched_K, estimate, timings)
+        self.prev_gray, num_inliers = searched_gray, estimate.num_inliers
+        for later_gray, later_K in [*later, (gray, K)]:
             T, num_inliers = self._track(later_gray, later_K, timings)
             if T is None:  # the frames are too far apart for the flow: the next searches run on their frame
                 self._new_track()
