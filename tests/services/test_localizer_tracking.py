@@ -7,15 +7,17 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
 
 from onepose.core.bundle import bundle_to_bytes
 from onepose.localization.detection import Detector
+from onepose.tracking.tracker import Tracker
 from services.client.client import encode_image, sequence_frames
 from services.common.api import pb
-from services.localizer.service import KEYFRAME_LANE
+from services.localizer.service import KEYFRAME_LANE, EstimateGate, holding_slot
 from tests.helpers.services import TOKEN, Services, base_config, pose_error_cm, publish_object
 from tests.helpers.tracking_case import tracking_case
 from tests.helpers.wait import wait_until
@@ -364,6 +366,33 @@ def test_a_stream_that_loses_its_object_is_answered_at_once_while_the_search_run
     assert states[found + 1 :].count(pb.TRACK_STATE_TRACKED) >= 0.8 * len(states[found + 1 :]), states
     for a in answers[found:]:
         assert pose_error_cm(a.results[0].pose, case.video.T_cam_obj[int(a.frame_id)]) < 3
+
+
+def test_a_background_search_waits_for_an_estimator_slot_and_then_looks_at_the_newest_frame():
+    """The service's searches hold an estimator slot from their start (holding_slot): while other streams'
+    estimates take the slots a search waits, its stream's frames are answered at once, and it looks at the
+    frame that is newest once it has a slot, not at the one it was asked on (fails when the search takes its
+    frame when asked: it looks at the blank frame and finds nothing)."""
+    case = tracking_case()
+    video = case.video
+    gate, workers = EstimateGate(1), ThreadPoolExecutor(1)
+    tracker = Tracker(case.bundle, search=holding_slot(gate, workers.submit))
+    for i in range(6):  # a track that the flow follows: its searches run in the background
+        tracker(video.load_image(i), video.K[i])
+    estimator, seen = tracker.localizer, []  # the images the search's estimates looked at
+    tracker.localizer = lambda image, *a, **kw: seen.append(image) or estimator(image, *a, **kw)
+    with gate.slot():  # another stream's estimate
+        blank = tracker(np.zeros_like(video.load_image(6)), video.K[6])  # the object gone: a search
+        assert blank.searching
+        wait_until(lambda: len(gate._waiting[False]) == 1, 10, "the search to wait for the slot")
+        back = [tracker(video.load_image(i), video.K[i]) for i in (6, 7)]  # back while the search waits
+        assert all(r.searching for r in back) and not seen
+    wait_until(lambda: tracker.searching.found.done(), 30, "the search")
+    assert seen and all(np.array_equal(image, video.load_image(7)) for image in seen)
+    found = tracker(video.load_image(8), video.K[8])
+    assert found.state == "estimated"
+    assert np.linalg.norm(found.T_cam_obj[:3, 3] - video.T_cam_obj[8][:3, 3]) < 0.03
+    workers.shutdown()
 
 
 def test_a_lockstep_stream_searches_on_the_frame_and_answers_no_frame_before_its_search(
