@@ -24,6 +24,7 @@ BENCH_OWN = {
     "loadtest_video_scan_levels",
     "loadtest_video_search",
     "loadtest_video_lost_budget",
+    "loadtest_video_search_newest",
     "soak",
     "matcher_speed",
     "robustness",

@@ -191,8 +191,9 @@ class ServiceConfig:
         "ONEPOSE_SEARCH_WORKERS",
         "0",
         "localizer: background searches of tracking streams that lost their object (the estimator in the "
-        "predicted box, then the detector) that run at once, in streams whose frames the flow follows; the "
-        "stream's frames are answered lost meanwhile, and the track found is followed by optical flow to the "
+        "predicted box, then the detector) that run at once, in streams whose frames the flow follows; a "
+        "search looks at the stream's newest frame once it holds an estimator slot, the stream's frames are "
+        "answered lost meanwhile, and the track found is followed by optical flow to the "
         "frame where it is ready; a stream whose search finds them busy asks again on its next frame. 0 (the "
         "default: on the load test it kept fewer frames' poses, bench/results/loadtest_video_search): every "
         "search runs on its frame (the stream waits for it, and then goes on from its newest frame)",
