@@ -23,16 +23,16 @@ Data (no GT box is used, GT poses only score):
 - absent: each synthetic video's frames against another object's bundle (the object is not there: any pose
   is a false detection).
 
-Re-acquisition (--reacquisition): a tracked stream (the service's `Tracker`) sees --absent-frames (+0, +1,
-... for each return) frames of another object's video, then its own object's video from several start
-frames: the frames it takes to report a right pose (5cm5deg) once the object is there, and the mean server
-cost of a frame while it is not, with the tracker's `spread_detection` (a full scan on the first lost
-frame, then one level per frame, and after that round the next level once the budget of --lost-scan-ms per
-lost frame pays for its last scan) and without (every scale on every lost frame); --service: as the localizer
-service tracks while its estimator is busy (one level even on the first lost frame; the all-scales run left
-out). --return-scale F: the object comes back F times smaller, its video's frames scaled about their centre
-onto the absent video's frames (K scaled exactly): at 0.4 the objects' 250-420 px become 100-170 px, LM-O's
-larger ones. Writes OUT/reacquisition.md (reacquisition_service.md, or --name) and .json.
+Re-acquisition (--reacquisition): a tracked stream (the service's `Tracker`) sees --absent-frames (+0, +1, ...
+for each return) frames of another object's video, then its own object's video from several start frames: the
+frames it takes to report a right pose (5cm5deg) once the object is there, and the mean server cost of a frame
+while it is not, with the tracker's `spread_detection` (a full scan on the first lost frame, then one level
+per frame, and after that round the next level once the budget of --lost-scan-ms per lost frame pays for a
+level's mean cost) and without (every scale on every lost frame); --service: as the localizer service tracks
+while its estimator is busy (one level even on the first lost frame; the all-scales run left out).
+--return-scale F: the object comes back F times smaller, its video's frames scaled about their centre onto the
+absent video's frames (K scaled exactly): at 0.4 the objects' 250-420 px become 100-170 px, LM-O's larger
+ones. Writes OUT/reacquisition.md (reacquisition_service.md, or --name) and .json.
 
 Metrics: detection success (IoU >= 0.5 between the detection box and the GT box, both the projected 3D box),
 5cm5deg of the final pose (no pose counts as a failure), ms per frame (detector + estimator, and the

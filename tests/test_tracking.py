@@ -31,6 +31,7 @@ from onepose.tracking.tracker import (
     to_gray,
 )
 from tests.helpers.tracking_case import tracking_case
+from tests.helpers.wait import wait_until
 
 
 def _rotation(deg: float, axis: int = 1) -> np.ndarray:
@@ -578,9 +579,7 @@ def test_a_frame_too_many_frames_behind_its_search_waits_for_it_and_one_that_fin
     free.clear()  # the search's estimates wait until the test lets them go
     worker = threading.Thread(target=lambda: future.set_result(job()))
     worker.start()
-    deadline = time.monotonic() + 10
-    while not tracker.searching.started and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_until(lambda: tracker.searching.started, 10, "the search to start")
     kept = [tracker(noise, video.K[0]) for _ in range(3)]  # three frames after the one searched
     assert all(r.searching for r in kept) and len(tracker.searching.frames) == 4
     behind = []

@@ -212,14 +212,16 @@ class Search:
     def __init__(self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, gravity: np.ndarray | None):
         self.found: Future | None = None  # of the LocalizationResult found (None: nowhere)
         self.lock = threading.Lock()  # the stream's thread keeps frames while a worker takes one
-        self.started = False
         self.newest: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = (image, K.copy(), gravity)
         self.frames: list[tuple[np.ndarray, np.ndarray]] = [(gray, K.copy())]  # (gray, K): searched, later
+
+    @property
+    def started(self) -> bool:
+        return self.newest is None  # taken
 
     def take(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """(image, K, gravity) of the frame to search: the newest, when the search starts."""
         with self.lock:
-            self.started = True
             image, K, gravity = self.newest
             self.newest = None
             return image, K, gravity
@@ -1003,7 +1005,7 @@ class Tracker:
         searching, localizer, scans = Search(image, gray, K, self.gravity), self.localizer, self.scans
 
         def search() -> LocalizationResult | None:
-            # the plan's box, made for the frame asked on, still holds the object a few frames later
+            # on the newest frame, with the box planned on the frame asked on (the predicted pose's, if any)
             image, K, gravity = searching.take()
             return self._run_search(plan, image, K, lambda box: localizer(image, K, box, gravity), scans)[1]
 
