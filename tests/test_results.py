@@ -31,6 +31,7 @@ BENCH_OWN = {
     "map_hygiene",
     "mapping_time",
     "xfeat_runtime",
+    "gats_precision",
     "xfeat_runtime_kept_memory",
     "allocator",
     "ar_session",
