@@ -21,7 +21,7 @@ from onepose.core.memory import DEFAULT_KEEP_MB, keep_freed_memory
 from onepose.core.scan import BoardSpec
 from onepose.core.sequence import PosedSequence
 from onepose.evaluation import metrics
-from onepose.evaluation.evaluate import machine_info
+from onepose.evaluation.evaluate import machine_info, query_box
 from onepose.features.matching import PairMatcherConfig
 from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import read_bop_scene, read_scan
@@ -182,6 +182,22 @@ def video_cases(data: Path, step: int) -> dict[str, MapCase]:
         frames = video.subset(np.arange(0, len(video), step))
         cases[name] = MapCase(read_scan(folder / "scan"), frames, folder / "xfeat.safetensors")
     return cases
+
+
+def interleaved_frames(query: PosedSequence, localizers: dict) -> dict[str, dict[str, list]]:
+    """Each localizer on the query's frames with GT boxes, taking turns frame by frame so that a noisy machine
+    slows all alike, after one warm-up frame each: per name, "records" (T_pred or None, T_gt) and
+    "timings" (the frames' StageTimings.measured())."""
+    for localize in localizers.values():
+        localize(query.load_image(0), query.K[0], query_box(query, 0, "gt"))
+    out = {name: {"records": [], "timings": []} for name in localizers}
+    for i in range(len(query)):
+        image = query.load_image(i)
+        for name, localize in localizers.items():
+            result = localize(image, query.K[i], query_box(query, i, "gt"))
+            out[name]["records"].append((result.T_cam_obj, query.T_cam_obj[i]))
+            out[name]["timings"].append(result.timings_ms.measured())
+    return out
 
 
 def success_rates(rows: dict) -> dict[str, float]:

@@ -23,6 +23,7 @@ from common import (
     REPO,
     SYNTHETIC_QUERIES,
     default_root,
+    interleaved_frames,
     lmo_cases,
     machine_info,
     success_rates,
@@ -31,7 +32,6 @@ from common import (
 )
 
 from onepose.evaluation import metrics
-from onepose.evaluation.evaluate import query_box
 from onepose.evaluation.view_change import change_view
 from onepose.evaluation.viz import markdown_table
 from onepose.features.extractors import Features, set_xfeat_runtime
@@ -70,26 +70,15 @@ def native_bf16() -> bool:
 
 
 def interleaved(bundle, query) -> dict[str, dict]:
-    """Per variant: success rates and the p50 frame and matching ms over the query's frames, the variants
-    localizing each frame in turn (after one warm-up frame each)."""
+    """Per variant: success rates and the p50 frame and matching ms over the query's frames."""
     localizers = {name: Localizer(bundle, method) for name, method in VARIANTS.items()}
-    for localize in localizers.values():
-        localize(query.load_image(0), query.K[0], query_box(query, 0, "gt"))
-    records = {name: [] for name in localizers}
-    timings = {name: [] for name in localizers}
-    for i in range(len(query)):
-        image = query.load_image(i)
-        for name, localize in localizers.items():
-            result = localize(image, query.K[i], query_box(query, i, "gt"))
-            records[name].append((result.T_cam_obj, query.T_cam_obj[i]))
-            timings[name].append(result.timings_ms.measured())
     return {
         name: {
-            **success_rates(metrics.frame_errors(records[name])),
-            "ms_total_p50": float(np.median([t["total"] for t in timings[name]])),
-            "ms_matching_p50": float(np.median([t["matching"] for t in timings[name]])),
+            **success_rates(metrics.frame_errors(run["records"])),
+            "ms_total_p50": float(np.median([t["total"] for t in run["timings"]])),
+            "ms_matching_p50": float(np.median([t["matching"] for t in run["timings"]])),
         }
-        for name in localizers
+        for name, run in interleaved_frames(query, localizers).items()
     }
 
 

@@ -1,7 +1,14 @@
 import numpy as np
+import pytest
 
 from onepose.features.extractors import Features
-from onepose.localization.matchers import AvgNNMatcher, TwoDTwoDMatcher
+from onepose.localization.matchers import (
+    AvgNNMatcher,
+    Correspondences,
+    TwoDTwoDMatcher,
+    UnionMatcher,
+    load_matcher,
+)
 from tests.helpers.bundles import make_bundle
 
 
@@ -48,3 +55,48 @@ def test_avg_nn_matches_mean_descriptors():
     )
     corr = AvgNNMatcher()(query, bundle)
     assert corr.keypoint_ids.tolist() == [0, 1, 2] and corr.point_ids.tolist() == [4, 11, 20]
+
+
+class Fixed:
+    """A matcher that always returns the same correspondences."""
+
+    def __init__(self, keypoints, points, scores):
+        self.corr = Correspondences(np.array(keypoints), np.array(points), np.array(scores, np.float32))
+
+    def __call__(self, query, bundle):
+        return self.corr
+
+
+def test_a_union_keeps_every_matchers_pairs_once_ranked_within_their_own_matcher():
+    bundle = make_bundle()
+    # scores on unlike scales: one matcher's confidences near 0.01, the other's cosines near 0.9
+    learned = Fixed([0, 1, 2], [10, 11, 12], [0.02, 0.05, 0.01])
+    nearest = Fixed([1, 3, 2], [11, 13, 20], [0.95, 0.90, 0.80])
+    corr = UnionMatcher([learned, nearest])(None, bundle)
+    pairs = list(zip(corr.keypoint_ids.tolist(), corr.point_ids.tolist(), strict=True))
+    # (1, 11) from both is kept once; keypoint 2 goes to 12 by one and to 20 by the other: both stay
+    assert pairs == [(0, 10), (1, 11), (2, 12), (3, 13), (2, 20)]
+    score = dict(zip(pairs, corr.scores.tolist(), strict=True))
+    # each matcher's best first: its rank, not its raw score, orders the pooled matches for PROSAC
+    assert score[(1, 11)] == 1.0  # best of both
+    assert score[(0, 10)] == score[(3, 13)] == pytest.approx(2 / 3)
+    assert score[(2, 12)] == score[(2, 20)] == pytest.approx(1 / 3)
+    assert len(UnionMatcher([Fixed([], [], []), Fixed([], [], [])])(None, bundle)) == 0
+
+
+def test_the_pooled_matcher_finds_what_each_of_its_matchers_finds():
+    bundle = make_bundle()
+    bundle.point_descriptors /= np.linalg.norm(bundle.point_descriptors, axis=1, keepdims=True)
+    query = Features(
+        np.zeros((3, 2), np.float32),
+        bundle.point_descriptors[[4, 11, 20]].copy(),
+        np.ones(3, np.float32),
+        (512, 512),
+    )
+    pooled = load_matcher("gats+avg-nn", "xfeat")
+    corr = pooled(query, bundle)
+    found = set(zip(corr.keypoint_ids.tolist(), corr.point_ids.tolist(), strict=True))
+    for matcher in pooled.matchers:
+        alone = matcher(query, bundle)
+        assert set(zip(alone.keypoint_ids.tolist(), alone.point_ids.tolist(), strict=True)) <= found
+    assert {(0, 4), (1, 11), (2, 20)} <= found

@@ -227,6 +227,13 @@ def test_localize_bad_input_then_serves(ready, scans, make_request, code, text):
     assert ready.client.localize("obj-a", frame).result.status == pb.POSE_STATUS_OK
 
 
+def test_localize_with_both_matchers_pooled(ready, scans):
+    frame = query_frames(scans)[0]
+    response = ready.client.localize("obj-a", frame, matcher="gats+avg-nn", box_source=pb.BOX_SOURCE_FRAME)
+    assert response.result.status == pb.POSE_STATUS_OK
+    assert pose_error_cm(response.result.pose, scans[1].T_cam_obj[0]) < 3
+
+
 def test_bad_stream_requests(ready, scans):
     frame = query_frames(scans)[0]
     client = ready.client

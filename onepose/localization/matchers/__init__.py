@@ -16,6 +16,7 @@ from onepose.localization.matchers.base import (
 from onepose.localization.matchers.gats import GATsMatcher, shipped_gats
 from onepose.localization.matchers.kmeans_nn import KMeansNNMatcher, spherical_kmeans
 from onepose.localization.matchers.two_d_two_d import TwoDTwoDMatcher
+from onepose.localization.matchers.union import UnionMatcher
 
 __all__ = [
     "MATCHERS",
@@ -27,6 +28,7 @@ __all__ = [
     "MatcherFactory",
     "PerBundleCache",
     "TwoDTwoDMatcher",
+    "UnionMatcher",
     "load_matcher",
     "register_matcher",
     "spherical_kmeans",
@@ -40,6 +42,8 @@ MATCHERS: dict[str, MatcherFactory] = {
     "avg-attn": shipped_gats(
         "avg-attn"
     ),  # the ablation: same attention layers on mean descriptors, no aggregation
+    # both matchers' correspondences into one PnP: the most accurate per frame, at GATs' time + Avg + NN's
+    "gats+avg-nn": lambda feature: UnionMatcher([shipped_gats("gats")(feature), AvgNNMatcher()]),
     "2d2d-interval": lambda feature: TwoDTwoDMatcher(feature, "interval"),
     "2d2d-retrieval": lambda feature: TwoDTwoDMatcher(feature, "retrieval"),
 }

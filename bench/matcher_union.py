@@ -1,0 +1,118 @@
+"""GATs and Avg + NN pooled into one PnP (`gats+avg-nn`, onepose.localization.matchers.union) against each
+alone: same bundles, same frames, on LM-O and the held-out synthetic objects.
+
+    python bench/matcher_union.py --bundles outputs/bench-pnp --out bench/results/matcher_union
+
+The bundles and queries are bench/xfeat_runtime_lmo.py's: LM-O (one bundle per object, built when missing),
+upright and turned by 90 deg, and `--synthetic N` held-out synthetic objects; GT boxes. The matchers take
+turns frame by frame. Per matcher: the mean over objects of 1cm1deg, 3cm3deg and 5cm5deg, and of the
+per-object p50 of the frame time. The row "better of the two, by GT" takes, per frame, whichever of GATs and
+Avg + NN alone is closer to the ground truth: not a method (it reads the answer), but the bound that
+pooling their matches aims at.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from common import (
+    REPO,
+    SYNTHETIC_QUERIES,
+    default_root,
+    interleaved_frames,
+    lmo_cases,
+    machine_info,
+    success_rates,
+    synthetic_cases,
+    write_results,
+)
+
+from onepose.evaluation import metrics
+from onepose.evaluation.view_change import change_view
+from onepose.evaluation.viz import markdown_table
+from onepose.features.extractors import set_xfeat_runtime
+from onepose.localization.localizer import Localizer
+
+OBJECTS = (1, 5, 6, 8, 9, 10, 11, 12)
+METHODS = ("avg-nn", "gats", "gats+avg-nn")
+BOUND = "better of the two, by GT"
+
+
+def compared(bundle, query) -> dict[str, dict]:
+    """Per matcher (and the bound): success rates and the p50 frame ms over the query's frames."""
+    runs = interleaved_frames(query, {method: Localizer(bundle, method) for method in METHODS})
+    errors = {method: metrics.frame_errors(run["records"]) for method, run in runs.items()}
+    out = {
+        method: {
+            **success_rates(errors[method]),
+            "ms_total_p50": float(np.median([t["total"] for t in run["timings"]])),
+        }
+        for method, run in runs.items()
+    }
+    worst = {
+        m: np.nan_to_num(np.maximum(errors[m]["t_err_cm"], errors[m]["R_err_deg"]), nan=np.inf)
+        for m in ("avg-nn", "gats")
+    }
+    better = {
+        k: np.where(worst["gats"] < worst["avg-nn"], errors["gats"][k], errors["avg-nn"][k])
+        for k in ("t_err_cm", "R_err_deg")
+    }
+    out[BOUND] = {**success_rates(better), "ms_total_p50": float("nan")}
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--root", type=Path, default=default_root())
+    parser.add_argument("--bundles", type=Path, default=REPO / "outputs" / "bench-pnp")
+    parser.add_argument("--synthetic", type=int, default=8, help="held-out synthetic objects (0: none)")
+    parser.add_argument("--out", type=Path, default=Path("bench/results/matcher_union"))
+    args = parser.parse_args()
+    set_xfeat_runtime("auto")  # as the services run it
+    sets = {"lmo": (lmo_cases(args.root, list(OBJECTS), args.bundles), (0.0, 90.0))}
+    if args.synthetic:
+        sets["synthetic"] = (
+            synthetic_cases(args.bundles / "synthetic", args.synthetic, SYNTHETIC_QUERIES),
+            (0.0,),
+        )
+    runs: dict[tuple[str, str, str, str], dict] = {}
+    for data, (cases, rolls) in sets.items():
+        for name, case in cases.items():
+            bundle = case.bundle()
+            for roll in rolls:
+                for method, result in compared(bundle, change_view(case.query, roll)).items():
+                    runs[(data, name, f"{roll:g}", method)] = result
+                    print(data, name, f"{roll:g}", method, {k: round(v, 3) for k, v in result.items()})
+    rows = []
+    for data, (_, rolls) in sets.items():
+        for roll in rolls:
+            for method in (*METHODS, BOUND):
+                found = [v for (d, _, r, m), v in runs.items() if (d, r, m) == (data, f"{roll:g}", method)]
+                rows.append(
+                    {
+                        "data": data,
+                        "roll": f"{roll:g}",
+                        "matcher": method,
+                        "objects": len(found),
+                        **{k: float(np.mean([f[k] for f in found])) for k in found[0]},
+                    }
+                )
+    table = markdown_table(rows, list(rows[0]))
+    write_results(
+        args.out,
+        "results",
+        "GATs and Avg + NN pooled into one PnP against each alone, on LM-O (8 objects) and held-out "
+        "synthetic objects",
+        table,
+        {"rows": rows, "runs": {" ".join(k): v for k, v in runs.items()}},
+        machine_info(),
+    )
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
