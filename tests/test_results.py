@@ -32,6 +32,7 @@ BENCH_OWN = {
     "mapping_time",
     "xfeat_runtime",
     "gats_precision",
+    "matcher_union",
     "xfeat_runtime_kept_memory",
     "allocator",
     "ar_session",
