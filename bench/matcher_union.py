@@ -1,5 +1,7 @@
-"""GATs and Avg + NN pooled into one PnP (`gats+avg-nn`, onepose.localization.matchers.union) against each
-alone: same bundles, same frames, on LM-O and the held-out synthetic objects.
+"""Matchers that give the PnP more matches, against Avg + NN and GATs alone: GATs and Avg + NN pooled into
+one PnP (`gats+avg-nn`, onepose.localization.matchers.union) and one-way Avg + NN (`avg-nn-oneway`: every
+keypoint's nearest point, the 512 most similar, no mutual check). Same bundles, same frames, on LM-O and the
+held-out synthetic objects.
 
     python bench/matcher_union.py --bundles outputs/bench-pnp --out bench/results/matcher_union
 
@@ -36,7 +38,7 @@ from onepose.features.extractors import set_xfeat_runtime
 from onepose.localization.localizer import Localizer
 
 OBJECTS = (1, 5, 6, 8, 9, 10, 11, 12)
-METHODS = ("avg-nn", "gats", "gats+avg-nn")
+METHODS = ("avg-nn", "avg-nn-oneway", "gats", "gats+avg-nn")
 BOUND = "better of the two, by GT"
 
 
@@ -105,7 +107,7 @@ def main() -> None:
     write_results(
         args.out,
         "results",
-        "GATs and Avg + NN pooled into one PnP against each alone, on LM-O (8 objects) and held-out "
+        "Pooled and one-way matches against Avg + NN and GATs alone, on LM-O (8 objects) and held-out "
         "synthetic objects",
         table,
         {"rows": rows, "runs": {" ".join(k): v for k, v in runs.items()}},

@@ -100,3 +100,19 @@ def test_the_pooled_matcher_finds_what_each_of_its_matchers_finds():
         alone = matcher(query, bundle)
         assert set(zip(alone.keypoint_ids.tolist(), alone.point_ids.tolist(), strict=True)) <= found
     assert {(0, 4), (1, 11), (2, 20)} <= found
+
+
+def test_one_way_avg_nn_keeps_the_keypoints_that_mutual_nn_drops_and_its_most_similar():
+    bundle = make_bundle()
+    bundle.point_descriptors /= np.linalg.norm(bundle.point_descriptors, axis=1, keepdims=True)
+    exact = bundle.point_descriptors[[4, 11, 20]]
+    blurred = exact[0] + 0.3 * bundle.point_descriptors[5]  # nearest to point 4, after keypoint 0
+    descriptors = np.vstack([exact, blurred / np.linalg.norm(blurred)]).astype(np.float32)
+    query = Features(np.zeros((4, 2), np.float32), descriptors, np.ones(4, np.float32), (512, 512))
+    mutual = AvgNNMatcher()(query, bundle)
+    assert mutual.keypoint_ids.tolist() == [0, 1, 2]  # keypoint 3 loses point 4 to keypoint 0
+    one_way = AvgNNMatcher(mutual=False)(query, bundle)
+    assert one_way.keypoint_ids.tolist() == [0, 1, 2, 3] and one_way.point_ids.tolist() == [4, 11, 20, 4]
+    capped = AvgNNMatcher(mutual=False, max_matches=3)(query, bundle)
+    assert capped.keypoint_ids.tolist() == [0, 1, 2]  # the blurred one is the least similar
+    assert len(AvgNNMatcher(mutual=False, min_similarity=0.999)(query, bundle)) == 3
