@@ -37,7 +37,7 @@ __all__ = [
 MatcherFactory = Callable[[str], Matcher2D3D]  # feature name -> matcher
 MATCHERS: dict[str, MatcherFactory] = {
     "avg-nn": lambda feature: AvgNNMatcher(),
-    "avg-nn-oneway": lambda feature: AvgNNMatcher(mutual=False, max_matches=512),
+    "avg-nn-oneway": lambda feature: AvgNNMatcher(mutual=False, max_matches=512),  # single frames only
     "kmeans-nn": lambda feature: KMeansNNMatcher(),
     "gats": shipped_gats("gats"),
     "avg-attn": shipped_gats(

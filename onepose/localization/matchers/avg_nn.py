@@ -20,7 +20,9 @@ class AvgNNMatcher:
 
     The mutual check drops a right match whenever another keypoint resembles its point more: on an object
     crop most keypoints lie on the background, and on LM-O one-way matches into the PnP, which samples them
-    in similarity order, find more poses (bench/results/matcher_union)."""
+    in similarity order, find more poses (bench/results/matcher_union). Not for a stream's estimator: the
+    extra matches give wrong poses more inliers, and the tracker trusts inliers
+    (bench/results/track_matchers)."""
 
     min_similarity: float | None = None
     mutual: bool = True
