@@ -96,11 +96,16 @@ def test_stream_tracks_without_boxes(tracking_services):
     tracked = [a.timings for a, s in zip(answers, states, strict=True) if s == pb.TRACK_STATE_TRACKED]
     assert all(t.flow_ms > 0 and t.detect_ms == 0 for t in tracked), tracked
     assert sum(t.features_ms == 0 for t in tracked) >= 0.8 * len(tracked), tracked
-    # the tracker's own stages reach the response (they used to be dropped): every estimated frame ran
-    # the estimator and made a keyframe
+    # the tracker's own stages reach the response (they used to be dropped): every estimated frame made a
+    # keyframe, and one whose estimate ran on it (the first) reports the estimator's time. A background
+    # keyframe check that is ready within these frames starts its keyframe on a later frame, carried there
+    # by flow: its estimator ran on a worker, not on that frame (CI met one)
     estimated = [a.timings for a, s in zip(answers, states, strict=True) if s == pb.TRACK_STATE_ESTIMATED]
-    assert all(t.estimate_ms > 0 and t.keyframe_ms > 0 for t in estimated), estimated
-    assert all(t.estimate_ms >= t.features_ms for t in estimated), estimated
+    assert all(t.keyframe_ms > 0 for t in estimated), estimated
+    on_frame = [t for t in estimated if t.features_ms > 0]
+    assert on_frame and on_frame[0] == answers[0].timings, estimated
+    assert all(t.estimate_ms > 0 and t.estimate_ms >= t.features_ms for t in on_frame), estimated
+    assert all(t.flow_ms > 0 and t.estimate_ms == 0 for t in estimated if t.features_ms == 0), estimated
 
 
 def test_stream_without_tracking_and_client_boxes(tracking_services):
