@@ -184,6 +184,38 @@ def video_cases(data: Path, step: int) -> dict[str, MapCase]:
     return cases
 
 
+def upright_and_turned_sets(
+    root: Path, bundles: Path, synthetic: int
+) -> dict[str, tuple[dict[str, MapCase], tuple[float, ...]]]:
+    """The sets of the runtime and matcher comparisons: {set: (cases, query rolls in deg)}. LM-O's 8 objects
+    (bundles cached in BUNDLES) upright and turned by 90 deg, and `synthetic` held-out synthetic objects
+    (mapped under BUNDLES/synthetic when missing) upright; none of those when 0."""
+    sets = {"lmo": (lmo_cases(root, list(NAMES), bundles), (0.0, 90.0))}
+    if synthetic:
+        sets["synthetic"] = (synthetic_cases(bundles / "synthetic", synthetic, SYNTHETIC_QUERIES), (0.0,))
+    return sets
+
+
+def object_means(sets: dict, runs: dict[tuple[str, str, str, str], dict], variants, label: str) -> list[dict]:
+    """One row per set, roll and variant: the mean over objects of runs[(set, object, roll, variant)]'s
+    values, the variant under column `label`."""
+    rows = []
+    for data, (_, rolls) in sets.items():
+        for roll in rolls:
+            for variant in variants:
+                found = [v for (d, _, r, m), v in runs.items() if (d, r, m) == (data, f"{roll:g}", variant)]
+                rows.append(
+                    {
+                        "data": data,
+                        "roll": f"{roll:g}",
+                        label: variant,
+                        "objects": len(found),
+                        **{k: float(np.mean([f[k] for f in found])) for k in found[0]},
+                    }
+                )
+    return rows
+
+
 def interleaved_frames(query: PosedSequence, localizers: dict) -> dict[str, dict[str, list]]:
     """Each localizer on the query's frames with GT boxes, taking turns frame by frame so that a noisy machine
     slows all alike, after one warm-up frame each: per name, "records" (T_pred or None, T_gt) and

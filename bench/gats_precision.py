@@ -21,13 +21,12 @@ import numpy as np
 import torch
 from common import (
     REPO,
-    SYNTHETIC_QUERIES,
     default_root,
     interleaved_frames,
-    lmo_cases,
     machine_info,
+    object_means,
     success_rates,
-    synthetic_cases,
+    upright_and_turned_sets,
     write_results,
 )
 
@@ -39,7 +38,6 @@ from onepose.localization.localizer import Localizer
 from onepose.localization.matchers import Correspondences, GATsMatcher, register_matcher
 from onepose.models.gats import WEIGHTS_DIR, dual_softmax_matches
 
-OBJECTS = (1, 5, 6, 8, 9, 10, 11, 12)
 VARIANTS = {"avg-nn fp32": "avg-nn", "gats fp32": "gats", "gats bf16": "gats-bf16"}
 
 
@@ -93,12 +91,7 @@ def main() -> None:
     args = parser.parse_args()
     set_xfeat_runtime("auto")  # as the services run it
     register_matcher("gats-bf16", bf16_gats)
-    sets = {"lmo": (lmo_cases(args.root, list(OBJECTS), args.bundles), (0.0, 90.0))}
-    if args.synthetic:
-        sets["synthetic"] = (
-            synthetic_cases(args.bundles / "synthetic", args.synthetic, SYNTHETIC_QUERIES),
-            (0.0,),
-        )
+    sets = upright_and_turned_sets(args.root, args.bundles, args.synthetic)
     runs: dict[tuple[str, str, str, str], dict] = {}
     for data, (cases, rolls) in sets.items():
         for name, case in cases.items():
@@ -107,20 +100,7 @@ def main() -> None:
                 for variant, result in interleaved(bundle, change_view(case.query, roll)).items():
                     runs[(data, name, f"{roll:g}", variant)] = result
                     print(data, name, f"{roll:g}", variant, {k: round(v, 3) for k, v in result.items()})
-    rows = []
-    for data, (_, rolls) in sets.items():
-        for roll in rolls:
-            for variant in VARIANTS:
-                found = [v for (d, _, r, m), v in runs.items() if (d, r, m) == (data, f"{roll:g}", variant)]
-                rows.append(
-                    {
-                        "data": data,
-                        "roll": f"{roll:g}",
-                        "variant": variant,
-                        "objects": len(found),
-                        **{k: float(np.mean([f[k] for f in found])) for k in found[0]},
-                    }
-                )
+    rows = object_means(sets, runs, VARIANTS, "variant")
     table = markdown_table(rows, list(rows[0]))
     write_results(
         args.out,

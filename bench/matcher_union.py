@@ -21,13 +21,12 @@ from pathlib import Path
 import numpy as np
 from common import (
     REPO,
-    SYNTHETIC_QUERIES,
     default_root,
     interleaved_frames,
-    lmo_cases,
     machine_info,
+    object_means,
     success_rates,
-    synthetic_cases,
+    upright_and_turned_sets,
     write_results,
 )
 
@@ -37,7 +36,6 @@ from onepose.evaluation.viz import markdown_table
 from onepose.features.extractors import set_xfeat_runtime
 from onepose.localization.localizer import Localizer
 
-OBJECTS = (1, 5, 6, 8, 9, 10, 11, 12)
 METHODS = ("avg-nn", "avg-nn-oneway", "gats", "gats+avg-nn")
 BOUND = "better of the two, by GT"
 
@@ -75,12 +73,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("bench/results/matcher_union"))
     args = parser.parse_args()
     set_xfeat_runtime("auto")  # as the services run it
-    sets = {"lmo": (lmo_cases(args.root, list(OBJECTS), args.bundles), (0.0, 90.0))}
-    if args.synthetic:
-        sets["synthetic"] = (
-            synthetic_cases(args.bundles / "synthetic", args.synthetic, SYNTHETIC_QUERIES),
-            (0.0,),
-        )
+    sets = upright_and_turned_sets(args.root, args.bundles, args.synthetic)
     runs: dict[tuple[str, str, str, str], dict] = {}
     for data, (cases, rolls) in sets.items():
         for name, case in cases.items():
@@ -89,20 +82,7 @@ def main() -> None:
                 for method, result in compared(bundle, change_view(case.query, roll)).items():
                     runs[(data, name, f"{roll:g}", method)] = result
                     print(data, name, f"{roll:g}", method, {k: round(v, 3) for k, v in result.items()})
-    rows = []
-    for data, (_, rolls) in sets.items():
-        for roll in rolls:
-            for method in (*METHODS, BOUND):
-                found = [v for (d, _, r, m), v in runs.items() if (d, r, m) == (data, f"{roll:g}", method)]
-                rows.append(
-                    {
-                        "data": data,
-                        "roll": f"{roll:g}",
-                        "matcher": method,
-                        "objects": len(found),
-                        **{k: float(np.mean([f[k] for f in found])) for k in found[0]},
-                    }
-                )
+    rows = object_means(sets, runs, (*METHODS, BOUND), "matcher")
     table = markdown_table(rows, list(rows[0]))
     write_results(
         args.out,

@@ -14,14 +14,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
 from common import (
     REPO,
-    SYNTHETIC_QUERIES,
     default_root,
-    lmo_cases,
     machine_info,
-    synthetic_cases,
+    object_means,
+    upright_and_turned_sets,
     write_results,
 )
 
@@ -30,7 +28,6 @@ from onepose.evaluation.view_change import change_view
 from onepose.evaluation.viz import markdown_table
 from onepose.features.extractors import set_xfeat_runtime
 
-OBJECTS = (1, 5, 6, 8, 9, 10, 11, 12)
 RUNTIMES = ("torch", "onnxruntime")
 
 
@@ -43,12 +40,7 @@ def main() -> None:
     parser.add_argument("--synthetic", type=int, default=8, help="held-out synthetic objects (0: none)")
     parser.add_argument("--out", type=Path, default=Path("bench/results/xfeat_runtime"))
     args = parser.parse_args()
-    sets = {"lmo": (lmo_cases(args.root, list(OBJECTS), args.bundles), (0.0, 90.0))}
-    if args.synthetic:
-        sets["synthetic"] = (
-            synthetic_cases(args.bundles / "synthetic", args.synthetic, SYNTHETIC_QUERIES),
-            (0.0,),
-        )
+    sets = upright_and_turned_sets(args.root, args.bundles, args.synthetic)
     runs: dict[tuple[str, str, str, str], dict] = {}
     for data, (cases, rolls) in sets.items():
         for name, case in cases.items():
@@ -67,20 +59,7 @@ def main() -> None:
                         "ms_total_p50": r.timing_ms["total_p50"],
                         "ms_features_p50": r.timing_ms["features_p50"],
                     }
-    rows = []
-    for data, (_, rolls) in sets.items():
-        for roll in rolls:
-            for runtime in RUNTIMES:
-                found = [v for (d, _, r, rt), v in runs.items() if (d, r, rt) == (data, f"{roll:g}", runtime)]
-                rows.append(
-                    {
-                        "data": data,
-                        "runtime": runtime,
-                        "roll": f"{roll:g}",
-                        "objects": len(found),
-                        **{m: float(np.mean([f[m] for f in found])) for m in found[0]},
-                    }
-                )
+    rows = object_means(sets, runs, RUNTIMES, "runtime")
     table = markdown_table(rows, list(rows[0]))
     write_results(
         args.out,

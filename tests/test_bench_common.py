@@ -78,3 +78,26 @@ def test_every_script_parses_help():
         stdout, stderr = run.communicate(timeout=120)
         assert run.returncode == 0, f"{name}: {stderr}"
         assert "usage:" in stdout, name
+
+
+def test_object_means_average_each_set_roll_and_variant_over_its_objects(common):
+    sets = {"lmo": ({}, (0.0, 90.0)), "synthetic": ({}, (0.0,))}
+    runs = {
+        ("lmo", "5 can", "0", "a"): {"5cm5deg": 0.2, "ms": 10.0},
+        ("lmo", "8 driller", "0", "a"): {"5cm5deg": 0.4, "ms": 30.0},
+        ("lmo", "5 can", "0", "b"): {"5cm5deg": 1.0, "ms": 1.0},
+        ("lmo", "5 can", "90", "a"): {"5cm5deg": 0.1, "ms": 5.0},
+        ("lmo", "5 can", "90", "b"): {"5cm5deg": 0.3, "ms": 7.0},
+        ("synthetic", "test_000", "0", "a"): {"5cm5deg": 0.9, "ms": 2.0},
+        ("synthetic", "test_000", "0", "b"): {"5cm5deg": 0.8, "ms": 3.0},
+    }
+    rows = common.object_means(sets, runs, ("a", "b"), "matcher")
+    assert [(r["data"], r["roll"], r["matcher"], r["objects"]) for r in rows] == [
+        ("lmo", "0", "a", 2),
+        ("lmo", "0", "b", 1),
+        ("lmo", "90", "a", 1),
+        ("lmo", "90", "b", 1),
+        ("synthetic", "0", "a", 1),
+        ("synthetic", "0", "b", 1),
+    ]
+    assert rows[0]["5cm5deg"] == pytest.approx(0.3) and rows[0]["ms"] == pytest.approx(20.0)

@@ -44,15 +44,21 @@ def test_2d2d_lifts_matches_and_keeps_the_most_confident_point():
     np.testing.assert_allclose(corr.scores, [0.8])
 
 
-def test_avg_nn_matches_mean_descriptors():
+def query_of(descriptors: np.ndarray) -> Features:
+    n = len(descriptors)
+    keypoints, scores = np.zeros((n, 2), np.float32), np.ones(n, np.float32)
+    return Features(keypoints, descriptors.astype(np.float32), scores, (512, 512))
+
+
+def unit_bundle_and_query(point_ids: list[int]):
+    """A bundle with unit mean descriptors, and a query whose keypoints are those of `point_ids`."""
     bundle = make_bundle()
     bundle.point_descriptors /= np.linalg.norm(bundle.point_descriptors, axis=1, keepdims=True)
-    query = Features(
-        np.zeros((3, 2), np.float32),
-        bundle.point_descriptors[[4, 11, 20]].copy(),
-        np.ones(3, np.float32),
-        (512, 512),
-    )
+    return bundle, query_of(bundle.point_descriptors[point_ids].copy())
+
+
+def test_avg_nn_matches_mean_descriptors():
+    bundle, query = unit_bundle_and_query([4, 11, 20])
     corr = AvgNNMatcher()(query, bundle)
     assert corr.keypoint_ids.tolist() == [0, 1, 2] and corr.point_ids.tolist() == [4, 11, 20]
 
@@ -85,14 +91,7 @@ def test_a_union_keeps_every_matchers_pairs_once_ranked_within_their_own_matcher
 
 
 def test_the_pooled_matcher_finds_what_each_of_its_matchers_finds():
-    bundle = make_bundle()
-    bundle.point_descriptors /= np.linalg.norm(bundle.point_descriptors, axis=1, keepdims=True)
-    query = Features(
-        np.zeros((3, 2), np.float32),
-        bundle.point_descriptors[[4, 11, 20]].copy(),
-        np.ones(3, np.float32),
-        (512, 512),
-    )
+    bundle, query = unit_bundle_and_query([4, 11, 20])
     pooled = load_matcher("gats+avg-nn", "xfeat")
     corr = pooled(query, bundle)
     found = set(zip(corr.keypoint_ids.tolist(), corr.point_ids.tolist(), strict=True))
@@ -103,12 +102,9 @@ def test_the_pooled_matcher_finds_what_each_of_its_matchers_finds():
 
 
 def test_one_way_avg_nn_keeps_the_keypoints_that_mutual_nn_drops_and_its_most_similar():
-    bundle = make_bundle()
-    bundle.point_descriptors /= np.linalg.norm(bundle.point_descriptors, axis=1, keepdims=True)
-    exact = bundle.point_descriptors[[4, 11, 20]]
-    blurred = exact[0] + 0.3 * bundle.point_descriptors[5]  # nearest to point 4, after keypoint 0
-    descriptors = np.vstack([exact, blurred / np.linalg.norm(blurred)]).astype(np.float32)
-    query = Features(np.zeros((4, 2), np.float32), descriptors, np.ones(4, np.float32), (512, 512))
+    bundle, exact = unit_bundle_and_query([4, 11, 20])
+    blurred = exact.descriptors[0] + 0.3 * bundle.point_descriptors[5]  # nearest to point 4, after keypoint 0
+    query = query_of(np.vstack([exact.descriptors, blurred / np.linalg.norm(blurred)]))
     mutual = AvgNNMatcher()(query, bundle)
     assert mutual.keypoint_ids.tolist() == [0, 1, 2]  # keypoint 3 loses point 4 to keypoint 0
     one_way = AvgNNMatcher(mutual=False)(query, bundle)
