@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import torch
 
+from onepose.features import matching
 from onepose.features.extractors import FeatureConfig, XFeatExtractor, load_extractor, set_xfeat_runtime
-from onepose.features.matching import PairMatcher, PairMatcherConfig, mutual_nn
+from onepose.features.matching import PairMatcher, PairMatcherConfig, mutual_nn, nearest_neighbours
 
 
 def textured_image(seed: int = 0, size: int = 256) -> np.ndarray:
@@ -70,7 +71,9 @@ def test_mutual_nn_threshold_and_ratio():
     assert {tuple(m) for m in mutual_nn(d0, d1, ratio=0.6)[0]} == {(0, 0)}
 
 
-def test_mutual_nn_equals_brute_force_and_breaks_ties():
+@pytest.mark.parametrize("block_elements", [1, 1400, 2**20])  # one row, 7 rows, all 300 rows per block
+def test_mutual_nn_equals_brute_force_and_breaks_ties(monkeypatch, block_elements):
+    monkeypatch.setattr(matching, "BLOCK_ELEMENTS", block_elements)
     rng = np.random.default_rng(0)
     d0, d1 = rng.normal(size=(300, 16)).astype(np.float32), rng.normal(size=(200, 16)).astype(np.float32)
     d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
@@ -83,6 +86,20 @@ def test_mutual_nn_equals_brute_force_and_breaks_ties():
     # a duplicated query descriptor ties for its column: one match, the first row, as an argmax gives
     twice = np.concatenate([np.eye(3, dtype=np.float32), np.eye(3, dtype=np.float32)[:1]])
     assert {tuple(m) for m in mutual_nn(twice, np.eye(3, dtype=np.float32))[0]} == {(0, 0), (1, 1), (2, 2)}
+
+
+@pytest.mark.parametrize("block_elements", [1, 1400, 2**20])
+def test_nearest_neighbours_in_blocks_equal_the_whole_similarity_matrix(monkeypatch, block_elements):
+    monkeypatch.setattr(matching, "BLOCK_ELEMENTS", block_elements)
+    rng = np.random.default_rng(1)
+    d0, d1 = rng.normal(size=(300, 16)).astype(np.float32), rng.normal(size=(200, 16)).astype(np.float32)
+    sim = d0 @ d1.T
+    nn = nearest_neighbours(d0, d1, column_max=True, top2=True)
+    np.testing.assert_array_equal(nn.index, sim.argmax(1))
+    np.testing.assert_allclose(nn.score, sim.max(1), rtol=1e-5)
+    np.testing.assert_allclose(nn.column_max, sim.max(0), rtol=1e-5)
+    np.testing.assert_allclose(nn.top2, -np.sort(-sim, 1)[:, :2], rtol=1e-5)
+    assert nearest_neighbours(d0, d1).column_max is None
 
 
 def test_unknown_feature_rejected():

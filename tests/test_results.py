@@ -33,6 +33,7 @@ BENCH_OWN = {
     "xfeat_runtime",
     "gats_precision",
     "matcher_union",
+    "nearest_blocks",
     "xfeat_runtime_kept_memory",
     "allocator",
     "ar_session",

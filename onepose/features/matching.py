@@ -26,6 +26,53 @@ def first_per_column(rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
     return rows[np.sort(first)]
 
 
+# similarities are computed this many at a time: a frame described at 1536 px (15k keypoints) against a
+# 2.4k-point map is a 150 MB matrix, and the page faults of a fresh one cost as much as the product
+# (2.2-2.5x faster in blocks at 8k-15k keypoints, the same at 2k; this project's 2-core CPU)
+BLOCK_ELEMENTS = 2**20
+
+
+@dataclass
+class NearestNeighbours:
+    index: np.ndarray  # (N0,) each row's most similar column
+    score: np.ndarray  # (N0,) float32, that similarity
+    column_max: np.ndarray | None  # (N1,) float32, each column's highest similarity (when asked for)
+    top2: np.ndarray | None  # (N0, 2) float32, each row's two highest similarities (when asked for)
+
+
+def nearest_neighbours(
+    desc0: torch.Tensor | np.ndarray,
+    desc1: torch.Tensor | np.ndarray,
+    column_max: bool = False,
+    top2: bool = False,
+) -> NearestNeighbours:
+    """Each row of desc0's most similar row of desc1 (dot products), computed in blocks of rows so that no
+    full similarity matrix is ever held. desc0 and desc1 must be non-empty."""
+    d0, d1 = torch.as_tensor(desc0, dtype=torch.float32), torch.as_tensor(desc1, dtype=torch.float32)
+    rows = max(1, BLOCK_ELEMENTS // len(d1))
+    index, score, best2 = [], [], []
+    columns = None
+    for start in range(0, len(d0), rows):
+        sim = d0[start : start + rows] @ d1.T
+        # torch's CPU argmax is several times slower than numpy's row argmax and torch's column amax
+        # (measured on this project's 2-core CPU)
+        sim_np = sim.numpy()
+        best = sim_np.argmax(1)
+        index.append(best)
+        score.append(sim_np[np.arange(len(best)), best])
+        if column_max:
+            block_max = torch.amax(sim, 0)
+            columns = block_max if columns is None else torch.maximum(columns, block_max)
+        if top2 and sim.shape[1] > 1:
+            best2.append(sim.topk(2, dim=1).values.numpy())
+    return NearestNeighbours(
+        np.concatenate(index),
+        np.concatenate(score).astype(np.float32),
+        None if columns is None else columns.numpy(),
+        np.concatenate(best2) if best2 else None,
+    )
+
+
 def mutual_nn(
     desc0: torch.Tensor | np.ndarray,
     desc1: torch.Tensor | np.ndarray,
@@ -33,26 +80,19 @@ def mutual_nn(
     ratio: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Mutual nearest neighbours of L2-normalised descriptors: (M, 2) index pairs and cosine scores."""
-    d0, d1 = torch.as_tensor(desc0, dtype=torch.float32), torch.as_tensor(desc1, dtype=torch.float32)
-    if len(d0) == 0 or len(d1) == 0:
+    if len(desc0) == 0 or len(desc1) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
-    sim = d0 @ d1.T
-    # torch's CPU argmax is several times slower than numpy's row argmax and torch's column amax (measured
-    # on this project's 2-core CPU): mutual = a row's best score is also its column's maximum
-    sim_np = sim.numpy()
-    idx0 = np.arange(len(d0))
-    best01 = sim_np.argmax(1)
-    scores = sim_np[idx0, best01]
-    keep = scores >= torch.amax(sim, 0).numpy()[best01]
+    nn = nearest_neighbours(desc0, desc1, column_max=True, top2=ratio is not None)
+    # mutual: a row's best score is also its column's maximum
+    keep = nn.score >= nn.column_max[nn.index]
     if min_similarity is not None:
-        keep &= scores > min_similarity
-    if ratio is not None and sim.shape[1] > 1:
-        top2 = sim.topk(2, dim=1).values.numpy()
+        keep &= nn.score > min_similarity
+    if nn.top2 is not None:
         # cosine -> distance for the ratio test on unit vectors: d^2 = 2 - 2 cos
-        dist = np.sqrt(np.clip(2 - 2 * top2, 0, None))
+        dist = np.sqrt(np.clip(2 - 2 * nn.top2, 0, None))
         keep &= dist[:, 0] < ratio * dist[:, 1]
-    rows = first_per_column(idx0[keep], best01[keep])
-    return np.stack([rows, best01[rows]], 1).astype(np.int64), scores[rows].astype(np.float32)
+    rows = first_per_column(np.flatnonzero(keep), nn.index[keep])
+    return np.stack([rows, nn.index[rows]], 1).astype(np.int64), nn.score[rows]
 
 
 _LIGHTGLUE = {

@@ -26,7 +26,7 @@ from onepose.core import geometry
 from onepose.core.bundle import Bundle
 from onepose.core.timings import StageTimings
 from onepose.features.extractors import FeatureConfig, Features, load_extractor
-from onepose.features.matching import mutual_nn
+from onepose.features.matching import mutual_nn, nearest_neighbours
 from onepose.localization.localizer import LocalizationResult, full_frame_box
 from onepose.localization.pnp import PnPConfig, solve_pnp
 
@@ -196,12 +196,11 @@ class Detector:
         frame, K_frame, A = geometry.crop(image, K, np.array([-0.5, -0.5, w - 0.5, h - 0.5]), size)
         features = self.extractors[resolution](frame)
         descriptors = torch.from_numpy(np.ascontiguousarray(features.descriptors, np.float32))
-        similarity = (descriptors @ self.point_descriptors.T).numpy()
-        if len(features) == 0 or similarity.shape[1] == 0:
+        if len(features) == 0 or len(self.point_descriptors) == 0:
             nearest, best = np.zeros(len(features), np.int64), np.zeros(len(features), np.float32)
         else:
-            nearest = similarity.argmax(1)
-            best = similarity[np.arange(len(features)), nearest]
+            nn = nearest_neighbours(descriptors, self.point_descriptors)
+            nearest, best = nn.index, nn.score
         resembles = (
             best >= np.quantile(best, self.config.resemblance_quantile) if len(best) else best.astype(bool)
         )

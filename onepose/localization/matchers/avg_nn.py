@@ -5,11 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from onepose.core.bundle import Bundle
 from onepose.features.extractors import Features
-from onepose.features.matching import mutual_nn
+from onepose.features.matching import mutual_nn, nearest_neighbours
 from onepose.localization.matchers.base import Correspondences
 
 
@@ -34,13 +33,8 @@ class AvgNNMatcher:
             return Correspondences(matches[:, 0], matches[:, 1], scores)
         if len(query) == 0 or len(bundle.point_descriptors) == 0:
             return Correspondences.empty()
-        # torch's product (its threads, as mutual_nn), numpy's row argmax (several times faster than torch's)
-        similarity = (
-            torch.as_tensor(query.descriptors, dtype=torch.float32)
-            @ torch.as_tensor(bundle.point_descriptors, dtype=torch.float32).T
-        ).numpy()
-        points = similarity.argmax(1)
-        scores = similarity[np.arange(len(points)), points]
+        nn = nearest_neighbours(query.descriptors, bundle.point_descriptors)
+        points, scores = nn.index, nn.score
         keep = np.arange(len(points))
         if self.min_similarity is not None:
             keep = keep[scores > self.min_similarity]
