@@ -3,11 +3,14 @@
     python bench/detection.py --out bench/results/detection [--synthetic-step 8] [--lmo-step 2]
 
 Every frame runs every configuration, interleaved (so machine noise hits them alike):
-- before: the detector configuration of 6685c7b (run on this revision's code): the frame described at
-  512, 1024 and 1536 px (scales 1 and 1/2 at their crop scale, their 6 windows with the most keypoints
-  that resemble the map; the 1/4 windows ranked by their coarse poses on the 1536 px description, the
-  best 4 described on their own at the crop scale), PnP RANSAC of 1000 trials;
-- now: the default `DetectorConfig`: the same descriptions, PnP RANSAC of 200 trials.
+- before: the default `DetectorConfig` with the nearest-neighbour search of 926f997: every similarity of
+  a frame description to the map in one matrix (run on this revision's code, as one block of
+  `nearest_neighbours`). (Until 926f997 "before" was 6685c7b's PnP RANSAC of 1000 trials:
+  bench/results/detection/results.md.)
+- now: the default `DetectorConfig`: the frame described at 512, 1024 and 1536 px (scales 1 and 1/2 at
+  their crop scale, their 6 windows with the most keypoints that resemble the map; the 1/4 windows ranked
+  by their coarse poses on the 1536 px description, the best 4 described on their own at the crop scale),
+  PnP RANSAC of 200 trials, similarities in blocks.
 Both send each scale's candidate straight into the estimator, stopping at the first estimate with 30
 inliers (`localize_without_box`).
 - before / now, one level per frame (frames without the object only): what a lost stream pays per frame
@@ -66,16 +69,17 @@ from onepose.core.sequence import PosedSequence
 from onepose.evaluation import metrics
 from onepose.evaluation.track import gt_box
 from onepose.evaluation.viz import markdown_table
+from onepose.features import matching
 from onepose.features.extractors import XFEAT_RUNTIMES, set_xfeat_runtime
-from onepose.localization.detection import Detector, DetectorConfig, box_iou, localize_without_box
+from onepose.localization.detection import Detector, box_iou, localize_without_box
 from onepose.localization.localizer import Localizer
-from onepose.localization.pnp import PnPConfig
 from onepose.mapping.build import MappingConfig, build_bundle
 from onepose.readers import list_bop_objects
 from onepose.tracking.tracker import Tracker, TrackerConfig, TrackState
 
+BLOCK_ELEMENTS = matching.BLOCK_ELEMENTS
 ABSENT = {"box": "cylinder", "cylinder": "composite", "composite": "box", "held-box": "turntable-cylinder"}
-BEFORE = DetectorConfig(resolutions=(512, 1024, 1536), pnp=PnPConfig(max_iterations=1000))
+WHOLE_MATRIX = 2**62  # similarities per block of nearest_neighbours: all at once, as before
 CONFIGS = ("before", "now")
 SPREAD = ", one level per frame"
 
@@ -90,15 +94,14 @@ def lmo_case(root: Path, bundles: Path, obj: int) -> tuple[Bundle, PosedSequence
 
 
 class Engines:
-    """The estimator and both detectors of one bundle."""
+    """The estimator and the detector of one bundle (the configurations differ in the search only)."""
 
     def __init__(self, bundle: Bundle):
         self.localizer = Localizer(bundle)
-        self.detectors = {"before": Detector(bundle, BEFORE), "now": Detector(bundle)}
+        self.detector = Detector(bundle)
 
     def prepare(self, image_shape: tuple[int, ...]) -> None:
-        for detector in self.detectors.values():
-            detector.prepare(*image_shape[:2])
+        self.detector.prepare(*image_shape[:2])
 
 
 def run_frame(engines: Engines, config: str, image: np.ndarray, K: np.ndarray) -> tuple:
@@ -107,7 +110,8 @@ def run_frame(engines: Engines, config: str, image: np.ndarray, K: np.ndarray) -
     def estimate(box: np.ndarray):
         return engines.localizer(image, K, box)
 
-    detector = engines.detectors[config.removesuffix(SPREAD)]
+    detector = engines.detector
+    matching.BLOCK_ELEMENTS = WHOLE_MATRIX if config.startswith("before") else BLOCK_ELEMENTS
     t0 = time.perf_counter()
     if not config.endswith(SPREAD):
         detection, result = localize_without_box(detector, estimate, image, K)
