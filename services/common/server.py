@@ -42,11 +42,21 @@ READINESS = "readiness"  # ... and can serve new objects: the store is reachable
 IDLE_READER_THREAD = "stream-idle-reader"
 
 RPC_TOTAL = Counter("onepose_rpc_total", "Finished RPCs", ["service", "method", "code"])
-STAGE_SECONDS = Histogram(
-    "onepose_stage_seconds",
-    "Per-stage latency",
-    ["stage"],
-    buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10),
+LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10)
+STAGE_SECONDS = Histogram("onepose_stage_seconds", "Per-stage latency", ["stage"], buckets=LATENCY_BUCKETS)
+# a stream's checks on the replica's check workers (keyframe estimates, searches for a lost object, anchored
+# objects' checks) answer no frame of their own, so their time is on no frame's stages
+BACKGROUND_SECONDS = Histogram(
+    "onepose_background_seconds",
+    "Background checks of streams on the check workers, start to end, by kind of check",
+    ["kind"],
+    buckets=LATENCY_BUCKETS,
+)
+BACKGROUND_STAGE_SECONDS = Histogram(
+    "onepose_background_stage_seconds",
+    "Per-stage latency of the background checks that report stages (their estimates)",
+    ["kind", "stage"],
+    buckets=LATENCY_BUCKETS,
 )
 # gauges of a multi-process localizer (services.common.processes) are summed over its live processes
 ACTIVE_STREAMS = Gauge("onepose_active_streams", "Open StreamPoses streams", multiprocess_mode="livesum")
@@ -597,6 +607,15 @@ def observe_stages(timings: StageTimings) -> None:
     """Every stage of every frame, 0 for those that did not run (as the responses report them)."""
     for stage, histogram in _STAGE_HISTOGRAMS.items():
         histogram.observe((getattr(timings, stage) or 0.0) / 1000)
+
+
+def observe_background(kind: str, seconds: float, timings: StageTimings | None) -> None:
+    """One background check: its time, and the stages that ran in it when it reports them."""
+    BACKGROUND_SECONDS.labels(kind).observe(seconds)
+    for stage in fields(StageTimings) if timings is not None else ():
+        ms = getattr(timings, stage.name)
+        if ms is not None:
+            BACKGROUND_STAGE_SECONDS.labels(kind, stage.name).observe(ms / 1000)
 
 
 def elapsed_ms(t0: float) -> float:

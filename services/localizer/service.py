@@ -74,6 +74,7 @@ from ..common.server import (
     CACHE_EVENTS,
     FRAMES_SKIPPED,
     elapsed_ms,
+    observe_background,
     observe_stages,
 )
 from ..common.states import LOCALIZE_POSE_STATUS, POSE_SOURCE, TRACK_POSE_STATUS, TRACK_STATE
@@ -302,20 +303,33 @@ class Verifier:
             return True
 
     def submit(self, job: Callable, kind: str, owner: object = None) -> Future | None:
-        kind = self._lane[kind]
+        lane = self._lane[kind]
         with self._lock:
-            if self._free_workers(owner, kind) <= 0:
+            if self._free_workers(owner, lane) <= 0:
                 return None
             for claimed in [c for c in self._claims if c[0] is owner]:
                 del self._claims[claimed]
-            self._busy[kind] += 1
-        future = self._pools[kind].submit(job)
-        future.add_done_callback(functools.partial(self._done, kind))
+            self._busy[lane] += 1
+        future = self._pools[lane].submit(timed_check, job, kind)
+        future.add_done_callback(functools.partial(self._done, lane))
         return future
 
     def _done(self, kind: str, _: Future) -> None:
         with self._lock:
             self._busy[kind] -= 1
+
+
+def timed_check(job: Callable, kind: str):
+    """Run a background check; its time and stages (of a result with `timings_ms`) go to the metrics."""
+    t0 = time.perf_counter()
+    result = None
+    try:
+        result = job()
+        return result
+    finally:
+        timings = getattr(result, "timings_ms", None)
+        stages = timings if isinstance(timings, StageTimings) else None
+        observe_background(kind, time.perf_counter() - t0, stages)
 
 
 @dataclass(frozen=True)

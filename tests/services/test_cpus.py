@@ -138,3 +138,34 @@ def test_a_claimed_worker_waits_for_its_stream_and_only_for_a_while():
     assert not verifier.claim(first, "estimate")
     done = verifier.submit(lambda: "checked", "estimate", owner=second)
     assert done is not None and done.result(timeout=10) == "checked"
+
+
+def test_background_checks_report_their_time_and_stages_to_the_metrics():
+    """A keyframe estimate or search that runs on a check worker answers no frame of its own: its time and
+    stages reach Prometheus here, by the kind of check."""
+    from prometheus_client import REGISTRY
+
+    from onepose.core.timings import StageTimings
+
+    def sample(name: str, **labels: str) -> float:
+        return REGISTRY.get_sample_value(name, labels) or 0.0
+
+    class Estimate:
+        timings_ms = StageTimings(features=12.0, matching=3.0, total=20.0)
+
+    verifier = Verifier({"estimate": 1, "keyframe": 1, "flow": 0})
+    count = sample("onepose_background_seconds_count", kind="keyframe")
+    features = sample("onepose_background_stage_seconds_sum", kind="keyframe", stage="features")
+    assert isinstance(verifier.submit(Estimate, "keyframe").result(timeout=10), Estimate)
+    assert sample("onepose_background_seconds_count", kind="keyframe") == count + 1
+    assert sample("onepose_background_stage_seconds_sum", kind="keyframe", stage="features") == pytest.approx(
+        features + 0.012
+    )
+
+    def failing():
+        raise RuntimeError("estimator failed")
+
+    flows = sample("onepose_background_seconds_count", kind="flow")  # no flow workers: on the first lane
+    with pytest.raises(RuntimeError):
+        verifier.submit(failing, "flow").result(timeout=10)
+    assert sample("onepose_background_seconds_count", kind="flow") == flows + 1
