@@ -302,7 +302,9 @@ def main(argv: list[str] | None = None) -> None:
         p = sub.add_parser(name, help=help_text)
         p.add_argument("path", nargs="?", type=Path, help="sequence directory (scan or OnePose layout)")
         p.add_argument("--object-id", required=True)
-        p.add_argument("--matcher", default="avg-nn")
+        p.add_argument(
+            "--matcher", default="", help="2D-3D matcher (default: the localizer's, avg-nn unless set)"
+        )
         p.add_argument("--box", choices=sorted(BOX_SOURCES), default="auto")
         p.set_defaults(func=func)
         if name == "stream":

@@ -304,7 +304,7 @@ class OnePoseClient:
         self,
         object_id: str,
         frame: pb.Frame,
-        matcher: str = "avg-nn",
+        matcher: str = "",  # empty: the replica's default (ONEPOSE_DEFAULT_MATCHER)
         box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
         timeout: float = 30,
     ) -> pb.LocalizeResponse:
@@ -319,7 +319,7 @@ class OnePoseClient:
         self,
         object_ids: list[str],
         frames: Iterable[pb.Frame],
-        matcher: str = "avg-nn",
+        matcher: str = "",  # empty: the replica's default (ONEPOSE_DEFAULT_MATCHER)
         box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
         anchoring: int = pb.ANCHORING_MODE_UNSPECIFIED,
         verify_interval_s: float = 0.0,
@@ -349,7 +349,7 @@ class OnePoseClient:
         self,
         object_ids: list[str],
         frames: Iterable[pb.Frame],
-        matcher: str = "avg-nn",
+        matcher: str = "",  # empty: the replica's default (ONEPOSE_DEFAULT_MATCHER)
         box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
         **stream_options,
     ) -> Iterator[tuple[pb.StreamPosesResponse, float]]:

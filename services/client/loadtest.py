@@ -144,7 +144,7 @@ def loadtest(
     streams: int,
     fps: float,
     duration_s: float,
-    matcher: str = "avg-nn",
+    matcher: str = "",  # empty: the replica's default (ONEPOSE_DEFAULT_MATCHER)
     box_source: int = pb.BOX_SOURCE_UNSPECIFIED,
     disable_tracking: bool = False,
     truth: list[np.ndarray] | None = None,

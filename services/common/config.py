@@ -199,6 +199,15 @@ class ServiceConfig:
         "search runs on its frame (the stream waits for it, and then goes on from its newest frame)",
         int,
     )
+    default_matcher: str = _setting(
+        "ONEPOSE_DEFAULT_MATCHER",
+        "avg-nn",
+        "localizer: the 2D-3D matcher of the calls and streams that name none (`LocalizeOptions.matcher`). "
+        "`gats+avg-nn` is the most accurate per frame (LM-O 5cm5deg 0.325 against 0.295, tracked "
+        "still-camera videos 0.955 against 0.927) at about twice an estimate's time "
+        "(bench/results/matcher_union, bench/results/track_matchers); under load a replica holds fewer "
+        "streams with it (bench/results/loadtest_video_matchers)",
+    )
     lost_scan_ms: float = _setting(
         "ONEPOSE_LOST_SCAN_MS",
         "60",

@@ -471,6 +471,11 @@ class StreamInbox:
 
 class LocalizerService(pb_grpc.LocalizerServicer):
     def __init__(self, config: ServiceConfig, store: ObjectStore):
+        if config.default_matcher not in MATCHERS:
+            raise ValueError(
+                f"ONEPOSE_DEFAULT_MATCHER: unknown matcher {config.default_matcher!r}; "
+                f"choose one of {sorted(MATCHERS)}"
+            )
         self.config = config
         self.store = store
         self.cache: LRUCache[Bundle] = LRUCache(config.cache_bytes, self._load_bundle, lambda b: b.nbytes())
@@ -528,7 +533,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
         return version, bundle
 
     def _options(self, options: pb.LocalizeOptions, field: str = "options") -> tuple[str, int]:
-        matcher = options.matcher or "avg-nn"
+        matcher = options.matcher or self.config.default_matcher
         if matcher not in MATCHERS:
             raise DataError(
                 f"{field}.matcher: unknown matcher {echo(matcher)}; choose one of {sorted(MATCHERS)}"

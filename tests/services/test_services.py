@@ -32,6 +32,7 @@ from services.client.client import (
 from services.common import catalog
 from services.common.api import matrix_to_pose, pb
 from services.common.storage import LocalStore, S3Store
+from services.localizer.service import LocalizerService
 from tests.helpers.net import free_port
 from tests.helpers.services import (
     TOKEN,
@@ -232,6 +233,28 @@ def test_localize_with_both_matchers_pooled(ready, scans):
     response = ready.client.localize("obj-a", frame, matcher="gats+avg-nn", box_source=pb.BOX_SOURCE_FRAME)
     assert response.result.status == pb.POSE_STATUS_OK
     assert pose_error_cm(response.result.pose, scans[1].T_cam_obj[0]) < 3
+
+
+def test_requests_that_name_no_matcher_use_the_replicas_default(tmp_path, scans, bundle_bytes):
+    s = Services(base_config("file://" + str(tmp_path / "store"), default_matcher="gats+avg-nn"))
+    try:
+        publish_object(s.localizer_service.store, "obj-a", bundle_bytes, scans[0].box)
+        frame = query_frames(scans)[0]
+        response = s.client.localize("obj-a", frame, box_source=pb.BOX_SOURCE_FRAME)
+        assert response.result.status == pb.POSE_STATUS_OK
+        assert pose_error_cm(response.result.pose, scans[1].T_cam_obj[0]) < 3
+        assert next(s.client.stream_poses(["obj-a"], iter([frame]))).status == pb.POSE_STATUS_OK
+        s.client.localize("obj-a", frame, matcher="avg-nn")  # one that names a matcher gets it
+        used = {key[2] for key in s.localizer_service.engines._engines}
+        assert used == {"gats+avg-nn", "avg-nn"}, used
+    finally:
+        s.stop()
+
+
+def test_an_unknown_default_matcher_stops_the_localizer_at_its_start(tmp_path):
+    with pytest.raises(ValueError, match="ONEPOSE_DEFAULT_MATCHER.*superglue.*avg-nn"):
+        config = base_config("file://" + str(tmp_path), default_matcher="superglue")
+        LocalizerService(config, LocalStore(tmp_path))
 
 
 def test_bad_stream_requests(ready, scans):
