@@ -257,7 +257,7 @@ def main() -> None:
     write_results(
         args.out,
         "results",
-        "Localizer load test (loopback, avg-nn, "
+        f"Localizer load test (loopback, {env.get('ONEPOSE_DEFAULT_MATCHER') or 'avg-nn'}, "
         + {
             "demo": "640x480 PNG frames with the renderer's 2D boxes)",
             "video": "tracked streams of a 150-frame hand-held video, 640x480 JPEG, no boxes)",

@@ -25,6 +25,7 @@ BENCH_OWN = {
     "loadtest_video_search",
     "loadtest_video_lost_budget",
     "loadtest_video_search_newest",
+    "loadtest_video_matchers",
     "soak",
     "matcher_speed",
     "robustness",

@@ -205,8 +205,9 @@ class ServiceConfig:
         "localizer: the 2D-3D matcher of the calls and streams that name none (`LocalizeOptions.matcher`). "
         "`gats+avg-nn` is the most accurate per frame (LM-O 5cm5deg 0.325 against 0.295, tracked "
         "still-camera videos 0.955 against 0.927) at about twice an estimate's time "
-        "(bench/results/matcher_union, bench/results/track_matchers); under load a replica holds fewer "
-        "streams with it (bench/results/loadtest_video_matchers)",
+        "(bench/results/matcher_union, bench/results/track_matchers); under load a replica answers fewer "
+        "frames with it (8 x 15 video streams: 5.6 against 10.3-12.0 fps per stream, "
+        "bench/results/loadtest_video_matchers)",
     )
     lost_scan_ms: float = _setting(
         "ONEPOSE_LOST_SCAN_MS",
