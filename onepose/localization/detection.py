@@ -315,10 +315,10 @@ class Detector:
         """(window, the keypoints inside it) at this scale, the most promising first: windows with the most
         keypoints that resemble some 3D point (the object's)."""
         candidates = []
+        # per coordinate: a reduction over (N, 2) booleans costs 20x more (15k keypoints, ~1 ms a window)
+        x, y = frame.keypoints[:, 0], frame.keypoints[:, 1]
         for window in windows(image_shape, scale, self.config.overlap):
-            inside = np.flatnonzero(
-                (frame.keypoints >= window[:2]).all(1) & (frame.keypoints <= window[2:]).all(1)
-            )
+            inside = np.flatnonzero((x >= window[0]) & (x <= window[2]) & (y >= window[1]) & (y <= window[3]))
             if len(inside) >= self.config.min_inliers:
                 candidates.append((int(frame.resembles[inside].sum()), window, inside))
         candidates.sort(key=lambda c: -c[0])
