@@ -10,7 +10,12 @@ upright and turned by 90 deg, and `--synthetic N` held-out synthetic objects; GT
 turns frame by frame. Per matcher: the mean over objects of 1cm1deg, 3cm3deg and 5cm5deg, and of the
 per-object p50 of the frame time. The row "better of the two, by GT" takes, per frame, whichever of GATs and
 Avg + NN alone is closer to the ground truth: not a method (it reads the answer), but the bound that
-pooling their matches aims at.
+pooling their matches aims at (when both are run). `--methods` runs a subset, e.g. the escalating
+`avg-nn>gats+avg-nn` (Avg + NN, the pooled matcher where Avg + NN's pose keeps under 30 inliers) against
+the two it is made of:
+
+    python bench/matcher_union.py --bundles outputs/bench-pnp --out bench/results/matcher_union/escalating \
+        --methods avg-nn gats+avg-nn "avg-nn>gats+avg-nn"
 """
 
 from __future__ import annotations
@@ -36,13 +41,14 @@ from onepose.evaluation.viz import markdown_table
 from onepose.features.extractors import set_xfeat_runtime
 from onepose.localization.localizer import Localizer
 
-METHODS = ("avg-nn", "avg-nn-oneway", "gats", "gats+avg-nn")
+METHODS = ("avg-nn", "avg-nn-oneway", "gats", "gats+avg-nn", "avg-nn>gats+avg-nn")
 BOUND = "better of the two, by GT"
 
 
-def compared(bundle, query) -> dict[str, dict]:
-    """Per matcher (and the bound): success rates and the p50 frame ms over the query's frames."""
-    runs = interleaved_frames(query, {method: Localizer(bundle, method) for method in METHODS})
+def compared(bundle, query, methods: tuple[str, ...]) -> dict[str, dict]:
+    """Per matcher (and the bound, when both of its matchers run): success rates and the p50 frame ms over
+    the query's frames."""
+    runs = interleaved_frames(query, {method: Localizer(bundle, method) for method in methods})
     errors = {method: metrics.frame_errors(run["records"]) for method, run in runs.items()}
     out = {
         method: {
@@ -51,6 +57,8 @@ def compared(bundle, query) -> dict[str, dict]:
         }
         for method, run in runs.items()
     }
+    if not {"avg-nn", "gats"} <= set(methods):
+        return out
     worst = {
         m: np.nan_to_num(np.maximum(errors[m]["t_err_cm"], errors[m]["R_err_deg"]), nan=np.inf)
         for m in ("avg-nn", "gats")
@@ -71,7 +79,9 @@ def main() -> None:
     parser.add_argument("--bundles", type=Path, default=REPO / "outputs" / "bench-pnp")
     parser.add_argument("--synthetic", type=int, default=8, help="held-out synthetic objects (0: none)")
     parser.add_argument("--out", type=Path, default=Path("bench/results/matcher_union"))
+    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     args = parser.parse_args()
+    methods = tuple(args.methods)
     set_xfeat_runtime("auto")  # as the services run it
     sets = upright_and_turned_sets(args.root, args.bundles, args.synthetic)
     runs: dict[tuple[str, str, str, str], dict] = {}
@@ -79,10 +89,11 @@ def main() -> None:
         for name, case in cases.items():
             bundle = case.bundle()
             for roll in rolls:
-                for method, result in compared(bundle, change_view(case.query, roll)).items():
+                for method, result in compared(bundle, change_view(case.query, roll), methods).items():
                     runs[(data, name, f"{roll:g}", method)] = result
                     print(data, name, f"{roll:g}", method, {k: round(v, 3) for k, v in result.items()})
-    rows = object_means(sets, runs, (*METHODS, BOUND), "matcher")
+    shown = (*methods, BOUND) if {"avg-nn", "gats"} <= set(methods) else methods
+    rows = object_means(sets, runs, shown, "matcher")
     table = markdown_table(rows, list(rows[0]))
     write_results(
         args.out,

@@ -1,15 +1,20 @@
 import numpy as np
 import pytest
 
+from onepose.core import geometry
+from onepose.evaluation import metrics
 from onepose.features.extractors import Features
+from onepose.localization.localizer import Localizer
 from onepose.localization.matchers import (
     AvgNNMatcher,
     Correspondences,
+    EscalatingMatcher,
     TwoDTwoDMatcher,
     UnionMatcher,
     load_matcher,
 )
 from tests.helpers.bundles import make_bundle
+from tests.helpers.tracking_case import tracking_case
 
 
 class FixedPairs:
@@ -112,3 +117,36 @@ def test_one_way_avg_nn_keeps_the_keypoints_that_mutual_nn_drops_and_its_most_si
     capped = AvgNNMatcher(mutual=False, max_matches=3)(query, bundle)
     assert capped.keypoint_ids.tolist() == [0, 1, 2]  # the blurred one is the least similar
     assert len(AvgNNMatcher(mutual=False, min_similarity=0.999)(query, bundle)) == 3
+
+
+class Counted:
+    """A matcher that counts its calls."""
+
+    def __init__(self, matcher):
+        self.matcher, self.calls = matcher, 0
+
+    def __call__(self, query, bundle):
+        self.calls += 1
+        return self.matcher(query, bundle)
+
+
+def test_an_escalating_matcher_solves_again_with_its_fallback_only_where_the_first_pose_is_weak():
+    case = tracking_case()
+    image, K, T_gt = case.video.load_image(0), case.video.K[0], case.video.T_cam_obj[0]
+    box = geometry.box_from_projection(K, T_gt, case.video.box.corners())
+    localizer = Localizer(case.bundle)
+    plain = localizer(image, K, box)
+    assert plain.success and plain.num_inliers >= 30
+
+    nothing, fallback = Counted(lambda query, bundle: Correspondences.empty()), Counted(AvgNNMatcher())
+    localizer.matcher = EscalatingMatcher(nothing, fallback)
+    rescued = localizer(image, K, box)  # the first finds no pose: the fallback's is kept
+    assert nothing.calls >= 1 and fallback.calls == nothing.calls
+    assert rescued.success and rescued.num_inliers == plain.num_inliers
+    assert metrics.cmdeg_success(*metrics.pose_errors(rescued.T_cam_obj, T_gt), 5)
+
+    first, fallback = Counted(AvgNNMatcher()), Counted(AvgNNMatcher())
+    localizer.matcher = EscalatingMatcher(first, fallback)
+    assert localizer(image, K, box).num_inliers == plain.num_inliers
+    assert first.calls >= 1 and fallback.calls == 0  # a strong first pose needs no fallback
+    assert isinstance(load_matcher("avg-nn>gats+avg-nn", "xfeat"), EscalatingMatcher)

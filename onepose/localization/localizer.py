@@ -13,7 +13,7 @@ from onepose.core.bundle import Bundle
 from onepose.core.timings import StageTimings
 from onepose.features.extractors import FeatureConfig, Features, load_extractor
 from onepose.localization.guided import GuidedConfig, guided_resolve
-from onepose.localization.matchers import Correspondences, load_matcher
+from onepose.localization.matchers import Correspondences, EscalatingMatcher, Matcher2D3D, load_matcher
 from onepose.localization.pnp import PnPConfig, solve_pnp
 from onepose.localization.upright import MAX_MAP_ROLL_SPREAD_DEG, map_up_roll, upright_turns
 from onepose.localization.views import BundleViews
@@ -202,9 +202,24 @@ class Localizer:
     ) -> tuple:
         """(rank, features, corr, status, T, inliers, error, view) of the features matched against one view.
         The rank prefers the pose that explains the most matches: the match count alone favours wrong turns
-        for matchers that always return many (mostly wrong) mutual neighbours (Avg + NN)."""
+        for matchers that always return many (mostly wrong) mutual neighbours (Avg + NN). An escalating
+        matcher's fallback solves again when the first pose is weak, and its pose is kept."""
+        solved = self.solve_with(self.matcher, features, view, K_crop, pnp, timings)
+        if isinstance(self.matcher, EscalatingMatcher) and solved[0][1] < self.matcher.below_inliers:
+            solved = self.solve_with(self.matcher.fallback, features, view, K_crop, pnp, timings)
+        return solved
+
+    def solve_with(
+        self,
+        matcher: Matcher2D3D,
+        features: Features,
+        view: int,
+        K_crop: np.ndarray,
+        pnp: PnPConfig,
+        timings: StageTimings,
+    ) -> tuple:
         tick = time.perf_counter()
-        corr = self.matcher(features, self.view_bundle(view))
+        corr = matcher(features, self.view_bundle(view))
         timings.matching += (time.perf_counter() - tick) * 1000
         tick = time.perf_counter()
         status, T, inliers, error = LocalizeStatus.TOO_FEW_MATCHES, None, np.zeros(len(corr), bool), None

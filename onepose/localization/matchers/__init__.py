@@ -13,6 +13,7 @@ from onepose.localization.matchers.base import (
     Matcher2D3D,
     PerBundleCache,
 )
+from onepose.localization.matchers.escalating import EscalatingMatcher
 from onepose.localization.matchers.gats import GATsMatcher, shipped_gats
 from onepose.localization.matchers.kmeans_nn import KMeansNNMatcher, spherical_kmeans
 from onepose.localization.matchers.two_d_two_d import TwoDTwoDMatcher
@@ -22,6 +23,7 @@ __all__ = [
     "MATCHERS",
     "AvgNNMatcher",
     "Correspondences",
+    "EscalatingMatcher",
     "GATsMatcher",
     "KMeansNNMatcher",
     "Matcher2D3D",
@@ -45,6 +47,10 @@ MATCHERS: dict[str, MatcherFactory] = {
     ),  # the ablation: same attention layers on mean descriptors, no aggregation
     # both matchers' correspondences into one PnP: the most accurate per frame, at GATs' time + Avg + NN's
     "gats+avg-nn": lambda feature: UnionMatcher([shipped_gats("gats")(feature), AvgNNMatcher()]),
+    # Avg + NN, and the pooled matcher for the frames where Avg + NN's pose is weak
+    "avg-nn>gats+avg-nn": lambda feature: EscalatingMatcher(
+        AvgNNMatcher(), UnionMatcher([shipped_gats("gats")(feature), AvgNNMatcher()])
+    ),
     "2d2d-interval": lambda feature: TwoDTwoDMatcher(feature, "interval"),
     "2d2d-retrieval": lambda feature: TwoDTwoDMatcher(feature, "retrieval"),
 }
