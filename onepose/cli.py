@@ -332,8 +332,8 @@ def main(argv: list[str] | None = None) -> None:
         "--method",
         action="append",
         help="[feature:]matcher, repeatable "
-        "(avg-nn, avg-nn-oneway, gats, gats+avg-nn, avg-attn, kmeans-nn, 2d2d-interval, 2d2d-retrieval, "
-        "sift:avg-nn, ...)",
+        "(avg-nn, avg-nn-oneway, gats, gats+avg-nn, avg-nn>gats+avg-nn, avg-attn, kmeans-nn, 2d2d-interval, "
+        "2d2d-retrieval, sift:avg-nn, ...)",
     )
     add_localize_args(p)
     p.add_argument("--out", type=Path, required=True)
