@@ -207,7 +207,8 @@ class ServiceConfig:
         "still-camera videos 0.955 against 0.927) at about twice an estimate's time "
         "(bench/results/matcher_union, bench/results/track_matchers); under load a replica answers fewer "
         "frames with it (8 x 15 video streams: 5.6 against 10.3-12.0 fps per stream, "
-        "bench/results/loadtest_video_matchers)",
+        "bench/results/loadtest_video_matchers); `avg-nn>gats+avg-nn` escalates to it only where Avg + NN's "
+        "pose is weak: Avg + NN's load, no wrong tracked run on the tracker videos",
     )
     lost_scan_ms: float = _setting(
         "ONEPOSE_LOST_SCAN_MS",
