@@ -74,6 +74,7 @@ def test_mutual_nn_threshold_and_ratio():
 @pytest.mark.parametrize("block_elements", [1, 1400, 2**20])  # one row, 7 rows, all 300 rows per block
 def test_mutual_nn_equals_brute_force_and_breaks_ties(monkeypatch, block_elements):
     monkeypatch.setattr(matching, "BLOCK_ELEMENTS", block_elements)
+    monkeypatch.setattr(matching, "WHOLE_ELEMENTS", 0 if block_elements < 2**20 else 2**23)
     rng = np.random.default_rng(0)
     d0, d1 = rng.normal(size=(300, 16)).astype(np.float32), rng.normal(size=(200, 16)).astype(np.float32)
     d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
@@ -91,6 +92,7 @@ def test_mutual_nn_equals_brute_force_and_breaks_ties(monkeypatch, block_element
 @pytest.mark.parametrize("block_elements", [1, 1400, 2**20])
 def test_nearest_neighbours_in_blocks_equal_the_whole_similarity_matrix(monkeypatch, block_elements):
     monkeypatch.setattr(matching, "BLOCK_ELEMENTS", block_elements)
+    monkeypatch.setattr(matching, "WHOLE_ELEMENTS", 0 if block_elements < 2**20 else 2**23)
     rng = np.random.default_rng(1)
     d0, d1 = rng.normal(size=(300, 16)).astype(np.float32), rng.normal(size=(200, 16)).astype(np.float32)
     sim = d0 @ d1.T

@@ -26,9 +26,13 @@ def first_per_column(rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
     return rows[np.sort(first)]
 
 
-# similarities are computed this many at a time: a frame described at 1536 px (15k keypoints) against a
-# 2.4k-point map is a 150 MB matrix, and the page faults of a fresh one cost as much as the product
-# (2.2-2.5x faster in blocks at 8k-15k keypoints, the same at 2k; this project's 2-core CPU)
+# a similarity matrix larger than WHOLE_ELEMENTS is computed BLOCK_ELEMENTS at a time: a frame described
+# at 1536 px (15k keypoints) against a 2.4k-point map is a 150 MB matrix, which malloc always maps afresh
+# (above 32 MB), and the page faults cost as much as the product (2.1-2.3x faster in blocks at 8k-15k
+# keypoints, this project's 2-core CPU). Smaller ones come from the heap (onepose.core.memory) and are
+# computed whole: an estimator crop's 2k keypoints against 2.4k points were 0.85-1.06x as fast in blocks
+# (bench/results/nearest_blocks)
+WHOLE_ELEMENTS = 2**23 - 2**20
 BLOCK_ELEMENTS = 2**20
 
 
@@ -46,10 +50,11 @@ def nearest_neighbours(
     column_max: bool = False,
     top2: bool = False,
 ) -> NearestNeighbours:
-    """Each row of desc0's most similar row of desc1 (dot products), computed in blocks of rows so that no
-    full similarity matrix is ever held. desc0 and desc1 must be non-empty."""
+    """Each row of desc0's most similar row of desc1 (dot products); a large similarity matrix is computed
+    in blocks of rows and never held whole. desc0 and desc1 must be non-empty."""
     d0, d1 = torch.as_tensor(desc0, dtype=torch.float32), torch.as_tensor(desc1, dtype=torch.float32)
-    rows = max(1, BLOCK_ELEMENTS // len(d1))
+    whole = len(d0) * len(d1) <= WHOLE_ELEMENTS
+    rows = len(d0) if whole else max(1, BLOCK_ELEMENTS // len(d1))
     index, score, best2 = [], [], []
     columns = None
     for start in range(0, len(d0), rows):
