@@ -28,8 +28,8 @@ def first_per_column(rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
 
 # a similarity matrix larger than WHOLE_ELEMENTS is computed BLOCK_ELEMENTS at a time: a frame described
 # at 1536 px (15k keypoints) against a 2.4k-point map is a 150 MB matrix, which malloc always maps afresh
-# (above 32 MB), and the page faults cost as much as the product (2.1-2.3x faster in blocks at 8k-15k
-# keypoints, this project's 2-core CPU). Smaller ones come from the heap (onepose.core.memory) and are
+# (above 32 MB), and the page faults cost as much as the product (1.7-2.5x faster in blocks at 8k-15k
+# keypoints against 2.4k-8k points, 2 cores). Smaller ones come from the heap (onepose.core.memory) and are
 # computed whole: an estimator crop's 2k keypoints against 2.4k points were 0.85-1.06x as fast in blocks
 # (bench/results/nearest_blocks)
 WHOLE_ELEMENTS = 2**23 - 2**20
