@@ -20,7 +20,8 @@ def demo_data(tmp_path_factory):
 
 def test_map_and_localize_rendered_object(demo_data, tmp_path):
     scan, query = read_scan(demo_data[0]), read_scan(demo_data[1])
-    results = evaluate(scan, query, EvalConfig(methods=["avg-nn"], num_overlays=2), tmp_path)
+    methods = ["avg-nn", "avg-nn>gats+avg-nn"]
+    results = evaluate(scan, query, EvalConfig(methods=methods, num_overlays=2), tmp_path)
     stats = results.mapping["xfeat"]
     assert stats["points"] > 300 and stats["mean_reprojection_px"] < 2.0
     r = results.methods["avg-nn"]
@@ -31,6 +32,9 @@ def test_map_and_localize_rendered_object(demo_data, tmp_path):
     assert saved["methods"]["avg-nn"]["metrics"] == r.metrics and saved["version"] == 1
     assert (tmp_path / "accuracy.png").stat().st_size > 1000
     assert len(list((tmp_path / "overlays" / "avg-nn").glob("*.jpg"))) == 2
+    # a method name with a character some file systems refuse gets a folder they take
+    assert len(list((tmp_path / "overlays" / "avg-nn_gats+avg-nn").glob("*.jpg"))) == 2
+    assert results.methods["avg-nn>gats+avg-nn"].metrics["5cm5deg"] >= 0.9
     bundle = load_bundle(tmp_path / "bundles" / "xfeat.safetensors")
     assert np.all(bundle.box.contains(bundle.points3d.astype(np.float64)))
     assert bundle.track_lengths().min() >= 2

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import platform
+import re
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -120,7 +121,8 @@ def evaluate_method(
                 f"{result.num_inliers} inliers" if result.success else result.status
             )
             viz.save_overlay(
-                out_dir / "overlays" / method.replace(":", "_") / f"{query.frame_ids[i]}.jpg",
+                # a folder name every file system takes (`sift:avg-nn`, `avg-nn>gats+avg-nn`)
+                out_dir / "overlays" / re.sub(r"[^\w.+-]", "_", method) / f"{query.frame_ids[i]}.jpg",
                 image,
                 query.K[i],
                 query.T_cam_obj[i],
