@@ -130,7 +130,7 @@ class Counted:
         return self.matcher(query, bundle)
 
 
-def test_an_escalating_matcher_solves_again_with_its_fallback_only_where_the_first_pose_is_weak():
+def test_an_escalating_matcher_solves_again_with_its_extra_matches_only_where_the_first_pose_is_weak():
     case = tracking_case()
     image, K, T_gt = case.video.load_image(0), case.video.K[0], case.video.T_cam_obj[0]
     box = geometry.box_from_projection(K, T_gt, case.video.box.corners())
@@ -138,15 +138,29 @@ def test_an_escalating_matcher_solves_again_with_its_fallback_only_where_the_fir
     plain = localizer(image, K, box)
     assert plain.success and plain.num_inliers >= 30
 
-    nothing, fallback = Counted(lambda query, bundle: Correspondences.empty()), Counted(AvgNNMatcher())
-    localizer.matcher = EscalatingMatcher(nothing, fallback)
-    rescued = localizer(image, K, box)  # the first finds no pose: the fallback's is kept
-    assert nothing.calls >= 1 and fallback.calls == nothing.calls
-    assert rescued.success and rescued.num_inliers == plain.num_inliers
+    nothing, extra = Counted(lambda query, bundle: Correspondences.empty()), Counted(AvgNNMatcher())
+    localizer.matcher = EscalatingMatcher(nothing, extra)
+    rescued = localizer(image, K, box)  # the first finds no pose: the pooled matches' pose is kept
+    assert nothing.calls >= 1 and extra.calls == nothing.calls
+    assert rescued.success and rescued.num_inliers >= 30
     assert metrics.cmdeg_success(*metrics.pose_errors(rescued.T_cam_obj, T_gt), 5)
 
-    first, fallback = Counted(AvgNNMatcher()), Counted(AvgNNMatcher())
-    localizer.matcher = EscalatingMatcher(first, fallback)
+    first, extra = Counted(AvgNNMatcher()), Counted(AvgNNMatcher())
+    localizer.matcher = EscalatingMatcher(first, extra)
     assert localizer(image, K, box).num_inliers == plain.num_inliers
-    assert first.calls >= 1 and fallback.calls == 0  # a strong first pose needs no fallback
+    assert first.calls >= 1 and extra.calls == 0  # a strong first pose needs no extra matches
     assert isinstance(load_matcher("avg-nn>gats+avg-nn", "xfeat"), EscalatingMatcher)
+
+
+def test_an_escalation_pools_as_the_union_does_without_matching_the_first_again():
+    bundle = make_bundle()
+    learned = Fixed([0, 1, 2], [10, 11, 12], [0.02, 0.05, 0.01])
+    nearest = Counted(Fixed([1, 3, 2], [11, 13, 20], [0.95, 0.90, 0.80]))
+    union = UnionMatcher([learned, nearest])(None, bundle)
+    escalating = EscalatingMatcher(nearest, learned)
+    first = escalating(None, bundle)
+    calls = nearest.calls
+    escalated = escalating.escalated(None, bundle, first)
+    assert nearest.calls == calls
+    for field in ("keypoint_ids", "point_ids", "scores"):
+        np.testing.assert_array_equal(getattr(escalated, field), getattr(union, field))

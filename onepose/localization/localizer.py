@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
@@ -203,10 +204,13 @@ class Localizer:
         """(rank, features, corr, status, T, inliers, error, view) of the features matched against one view.
         The rank prefers the pose that explains the most matches: the match count alone favours wrong turns
         for matchers that always return many (mostly wrong) mutual neighbours (Avg + NN). An escalating
-        matcher's fallback solves again when the first pose is weak, and its pose is kept."""
+        matcher solves again with its extra matches pooled in when the first pose is weak, and that pose is
+        kept."""
         solved = self.solve_with(self.matcher, features, view, K_crop, pnp, timings)
-        if isinstance(self.matcher, EscalatingMatcher) and solved[0][1] < self.matcher.below_inliers:
-            solved = self.solve_with(self.matcher.fallback, features, view, K_crop, pnp, timings)
+        escalating = self.matcher
+        if isinstance(escalating, EscalatingMatcher) and solved[0][1] < escalating.below_inliers:
+            pooled = functools.partial(escalating.escalated, first=solved[2])
+            solved = self.solve_with(pooled, features, view, K_crop, pnp, timings)
         return solved
 
     def solve_with(

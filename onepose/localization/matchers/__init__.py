@@ -47,10 +47,8 @@ MATCHERS: dict[str, MatcherFactory] = {
     ),  # the ablation: same attention layers on mean descriptors, no aggregation
     # both matchers' correspondences into one PnP: the most accurate per frame, at GATs' time + Avg + NN's
     "gats+avg-nn": lambda feature: UnionMatcher([shipped_gats("gats")(feature), AvgNNMatcher()]),
-    # Avg + NN, and the pooled matcher for the frames where Avg + NN's pose is weak
-    "avg-nn>gats+avg-nn": lambda feature: EscalatingMatcher(
-        AvgNNMatcher(), UnionMatcher([shipped_gats("gats")(feature), AvgNNMatcher()])
-    ),
+    # Avg + NN, and GATs pooled with it (gats+avg-nn) for the frames where Avg + NN's pose is weak
+    "avg-nn>gats+avg-nn": lambda feature: EscalatingMatcher(AvgNNMatcher(), shipped_gats("gats")(feature)),
     "2d2d-interval": lambda feature: TwoDTwoDMatcher(feature, "interval"),
     "2d2d-retrieval": lambda feature: TwoDTwoDMatcher(feature, "retrieval"),
 }

@@ -34,12 +34,16 @@ class UnionMatcher:
         self.matchers = list(matchers)
 
     def __call__(self, query: Features, bundle: Bundle) -> Correspondences:
-        found = [matcher(query, bundle) for matcher in self.matchers]
-        keypoints = np.concatenate([c.keypoint_ids for c in found]).astype(np.int64)
-        points = np.concatenate([c.point_ids for c in found]).astype(np.int64)
-        scores = np.concatenate([rank_quantiles(c.scores) for c in found])
-        pairs = keypoints * len(bundle.points3d) + points
-        by_pair_then_score = np.lexsort((-scores, pairs))
-        _, first = np.unique(pairs[by_pair_then_score], return_index=True)
-        keep = np.sort(by_pair_then_score[first])  # in the matchers' order
-        return Correspondences(keypoints[keep], points[keep], scores[keep])
+        return pooled([matcher(query, bundle) for matcher in self.matchers], len(bundle.points3d))
+
+
+def pooled(found: Sequence[Correspondences], num_points: int) -> Correspondences:
+    """Several matchers' correspondences as one set (UnionMatcher), in the order given."""
+    keypoints = np.concatenate([c.keypoint_ids for c in found]).astype(np.int64)
+    points = np.concatenate([c.point_ids for c in found]).astype(np.int64)
+    scores = np.concatenate([rank_quantiles(c.scores) for c in found])
+    pairs = keypoints * num_points + points
+    by_pair_then_score = np.lexsort((-scores, pairs))
+    _, first = np.unique(pairs[by_pair_then_score], return_index=True)
+    keep = np.sort(by_pair_then_score[first])  # in the matchers' order
+    return Correspondences(keypoints[keep], points[keep], scores[keep])
