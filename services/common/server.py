@@ -48,7 +48,8 @@ STAGE_SECONDS = Histogram("onepose_stage_seconds", "Per-stage latency", ["stage"
 # objects' checks) answer no frame of their own, so their time is on no frame's stages
 BACKGROUND_SECONDS = Histogram(
     "onepose_background_seconds",
-    "Background checks of streams on the check workers, start to end, by kind of check",
+    "Background checks of streams on the check workers, start to end (a search's wait for an estimator slot "
+    "included), by kind of check",
     ["kind"],
     buckets=LATENCY_BUCKETS,
 )
