@@ -244,9 +244,13 @@ class Verifier:
     every worker of its kinds busy tries again on a later frame (its anchored or tracked poses go on
     meanwhile), so checks never delay a frame and never pile up under load.
 
-    A stream whose client sends images on demand first claims a free worker (`claim`), then asks for the
-    image, and submits with the frame that brings it: the worker stays promised to it for `claim_s`, so that
-    when a worker frees, one client is asked for an image instead of every stream's at once."""
+    A stream whose client sends images on demand first claims a place on a lane (`claim`), then asks for the
+    image, and submits with the frame that brings it: the place stays promised to it for `claim_s`, so that
+    when a worker frees, one client is asked for an image instead of every stream's at once. The image comes
+    a frame interval after the claim, so a lane takes `claims_per_worker` claims per worker: a worker checks
+    one stream's image while the next one's is on its way, and a claimed check waits behind at most one
+    check per worker. (With one claim per worker, a worker idled a frame interval per check: at 32 streams x
+    30 fps two flow workers made 1.2 of the 2 checks a second each stream asked for, on 0.9 busy cores.)"""
 
     def __init__(
         self,
@@ -255,6 +259,7 @@ class Verifier:
         claim_s: float = 0.25,
         gate: EstimateGate | None = None,
         urgent: Iterable[str] = (),
+        claims_per_worker: dict[str, int] | None = None,
     ):
         """gate: the replica's estimator gate, where the workers' estimator runs give way to streams being
         located. nice: how much lower the workers' scheduling priority is, so that checks take the CPU that
@@ -283,32 +288,36 @@ class Verifier:
         self._busy = dict.fromkeys(self._workers, 0)
         self._lock = threading.Lock()
         self.claim_s = claim_s
+        self._claims_per_worker = {kind: 1 for kind in self._workers} | (claims_per_worker or {})
         self._claims: dict[tuple[object, str], float] = {}  # (owner, kind) -> when it claimed (monotonic)
 
-    def _free_workers(self, owner: object, kind: str) -> int:
-        """Workers of lane `kind` neither busy nor promised to another owner (lock held); forgets expired
-        claims."""
+    def _room(self, owner: object, lane: str, per_worker: int) -> bool:
+        """Whether lane `lane` has a place for `owner` with `per_worker` places a worker, counting the checks
+        submitted and the places promised to other owners (lock held); forgets expired claims."""
         now = time.monotonic()
         self._claims = {c: t for c, t in self._claims.items() if now - t < self.claim_s}
-        promised = sum(o is not owner and k == kind for o, k in self._claims)
-        return self._workers[kind] - self._busy[kind] - promised
+        promised = sum(o is not owner and k == lane for o, k in self._claims)
+        return self._busy[lane] + promised < self._workers[lane] * per_worker
 
     def claim(self, owner: object, kind: str) -> bool:
-        """Promise a free worker of `kind` to `owner` for `claim_s`; whether it has one."""
-        kind = self._lane[kind]
+        """Promise a place on the lane of `kind` to `owner` for `claim_s`; whether it has one."""
+        lane = self._lane[kind]
         with self._lock:
-            if (owner, kind) not in self._claims and self._free_workers(owner, kind) <= 0:
+            if (owner, lane) not in self._claims and not self._room(owner, lane, self._claims_per_worker[lane]):
                 return False
-            self._claims[owner, kind] = time.monotonic()
+            self._claims[owner, lane] = time.monotonic()
             return True
 
     def submit(self, job: Callable, kind: str, owner: object = None) -> Future | None:
+        """Run `job` on the lane of `kind`: at once on a free worker, or, for the owner of a claim on it, next
+        in line; None when there is no room (the caller tries again on a later frame)."""
         lane = self._lane[kind]
         with self._lock:
-            if self._free_workers(owner, lane) <= 0:
+            claimed = (owner, lane) in self._claims and time.monotonic() - self._claims[owner, lane] < self.claim_s
+            if not self._room(owner, lane, self._claims_per_worker[lane] if claimed else 1):
                 return None
-            for claimed in [c for c in self._claims if c[0] is owner]:
-                del self._claims[claimed]
+            for claim in [c for c in self._claims if c[0] is owner]:
+                del self._claims[claim]
             self._busy[lane] += 1
         future = self._pools[lane].submit(timed_check, job, kind)
         future.add_done_callback(functools.partial(self._done, lane))
@@ -495,6 +504,7 @@ class LocalizerService(pb_grpc.LocalizerServicer):
             config.verify_nice,
             gate=self.engines.gate,
             urgent=(SEARCH_LANE,),
+            claims_per_worker={CheckKind.FLOW: 2},
         )
         # frames are worked on here, off the event loop: one batch per stream at a time, and unary calls
         self.frame_pool = ThreadPoolExecutor(

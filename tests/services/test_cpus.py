@@ -101,18 +101,24 @@ def test_background_checks_run_below_the_frames_threads():
     assert lanes.submit(priority_and_background, "estimate").result(timeout=10) == (min(own + 5, 19), True)
 
 
-def test_the_verifier_has_a_worker_to_claim_until_every_one_is_busy():
+def test_the_verifier_has_a_place_to_claim_until_every_worker_is_busy_with_one_in_line():
     release = threading.Event()
-    verifier = Verifier({"estimate": 1, "flow": 1})
-    stream = object()
+    verifier = Verifier({"estimate": 1, "flow": 1}, claims_per_worker={"estimate": 2})
+    stream, other = object(), object()
     assert verifier.claim(stream, "estimate")
     running = verifier.submit(release.wait, "estimate", owner=stream)
-    assert running is not None and not verifier.claim(stream, "estimate")
-    assert verifier.submit(lambda: None, "estimate") is None
+    assert running is not None
+    assert verifier.submit(lambda: None, "estimate") is None  # unclaimed: only on a free worker
+    # a claim's image comes a frame later: the lane takes one claim more while its worker checks
+    assert verifier.claim(other, "estimate") and not verifier.claim(stream, "estimate")
+    queued = verifier.submit(lambda: "next in line", "estimate", owner=other)
+    assert queued is not None and not queued.done()
+    assert not verifier.claim(stream, "estimate")  # one checking, one in line: full
     flow = verifier.submit(lambda: "flow", "flow")  # flow checks do not wait behind an estimator check
     assert flow is not None and flow.result(timeout=10) == "flow"
     release.set()
     running.result(timeout=10)
+    assert queued.result(timeout=10) == "next in line"
     wait_until(lambda: verifier.claim(stream, "estimate"), 10, "the worker freed")
 
 
@@ -127,7 +133,7 @@ def test_a_kind_of_check_without_workers_of_its_own_runs_on_the_first_lane():
         Verifier({"estimate": 0, "flow": 0})
 
 
-def test_a_claimed_worker_waits_for_its_stream_and_only_for_a_while():
+def test_a_claimed_place_waits_for_its_stream_and_only_for_a_while():
     """When a worker frees, one stream is asked for an image to check on, not every stream at once."""
     verifier = Verifier({"estimate": 1}, claim_s=0.5)
     first, second = object(), object()
@@ -138,6 +144,9 @@ def test_a_claimed_worker_waits_for_its_stream_and_only_for_a_while():
     assert not verifier.claim(first, "estimate")
     done = verifier.submit(lambda: "checked", "estimate", owner=second)
     assert done is not None and done.result(timeout=10) == "checked"
+    lane = Verifier({"estimate": 1}, claim_s=0.5, claims_per_worker={"estimate": 2})
+    assert lane.claim(first, "estimate") and lane.claim(second, "estimate")
+    assert not lane.claim(object(), "estimate")
 
 
 def test_background_checks_report_their_time_and_stages_to_the_metrics():
