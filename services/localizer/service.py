@@ -303,7 +303,8 @@ class Verifier:
         """Promise a place on the lane of `kind` to `owner` for `claim_s`; whether it has one."""
         lane = self._lane[kind]
         with self._lock:
-            if (owner, lane) not in self._claims and not self._room(owner, lane, self._claims_per_worker[lane]):
+            places = self._claims_per_worker[lane]
+            if (owner, lane) not in self._claims and not self._room(owner, lane, places):
                 return False
             self._claims[owner, lane] = time.monotonic()
             return True
@@ -313,7 +314,8 @@ class Verifier:
         in line; None when there is no room (the caller tries again on a later frame)."""
         lane = self._lane[kind]
         with self._lock:
-            claimed = (owner, lane) in self._claims and time.monotonic() - self._claims[owner, lane] < self.claim_s
+            claimed_at = self._claims.get((owner, lane))
+            claimed = claimed_at is not None and time.monotonic() - claimed_at < self.claim_s
             if not self._room(owner, lane, self._claims_per_worker[lane] if claimed else 1):
                 return None
             for claim in [c for c in self._claims if c[0] is owner]:
