@@ -17,6 +17,7 @@ BENCH_OWN = {
     "loadtest_ar",
     "loadtest_ar_images",
     "loadtest_ar_check_lanes",
+    "loadtest_ar_claims",
     "loadtest_video",
     "loadtest_video_latest_only",
     "loadtest_video_processes",

@@ -173,9 +173,10 @@ class ServiceConfig:
         "ONEPOSE_FLOW_CHECK_WORKERS",
         "2",
         "localizer: background flow checks of anchored objects (a few ms each) that run at once, apart from "
-        "the estimator checks of ONEPOSE_VERIFY_WORKERS so that they do not wait behind those (a worker "
-        "promised to a stream waits for its image: 2 checked 1.6-1.7x as often as 1 at 16 x 30, "
-        "bench/results/loadtest_ar_check_lanes); 0: they share those workers",
+        "the estimator checks of ONEPOSE_VERIFY_WORKERS so that they do not wait behind those (each takes "
+        "two streams' claims, one checking while the other's image is on its way: 32 x 30 streams got "
+        "1.7-1.8 of the 2 checks a second they ask for, against 1.2 with one claim a worker, "
+        "bench/results/loadtest_ar_claims); 0: they share those workers",
         int,
     )
     keyframe_workers: int = _setting(

@@ -247,10 +247,11 @@ class Verifier:
     A stream whose client sends images on demand first claims a place on a lane (`claim`), then asks for the
     image, and submits with the frame that brings it: the place stays promised to it for `claim_s`, so that
     when a worker frees, one client is asked for an image instead of every stream's at once. The image comes
-    a frame interval after the claim, so a lane takes `claims_per_worker` claims per worker: a worker checks
-    one stream's image while the next one's is on its way, and a claimed check waits behind at most one
-    check per worker. (With one claim per worker, a worker idled a frame interval per check: at 32 streams x
-    30 fps two flow workers made 1.2 of the 2 checks a second each stream asked for, on 0.9 busy cores.)"""
+    a frame interval after the claim, so a lane may take more claims per worker (`claims_per_worker`, 1 by
+    default): with 2, a worker checks one stream's image while the next one's is on its way, and a claimed
+    check waits behind at most one check per worker. (With one claim a worker, a flow worker idled a frame
+    interval per check of 5-10 ms: at 32 streams x 30 fps two of them made 1.2 of the 2 checks a second each
+    stream asked for; with two claims 1.7-1.8, bench/results/loadtest_ar_claims.)"""
 
     def __init__(
         self,
