@@ -19,12 +19,12 @@
 Renders and maps the demo object once (library), publishes it into a local store, starts the localizer
 as a separate process (`python -m services.localizer`), then runs `services.client.loadtest` for each
 STREAMSxFPS configuration (STREAMSxFPS:estimate: every frame estimated, no tracking), once per localizer
-process count of --processes. Every stream has a connection of its own, as phones do, and all start at
-once; "p99 after 2 s" leaves out the frames of each stream's first 2 s (locating the object). Answered poses
-are scored against the frames' true poses (5cm5deg over answered frames; a frame answered without a pose
-counts as wrong; "of sent": right poses among the frames sent, and those answered within 100 ms, what a live
-client can use); the localizer's CPU (cores busy) and RSS are read from /proc. Prints a markdown table
-and writes OUT/results.json with the machine info.
+process count of --processes. Every stream has a connection of its own, as phones do, and all start at once
+(--ramp S: one after another, evenly over S seconds); "p99 after 2 s" leaves out the frames of each stream's
+first 2 s (locating the object). Answered poses are scored against the frames' true poses (5cm5deg over
+answered frames; a frame answered without a pose counts as wrong; "of sent": right poses among the frames
+sent, and those answered within 100 ms, what a live client can use); the localizer's CPU (cores busy) and
+RSS are read from /proc. Prints a markdown table and writes OUT/results.json with the machine info.
 """
 
 from __future__ import annotations
@@ -149,6 +149,12 @@ def main() -> None:
         "--configs", nargs="*", default=["1x2", "1x5", "1x10", "2x5", "4x5"], help="STREAMSxFPS"
     )
     parser.add_argument("--duration", type=float, default=20.0)
+    parser.add_argument(
+        "--ramp",
+        type=float,
+        default=0.0,
+        help="start the streams evenly over this many s, each then running --duration (0: all at once)",
+    )
     parser.add_argument("--port", type=int, default=50952)
     parser.add_argument(
         "--verify-interval", type=float, default=0.0, help="AR streams' check interval in s (0: the server's)"
@@ -239,6 +245,7 @@ def main() -> None:
                         truth=truth,
                         verify_interval_s=args.verify_interval,
                         images_on_demand=args.ar_images == "on-demand",
+                        ramp_s=args.ramp,
                     )
                     r["mode"] = how or "tracking"
                     wall = time.perf_counter() - t_before
@@ -264,12 +271,17 @@ def main() -> None:
             "ar": "AR-session streams: one 640x480 JPEG frame with its device pose, a still phone)",
         }[args.frames],
         table,
-        {"machine": machine, "duration_s": args.duration, "runs": results},
+        {"machine": machine, "duration_s": args.duration, "ramp_s": args.ramp, "runs": results},
         machine,
         "Stage columns are server p50 ms per frame; "
-        "transport+queue = client p50 round trip - server p50 total. All streams start at once, so each "
-        "first waits for an estimate behind the others' (first pose); steady columns are over the frames "
-        "sent once every stream had its first pose.",
+        "transport+queue = client p50 round trip - server p50 total. "
+        + (
+            f"The streams start one after another over {args.ramp:g} s; "
+            if args.ramp
+            else "All streams start at once, so each first waits for an estimate behind the others' (first "
+            "pose); "
+        )
+        + "steady columns are over the frames sent once every stream had its first pose.",
     )
     print(table)
 

@@ -235,6 +235,7 @@ def cmd_loadtest(client: OnePoseClient, args) -> None:
         BOX_SOURCES[args.box],
         disable_tracking=args.no_tracking,
         truth=list(seq.T_cam_obj),
+        ramp_s=args.ramp,
     )
     rows = [
         {
@@ -333,6 +334,12 @@ def main(argv: list[str] | None = None) -> None:
             p.add_argument("--streams", type=int, default=2)
             p.add_argument("--fps", type=float, default=5.0)
             p.add_argument("--duration", type=float, default=10.0)
+            p.add_argument(
+                "--ramp",
+                type=float,
+                default=0.0,
+                help="start the streams evenly over this many s (0: at once)",
+            )
             p.add_argument(
                 "--no-tracking",
                 action="store_true",

@@ -133,8 +133,17 @@ async def run_connected_stream(client: OnePoseClient, plan: StreamPlan, name: st
         return await run_stream(pb_grpc.LocalizerStub(channel), client.metadata, plan, name)
 
 
-async def run_streams(client: OnePoseClient, plan: StreamPlan, streams: int) -> list[StreamStats]:
-    return await asyncio.gather(*(run_connected_stream(client, plan, f"s{k}") for k in range(streams)))
+async def run_streams(
+    client: OnePoseClient, plan: StreamPlan, streams: int, ramp_s: float = 0.0
+) -> list[StreamStats]:
+    """ramp_s: the streams start one after another, evenly over this long (0: all at once); each runs its
+    full duration from its own start."""
+
+    async def started_later(k: int) -> StreamStats:
+        await asyncio.sleep(ramp_s * k / streams)
+        return await run_connected_stream(client, plan, f"s{k}")
+
+    return await asyncio.gather(*(started_later(k) for k in range(streams)))
 
 
 def loadtest(
@@ -150,9 +159,11 @@ def loadtest(
     truth: list[np.ndarray] | None = None,
     verify_interval_s: float = 0.0,
     images_on_demand: bool = False,
+    ramp_s: float = 0.0,
 ) -> dict:
     """truth: the true object-to-camera pose of each frame; the result then scores the answered frames'
-    poses (a frame answered without a pose counts as wrong)."""
+    poses (a frame answered without a pose counts as wrong). ramp_s: the streams start evenly over this
+    long instead of all at once, as phones arrive over time."""
     config = pb.StreamConfig(
         object_ids=[object_id],
         options=pb.LocalizeOptions(matcher=matcher, box_source=box_source),
@@ -161,7 +172,9 @@ def loadtest(
     )
     t0 = time.perf_counter()
     results = asyncio.run(
-        run_streams(client, StreamPlan(object_id, frames, fps, duration_s, config, images_on_demand), streams)
+        run_streams(
+            client, StreamPlan(object_id, frames, fps, duration_s, config, images_on_demand), streams, ramp_s
+        )
     )
     wall = time.perf_counter() - t0
     latencies = np.array([v for r in results for v in r.latencies_ms])
@@ -203,6 +216,7 @@ def loadtest(
         "streams": streams,
         "target_fps": fps,
         "duration_s": duration_s,
+        "ramp_s": ramp_s,
         "wall_s": wall,
         "sent": sum(r.sent for r in results),
         "images_sent": sum(r.images_sent for r in results),

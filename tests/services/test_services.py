@@ -691,6 +691,18 @@ def test_loadtest_sends_ar_images_on_demand(ready, scans):
     assert by_device_pose >= result["processed"] / 2, result["sources"]
 
 
+def test_loadtest_streams_start_over_the_ramp(ready, scans):
+    """Phones arrive over time: with a ramp, stream k starts k/N of it after the first, then runs its full
+    duration."""
+    from services.client.loadtest import loadtest
+
+    frames = ar_frames(scans, 1)
+    result = loadtest(ready.client, "obj-a", frames, streams=2, fps=10, duration_s=1.5, ramp_s=1.6)
+    assert result["errors"] == {} and result["ramp_s"] == 1.6
+    assert result["wall_s"] >= 1.5 + 0.8, result["wall_s"]  # the second stream started 0.8 s later
+    assert result["sent"] >= 2 * 10, result["sent"]  # each ran its own 1.5 s
+
+
 def test_make_frame_round_trip():
     image = np.zeros((20, 30, 3), np.uint8)
     frame = make_frame(
