@@ -18,6 +18,7 @@ BENCH_OWN = {
     "loadtest_ar_images",
     "loadtest_ar_check_lanes",
     "loadtest_ar_claims",
+    "loadtest_ar_ramp",
     "loadtest_video",
     "loadtest_video_latest_only",
     "loadtest_video_processes",
