@@ -29,6 +29,7 @@ from onepose.features.matching import PairMatcherConfig
 from onepose.mapping.build import MappingConfig
 from onepose.readers import list_bop_objects, read_scan
 from onepose.synthetic.video import VideoConfig, read_video_events, render_video_case, still_camera_config
+from onepose.tracking.tracker import TrackerConfig
 
 BUDGET_MS = 1000 / 30
 
@@ -137,6 +138,12 @@ def main() -> None:
     parser.add_argument(
         "--no-baseline", action="store_true", help="skip the per-frame (detector + estimator) runs"
     )
+    parser.add_argument(
+        "--keyframe-interval",
+        type=int,
+        default=TrackerConfig.keyframe_interval,
+        help="tracked frames between the tracker's estimator keyframes",
+    )
     parser.add_argument("--force", action="store_true")
     parser.add_argument(
         "--note", default="", help="conditions of the run for the summary, e.g. other load on the machine"
@@ -146,7 +153,10 @@ def main() -> None:
     mapping = MappingConfig(
         pair_matcher=None if args.pair_matcher == "default" else PairMatcherConfig(args.pair_matcher)
     )
-    config = TrackEvalConfig(method=args.method, mapping=mapping, baseline=not args.no_baseline)
+    tracker = TrackerConfig(keyframe_interval=args.keyframe_interval)
+    config = TrackEvalConfig(
+        method=args.method, mapping=mapping, tracker=tracker, baseline=not args.no_baseline
+    )
     if args.synthetic is not None:
         for seed, kind in enumerate(args.synthetic or ["box", "cylinder", "composite"]):
             video = VideoConfig(frames=args.frames)
@@ -166,7 +176,7 @@ def main() -> None:
                 obj,
                 args.out / "lmo" / f"obj_{obj:02d}",
                 args.lmo_bundles,
-                TrackEvalConfig(method=args.method, baseline=not args.no_baseline),
+                TrackEvalConfig(method=args.method, tracker=tracker, baseline=not args.no_baseline),
                 args.force,
             )
     text, summary = summarize(args.out)
