@@ -240,9 +240,9 @@ class Verifier:
     """Background checks of anchored objects and tracking streams' keyframe estimates, shared by the replica's
     streams, on workers of the check's kind (`lanes`: kind -> workers; a flow check takes a few ms, an
     estimator check ~100 ms, so flow checks do not wait behind estimates; a kind with no workers runs on the
-    first lane's). At most that many of a kind run at once and none waits in line: a stream whose check finds
-    every worker of its kinds busy tries again on a later frame (its anchored or tracked poses go on
-    meanwhile), so checks never delay a frame and never pile up under load.
+    first lane's). At most that many of a kind run at once, and only a claimed check (below) waits in line: a
+    stream whose check finds every worker of its kinds busy tries again on a later frame (its anchored or
+    tracked poses go on meanwhile), so checks never delay a frame and never pile up under load.
 
     A stream whose client sends images on demand first claims a place on a lane (`claim`), then asks for the
     image, and submits with the frame that brings it: the place stays promised to it for `claim_s`, so that
