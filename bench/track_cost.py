@@ -1,7 +1,7 @@
 """Cost of a tracked stream, frame by frame, in one process: what a localizer spends per frame of a video.
 
     python bench/track_cost.py [--before DIR] [--rounds 3] [--step 1 2] [--keyframes on-frame background]
-        [--xfeat-runtime auto] [--out bench/results/track_cost]
+        [--keyframe-interval 10 20] [--xfeat-runtime auto] [--out bench/results/track_cost]
 
 The load test's hand-held video (150 frames, no cut) and its map, rendered and mapped once under
 outputs/bench-track-cost, tracked twice over in a loop (the loop's jump back is a cut) with the `avg-nn`
@@ -12,7 +12,8 @@ checks run: on their frame, or in the background (one worker thread, as the loca
 frames then come at the video's pace, 30 fps / step, so that the background has the time a stream leaves
 it; the wall ms are the frame's own, the CPU ms include the background's). --before DIR also times the code
 of another checkout (e.g. `git worktree add /tmp/base HEAD~1`), in alternating subprocesses, round by round,
-so that both see the same machine. Run alone on the machine.
+so that both see the same machine. --keyframe-interval: the tracker's keyframe interval (each one in turn).
+Run alone on the machine.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ KINDS = ("tracked", "keyframe", "estimated", "lost")
 KEYFRAMES = ("on-frame", "background")
 
 
-def worker(step: int, keyframes: str, runtime: str) -> dict:
+def worker(step: int, keyframes: str, runtime: str, keyframe_interval: int) -> dict:
     """Times the tracker of whichever `onepose` this process imports (PYTHONPATH decides)."""
     from onepose.core.bundle import load_bundle, save_bundle
     from onepose.evaluation.metrics import cmdeg_success, pose_errors
@@ -45,7 +46,7 @@ def worker(step: int, keyframes: str, runtime: str) -> dict:
     from onepose.mapping.build import MappingConfig, build_bundle
     from onepose.readers import read_scan
     from onepose.synthetic.video import VideoConfig, render_video_case
-    from onepose.tracking import Tracker
+    from onepose.tracking import Tracker, TrackerConfig
 
     if not (DATA / "bundle.safetensors").is_file():
         scan_dir, _ = render_video_case(DATA / "data", "box", 0, VideoConfig(frames=150, cut_at=None))
@@ -56,7 +57,8 @@ def worker(step: int, keyframes: str, runtime: str) -> dict:
     frames = list(range(0, len(video), step)) * 2
     images = {i: video.load_image(i) for i in set(frames)}
     background = ThreadPoolExecutor(1) if keyframes == "background" else None
-    tracker = Tracker(bundle, "avg-nn", **({"submit": background.submit} if background else {}))
+    config = TrackerConfig(keyframe_interval=keyframe_interval)
+    tracker = Tracker(bundle, "avg-nn", config, **({"submit": background.submit} if background else {}))
     tracker(images[frames[0]], video.K[frames[0]])  # warm-up: the estimator's first call
     tracker.detector.prepare(*images[frames[0]].shape[:2])  # no frame runs torch while its export runs
     tracker.reset()
@@ -77,9 +79,9 @@ def worker(step: int, keyframes: str, runtime: str) -> dict:
     return {"kinds": kinds, "wall_ms": wall, "cpu_ms_per_frame": cpu_ms, "5cm5deg": float(np.mean(right))}
 
 
-def run_worker(step: int, keyframes: str, runtime: str, before: Path | None) -> dict:
+def run_worker(step: int, keyframes: str, runtime: str, interval: int, before: Path | None) -> dict:
     env = dict(os.environ, PYTHONPATH=str(before)) if before else dict(os.environ)
-    command = [sys.executable, __file__, "--worker", str(step), keyframes, runtime]
+    command = [sys.executable, __file__, "--worker", str(step), keyframes, runtime, str(interval)]
     out = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -109,27 +111,36 @@ def main() -> None:
     parser.add_argument(
         "--xfeat-runtime", choices=XFEAT_RUNTIMES, default="auto", help="as the services run (default auto)"
     )
-    parser.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--keyframe-interval",
+        type=int,
+        nargs="+",
+        default=[10],
+        help="tracked frames between the tracker's estimator keyframes (TrackerConfig.keyframe_interval)",
+    )
+    parser.add_argument("--worker", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
-        step, keyframes, runtime = args.worker
-        print(json.dumps(worker(int(step), keyframes, runtime)))
+        step, keyframes, runtime, interval = args.worker
+        print(json.dumps(worker(int(step), keyframes, runtime, int(interval))))
         return
     versions = {"this checkout": None, **({f"before ({args.before})": args.before} if args.before else {})}
-    runs: dict[tuple[str, int, str], list[dict]] = {}
+    runs: dict[tuple[str, int, str, int], list[dict]] = {}
     for _ in range(args.rounds):
         for step in args.step:
             for keyframes in args.keyframes:
-                for name, path in versions.items():
-                    run = run_worker(step, keyframes, args.xfeat_runtime, path)
-                    runs.setdefault((name, step, keyframes), []).append(run)
+                for interval in args.keyframe_interval:
+                    for name, path in versions.items():
+                        run = run_worker(step, keyframes, args.xfeat_runtime, interval, path)
+                        runs.setdefault((name, step, keyframes, interval), []).append(run)
     rows = [
-        {"code": name, "step": step, "keyframes": keyframes, **summarize(r)}
-        for (name, step, keyframes), r in sorted(runs.items())
+        {"code": name, "step": step, "keyframes": keyframes, "keyframe interval": interval, **summarize(r)}
+        for (name, step, keyframes, interval), r in sorted(runs.items())
     ]
     body = (
-        f"{args.rounds} rounds per code, step and keyframe mode, alternating; each round tracks the video"
-        f" twice over. XFeat on {args.xfeat_runtime}.\n\n" + markdown_table(rows, list(rows[0]))
+        f"{args.rounds} rounds per code, step, keyframe mode and keyframe interval, alternating; each round"
+        f" tracks the video twice over. XFeat on {args.xfeat_runtime}.\n\n"
+        + markdown_table(rows, list(rows[0]))
     )
     write_results(args.out, "results", "Per-frame cost of a tracked video stream", body, {"rows": rows})
     print(body)

@@ -47,6 +47,7 @@ BENCH_OWN = {
     "sfm_features",
     "track_cost",
     "track_cost_keyframes",
+    "track_cost_keyframe_interval",
     "transport",
 }
 
