@@ -32,6 +32,7 @@ from common import REPO, write_results
 
 from onepose.evaluation.viz import markdown_table
 from onepose.features.extractors import XFEAT_RUNTIMES
+from onepose.tracking.tracker import TrackerConfig
 
 DATA = REPO / "outputs" / "bench-track-cost"
 KINDS = ("tracked", "keyframe", "estimated", "lost")
@@ -46,7 +47,7 @@ def worker(step: int, keyframes: str, runtime: str, keyframe_interval: int) -> d
     from onepose.mapping.build import MappingConfig, build_bundle
     from onepose.readers import read_scan
     from onepose.synthetic.video import VideoConfig, render_video_case
-    from onepose.tracking import Tracker, TrackerConfig
+    from onepose.tracking import Tracker
 
     if not (DATA / "bundle.safetensors").is_file():
         scan_dir, _ = render_video_case(DATA / "data", "box", 0, VideoConfig(frames=150, cut_at=None))
@@ -115,8 +116,8 @@ def main() -> None:
         "--keyframe-interval",
         type=int,
         nargs="+",
-        default=[10],
-        help="tracked frames between the tracker's estimator keyframes (TrackerConfig.keyframe_interval)",
+        default=[TrackerConfig.keyframe_interval],
+        help="tracked frames between the tracker's estimator keyframes",
     )
     parser.add_argument("--worker", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args()
