@@ -14,7 +14,8 @@
   time): after three frames the object is anchored and frames need no image work, and checks run on the
   localizer's background check workers (ONEPOSE_FLOW_CHECK_WORKERS, ONEPOSE_VERIFY_WORKERS).
   --ar-images on-demand: a frame carries its image only when the last result asked for it
-  (PoseResult.needs_image), as a bandwidth-minded AR client sends.
+  (PoseResult.needs_image), as a bandwidth-minded AR client sends; mixed: every other stream does, the
+  others send every image (a fleet of both kinds of client: do both get their checks?).
 
 Renders and maps the demo object once (library), publishes it into a local store, starts the localizer
 as a separate process (`python -m services.localizer`), then runs `services.client.loadtest` for each
@@ -92,6 +93,9 @@ def wait_serving(address: str, timeout_s: float = 120) -> None:
     raise TimeoutError(f"localizer at {address} did not become SERVING")
 
 
+ON_DEMAND_SHARE = {"always": 0.0, "on-demand": 1.0, "mixed": 0.5}  # --ar-images: streams sending on demand
+
+
 def fmt_pair(a: float | None, b: float | None) -> str:
     return " / ".join("-" if v is None else f"{v:.1f}" for v in (a, b))
 
@@ -123,6 +127,14 @@ def table_row(spec: str, processes: int, r: dict) -> dict:
         f"5cm5deg of sent within {TIMELY_MS} ms": (r["accuracy"] or {}).get(
             f"5cm5deg_of_sent_within_{TIMELY_MS}ms"
         ),
+        **{
+            f"{kind} streams: images/s, anchored share": fmt_pair(
+                g["images_sent_per_s_per_stream"], g["anchored_share"] and 100 * g["anchored_share"]
+            )
+            + " %"
+            for kind, g in r["by_images"].items()
+            if len(r["by_images"]) > 1
+        },
         "server p50 ms": r["server_total_ms"]["p50"],
         "server p99 ms": r["server_total_ms"]["p99"],
         "sources": ", ".join(f"{k} {v}" for k, v in sorted(r["sources"].items())),
@@ -162,9 +174,10 @@ def main() -> None:
     parser.add_argument("--frames", choices=["demo", "video", "ar"], default="demo")
     parser.add_argument(
         "--ar-images",
-        choices=["always", "on-demand"],
+        choices=list(ON_DEMAND_SHARE),
         default="always",
-        help="ar: every frame carries its image, or only those a result asked for (needs_image)",
+        help="ar: every frame carries its image, or only those a result asked for (needs_image), or half the "
+        "streams each",
     )
     parser.add_argument(
         "--processes",
@@ -244,7 +257,7 @@ def main() -> None:
                         disable_tracking=how == "estimate",
                         truth=truth,
                         verify_interval_s=args.verify_interval,
-                        images_on_demand=args.ar_images == "on-demand",
+                        on_demand_share=ON_DEMAND_SHARE[args.ar_images],
                         ramp_s=args.ramp,
                     )
                     r["mode"] = how or "tracking"

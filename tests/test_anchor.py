@@ -234,6 +234,27 @@ def test_a_due_check_asks_for_an_image_only_while_a_worker_is_free():
     assert len(pool.jobs) == 1 and 26 not in session.loaded  # it loads the image in the worker, not here
 
 
+def test_a_frame_that_brings_its_image_unasked_claims_a_place_before_its_check():
+    """A client that sends every image competes for the places that on-demand clients claim: its due check
+    waits for a place (and claims it) instead of taking whatever worker is free at that moment."""
+    free, claims = [False], []
+
+    def can_submit(kind: CheckKind) -> bool:
+        claims.append(kind)
+        return free[0]
+
+    pool = ManualPool()
+    session = Session(AnchoredTracker(StandInTracker(), submit=pool.submit, can_submit=can_submit))
+    cams = camera_path(40, W0)
+    for i in range(25):  # anchored on the third frame, its check due from frame 17 on
+        session.frame(i, cams[i], W0)
+    assert pool.kinds == [] and claims  # every frame since tried to claim a place, none had one
+    claims.clear()
+    free[0] = True
+    session.frame(25, cams[25], W0)
+    assert len(claims) == 1 and pool.kinds == claims  # the place claimed is the one its check took
+
+
 def test_a_frame_without_its_image_gets_no_pose_before_the_object_is_anchored():
     tracker = StandInTracker()
     session = Session(AnchoredTracker(tracker))

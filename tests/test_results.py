@@ -19,6 +19,7 @@ BENCH_OWN = {
     "loadtest_ar_check_lanes",
     "loadtest_ar_claims",
     "loadtest_ar_ramp",
+    "loadtest_ar_mixed",
     "loadtest_video",
     "loadtest_video_latest_only",
     "loadtest_video_processes",

@@ -198,7 +198,10 @@ class AnchoredTracker:
     that kind is free (the verification is tried again on the next frame). Without it verifications run on
     the frame. can_submit: whether a worker of a kind is free now (and kept for this tracker's next submit);
     a due check asks for an image (needs_image) only then, so that a client sending images on demand does not
-    send one per frame while every worker is busy."""
+    send one per frame while every worker is busy. A frame that brings its image unasked claims the same way
+    before its check is submitted: a client that sends every image competes for the same places (with only
+    the free workers left to it, half such streams at 32 x 30 kept 64 % of their poses checked within 1 s,
+    the on-demand half 100 %)."""
 
     def __init__(
         self,
@@ -318,8 +321,12 @@ class AnchoredTracker:
             else:
                 if self.claimed in kinds:  # the kind of worker kept for this image first
                     kinds = (self.claimed, *(kind for kind in kinds if kind != self.claimed))
-                self.claimed = None
+                claimed, self.claimed = self.claimed, None
                 for kind in kinds:
+                    # an image in hand that no claim asked for claims its place now, to compete for the
+                    # places of the streams that ask for images (else only a free worker would take it)
+                    if kind != claimed and not self.can_submit(kind):
+                        continue
                     self.pending = self.submit(self._verification_job(frame, T_cam_obj, kind), kind)
                     if self.pending is not None:
                         break

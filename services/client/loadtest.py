@@ -11,7 +11,7 @@ import asyncio
 import math
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import grpc
 import numpy as np
@@ -47,6 +47,7 @@ class StreamStats:
     sources: Counter = field(default_factory=Counter)  # pose source of each answered frame
     # (frame index, pose or None, round trip ms or None) of each answered frame
     poses: list[tuple[int, np.ndarray | None, float | None]] = field(default_factory=list)
+    images_on_demand: bool = False  # its plan's
 
 
 @dataclass(frozen=True)
@@ -60,7 +61,7 @@ class StreamPlan:
 
 
 async def run_stream(stub: pb_grpc.LocalizerStub, metadata, plan: StreamPlan, name: str) -> StreamStats:
-    stats = StreamStats()
+    stats = StreamStats(images_on_demand=plan.images_on_demand)
     image_wanted = True  # until a result says otherwise
     # frame id -> (send time, index into frames, stream age)
     sent_at: dict[str, tuple[float, int, float]] = {}
@@ -133,15 +134,22 @@ async def run_connected_stream(client: OnePoseClient, plan: StreamPlan, name: st
         return await run_stream(pb_grpc.LocalizerStub(channel), client.metadata, plan, name)
 
 
+def on_demand(k: int, share: float) -> bool:
+    """Whether stream k of a fleet with this share of on-demand streams sends images on demand: spread
+    evenly over the streams (and so over a ramp), not the first ones."""
+    return math.floor((k + 1) * share + 1e-9) > math.floor(k * share + 1e-9)
+
+
 async def run_streams(
-    client: OnePoseClient, plan: StreamPlan, streams: int, ramp_s: float = 0.0
+    client: OnePoseClient, plan: StreamPlan, streams: int, ramp_s: float = 0.0, on_demand_share: float = 0.0
 ) -> list[StreamStats]:
     """ramp_s: the streams start one after another, evenly over this long (0: all at once); each runs its
-    full duration from its own start."""
+    full duration from its own start. on_demand_share: of the streams, those that send images on demand."""
 
     async def started_later(k: int) -> StreamStats:
         await asyncio.sleep(ramp_s * k / streams)
-        return await run_connected_stream(client, plan, f"s{k}")
+        mine = replace(plan, images_on_demand=on_demand(k, on_demand_share))
+        return await run_connected_stream(client, mine, f"s{k}")
 
     return await asyncio.gather(*(started_later(k) for k in range(streams)))
 
@@ -158,12 +166,14 @@ def loadtest(
     disable_tracking: bool = False,
     truth: list[np.ndarray] | None = None,
     verify_interval_s: float = 0.0,
-    images_on_demand: bool = False,
+    on_demand_share: float = 0.0,
     ramp_s: float = 0.0,
 ) -> dict:
     """truth: the true object-to-camera pose of each frame; the result then scores the answered frames'
-    poses (a frame answered without a pose counts as wrong). ramp_s: the streams start evenly over this
-    long instead of all at once, as phones arrive over time."""
+    poses (a frame answered without a pose counts as wrong). on_demand_share: the share of the streams
+    whose AR frames carry their image only when a result asked for it (a fleet of both kinds: the result's
+    `by_images` compares them). ramp_s: the streams start evenly over this long instead of all at once, as
+    phones arrive over time."""
     config = pb.StreamConfig(
         object_ids=[object_id],
         options=pb.LocalizeOptions(matcher=matcher, box_source=box_source),
@@ -173,7 +183,7 @@ def loadtest(
     t0 = time.perf_counter()
     results = asyncio.run(
         run_streams(
-            client, StreamPlan(object_id, frames, fps, duration_s, config, images_on_demand), streams, ramp_s
+            client, StreamPlan(object_id, frames, fps, duration_s, config), streams, ramp_s, on_demand_share
         )
     )
     wall = time.perf_counter() - t0
@@ -194,6 +204,18 @@ def loadtest(
 
     def pct(values, q):
         return float(np.percentile(values, q)) if len(values) else None
+
+    def images_group(group: list[StreamStats]) -> dict:
+        """How one kind of stream fared: the checks its streams got show as anchored poses (checked within
+        the last two intervals) against predicted ones."""
+        by_device = sum(r.sources["anchored"] + r.sources["predicted"] for r in group)
+        steady_group = [v for r in group for t, v in r.answered if t >= since]
+        return {
+            "streams": len(group),
+            "images_sent_per_s_per_stream": sum(r.images_sent for r in group) / len(group) / duration_s,
+            "anchored_share": sum(r.sources["anchored"] for r in group) / by_device if by_device else None,
+            "steady_latency_ms": {"p50": pct(steady_group, 50), "p99": pct(steady_group, 99)},
+        }
 
     server = {k: pct([v for r in results for v in r.server_ms[k]], 50) for k in STAGES}
     accuracy = None
@@ -252,6 +274,12 @@ def loadtest(
             source: {"frames": len(values), "p50": pct(values, 50), "p99": pct(values, 99)}
             for source in sorted({k for r in results for k in r.latencies_by_source})
             for values in [[v for r in results for v in r.latencies_by_source.get(source, [])]]
+        },
+        "by_images": {
+            kind: images_group(group)
+            for kind, on in (("always", False), ("on-demand", True))
+            for group in [[r for r in results if r.images_on_demand == on]]
+            if group
         },
         "server_stage_ms_p50": server,
         "server_total_ms": {"p50": pct(totals, 50), "p99": pct(totals, 99)},

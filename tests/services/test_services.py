@@ -684,11 +684,27 @@ def test_loadtest_sends_ar_images_on_demand(ready, scans):
     from services.client.loadtest import loadtest
 
     frames = ar_frames(scans, 1)
-    result = loadtest(ready.client, "obj-a", frames, streams=2, fps=10, duration_s=3, images_on_demand=True)
+    result = loadtest(ready.client, "obj-a", frames, streams=2, fps=10, duration_s=3, on_demand_share=1.0)
     assert result["errors"] == {} and result["processed"] >= 20, result
     assert 0 < result["images_sent"] < result["sent"] / 2, result
     by_device_pose = result["sources"].get("anchored", 0) + result["sources"].get("predicted", 0)
     assert by_device_pose >= result["processed"] / 2, result["sources"]
+    assert list(result["by_images"]) == ["on-demand"]
+    # a fleet of both kinds: every other stream sends on demand, and each kind is reported on its own
+    mixed = loadtest(ready.client, "obj-a", frames, streams=2, fps=10, duration_s=3, on_demand_share=0.5)
+    groups = mixed["by_images"]
+    assert mixed["errors"] == {} and {g["streams"] for g in groups.values()} == {1}, mixed
+    assert groups["always"]["images_sent_per_s_per_stream"] > 8, groups
+    assert groups["on-demand"]["images_sent_per_s_per_stream"] < 5, groups
+    assert 0 < groups["on-demand"]["anchored_share"] <= 1, groups
+
+
+def test_a_share_of_on_demand_streams_is_spread_over_the_fleet():
+    from services.client.loadtest import on_demand
+
+    assert [on_demand(k, 0.5) for k in range(6)] == [False, True] * 3
+    assert [on_demand(k, 0.25) for k in range(8)] == [False, False, False, True] * 2
+    assert not any(on_demand(k, 0.0) for k in range(5)) and all(on_demand(k, 1.0) for k in range(5))
 
 
 def test_loadtest_streams_start_over_the_ramp(ready, scans):
