@@ -201,7 +201,7 @@ class AnchoredTracker:
     send one per frame while every worker is busy. A frame that brings its image unasked claims the same way
     before its check is submitted: a client that sends every image competes for the same places (with only
     the free workers left to it, half such streams at 32 x 30 kept 64 % of their poses checked within 1 s,
-    the on-demand half 100 %)."""
+    the on-demand half 100 %; bench/results/loadtest_ar_mixed)."""
 
     def __init__(
         self,
