@@ -1,7 +1,7 @@
 """AR-session streams: world-anchored tracking against flow tracking and per-frame estimation.
 
     python bench/ar_session.py [--kinds box composite] [--seconds 20] [--long-seconds 120]
-        [--out bench/results/ar_session]
+        [--out bench/results/ar_session] [--runs NAME ...]
 
 Each object gets a rendered mapping scan and a synthetic AR session (onepose.synthetic.ar_session: a
 hand-held orbit with VIO-like device poses that drift 3 cm/min, a relocalization jump at 55 %, an occluder
@@ -11,8 +11,10 @@ Per session, the same frames through:
 
 - anchored: AnchoredTracker, checks on the frame (their cost lands on the frame that asks);
 - anchored, estimator checks: the same with every check by the estimator (no flow checks);
-- anchored-background: the same with checks on one background worker, as the localizer service runs
-  them, frames at the session's 30 fps: the frame's own cost, what a client waits for;
+- anchored-background: the same with checks on one background worker, frames at the session's 30 fps: the
+  frame's own cost, what a client waits for;
+- anchored-background, located there: the same, and the object located on that worker too while the frames
+  go on without a pose (`AnchorConfig.locate_in_background`), as the localizer service runs live streams;
 - tracked: the flow Tracker alone (what a stream without device poses gets);
 - estimated: the estimator on every 3rd frame, in the box of the ground-truth pose (an upper bound of
   per-frame estimation: no detector misses).
@@ -172,6 +174,27 @@ def row(label: str, run: str, summary: dict) -> dict:
     }
 
 
+def run_background(bundle, session: ARSession, config: AnchorConfig | None = None) -> list[StreamFrame]:
+    with ThreadPoolExecutor(1) as pool:
+        return run_anchored(bundle, session, pool, config)
+
+
+ESTIMATED = "estimated (every 3rd frame, GT box)"
+RUNS = {
+    "anchored": lambda bundle, session: run_anchored(bundle, session, None),
+    # every check by the estimator, none by flow (the checks before flow checks)
+    "anchored, estimator checks": lambda bundle, session: run_anchored(
+        bundle, session, None, AnchorConfig(flow_checks=False)
+    ),
+    "anchored-background": run_background,
+    "anchored-background, located there": lambda bundle, session: run_background(
+        bundle, session, AnchorConfig(locate_in_background=True)
+    ),
+    "tracked": run_tracked,
+    ESTIMATED: None,  # run_estimated, on every 3rd frame
+}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -182,6 +205,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--root", type=Path, default=Path("outputs/bench-ar-session"))
     parser.add_argument("--out", type=Path, default=Path("bench/results/ar_session"))
+    parser.add_argument("--runs", nargs="*", choices=RUNS, default=list(RUNS), help="of the runs, these")
     args = parser.parse_args()
     cases = [(kind, args.seconds) for kind in args.kinds]
     if args.long_seconds:
@@ -190,20 +214,11 @@ def main() -> None:
     for kind, seconds in cases:
         session, bundle = prepare(kind, seconds, args.root, args.seed)
         label = f"{kind} {seconds:g} s"
-        runs = {
-            "anchored": run_anchored(bundle, session, None),
-            # every check by the estimator, none by flow (the checks before flow checks)
-            "anchored, estimator checks": run_anchored(
-                bundle, session, None, AnchorConfig(flow_checks=False)
-            ),
-        }
-        with ThreadPoolExecutor(1) as pool:
-            runs["anchored-background"] = run_anchored(bundle, session, pool)
-        runs["tracked"] = run_tracked(bundle, session)
+        runs = {name: RUNS[name](bundle, session) for name in args.runs if name != ESTIMATED}
         summaries = {name: summarize_ar_stream(frames, session) for name, frames in runs.items()}
-        if seconds == args.seconds:
+        if seconds == args.seconds and ESTIMATED in args.runs:
             estimated, sub = run_estimated(bundle, session)
-            summaries["estimated (every 3rd frame, GT box)"] = summarize_ar_stream(estimated, sub)
+            summaries[ESTIMATED] = summarize_ar_stream(estimated, sub)
         for name, summary in summaries.items():
             rows.append(row(label, name, summary))
             print(rows[-1], flush=True)

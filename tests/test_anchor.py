@@ -89,6 +89,15 @@ class StandInTracker:
     def reset(self) -> None:
         self.fresh = True
 
+    @property
+    def tracking(self) -> bool:
+        return not self.fresh
+
+    def search_job(self, K: np.ndarray, box2d, gravity, scan_all=True):
+        """The search of a frame: the estimator in a box around the object."""
+        self.searches_planned = getattr(self, "searches_planned", 0) + 1
+        return lambda scene: self.localizer(scene, K, np.array([0, 0, 10, 10.0]), gravity)
+
     def _reference(self, T_cam_obj: np.ndarray) -> FlowReference:
         gray, uv, xyz = np.zeros((1, 1), np.uint8), np.zeros((60, 2), np.float32), np.zeros((60, 3))
         return FlowReference(gray, uv, xyz, T_cam_obj.copy())
@@ -118,9 +127,10 @@ class StandInTracker:
         return self._result(scene, TrackState.ESTIMATED)
 
     def __call__(
-        self, scene: Scene, K: np.ndarray, box2d=None, gravity=None, estimate=True, scan_all=True
+        self, scene: Scene, K: np.ndarray, box2d=None, gravity=None, estimate=True, scan_all=True, search=True
     ) -> TrackResult:
         self.frames += 1
+        self.searched = search
         self.last_scene = scene
         state = TrackState.ESTIMATED if self.fresh else TrackState.TRACKED
         self.fresh = not scene.recognisable
@@ -527,3 +537,63 @@ def test_a_view_turned_too_far_for_the_flow_is_checked_by_the_estimator():
     checks = [i for i, r in enumerate(results) if r.verification]
     assert len(checks) == 4 and all(results[i].verification == "refined" for i in checks)
     assert tracker.flow_checks == 0 and tracker.localizer.calls == 4
+
+
+def test_an_object_located_in_the_background_is_answered_at_once_then_anchored_from_the_located_frame():
+    """With locate_in_background the frames before the object is found get no pose at once, the image is
+    loaded by the location's worker, and the track found starts on the located frame."""
+    pool, tracker = ManualPool(), StandInTracker()
+    config = AnchorConfig(locate_in_background=True)
+    session = Session(AnchoredTracker(tracker, config, submit=pool.submit))
+    cams = camera_path(12, W0)
+    waiting = [session.frame(i, cams[i], W0) for i in range(3)]
+    assert pool.kinds == [CheckKind.LOCATE]  # one location, for the first frame
+    assert all(r.T_cam_obj is None and r.needs_image for r in waiting)
+    assert session.loaded == [] and tracker.frames == 0 and tracker.localizer.calls == 0
+    pool.run()  # located on frame 0
+    assert session.loaded == [0]
+    results = [session.frame(i, cams[i], W0) for i in range(3, 12)]
+    assert results[0].source == PoseSource.TRACKED  # followed by flow from frame 0
+    np.testing.assert_allclose(results[0].T_cam_obj, np.linalg.inv(cams[3]) @ W0, atol=1e-9)
+    # settled over the located frame and two tracked ones: anchored on the second frame after the location
+    assert [r.source for r in results[:3]] == [PoseSource.TRACKED, PoseSource.TRACKED, PoseSource.ANCHORED]
+    assert tracker.searched is False  # a track lost would be searched in the background, not on its frame
+    assert tracker.localizer.calls == 1 and pool.kinds == [CheckKind.LOCATE]
+
+
+def test_a_location_that_finds_nothing_is_made_again_on_a_later_frame():
+    pool, tracker = ManualPool(), StandInTracker()
+    session = Session(AnchoredTracker(tracker, AnchorConfig(locate_in_background=True), submit=pool.submit))
+    cams = camera_path(8, W0)
+    session.frame(0, cams[0], W0, recognisable=False)
+    pool.run()
+    assert session.frame(1, cams[1], W0).T_cam_obj is None  # nothing found on frame 0: frame 1 is located
+    assert pool.kinds == [CheckKind.LOCATE, CheckKind.LOCATE]
+    pool.run()
+    assert session.frame(2, cams[2], W0).source == PoseSource.TRACKED
+
+
+def test_a_location_waits_for_a_place_and_a_frame_without_its_image_asks_for_one_only_with_a_place():
+    free = [False]
+    pool = ManualPool()
+    config = AnchorConfig(locate_in_background=True)
+    anchored = AnchoredTracker(StandInTracker(), config, submit=pool.submit, can_submit=lambda kind: free[0])
+    session = Session(anchored)
+    cams = camera_path(8, W0)
+    first = session.frame(0, cams[0], W0)  # every worker busy: nothing submitted, no image asked for
+    assert pool.kinds == [] and not first.needs_image and first.T_cam_obj is None
+    assert not session.frame(1, cams[1], W0, with_image=False).needs_image
+    free[0] = True
+    assert session.frame(2, cams[2], W0, with_image=False).needs_image  # a place kept: its image asked for
+    session.frame(3, cams[3], W0)
+    assert pool.kinds == [CheckKind.LOCATE] and session.loaded == []  # the worker loads frame 3's image
+    pool.run()
+    assert session.loaded == [3]
+
+
+def test_frames_without_a_device_pose_are_still_located_on_the_frame():
+    pool, tracker = ManualPool(), StandInTracker()
+    anchored = AnchoredTracker(tracker, AnchorConfig(locate_in_background=True), submit=pool.submit)
+    scene = Scene(np.linalg.inv(camera_path(1, W0)[0]) @ W0)
+    first = anchored(DeviceFrame(0.0, K, SIZE, None, lambda: scene))
+    assert first.source == PoseSource.ESTIMATED and pool.kinds == [] and tracker.searched is True

@@ -52,6 +52,9 @@ class CheckKind(StrEnum):
 
     FLOW = "flow"  # optical flow from the last verified frame, a few ms (the estimator when it fails)
     ESTIMATE = "estimate"  # the estimator in the anchored pose's box, ~100 ms
+    # the estimator (and the detector's scan) locating an object neither anchored nor tracked by image, with
+    # `AnchorConfig.locate_in_background`
+    LOCATE = "locate"
 
 
 class PoseSource(StrEnum):
@@ -101,6 +104,12 @@ class AnchorConfig:
     estimate_every: int = 4
     estimate_interval_s: float = 1.5
     confidence_half_life_s: float = 2.0  # an anchored pose's confidence halves this long after its check
+    # with `submit`: an object neither anchored nor tracked by image is located on a worker (CheckKind.LOCATE)
+    # while the frames are answered at once without a pose; the track found starts on the located frame and
+    # the flow follows it to the next frame that brings its image. Its frames then wait for no estimator:
+    # located on the frame, 32 AR streams started at once each waited for the others' estimates, and their
+    # frames were skipped meanwhile. False: located on the frame, as a stream without device poses is
+    locate_in_background: bool = False
 
 
 @dataclass(frozen=True)
@@ -164,6 +173,16 @@ class AnchorResult:
         return self.T_cam_obj is not None
 
 
+def located_of(locating: Future, strong: Callable[[LocalizationResult | None], bool]) -> Verification | None:
+    """The location a finished background job found; None when it found no strong estimate, or failed (the
+    next frame locates again)."""
+    try:
+        located = locating.result()
+    except Exception:
+        return None
+    return located if strong(located.estimate) else None
+
+
 def inlier_confidence(inliers: int, min_anchor_inliers: int = AnchorConfig.min_anchor_inliers) -> float:
     """0..1: how well a pose is supported, saturating at twice the inliers an anchor needs."""
     return float(min(1.0, inliers / (2 * min_anchor_inliers)))
@@ -222,6 +241,8 @@ class AnchoredTracker:
         self.flow_checks = 0  # flow checks since then
         self.pending: Future | None = None
         self.claimed: CheckKind | None = None  # the kind of worker kept for the image asked for
+        self.locating: Future | None = None  # of the Verification locating the object in the background
+        self.located: Verification | None = None  # found there, waiting for a frame with its image
         self.settling: deque[np.ndarray] = deque(maxlen=config.settle_frames)
         self.tracker_in_step = False  # the tracker saw the previous frame (else it starts afresh)
         self.last_T_world_cam: np.ndarray | None = None
@@ -244,8 +265,21 @@ class AnchoredTracker:
 
     @property
     def searches_in_background(self) -> bool:
-        """A frame without a track is answered at once: the image tracker searches in the background."""
-        return self.tracker_in_step and self.tracker.searches_in_background
+        """A frame without a track is answered at once: the object is located in the background (the last
+        frame had a device pose), or the image tracker searches there."""
+        located = self.config.locate_in_background and self.submit is not None
+        return (located and self.last_T_world_cam is not None) or (
+            self.tracker_in_step and self.tracker.searches_in_background
+        )
+
+    def _locates(self, frame: DeviceFrame) -> bool:
+        """This frame's object, neither anchored nor tracked by image, is located in the background."""
+        return (
+            self.config.locate_in_background
+            and self.submit is not None
+            and frame.T_world_cam is not None
+            and not (self.tracker_in_step and self.tracker.tracking)
+        )
 
     @property
     def keyframe_overdue(self) -> bool:
@@ -474,6 +508,8 @@ class AnchoredTracker:
         return "dropped", None
 
     def _track(self, frame: DeviceFrame, t0: float, outcome: str | None = None) -> AnchorResult:
+        if self._locates(frame):
+            return self._locate(frame, t0, outcome)
         if frame.load_image is None:  # nothing to track on: no pose until the client sends images again
             self.tracker_in_step = False
             self.settling.clear()
@@ -484,13 +520,68 @@ class AnchoredTracker:
         t_decode = time.perf_counter()
         image = frame.load_image()
         decode_ms = (time.perf_counter() - t_decode) * 1000
+        # a track lost on this frame is searched for in the background from the next one, when it locates
+        search = not (self.config.locate_in_background and self.submit is not None)
         track = self.tracker(
-            image, frame.K, frame.box2d, frame.gravity, estimate=frame.estimate, scan_all=frame.scan_all
+            image,
+            frame.K,
+            frame.box2d,
+            frame.gravity,
+            estimate=frame.estimate,
+            scan_all=frame.scan_all,
+            search=search or frame.T_world_cam is None,
         )
         self.tracker_in_step = True
         timings = StageTimings(decode=decode_ms)
         self._settle(frame, track)
         return self._result_of_track(frame, track, t0, timings, outcome)
+
+    def _locate(self, frame: DeviceFrame, t0: float, outcome: str | None) -> AnchorResult:
+        """A frame while the object is located in the background (`AnchorConfig.locate_in_background`):
+        answered at once without a pose, and asks for its image while a location runs or waits (the frame
+        that brings it starts the track found) or a worker is kept for it."""
+        if self.locating is not None and self.locating.done():
+            self.located, self.locating = located_of(self.locating, self.tracker.strong), None
+        if self.located is not None and frame.load_image is not None:
+            located, self.located = self.located, None
+            track = self.tracker.start(located.image, located.K, located.estimate)
+            self.settling.clear()
+            if track.success:  # followed by flow from the located frame to this one
+                self.tracker_in_step = True
+                self.settling.append(located.T_world_cam @ track.T_cam_obj)
+                return self._track(frame, t0, outcome)
+        if self.locating is None and self.located is None and frame.estimate:
+            self._submit_location(frame)
+        waiting = self.locating is not None or self.located is not None
+        timings = StageTimings(total=(time.perf_counter() - t0) * 1000)
+        needs_image = waiting or self.claimed == CheckKind.LOCATE
+        return AnchorResult(None, None, None, 0.0, 0, None, timings, outcome, needs_image=needs_image)
+
+    def _submit_location(self, frame: DeviceFrame) -> None:
+        """Locate the object on this frame on a worker, if one has room; a frame without its image keeps a
+        worker for the next one (`can_submit`), which it asks for."""
+        if frame.load_image is None:
+            self.claimed = CheckKind.LOCATE if self.can_submit(CheckKind.LOCATE) else None
+            return
+        self.claimed = None
+        search = self.tracker.search_job(frame.K, frame.box2d, frame.gravity, frame.scan_all)
+        if search is None or not self.can_submit(CheckKind.LOCATE):  # nothing to search, or no room
+            return
+
+        def locate() -> Verification:
+            t_decode = time.perf_counter()
+            image = frame.load_image()
+            timings = StageTimings(decode=(time.perf_counter() - t_decode) * 1000)
+            estimate = search(image)
+            if estimate is not None:
+                timings.add(estimate.timings_ms)
+                timings.estimate = estimate.timings_ms.total
+            decision = "estimate" if self.tracker.strong(estimate) else "unsupported"
+            return Verification(
+                frame.timestamp, frame.T_world_cam, frame.K, image, estimate, decision, timings, None
+            )
+
+        self.locating = self.submit(locate, CheckKind.LOCATE)
 
     def _settle(self, frame: DeviceFrame, track: TrackResult) -> None:
         """Anchor the object once `settle_frames` tracked poses in a row agree in the world."""

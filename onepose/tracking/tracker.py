@@ -476,13 +476,16 @@ class Tracker:
         gravity: np.ndarray | None = None,
         estimate: bool = True,
         scan_all: bool = True,
+        search: bool = True,
     ) -> TrackResult:
         """box2d: the client's box of the object, used instead of predicted or detected boxes when given.
         gravity: the frame's unit down direction in the camera frame, for the estimator's crops.
         estimate: False follows the track by optical flow only (a frame a busy stream catches up on): no
         keyframe check, and a frame the flow cannot follow is LOST until the next frame that may estimate.
         scan_all: the first frame without the object may run every scale of the detector; False scans one
-        (spread_detection), e.g. while other streams wait for the estimator."""
+        (spread_detection), e.g. while other streams wait for the estimator.
+        search: False leaves a frame without a track LOST, unsearched: the caller searches for the object
+        itself (`search_job`), keyframe checks go on."""
         t0 = time.perf_counter()
         self.gravity = gravity
         self.scan_all = scan_all
@@ -526,7 +529,7 @@ class Tracker:
             # a frame kept while the search runs is not looked at, as a frame skipped while a search on the
             # frame runs: the prediction's next search extrapolates as far as it would have
             counted = self.searching is None
-        if state == TrackState.LOST and estimate and self.searching is None:
+        if state == TrackState.LOST and estimate and search and self.searching is None:
             if self.search is not None and self.followable:
                 counted = self._submit_search(image, gray, K, box2d)
             else:
@@ -1016,6 +1019,26 @@ class Tracker:
             return False
         self.searching = searching
         return True
+
+    def search_job(
+        self, K: np.ndarray, box2d: np.ndarray | None, gravity: np.ndarray | None, scan_all: bool = True
+    ) -> Callable[[np.ndarray], LocalizationResult | None] | None:
+        """The search of a frame without a track (`_plan_search`, scans paced as on lost frames) as a job of
+        the frame's image, for a caller that runs it elsewhere and starts the track it finds (`start`); None
+        when this frame's plan searches nothing. The job reads the localizer and detector and records only
+        what its scan cost. The predicted pose's box is searched once: this tracker does not see the frames
+        in between, so later searches do not extrapolate it."""
+        self.scan_all = scan_all
+        plan = self._plan_search(K, box2d)
+        self.velocity = None
+        if plan.box is None and not plan.scan:
+            return None
+        localizer, scans = self.localizer, self.scans
+
+        def search(image: np.ndarray) -> LocalizationResult | None:
+            return self._run_search(plan, image, K, lambda box: localizer(image, K, box, gravity), scans)[1]
+
+        return search
 
     def _plan_search(self, K: np.ndarray, box2d: np.ndarray | None) -> SearchPlan:
         """Where a frame without a track looks for the object: in the client's box, else in the predicted

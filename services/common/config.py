@@ -188,6 +188,16 @@ class ServiceConfig:
         "it on its frame once overdue. 0: every check runs on its frame (the stream waits for it)",
         int,
     )
+    locate_workers: int = _setting(
+        "ONEPOSE_LOCATE_WORKERS",
+        "1",
+        "localizer: objects of AR streams located at once in the background (an object neither anchored nor "
+        "tracked by image: the estimator, and the detector's scan without a box), each taking two streams' "
+        "claims; the frames are answered at once without a pose meanwhile, and the track found is followed "
+        "by optical flow from the located frame. 0: located on the frame (the stream waits for the "
+        "estimator, its frames skipped meanwhile), as in lockstep streams",
+        int,
+    )
     search_workers: int = _setting(
         "ONEPOSE_SEARCH_WORKERS",
         "0",

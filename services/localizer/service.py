@@ -503,11 +503,12 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 CheckKind.FLOW: config.flow_check_workers,
                 KEYFRAME_LANE: config.keyframe_workers,
                 SEARCH_LANE: config.search_workers,
+                CheckKind.LOCATE: config.locate_workers,
             },
             config.verify_nice,
             gate=self.engines.gate,
-            urgent=(SEARCH_LANE,),
-            claims_per_worker={CheckKind.FLOW: 2},
+            urgent=(SEARCH_LANE, CheckKind.LOCATE),
+            claims_per_worker={CheckKind.FLOW: 2, CheckKind.LOCATE: 2},
         )
         # frames are worked on here, off the event loop: one batch per stream at a time, and unary calls
         self.frame_pool = ThreadPoolExecutor(
@@ -599,7 +600,10 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 search=search,
             )
             if kind == "anchored":
-                config = AnchorConfig(verify_interval_s=mode.verify_interval_s)
+                config = AnchorConfig(
+                    verify_interval_s=mode.verify_interval_s,
+                    locate_in_background=self._locates_in_background(mode),
+                )
                 tracker = AnchoredTracker(
                     tracker,
                     config,
@@ -787,6 +791,10 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 return False
         return True
 
+    def _locates_in_background(self, mode: StreamMode) -> bool:
+        """A stream whose objects, when its frames carry device poses, are located on a LOCATE worker."""
+        return mode.anchoring and not mode.lockstep and self.config.locate_workers > 0
+
     async def _on_frame_pool(self, work: Callable, *args):
         return await asyncio.get_running_loop().run_in_executor(self.frame_pool, work, *args)
 
@@ -849,8 +857,10 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                 responses.append(skipped_response(frame.frame.frame_id))
         if newest is None:
             return responses
-        if self.engines.gate.busy() and not any(
-            t.tracking or t.searches_in_background for t in engines.values()
+        if (
+            self.engines.gate.busy()
+            and not any(t.tracking or t.searches_in_background for t in engines.values())
+            and not (self._locates_in_background(mode) and newest.frame.HasField("device_pose"))
         ):
             # no track to follow, and the frame searches on the frame: it needs the estimator, which is busy.
             # Wait for it first, then estimate the newest frame received meanwhile: one that waited in line

@@ -25,6 +25,7 @@ from onepose.readers import read_scan
 from onepose.synthetic.render import render_demo
 from services.client.client import (
     OnePoseClient,
+    at_their_timestamps,
     make_frame,
     pose_matrix,
     sequence_frames,
@@ -930,6 +931,43 @@ def test_a_frame_without_its_image_before_anchoring_asks_for_it(ready, scans):
         assert r.needs_image and not r.HasField("pose") and r.status == pb.POSE_STATUS_NOT_FOUND, r
 
 
+def test_a_live_ar_stream_is_located_in_the_background_while_the_estimator_is_busy(ready, scans):
+    """A live AR stream's frames do not wait for the estimator: while another run holds it, they are answered
+    at once without a pose (none skipped); once it frees, the object is located on a worker, followed by flow
+    from the located frame, and anchored."""
+    list(ready.client.stream_poses_lockstep(["obj-a"], iter(ar_frames(scans, 1))))  # the engines built
+    gate = ready.localizer_service.engines.gate
+    held, release = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        with gate.slot():
+            held.set()
+            release.wait(5)  # (a stream that waits for the estimator gets no answer until then)
+
+    holder = threading.Thread(target=hold)
+    holder.start()
+    assert held.wait(10)
+    answers = []
+    try:
+        for answer in ready.client.stream_poses(["obj-a"], at_their_timestamps(ar_frames(scans, 90))):
+            answers.append(answer)
+            if len(answers) == 10:
+                release.set()
+    finally:
+        release.set()
+        holder.join()
+    assert len(answers) == 90 and not any(a.status == pb.POSE_STATUS_SKIPPED for a in answers)
+    results = [a.results[0] for a in answers]
+    for a, r in zip(answers[:10], results[:10], strict=True):  # the estimator held: no pose, no image work
+        assert r.status == pb.POSE_STATUS_NOT_FOUND and r.needs_image and a.timings.features_ms == 0, r
+    first = next(i for i, r in enumerate(results) if r.status == pb.POSE_STATUS_OK)
+    assert results[first].source == pb.POSE_SOURCE_TRACKED  # followed from the frame it was located on
+    sources = [r.source for r in results]
+    assert pb.POSE_SOURCE_ANCHORED in sources, sources
+    anchored = sources.index(pb.POSE_SOURCE_ANCHORED)
+    assert np.linalg.norm(pose_matrix(results[anchored].world_pose)[:3, 3] - W_OBJ[:3, 3]) < 0.02
+
+
 @pytest.mark.parametrize(
     ("options", "drop_device_pose"), [({}, True), ({"anchoring": pb.ANCHORING_MODE_OFF}, False)]
 )
@@ -1041,7 +1079,8 @@ def test_client_cli_streams_an_ar_session_and_reports_accuracy_by_source(service
     assert "by source:" in printed and "right again after the object was moved" in printed
     accuracy = json.loads((out / "accuracy.json").read_text())
     assert accuracy["frames"] == 60  # every frame answered (a recorded session streams in lockstep)
-    assert {"estimated", "anchored"} <= set(accuracy["by_source"])
+    # located in the background: the first pose is tracked from the located frame
+    assert {"tracked", "anchored"} <= set(accuracy["by_source"])
     assert accuracy["by_source"]["anchored"]["5cm5deg"] > 0.5
     poses = json.loads((out / "poses.json").read_text())
     assert all("source" in p and "confidence" in p for p in poses)
