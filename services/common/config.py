@@ -190,12 +190,15 @@ class ServiceConfig:
     )
     locate_workers: int = _setting(
         "ONEPOSE_LOCATE_WORKERS",
-        "1",
-        "localizer: objects of AR streams located at once in the background (an object neither anchored nor "
-        "tracked by image: the estimator, and the detector's scan without a box), each taking two streams' "
-        "claims; the frames are answered at once without a pose meanwhile, and the track found is followed "
-        "by optical flow from the located frame. 0: located on the frame (the stream waits for the "
-        "estimator, its frames skipped meanwhile), as in lockstep streams",
+        "0",
+        "localizer: objects of live AR streams located at once in the background (an object neither "
+        "anchored nor tracked by image: the estimator, and the detector's scan without a box), each taking "
+        "two streams' claims; the frames are answered at once without a pose meanwhile, and the track found "
+        "is followed by optical flow from the located frame. 0 (the default): located on the frame, the "
+        "stream's frames skipped while it waits for the estimator. With 1, 32 x 30 AR streams started at "
+        "once skipped 0.1-0.8 % of their frames instead of 10-11 % and kept p99 46-62 ms instead of 102-184, "
+        "but got their first pose later (p50 2.2-3.9 s against 2.0-2.1, the last 5.2-7.2 s against "
+        "4.8-6.0): the estimates ran slower next to the frames answered (bench/results/loadtest_ar_locate)",
         int,
     )
     search_workers: int = _setting(

@@ -96,23 +96,43 @@ class EstimateGate:
     frame, and then estimates the newest one.
 
     Threads marked as background (`in_background`: the anchored objects' checks, whose frames never wait for
-    them) take a slot only while no other thread waits: a stream being located goes first."""
+    them) take a slot only while no other thread waits: a stream being located goes first, and so does a job
+    submitted to a worker that will run the estimator for a stream with no other way to a pose (`expect`,
+    `run_expected`): it counts as waiting from its submission, else a background run takes the slot in the
+    moment between two such jobs (AR streams located in the background, one after another, waited behind an
+    anchor check each: the last of 32 got its first pose after 14 s instead of 7)."""
 
     def __init__(self, slots: int):
         self._size = max(1, slots)
         self._free = threading.Condition()
         self._taken = 0
         self._waiting: dict[bool, deque[object]] = {False: deque(), True: deque()}  # background -> tickets
+        self._expected = 0  # jobs submitted (`expect`) that are not in line yet
         self._local = threading.local()  # per thread: ms waited since take_waited_ms(), held, background
 
     def in_background(self) -> None:
         """Mark the calling thread's runs as background work."""
         self._local.background = True
 
+    def expect(self) -> None:
+        """A job that will take a slot (`run_expected`) was submitted: background runs wait for it."""
+        with self._free:
+            self._expected += 1
+
+    def run_expected(self, job: Callable):
+        """Run a job announced by `expect`, holding one slot from its start."""
+        with self.slot(expected=True):
+            return job()
+
     @contextmanager
-    def slot(self) -> Iterator[None]:
-        """One slot for the calling thread; a thread that holds one already goes on with it."""
+    def slot(self, expected: bool = False) -> Iterator[None]:
+        """One slot for the calling thread; a thread that holds one already goes on with it. expected: the
+        run of an `expect`ed job, which its place in line now stands for."""
         if getattr(self._local, "held", False):
+            if expected:
+                with self._free:
+                    self._expected -= 1
+                    self._free.notify_all()
             yield
             return
         t0 = time.perf_counter()
@@ -120,11 +140,12 @@ class EstimateGate:
         ticket, line = object(), self._waiting[background]
         with self._free:
             line.append(ticket)
+            self._expected -= expected
             try:
                 while not (
                     self._taken < self._size
                     and line[0] is ticket
-                    and not (background and self._waiting[False])
+                    and not (background and (self._waiting[False] or self._expected))
                 ):
                     self._free.wait()
             finally:
@@ -265,8 +286,9 @@ class Verifier:
         """gate: the replica's estimator gate, where the workers' estimator runs give way to streams being
         located. nice: how much lower the workers' scheduling priority is, so that checks take the CPU that
         frames leave (a check is 5-300 ms of image work, a device-pose frame well under 1 ms). urgent: lanes
-        whose work is a stream's only way to a pose (the search for a lost object): their workers keep the
-        frames' priority and take the estimator in line with the streams."""
+        whose work is a stream's only way to a pose (the search for a lost object, the location of an AR
+        stream's object): their workers keep the frames' priority, and their jobs hold an estimator slot from
+        their start and stand in line for it, with the streams, from their submission."""
 
         def start_worker(kind: str) -> None:
             if kind in urgent:
@@ -275,6 +297,8 @@ class Verifier:
             if gate is not None:
                 gate.in_background()
 
+        self._gate = gate
+        self._urgent = set(urgent)
         self._workers = {kind: n for kind, n in lanes.items() if n > 0}
         if not self._workers:
             raise ValueError(f"no check workers in {lanes}: at least one lane needs one")
@@ -322,6 +346,9 @@ class Verifier:
             for claim in [c for c in self._claims if c[0] is owner]:
                 del self._claims[claim]
             self._busy[lane] += 1
+        if lane in self._urgent and self._gate is not None:  # in line for the estimator from now
+            self._gate.expect()
+            job = functools.partial(self._gate.run_expected, job)
         future = self._pools[lane].submit(timed_check, job, kind)
         future.add_done_callback(functools.partial(self._done, lane))
         return future

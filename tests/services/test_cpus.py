@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 
 import pytest
 
@@ -178,3 +179,37 @@ def test_background_checks_report_their_time_and_stages_to_the_metrics():
     with pytest.raises(RuntimeError):
         verifier.submit(failing, "flow").result(timeout=10)
     assert sample("onepose_background_seconds_count", kind="flow") == flows + 1
+
+
+def test_a_job_expected_by_the_gate_goes_before_background_runs_that_wait_for_it():
+    """A worker's job for a stream with no other way to a pose (an AR stream's location) counts as in line
+    from its submission: a background check waiting for the estimator does not slip in before it starts."""
+    gate, order = EstimateGate(1), []
+    held, release = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        with gate.slot():
+            held.set()
+            release.wait(10)
+
+    def background() -> None:
+        gate.in_background()
+        with gate.slot():
+            order.append("background")
+
+    holder, waiter = threading.Thread(target=hold), threading.Thread(target=background)
+    holder.start()
+    assert held.wait(10)
+    waiter.start()
+    wait_until(lambda: len(gate._waiting[True]) == 1, 10, "the background run in line")
+    gate.expect()  # submitted; its worker has not started it yet
+    release.set()
+    holder.join(10)
+    time.sleep(0.2)
+    assert order == []  # the slot is free, and kept for the expected job
+    gate.run_expected(lambda: order.append("expected"))
+    waiter.join(10)
+    assert order == ["expected", "background"]
+    # an urgent lane's jobs are expected from their submission, and counted off when they run
+    lanes = Verifier({"estimate": 1, "locate": 1}, gate=gate, urgent=("locate",))
+    assert lanes.submit(lambda: gate._expected, "locate").result(timeout=10) == 0

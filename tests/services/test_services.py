@@ -931,10 +931,33 @@ def test_a_frame_without_its_image_before_anchoring_asks_for_it(ready, scans):
         assert r.needs_image and not r.HasField("pose") and r.status == pb.POSE_STATUS_NOT_FOUND, r
 
 
-def test_a_live_ar_stream_is_located_in_the_background_while_the_estimator_is_busy(ready, scans):
-    """A live AR stream's frames do not wait for the estimator: while another run holds it, they are answered
-    at once without a pose (none skipped); once it frees, the object is located on a worker, followed by flow
-    from the located frame, and anchored."""
+def test_a_live_ar_stream_is_located_in_the_background_while_the_estimator_is_busy(
+    tmp_path, scans, bundle_bytes
+):
+    """With ONEPOSE_LOCATE_WORKERS a live AR stream's frames do not wait for the estimator: while another run
+    holds it, they are answered at once without a pose (none skipped); once it frees, the object is located
+    on a worker, followed by flow from the located frame, and anchored."""
+    ready = Services(base_config("file://" + str(tmp_path / "store"), locate_workers=1))
+    try:
+        publish_object(ready.mapper_service.store, "obj-a", bundle_bytes, scans[0].box)
+        answers = live_ar_stream_under_a_busy_estimator(ready, scans)
+    finally:
+        ready.stop()
+    assert len(answers) == 90 and not any(a.status == pb.POSE_STATUS_SKIPPED for a in answers)
+    results = [a.results[0] for a in answers]
+    for a, r in zip(answers[:10], results[:10], strict=True):  # the estimator held: no pose, no image work
+        assert r.status == pb.POSE_STATUS_NOT_FOUND and r.needs_image and a.timings.features_ms == 0, r
+    first = next(i for i, r in enumerate(results) if r.status == pb.POSE_STATUS_OK)
+    assert results[first].source == pb.POSE_SOURCE_TRACKED  # followed from the frame it was located on
+    sources = [r.source for r in results]
+    assert pb.POSE_SOURCE_ANCHORED in sources, sources
+    anchored = sources.index(pb.POSE_SOURCE_ANCHORED)
+    assert np.linalg.norm(pose_matrix(results[anchored].world_pose)[:3, 3] - W_OBJ[:3, 3]) < 0.02
+
+
+def live_ar_stream_under_a_busy_estimator(ready: Services, scans) -> list[pb.StreamPosesResponse]:
+    """The answers to 90 AR frames streamed live at 30 fps while another run holds the estimator for the
+    first 10 answers (2 s at most: a stream that waits for it gets no answer until then)."""
     list(ready.client.stream_poses_lockstep(["obj-a"], iter(ar_frames(scans, 1))))  # the engines built
     gate = ready.localizer_service.engines.gate
     held, release = threading.Event(), threading.Event()
@@ -942,7 +965,7 @@ def test_a_live_ar_stream_is_located_in_the_background_while_the_estimator_is_bu
     def hold() -> None:
         with gate.slot():
             held.set()
-            release.wait(5)  # (a stream that waits for the estimator gets no answer until then)
+            release.wait(2)  # (a stream that waits for the estimator gets no answer until then)
 
     holder = threading.Thread(target=hold)
     holder.start()
@@ -956,16 +979,17 @@ def test_a_live_ar_stream_is_located_in_the_background_while_the_estimator_is_bu
     finally:
         release.set()
         holder.join()
-    assert len(answers) == 90 and not any(a.status == pb.POSE_STATUS_SKIPPED for a in answers)
-    results = [a.results[0] for a in answers]
-    for a, r in zip(answers[:10], results[:10], strict=True):  # the estimator held: no pose, no image work
-        assert r.status == pb.POSE_STATUS_NOT_FOUND and r.needs_image and a.timings.features_ms == 0, r
-    first = next(i for i, r in enumerate(results) if r.status == pb.POSE_STATUS_OK)
-    assert results[first].source == pb.POSE_SOURCE_TRACKED  # followed from the frame it was located on
-    sources = [r.source for r in results]
-    assert pb.POSE_SOURCE_ANCHORED in sources, sources
-    anchored = sources.index(pb.POSE_SOURCE_ANCHORED)
-    assert np.linalg.norm(pose_matrix(results[anchored].world_pose)[:3, 3] - W_OBJ[:3, 3]) < 0.02
+    return answers
+
+
+def test_by_default_a_live_ar_stream_waits_for_the_estimator_to_locate_its_object(ready, scans):
+    """ONEPOSE_LOCATE_WORKERS=0: the frames received while the stream waits for the estimator are skipped,
+    and the object is located on the stream's newest frame (its first pose)."""
+    answers = live_ar_stream_under_a_busy_estimator(ready, scans)
+    skipped = [a.status == pb.POSE_STATUS_SKIPPED for a in answers]
+    assert skipped[0] and sum(skipped) >= 5
+    first = next(a.results[0] for a, s in zip(answers, skipped, strict=True) if not s)
+    assert first.status == pb.POSE_STATUS_OK and first.source == pb.POSE_SOURCE_ESTIMATED
 
 
 @pytest.mark.parametrize(
@@ -1079,8 +1103,7 @@ def test_client_cli_streams_an_ar_session_and_reports_accuracy_by_source(service
     assert "by source:" in printed and "right again after the object was moved" in printed
     accuracy = json.loads((out / "accuracy.json").read_text())
     assert accuracy["frames"] == 60  # every frame answered (a recorded session streams in lockstep)
-    # located in the background: the first pose is tracked from the located frame
-    assert {"tracked", "anchored"} <= set(accuracy["by_source"])
+    assert {"estimated", "anchored"} <= set(accuracy["by_source"])
     assert accuracy["by_source"]["anchored"]["5cm5deg"] > 0.5
     poses = json.loads((out / "poses.json").read_text())
     assert all("source" in p and "confidence" in p for p in poses)
