@@ -173,22 +173,6 @@ class EstimateGate:
         return ms
 
 
-def holding_slot(
-    gate: EstimateGate, submit: Callable[[Callable], Future | None]
-) -> Callable[[Callable], Future | None]:
-    """`submit` for jobs that hold one of the gate's slots from their start: a background search waits for
-    the estimator before it takes the stream's newest frame (`Search.take`), as a search on the frame does."""
-
-    def submit_holding(job: Callable):
-        def held():
-            with gate.slot():
-                return job()
-
-        return submit(held)
-
-    return submit_holding
-
-
 class Gated:
     """A shared engine whose calls take a slot of the gate; its attributes pass through."""
 
@@ -615,8 +599,6 @@ class LocalizerService(pb_grpc.LocalizerServicer):
                     (SEARCH_LANE, 0 if mode.lockstep else self.config.search_workers),
                 )
             )
-            if search is not None:  # a search waits for the estimator before it takes its frame
-                search = holding_slot(self.engines.gate, search)
             tracker = Tracker(
                 bundle,
                 matcher,

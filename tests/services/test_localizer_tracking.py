@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import threading
 import time
 from collections import Counter
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -17,7 +17,7 @@ from onepose.localization.detection import Detector
 from onepose.tracking.tracker import Tracker
 from services.client.client import encode_image, sequence_frames
 from services.common.api import pb
-from services.localizer.service import KEYFRAME_LANE, EstimateGate, holding_slot
+from services.localizer.service import KEYFRAME_LANE, SEARCH_LANE, EstimateGate, Verifier
 from tests.helpers.services import TOKEN, Services, base_config, pose_error_cm, publish_object
 from tests.helpers.tracking_case import tracking_case
 from tests.helpers.wait import wait_until
@@ -374,14 +374,15 @@ def test_a_stream_that_loses_its_object_is_answered_at_once_while_the_search_run
 
 
 def test_a_background_search_waits_for_an_estimator_slot_and_then_looks_at_the_newest_frame():
-    """The service's searches hold an estimator slot from their start (holding_slot): while other streams'
-    estimates take the slots a search waits, its stream's frames are answered at once, and it looks at the
-    frame that is newest once it has a slot, not at the one it was asked on (fails when the search takes its
-    frame when asked: it looks at the blank frame and finds nothing)."""
+    """The service's searches (an urgent lane of its Verifier) hold an estimator slot from their start:
+    while other streams' estimates take the slots a search waits, its stream's frames are answered at once,
+    and it looks at the frame that is newest once it has a slot, not at the one it was asked on (fails when
+    the search takes its frame when asked: it looks at the blank frame and finds nothing)."""
     case = tracking_case()
     video = case.video
-    gate, workers = EstimateGate(1), ThreadPoolExecutor(1)
-    tracker = Tracker(case.bundle, search=holding_slot(gate, workers.submit))
+    gate = EstimateGate(1)
+    workers = Verifier({SEARCH_LANE: 1}, gate=gate, urgent=(SEARCH_LANE,))
+    tracker = Tracker(case.bundle, search=functools.partial(workers.submit, kind=SEARCH_LANE))
     for i in range(6):  # a track that the flow follows: its searches run in the background
         tracker(video.load_image(i), video.K[i])
     estimator, seen = tracker.localizer, []  # the images the search's estimates looked at
@@ -397,7 +398,6 @@ def test_a_background_search_waits_for_an_estimator_slot_and_then_looks_at_the_n
     found = tracker(video.load_image(8), video.K[8])
     assert found.state == "estimated"
     assert np.linalg.norm(found.T_cam_obj[:3, 3] - video.T_cam_obj[8][:3, 3]) < 0.03
-    workers.shutdown()
 
 
 def test_a_lockstep_stream_searches_on_the_frame_and_answers_no_frame_before_its_search(
