@@ -11,10 +11,11 @@ Per session, the same frames through:
 
 - anchored: AnchoredTracker, checks on the frame (their cost lands on the frame that asks);
 - anchored, estimator checks: the same with every check by the estimator (no flow checks);
-- anchored-background: the same with checks on one background worker, frames at the session's 30 fps: the
-  frame's own cost, what a client waits for;
+- anchored-background: the same with checks on one background worker, as the localizer service runs
+  them, frames at the session's 30 fps: the frame's own cost, what a client waits for;
 - anchored-background, located there: the same, and the object located on that worker too while the frames
-  go on without a pose (`AnchorConfig.locate_in_background`), as the localizer service runs live streams;
+  go on without a pose (`AnchorConfig.locate_in_background`), as the localizer runs live streams with
+  ONEPOSE_LOCATE_WORKERS;
 - tracked: the flow Tracker alone (what a stream without device poses gets);
 - estimated: the estimator on every 3rd frame, in the box of the ground-truth pose (an upper bound of
   per-frame estimation: no detector misses).
