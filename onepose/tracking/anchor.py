@@ -174,14 +174,14 @@ class AnchorResult:
         return self.T_cam_obj is not None
 
 
-def located_of(locating: Future, strong: Callable[[LocalizationResult | None], bool]) -> Verification | None:
+def located_of(locating: Future) -> Verification | None:
     """The location a finished background job found; None when it found no strong estimate, or failed (the
     next frame locates again)."""
     try:
         located = locating.result()
     except Exception:
         return None
-    return located if strong(located.estimate) else None
+    return located if located.decision == "estimate" else None
 
 
 def inlier_confidence(inliers: int, min_anchor_inliers: int = AnchorConfig.min_anchor_inliers) -> float:
@@ -268,16 +268,19 @@ class AnchoredTracker:
     def searches_in_background(self) -> bool:
         """A frame without a track is answered at once: the object is located in the background (the last
         frame had a device pose), or the image tracker searches there."""
-        located = self.config.locate_in_background and self.submit is not None
-        return (located and self.last_T_world_cam is not None) or (
+        return (self.locates_in_background and self.last_T_world_cam is not None) or (
             self.tracker_in_step and self.tracker.searches_in_background
         )
+
+    @property
+    def locates_in_background(self) -> bool:
+        """Objects of frames with a device pose are located on a worker (`locate_in_background`)."""
+        return self.config.locate_in_background and self.submit is not None
 
     def _locates(self, frame: DeviceFrame) -> bool:
         """This frame's object, neither anchored nor tracked by image, is located in the background."""
         return (
-            self.config.locate_in_background
-            and self.submit is not None
+            self.locates_in_background
             and frame.T_world_cam is not None
             and not (self.tracker_in_step and self.tracker.tracking)
         )
@@ -522,7 +525,7 @@ class AnchoredTracker:
         image = frame.load_image()
         decode_ms = (time.perf_counter() - t_decode) * 1000
         # a track lost on this frame is searched for in the background from the next one, when it locates
-        search = not (self.config.locate_in_background and self.submit is not None)
+        search = not (self.locates_in_background and frame.T_world_cam is not None)
         track = self.tracker(
             image,
             frame.K,
@@ -530,7 +533,7 @@ class AnchoredTracker:
             frame.gravity,
             estimate=frame.estimate,
             scan_all=frame.scan_all,
-            search=search or frame.T_world_cam is None,
+            search=search,
         )
         self.tracker_in_step = True
         timings = StageTimings(decode=decode_ms)
@@ -542,7 +545,7 @@ class AnchoredTracker:
         answered at once without a pose, and asks for its image while a location runs or waits (the frame
         that brings it starts the track found) or a worker is kept for it."""
         if self.locating is not None and self.locating.done():
-            self.located, self.locating = located_of(self.locating, self.tracker.strong), None
+            self.located, self.locating = located_of(self.locating), None
         if self.located is not None and frame.load_image is not None:
             located, self.located = self.located, None
             track = self.tracker.start(located.image, located.K, located.estimate)
